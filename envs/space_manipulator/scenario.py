@@ -1,0 +1,156 @@
+"""Robustness scenarios of the paper's section 4.4: disturbances, faults and uncertainties.
+
+Every scenario is off by default and set by one keyword of the environment (the fields of
+:class:`Scenario`). Random parts (spin axis, torque direction, initial wheel momentum signs,
+observation-error directions) are drawn once per episode from the environment's generator.
+
+Timing and modelling choices (the paper leaves them open):
+
+* ``target_spin`` (rad/s): the target orientation rotates at this rate about a random axis
+  through the target position, fixed in the inertial frame; the position stays.
+* ``disturbance_torque`` (N m): an external torque of this magnitude in a random bus-frame
+  direction, applied as a short impulse from the start of control step ``disturbance_step``
+  for ``disturbance_duration`` seconds (default 0.01 s, i.e. an angular impulse of
+  0.01 x magnitude N m s). The paper's magnitudes (up to 10 N m) only make sense as an impulse:
+  held for a whole 0.1 s step, 10 N m would deliver twice the momentum the 0.1 N m bus torque can
+  remove in an entire episode. Partial substeps get a proportional torque so the impulse is exact.
+* ``obs_delay`` / ``action_delay`` (probabilities): from the second step on, with this
+  probability the agents receive the previous observation again / the previous executed action
+  is applied again instead of the new one.
+* ``arm_efficiency_loss`` / ``base_efficiency_loss`` (fractions): the realised joint velocities
+  / bus torques are (1 - loss) times the commanded ones.
+* ``wheel_capacity`` (N m s, paper: 3) and ``wheel_saturation`` (fraction): three reaction wheels
+  along the bus axes store momentum h; a bus torque tau changes it by -tau dt and is cut where
+  |h| would exceed the capacity. Each wheel starts at saturation x capacity with a random sign.
+  The wheels' gyroscopic torque -omega x h on the bus is included.
+* ``base_mass_variation`` (fraction, > -1): bus mass and inertia scaled by (1 + variation).
+* ``target_pos_obs_error`` (m) / ``target_ori_obs_error`` (rad): the target the agents observe is
+  offset by this much (random direction / random axis) at reset; the offset decays linearly to
+  zero at step ``obs_error_steps`` (default 30). Rewards and metrics use the true target.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Optional, Tuple
+
+import numpy as np
+
+from .kinematics import axis_angle_to_matrix, random_unit_vector
+
+
+@dataclass(frozen=True)
+class Scenario:
+    target_spin: float = 0.0
+    disturbance_torque: float = 0.0
+    disturbance_duration: float = 0.01
+    disturbance_step: int = 0
+    obs_delay: float = 0.0
+    action_delay: float = 0.0
+    arm_efficiency_loss: float = 0.0
+    base_efficiency_loss: float = 0.0
+    wheel_capacity: Optional[float] = None
+    wheel_saturation: float = 0.0
+    base_mass_variation: float = 0.0
+    target_pos_obs_error: float = 0.0
+    target_ori_obs_error: float = 0.0
+    obs_error_steps: int = 30
+
+    def __post_init__(self):
+        def number(name, lo, hi, lo_open=False, hi_open=False, integer=False):
+            v = getattr(self, name)
+            ok_type = isinstance(v, (int, np.integer)) if integer else isinstance(v, (int, float, np.integer, np.floating))
+            if isinstance(v, bool) or not ok_type or not math.isfinite(float(v)):
+                kind = "an integer" if integer else "a finite number"
+                raise ValueError(f"{name} must be {kind} in {_range(lo, hi, lo_open, hi_open)}, got {v!r}")
+            if (v < lo or (lo_open and v == lo)) or (v > hi or (hi_open and v == hi)):
+                raise ValueError(f"{name} must be in {_range(lo, hi, lo_open, hi_open)}, got {v!r}")
+
+        number("target_spin", 0.0, math.inf, hi_open=True)
+        number("disturbance_torque", 0.0, math.inf, hi_open=True)
+        number("disturbance_duration", 0.0, math.inf, lo_open=True, hi_open=True)
+        number("disturbance_step", 0, math.inf, integer=True, hi_open=True)
+        for name in ("obs_delay", "action_delay", "arm_efficiency_loss", "base_efficiency_loss", "wheel_saturation"):
+            number(name, 0.0, 1.0)
+        if self.wheel_capacity is not None:
+            number("wheel_capacity", 0.0, math.inf, lo_open=True, hi_open=True)
+        elif self.wheel_saturation:
+            raise ValueError("wheel_saturation needs wheel_capacity (N m s, > 0; the paper uses 3.0)")
+        number("base_mass_variation", -1.0, math.inf, lo_open=True, hi_open=True)
+        number("target_pos_obs_error", 0.0, math.inf, hi_open=True)
+        number("target_ori_obs_error", 0.0, math.pi)
+        number("obs_error_steps", 1, math.inf, integer=True, hi_open=True)
+
+    @classmethod
+    def keywords(cls) -> Tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+def _range(lo, hi, lo_open, hi_open) -> str:
+    return f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+
+
+class EpisodeScenario:
+    """The per-episode state of a :class:`Scenario` (random draws, wheel momentum)."""
+
+    def __init__(self, scenario: Scenario, rng: np.random.Generator, control_dt: float, n_substeps: int):
+        self.cfg = scenario
+        self.control_dt = control_dt
+        self.n_substeps = n_substeps
+        s = scenario
+        # Draw everything up front in a fixed order so that each scenario is reproducible.
+        self.spin_axis = random_unit_vector(rng)
+        self.disturbance_dir = random_unit_vector(rng)
+        signs = rng.choice([-1.0, 1.0], size=3)
+        self.pos_error = random_unit_vector(rng) * s.target_pos_obs_error
+        self.ori_error = random_unit_vector(rng) * s.target_ori_obs_error
+        self.wheel_momentum = signs * s.wheel_saturation * (s.wheel_capacity or 0.0)
+        self._rng = rng
+
+    # --- target --------------------------------------------------------------------------
+    def target_rotation(self, step: int, rot0: np.ndarray) -> np.ndarray:
+        if not self.cfg.target_spin:
+            return rot0
+        return axis_angle_to_matrix(self.spin_axis * self.cfg.target_spin * step * self.control_dt) @ rot0
+
+    def perceived_target(self, step: int, pos: np.ndarray, rot: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        fade = max(0.0, 1.0 - step / self.cfg.obs_error_steps)
+        if fade == 0.0 or not (self.cfg.target_pos_obs_error or self.cfg.target_ori_obs_error):
+            return pos, rot
+        return pos + fade * self.pos_error, axis_angle_to_matrix(fade * self.ori_error) @ rot
+
+    # --- delays ----------------------------------------------------------------------------
+    def repeat_action(self, step: int) -> bool:
+        return step >= 1 and self.cfg.action_delay > 0 and self._rng.uniform() < self.cfg.action_delay
+
+    def repeat_observation(self, step: int) -> bool:
+        return step >= 1 and self.cfg.obs_delay > 0 and self._rng.uniform() < self.cfg.obs_delay
+
+    # --- actuation -------------------------------------------------------------------------
+    def joint_velocities(self, commanded: np.ndarray) -> np.ndarray:
+        return (1.0 - self.cfg.arm_efficiency_loss) * commanded
+
+    def bus_torques(self, step: int, commanded: np.ndarray, bus_ang_vel_body: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Bus-frame torques for each substep of control step ``step`` (0-based).
+
+        :return: (n_substeps, 3) torques on the bus, and the control torque actually delivered
+            by the actuators (3,) (after efficiency loss and wheel saturation)
+        """
+        tau = (1.0 - self.cfg.base_efficiency_loss) * np.asarray(commanded, dtype=float)
+        extra = np.zeros(3)
+        if self.cfg.wheel_capacity is not None:
+            cap = self.cfg.wheel_capacity
+            h = self.wheel_momentum
+            h_new = np.clip(h - tau * self.control_dt, -cap, cap)
+            tau = (h - h_new) / self.control_dt
+            extra = -np.cross(bus_ang_vel_body, h)  # gyroscopic torque of the wheels
+            self.wheel_momentum = h_new
+        out = np.tile(tau + extra, (self.n_substeps, 1))
+        if self.cfg.disturbance_torque:
+            dt = self.control_dt / self.n_substeps
+            t0 = step * self.control_dt + dt * np.arange(self.n_substeps)
+            start = self.cfg.disturbance_step * self.control_dt
+            overlap = np.clip(np.minimum(t0 + dt, start + self.cfg.disturbance_duration) - np.maximum(t0, start), 0.0, dt)
+            out += (overlap / dt)[:, None] * (self.cfg.disturbance_torque * self.disturbance_dir)
+        return out, tau

@@ -1,0 +1,201 @@
+"""The reaching-and-holding task: targets, errors, rewards (paper, section 3.2.3), success and
+episode metrics (section 4.1).
+
+Everything here is a pure function of arrays (leading batch dimensions allowed), so the same
+code serves the PyBullet environment, a batched backend and hindsight relabelling.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Dict, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .kinematics import euler_zyx, random_rotation, rotation_angle
+
+
+# --------------------------------------------------------------------------------------------
+# Coefficients (paper, Appendix C, Table C.1)
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RewardConfig:
+    k_pos: float = 0.5  # position error weight
+    k_ori: float = 0.125  # orientation error weight
+    k_smth: float = 0.1  # smoothness penalty coefficient
+    delta_qdot: float = 2.0  # joint-velocity change tolerance, rad/s
+    k_aln: float = 0.15  # orientation alignment reward coefficient
+    k_done_m: float = 0.1  # manipulator completion reward coefficient
+    eps_pos: float = 0.05  # m
+    eps_ori: float = 0.1  # rad
+    k_att: float = 2.5  # base attitude penalty coefficient
+    k_var: float = 2.5  # base attitude variation reward coefficient
+    k_done_b: float = 0.2  # base completion reward coefficient
+    eps_att: float = 0.05  # rad
+
+    def as_dict(self) -> Dict[str, float]:
+        return asdict(self)
+
+
+DEFAULT_REWARD = RewardConfig()
+SUCCESS_HOLD_STEPS = 10  # thresholds held for 10 consecutive steps (section 4.1)
+METRIC_WINDOW = 10  # metrics average the final 10 steps (section 4.1)
+
+
+# --------------------------------------------------------------------------------------------
+# Errors
+# --------------------------------------------------------------------------------------------
+def pose_errors(achieved_pos, achieved_rot, target_pos, target_rot) -> Tuple[np.ndarray, np.ndarray]:
+    """Position error (m) and orientation error (rad, angle of R_ee^T R_target in [0, pi])."""
+    e_pos = np.linalg.norm(np.asarray(target_pos) - np.asarray(achieved_pos), axis=-1)
+    e_ori = rotation_angle(np.swapaxes(np.asarray(achieved_rot), -1, -2) @ np.asarray(target_rot))
+    return e_pos, e_ori
+
+
+def attitude_error(bus_rot) -> Tuple[np.ndarray, np.ndarray]:
+    """Attitude error angle (rad) of the bus w.r.t. its initial attitude, and its Z-Y-X Euler angles.
+
+    The inertial frame is the bus frame at reset, so the bus rotation matrix *is* the rotation
+    from the initial attitude. Euler angles are (roll, pitch, yaw), each in (-pi, pi].
+    """
+    bus_rot = np.asarray(bus_rot)
+    return rotation_angle(bus_rot), euler_zyx(bus_rot)
+
+
+# --------------------------------------------------------------------------------------------
+# Rewards (section 3.2.3; Eqs. 11-15 for the manipulator, 16-20 for the base)
+# --------------------------------------------------------------------------------------------
+def manipulator_reward_terms(
+    e_pos, e_ori, prev_e_ori, joint_velocities, prev_joint_velocities, cfg: RewardConfig = DEFAULT_REWARD
+) -> Dict[str, np.ndarray]:
+    """The four terms of r^m from errors and the executed joint velocities (rad/s).
+
+    The orientation-alignment term rewards the *decrease* of the orientation error,
+    ``k_aln * max(e_ori[t-1] - e_ori[t], 0)``. The paper prints ``max(|e[t-1] - e[t]|, 0)``,
+    which would reward a growing error just as much; we implement the evident intent.
+    """
+    dq = np.abs(np.asarray(joint_velocities) - np.asarray(prev_joint_velocities))
+    return {
+        "pose": -(cfg.k_pos * e_pos + cfg.k_ori * e_ori),  # Eq. (12)
+        "smooth": -cfg.k_smth * np.maximum(dq - cfg.delta_qdot, 0.0).sum(-1),  # Eq. (13)
+        "align": cfg.k_aln * np.maximum(np.asarray(prev_e_ori) - e_ori, 0.0),  # Eq. (14), decrease
+        "done": cfg.k_done_m  # Eq. (15)
+        * (np.maximum((cfg.eps_pos - e_pos) / cfg.eps_pos, 0.0) + np.maximum((cfg.eps_ori - e_ori) / cfg.eps_ori, 0.0)),
+    }
+
+
+def compute_manipulator_reward(
+    achieved_pos,
+    achieved_rot,
+    target_pos,
+    target_rot,
+    prev_e_ori,
+    joint_velocities,
+    prev_joint_velocities,
+    cfg: RewardConfig = DEFAULT_REWARD,
+) -> Tuple[np.ndarray, Dict[str, np.ndarray]]:
+    """Manipulator reward r^m as a pure function of (achieved pose, target pose, history).
+
+    For hindsight relabelling: replace the target by an achieved pose and call this again with
+    the episode's recorded flange poses and joint velocities. ``prev_e_ori`` is the orientation
+    error of the previous step *with respect to the same target* (at t = 0, the error at reset).
+
+    :return: the reward and its terms (``pose``, ``smooth``, ``align``, ``done``), signed so that
+        the reward is their sum
+    """
+    e_pos, e_ori = pose_errors(achieved_pos, achieved_rot, target_pos, target_rot)
+    terms = manipulator_reward_terms(e_pos, e_ori, prev_e_ori, joint_velocities, prev_joint_velocities, cfg)
+    return sum(terms.values()), terms
+
+
+def base_reward_terms(e_att, prev_e_att, euler, prev_euler, cfg: RewardConfig = DEFAULT_REWARD) -> Dict[str, np.ndarray]:
+    """The three terms of r^b: attitude penalty (Eq. 17), variation (Eqs. 18-19), completion (Eq. 20)."""
+    l1_decrease = np.abs(np.asarray(prev_euler)).sum(-1) - np.abs(np.asarray(euler)).sum(-1)
+    return {
+        "attitude": -cfg.k_att * np.asarray(e_att),
+        "variation": cfg.k_var * ((np.asarray(prev_e_att) - e_att) + l1_decrease),
+        "done": cfg.k_done_b * np.maximum((cfg.eps_att - np.asarray(e_att)) / cfg.eps_att, 0.0),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Success and episode metrics (section 4.1)
+# --------------------------------------------------------------------------------------------
+def within_thresholds(e_pos, e_ori, e_att, cfg: RewardConfig = DEFAULT_REWARD) -> np.ndarray:
+    return (np.asarray(e_pos) <= cfg.eps_pos) & (np.asarray(e_ori) <= cfg.eps_ori) & (np.asarray(e_att) <= cfg.eps_att)
+
+
+def episode_metrics(
+    e_pos: Sequence[float],
+    e_ori: Sequence[float],
+    e_att: Sequence[float],
+    collisions: Optional[Sequence[bool]] = None,
+    cfg: RewardConfig = DEFAULT_REWARD,
+    window: int = METRIC_WINDOW,
+    hold: int = SUCCESS_HOLD_STEPS,
+) -> Dict[str, float]:
+    """Metrics of one episode from its per-step errors (one entry per env step).
+
+    * ``success``: all three thresholds held on each of the final ``hold`` steps (the episode
+      ends in the success state, i.e. ``info["is_success"]`` of the last step).
+    * ``ape``/``aoe``/``abae``: mean position/orientation/attitude error over the final
+      ``window`` steps; averaged over episodes they are the paper's APE, AOE, ABAE.
+    * ``first_success_step``: 1-based step at which the thresholds had first been held for
+      ``hold`` consecutive steps (NaN if never).
+    * ``collision``: whether any step reported a collision.
+    """
+    e_pos, e_ori, e_att = (np.asarray(x, dtype=float) for x in (e_pos, e_ori, e_att))
+    n = len(e_pos)
+    if not (len(e_ori) == len(e_att) == n) or n < 1:
+        raise ValueError(f"e_pos, e_ori, e_att must be non-empty and of equal length, got {len(e_pos)}, {len(e_ori)}, {len(e_att)}")
+    ok = within_thresholds(e_pos, e_ori, e_att, cfg)
+    run = 0
+    first = float("nan")
+    for t, flag in enumerate(ok):
+        run = run + 1 if flag else 0
+        if run >= hold and np.isnan(first):
+            first = float(t + 1)
+    w = slice(max(0, n - window), n)
+    return {
+        "success": float(run >= hold),
+        "ape": float(e_pos[w].mean()),
+        "aoe": float(e_ori[w].mean()),
+        "abae": float(e_att[w].mean()),
+        "first_success_step": first,
+        "collision": float(bool(np.any(collisions))) if collisions is not None else 0.0,
+        "length": float(n),
+    }
+
+
+def aggregate_metrics(episodes: Sequence[Dict[str, float]]) -> Dict[str, float]:
+    """Paper metrics over episodes: ASR, APE, AOE, ABAE, collision rate, mean time to success."""
+    if not episodes:
+        raise ValueError("aggregate_metrics needs at least one episode")
+    get = lambda k: np.array([e[k] for e in episodes], dtype=float)  # noqa: E731
+    first = get("first_success_step")
+    return {
+        "ASR": float(get("success").mean()),
+        "APE": float(get("ape").mean()),
+        "AOE": float(get("aoe").mean()),
+        "ABAE": float(get("abae").mean()),
+        "collision_rate": float(get("collision").mean()),
+        "mean_first_success_step": float(np.nanmean(first)) if np.any(~np.isnan(first)) else float("nan"),
+        "episodes": float(len(episodes)),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Target sampling (section 4.1)
+# --------------------------------------------------------------------------------------------
+def sample_target(rng: np.random.Generator, center, r_min: float = 0.25, r_max: float = 0.65):
+    """A pose uniform in the hollow upper hemisphere (volume-uniform) with a uniform orientation.
+
+    :param center: hemisphere centre (3,) in the inertial frame; "upper" is +z of that frame
+    :return: position (3,) and rotation matrix (3, 3)
+    """
+    r = np.cbrt(rng.uniform(r_min**3, r_max**3))
+    cos_polar = rng.uniform(0.0, 1.0)  # uniform direction on the upper half sphere
+    azimuth = rng.uniform(0.0, 2 * np.pi)
+    sin_polar = np.sqrt(1.0 - cos_polar**2)
+    direction = np.array([sin_polar * np.cos(azimuth), sin_polar * np.sin(azimuth), cos_polar])
+    return np.asarray(center, dtype=float) + r * direction, random_rotation(rng)

@@ -1,0 +1,4 @@
+"""sb3_dacmp: dual-agent coordinated manipulation planning for a spacecraft–manipulator system,
+as a Stable-Baselines3 extension (algorithm side; the environment lives in ``envs``)."""
+
+__version__ = "0.1.0"

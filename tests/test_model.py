@@ -1,0 +1,81 @@
+"""The loaded multibody matches the model: URDF up to date, inertias, kinematics, collisions."""
+
+import numpy as np
+import pytest
+
+from envs.space_manipulator import kinematics as K
+from envs.space_manipulator import model
+from envs.space_manipulator.robot import SpaceRobotSim
+
+
+@pytest.fixture(scope="module")
+def sim():
+    s = SpaceRobotSim()
+    yield s
+    s.close()
+
+
+def test_committed_urdf_is_generated_from_model():
+    assert model.URDF_PATH.read_text() == model.build_urdf()
+
+
+def test_every_link_mass_and_inertia_read_back_from_pybullet(sim):
+    # PyBullet stores the principal inertia and the inertial frame; compare full tensors in the
+    # link frame so that an axis permutation PyBullet may choose does not matter.
+    from envs.space_manipulator.kinematics import quat_to_matrix
+
+    for link, inertial in zip([-1, 0, 1, 2, 3, 4, 5, 6], model.link_inertials()):
+        mass, diag, pos, quat = sim.dynamics_info(link)
+        assert mass == pytest.approx(inertial.mass, rel=1e-9)
+        r = quat_to_matrix(quat)
+        loaded = r @ np.diag(diag) @ r.T
+        np.testing.assert_allclose(loaded, inertial.inertia_in_link_frame(), atol=1e-9)
+        if link >= 0:  # the bus's inertial origin is its link origin
+            np.testing.assert_allclose(pos, inertial.com, atol=1e-9)
+    assert model.SYSTEM_MASS == pytest.approx(100 + 4.0 + 3.7 + 8.393 + 2.275 + 2 * 1.219 + 0.1879)
+
+
+def test_bus_parameters_of_table_1():
+    assert model.BUS_MASS == 100.0 and model.BUS_INERTIA == (41.6, 52.9, 52.9)
+    assert model.MOUNT_POS == (0.0, -0.4, 0.6)
+
+
+def test_dh_forward_kinematics_matches_pybullet_flange(sim):
+    rng = np.random.default_rng(0)
+    for q in rng.uniform(-np.pi, np.pi, size=(10, 6)):
+        sim.reset(q)
+        pos, rot = sim.flange_pose()
+        pk, rk = K.forward_kinematics(q)
+        np.testing.assert_allclose(pos, pk + np.array(model.MOUNT_POS), atol=1e-6)
+        np.testing.assert_allclose(rot, rk, atol=1e-6)
+
+
+def test_home_configuration_is_collision_free(sim):
+    sim.reset(model.HOME_JOINT_ANGLES)
+    assert sim.contacts(refresh=True) == []
+
+
+def test_collisions_are_detected_and_named(sim):
+    sim.reset(model.HOME_JOINT_ANGLES)
+    # Upper arm swung down onto the bus top face.
+    assert sim.in_collision_at([np.pi / 2, 0.6, 0.0, 0.0, 0.0, 0.0])
+    # Elbow folded: the wrist comes back onto the shoulder/upper arm.
+    q_fold = [0.0, -np.pi / 2, 2.9, 0.0, 0.0, 0.0]
+    sim.reset(q_fold)
+    pairs = sim.contacts(refresh=True)
+    assert pairs and all(a != b for a, b in pairs)
+    # The probe restores the joint state.
+    sim.reset(model.HOME_JOINT_ANGLES)
+    sim.in_collision_at(q_fold)
+    np.testing.assert_allclose(sim.joint_state()[0], model.HOME_JOINT_ANGLES)
+
+
+@pytest.mark.parametrize("dt", [0.0, -1.0, 0.03, 0.2])
+def test_bad_physics_step_is_rejected(dt):
+    with pytest.raises(ValueError, match="physics_dt"):
+        SpaceRobotSim(physics_dt=dt)
+
+
+def test_bad_actuation_is_rejected():
+    with pytest.raises(ValueError, match="actuation"):
+        SpaceRobotSim(actuation="torque")
