@@ -1,0 +1,193 @@
+"""SpaceManipulator-v0: API conformance, info contents, determinism, bad input, rendering."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from envs.space_manipulator import SpaceManipulatorEnv, kinematics as K, model
+from envs.space_manipulator.env import OBS_DIMS
+
+INFO_KEYS = {
+    "e_pos", "e_ori", "e_att", "base_quat", "is_success", "collision", "joint_angles",
+    "target_pos", "target_quat", "target_pos_base", "target_quat_base", "base_euler",
+    "joint_torques", "goal_joint_angles",
+}
+
+
+def zero_action():
+    return {"manipulator": np.zeros(6), "base": np.zeros(3)}
+
+
+def test_gymnasium_make_registers_on_import():
+    env = gym.make("envs:SpaceManipulator-v0")
+    obs, _ = env.reset(seed=0)
+    assert obs["manipulator"].shape == (41,) and obs["base"].shape == (15,)
+    env.close()
+
+
+def test_gymnasium_and_sb3_env_checkers_pass():
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = SpaceManipulatorEnv()
+    gym_check(env, skip_render_check=True)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*[Aa]ction space.*")
+        sb3_check(env, warn=True)
+    env.close()
+
+
+def test_spaces_and_info(env):
+    assert env.action_space["manipulator"].shape == (6,) and env.action_space["base"].shape == (3,)
+    obs, info = env.reset(seed=1)
+    assert INFO_KEYS <= set(info)
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert INFO_KEYS | {"rewards", "reward_terms"} <= set(info)
+    assert reward == pytest.approx(info["rewards"]["manipulator"] + info["rewards"]["base"])
+    for agent in ("manipulator", "base"):
+        assert info["rewards"][agent] == pytest.approx(sum(info["reward_terms"][agent].values()))
+    assert not terminated and not truncated
+    # the observation holds what the docs say
+    m, b = obs["manipulator"], obs["base"]
+    assert m[27] == pytest.approx(info["e_pos"], abs=1e-6) and m[28] == pytest.approx(info["e_ori"], abs=1e-6)
+    np.testing.assert_allclose(m[29:35], info["joint_angles"], atol=1e-6)
+    np.testing.assert_allclose(b[0:6], K.rot6(K.quat_to_matrix(info["base_quat"])), atol=1e-6)
+    np.testing.assert_allclose(b[12:15], info["bus_torque"], atol=1e-7)
+    np.testing.assert_allclose(m[0:3] + env.origin, info["ee_pos"], atol=1e-6)
+    # target in the bus frame is the inertial target seen from the rotated bus
+    r_bus = K.quat_to_matrix(info["base_quat"])
+    np.testing.assert_allclose(r_bus @ info["target_pos_base"] + info["base_pos"], info["target_pos"], atol=1e-9)
+
+
+def test_truncation_after_episode_steps_and_metrics():
+    env = SpaceManipulatorEnv(episode_steps=5)
+    env.reset(seed=0)
+    for t in range(5):
+        _, _, terminated, truncated, info = env.step(zero_action())
+        assert not terminated and truncated == (t == 4)
+    assert set(info["episode_metrics"]) >= {"success", "ape", "aoe", "abae", "first_success_step"}
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(zero_action())
+    env.close()
+
+
+def test_sampled_targets_are_reachable_without_collision(env):
+    for seed in range(5):
+        _, info = env.reset(seed=seed)
+        goal = info["goal_joint_angles"]
+        pos, rot = K.forward_kinematics(goal)
+        np.testing.assert_allclose(pos + env.origin, info["target_pos"], atol=1e-5)
+        np.testing.assert_allclose(K.matrix_to_quat(rot), info["target_quat"], atol=1e-5)
+        assert not env.sim.in_collision_at(goal)
+        rel = info["target_pos"] - env.origin
+        assert 0.25 <= np.linalg.norm(rel) <= 0.65 and rel[2] >= 0
+
+
+def test_reset_accepts_a_given_target(env):
+    # the paper's Fig. 6 target, given in the bus frame (= inertial frame at reset)
+    pos, quat = np.array([0.002, -0.632, 0.997]), np.array([0.632, -0.083, 0.330, -0.696])
+    quat = quat / np.linalg.norm(quat)
+    _, info = env.reset(seed=0, options={"target_pos": pos, "target_quat": quat})
+    np.testing.assert_allclose(info["target_pos"], pos)
+    assert abs(abs(np.dot(info["target_quat"], quat)) - 1) < 1e-9
+
+
+def test_same_seed_same_episode_and_two_envs_do_not_interfere():
+    a, b = SpaceManipulatorEnv(), SpaceManipulatorEnv()
+    rng = np.random.default_rng(3)
+    actions = [{"manipulator": rng.uniform(-1, 1, 6), "base": rng.uniform(-1, 1, 3)} for _ in range(10)]
+    oa, _ = a.reset(seed=7)
+    ob, _ = b.reset(seed=7)
+    for act in actions:  # interleaved stepping in one process
+        oa, ra, *_ = a.step(act)
+        ob, rb, *_ = b.step(act)
+        assert ra == rb
+        for k in oa:
+            np.testing.assert_array_equal(oa[k], ob[k])
+    o1, i1 = a.reset(seed=8)
+    o2, i2 = a.reset(seed=9)
+    assert not np.allclose(i1["target_pos"], i2["target_pos"])
+    a.close()
+    b.close()
+
+
+@pytest.mark.parametrize(
+    "action, match",
+    [
+        (np.zeros(9), "dict with keys"),
+        ({"manipulator": np.zeros(6)}, "dict with keys"),
+        ({"manipulator": np.zeros(5), "base": np.zeros(3)}, r"action\['manipulator'\] must have shape"),
+        ({"manipulator": np.zeros(6), "base": [0, np.nan, 0]}, r"action\['base'\] must be finite"),
+        ({"manipulator": np.full(6, 1.5), "base": np.zeros(3)}, r"\[-1, 1\]"),
+        ({"manipulator": "fast", "base": np.zeros(3)}, r"action\['manipulator'\]"),
+    ],
+)
+def test_bad_actions_are_rejected(env, action, match):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=match):
+        env.step(action)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"warp_drive": 1.0}, "unknown keyword"),
+        ({"obs_delay": 1.5}, r"obs_delay must be in \[0.0, 1.0\]"),
+        ({"disturbance_torque": -1.0}, "disturbance_torque"),
+        ({"arm_efficiency_loss": float("nan")}, "arm_efficiency_loss"),
+        ({"base_mass_variation": -1.0}, "base_mass_variation"),
+        ({"wheel_saturation": 0.5}, "wheel_capacity"),
+        ({"target_ori_obs_error": 4.0}, "target_ori_obs_error"),
+        ({"disturbance_step": 1.5}, "disturbance_step"),
+        ({"episode_steps": 0}, "episode_steps"),
+        ({"render_mode": "human"}, "render_mode"),
+    ],
+)
+def test_bad_options_are_rejected(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        SpaceManipulatorEnv(**kwargs)
+
+
+def test_bad_reset_options_are_rejected(env):
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"goal": [0, 0, 0]})
+    with pytest.raises(ValueError, match="together"):
+        env.reset(options={"target_pos": [0, -0.4, 1.0]})
+    with pytest.raises(ValueError, match="unit quaternion"):
+        env.reset(options={"target_pos": [0, -0.4, 1.0], "target_quat": [0, 0, 0, 2]})
+    with pytest.raises(ValueError, match="joint ranges"):
+        env.reset(options={"joint_angles": [0, 0, 0, 4.0, 0, 0]})
+
+
+def test_joint_stop_limits_the_command_and_reports_it():
+    q0 = model.HOME_JOINT_ANGLES.copy()
+    q0[5] = np.pi - 0.05
+    env = SpaceManipulatorEnv(initial_joint_angles=q0)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step({"manipulator": np.array([0, 0, 0, 0, 0, 1.0]), "base": np.zeros(3)})
+    assert info["joint_limited"][5] and not info["joint_limited"][:5].any()
+    assert info["joint_angles"][5] == pytest.approx(np.pi, abs=1e-3)
+    env.close()
+
+
+def test_rgb_rendering_and_gif(tmp_path):
+    from envs.space_manipulator.rendering import record_episode
+
+    env = SpaceManipulatorEnv(render_mode="rgb_array", episode_steps=3, render_size=(64, 48))
+    pan = {"manipulator": np.array([1.0, 0, 0, 0, 0, 0]), "base": np.zeros(3)}  # frames differ
+    infos = record_episode(env, lambda obs, info: pan, tmp_path / "ep.gif", seed=0)
+    frame = env.render()
+    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
+    assert len(infos) == 4 and (tmp_path / "ep.gif").stat().st_size > 0
+    from PIL import Image
+
+    assert Image.open(tmp_path / "ep.gif").n_frames == 4
+    env.close()
+
+
+def test_observation_bounds_are_declared_for_every_key(env):
+    for k, n in OBS_DIMS.items():
+        assert env.observation_space[k].shape == (n,)

@@ -1,0 +1,108 @@
+"""Each robustness scenario (paper, section 4.4) does what its keyword documents."""
+
+import numpy as np
+import pytest
+
+from envs.space_manipulator import SpaceManipulatorEnv, model
+from envs.space_manipulator.kinematics import quat_to_matrix, rotation_angle
+from envs.space_manipulator.momentum import system_momentum
+
+HOLD = {"manipulator": np.zeros(6), "base": np.zeros(3)}
+
+
+def make(**kw):
+    env = SpaceManipulatorEnv(**kw)
+    obs, info = env.reset(seed=0)
+    return env, obs, info
+
+
+def test_target_spin_rotates_the_target_at_the_given_rate():
+    env, _, info0 = make(target_spin=0.2)
+    for _ in range(10):
+        _, _, _, _, info = env.step(HOLD)
+    angle = rotation_angle(quat_to_matrix(info0["target_quat"]).T @ quat_to_matrix(info["target_quat"]))
+    assert angle == pytest.approx(0.2 * 1.0, abs=1e-9)
+    np.testing.assert_allclose(info["target_pos"], info0["target_pos"])
+
+
+def test_disturbance_is_an_impulse_of_magnitude_times_duration():
+    env, _, _ = make(disturbance_torque=10.0, disturbance_duration=0.0155, disturbance_step=2)
+    for t in range(4):
+        env.step(HOLD)
+        s = env.sim.link_states()
+        l = np.linalg.norm(system_momentum(s["com"], s["rot"], s["lin_vel"], s["ang_vel"])[2])
+        if t < 2:
+            assert l < 1e-9
+    assert l == pytest.approx(10.0 * 0.0155, rel=0.01)
+
+
+def test_observation_delay_repeats_the_previous_observation():
+    env, _, _ = make(obs_delay=1.0)
+    move = {"manipulator": np.full(6, 0.5), "base": np.zeros(3)}
+    first, *_ = env.step(move)
+    for _ in range(3):
+        obs, *_ = env.step(move)
+        np.testing.assert_array_equal(obs["manipulator"], first["manipulator"])
+
+
+def test_action_delay_repeats_the_previous_action():
+    env, _, _ = make(action_delay=1.0)
+    _, _, _, _, info = env.step({"manipulator": np.full(6, 0.5), "base": np.zeros(3)})
+    _, _, _, _, info2 = env.step({"manipulator": np.full(6, -0.5), "base": np.zeros(3)})
+    np.testing.assert_allclose(info2["joint_velocity_command"], np.full(6, 1.0))
+
+
+def test_efficiency_losses_scale_joint_velocities_and_bus_torque():
+    env, _, _ = make(arm_efficiency_loss=0.5, base_efficiency_loss=0.25)
+    _, _, _, _, info = env.step({"manipulator": np.full(6, 0.5), "base": np.ones(3)})
+    np.testing.assert_allclose(info["joint_velocity_command"], np.full(6, 0.5))
+    np.testing.assert_allclose(info["joint_velocities"], np.full(6, 0.5), atol=1e-3)
+    np.testing.assert_allclose(info["bus_torque"], np.full(3, 0.075))
+
+
+def test_saturated_reaction_wheels_cannot_push_further():
+    env, _, info = make(wheel_capacity=3.0, wheel_saturation=1.0)
+    h = info["wheel_momentum"]
+    np.testing.assert_allclose(np.abs(h), 3.0)
+    # a torque tau changes h by -tau dt: the sign of -h would push |h| beyond capacity
+    _, _, _, _, info = env.step({"manipulator": np.zeros(6), "base": -np.sign(h)})
+    np.testing.assert_allclose(info["bus_torque"], 0.0)
+    _, _, _, _, info = env.step({"manipulator": np.zeros(6), "base": np.sign(h)})
+    np.testing.assert_allclose(info["bus_torque"], 0.1 * np.sign(h))
+    np.testing.assert_allclose(np.abs(info["wheel_momentum"]), 3.0 - 0.01)
+
+
+def test_bus_mass_variation_scales_mass_and_inertia_and_is_undone():
+    env, _, _ = make(base_mass_variation=-0.5)
+    mass, diag, _, _ = env.sim.dynamics_info(-1)
+    assert mass == pytest.approx(50.0)
+    np.testing.assert_allclose(diag, np.array(model.BUS_INERTIA) * 0.5)
+    light = []
+    for env_kw in ({"base_mass_variation": -0.5}, {}):
+        env, _, _ = make(**env_kw)
+        for _ in range(5):
+            _, _, _, _, info = env.step({"manipulator": np.array([1.0, 0, 0, 0, 0, 0]), "base": np.zeros(3)})
+        light.append(info["e_att"])
+    assert light[0] > 1.5 * light[1]  # a lighter bus rotates more under the same arm motion
+
+
+@pytest.mark.parametrize("kind", ["pos", "ori"])
+def test_target_observation_error_decays_to_zero_at_step_30(kind):
+    kw = {"target_pos_obs_error": 0.2} if kind == "pos" else {"target_ori_obs_error": 0.3}
+    env, obs, info = make(**kw)
+    true_target = info["target_pos"] - env.origin
+
+    def seen_error(o, i):
+        if kind == "pos":
+            return np.linalg.norm(o["manipulator"][9:12] - (i["target_pos"] - env.origin))
+        return abs(o["manipulator"][28] - i["e_ori"])
+
+    assert seen_error(obs, info) == pytest.approx(0.2, abs=1e-6) if kind == "pos" else seen_error(obs, info) > 0
+    errs = []
+    for _ in range(30):
+        obs, _, _, _, info = env.step(HOLD)
+        errs.append(seen_error(obs, info))
+    if kind == "pos":
+        assert errs[14] == pytest.approx(0.2 * (1 - 15 / 30), abs=1e-6)
+    assert errs[-1] == pytest.approx(0.0, abs=1e-6)
+    np.testing.assert_allclose(info["target_pos"] - env.origin, true_target)  # truth untouched
