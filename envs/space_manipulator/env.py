@@ -38,7 +38,7 @@ import numpy as np
 from gymnasium import spaces
 
 from . import model, task
-from .kinematics import inverse_kinematics, matrix_to_quat, quat_to_matrix, rot6
+from .kinematics import equivalent_configurations, inverse_kinematics, matrix_to_quat, quat_to_matrix, rot6
 from .robot import DEFAULT_PHYSICS_DT, SpaceRobotSim
 from .scenario import EpisodeScenario, Scenario
 
@@ -174,13 +174,11 @@ class SpaceManipulatorEnv(gym.Env):
         frame shifted by the mount offset.
         """
         sols = inverse_kinematics(pos - self.origin, rot, self.np_random, seeds=q0[None])
-        if len(sols) == 0:
-            return None
-        # Nearest in joint space, with the first three joints free to use their +-2pi range.
-        for s in sorted(sols, key=lambda s: np.abs(_nearest_equivalent(s, q0) - q0).max()):
-            s = _nearest_equivalent(s, q0)
-            if not self.sim.in_collision_at(s):
-                return s
+        cands = [c for s in sols for c in equivalent_configurations(s)]
+        # Nearest by the largest joint displacement (which sets the reach time at 2 rad/s).
+        for c in sorted(cands, key=lambda c: np.abs(c - q0).max()):
+            if not self.sim.in_collision_at(c):
+                return c
         return None
 
     # =========================================================================================
@@ -374,13 +372,3 @@ class SpaceManipulatorEnv(gym.Env):
                 raise ValueError(f"action['{k}'] must lie in [-1, 1] (normalised units), got {a.tolist()}")
             out[k] = np.clip(a, -1.0, 1.0)  # only float round-off beyond +-1 reaches here
         return out
-
-
-def _nearest_equivalent(q: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """Equivalent of ``q`` (joints 1-3 may shift by 2pi within +-2pi) closest to ``ref``."""
-    out = np.array(q, dtype=float)
-    for j in range(3):
-        cands = out[j] + np.array([-2 * np.pi, 0.0, 2 * np.pi])
-        cands = cands[np.abs(cands) <= model.JOINT_LIMITS[j]]
-        out[j] = cands[np.argmin(np.abs(cands - ref[j]))]
-    return out

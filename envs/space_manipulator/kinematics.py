@@ -172,6 +172,28 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+def equivalent_configurations(q: np.ndarray, shift_joints: Tuple[int, ...] = (0, 1)) -> np.ndarray:
+    """All configurations equal to ``q`` up to 2pi shifts of ``shift_joints`` within the ranges.
+
+    Only the shoulder pan and lift (joints 1, 2) are shifted by default: the elbow (joint 3) has a
+    +-2pi range too, but it cannot pass through +-pi, where the forearm folds onto the upper arm,
+    so an elbow angle beyond +-pi is never reachable from one within (and the wrist joints are
+    limited to +-pi anyway).
+    """
+    q = np.asarray(q, dtype=float)
+    out = [q]
+    for j in shift_joints:
+        grown = []
+        for c in out:
+            for k in (-2 * np.pi, 2 * np.pi):
+                v = c.copy()
+                v[j] += k
+                if abs(v[j]) <= model.JOINT_LIMITS[j]:
+                    grown.append(v)
+        out += grown
+    return np.array(out)
+
+
 def pose_error(pos: np.ndarray, rot: np.ndarray, target_pos: np.ndarray, target_rot: np.ndarray):
     """Position error norm (m) and orientation error angle (rad) between poses."""
     e_pos = np.linalg.norm(np.asarray(target_pos) - np.asarray(pos), axis=-1)

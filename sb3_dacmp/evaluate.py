@@ -1,0 +1,161 @@
+"""Evaluate a policy on ``SpaceManipulator-v0`` with the paper's metrics (section 4.1).
+
+``python -m sb3_dacmp.evaluate --expert [--episodes 1000] [--seed 0] [--n-envs 2] [--json out.json]
+[scenario flags]`` evaluates the non-learning RRT*+PID baseline (the paper's prior policy) and
+prints ASR, APE, AOE, ABAE, collision rate and mean time to first success as a table. Every
+robustness scenario of the env is a flag (``--target-spin 0.1``, ``--wheel-capacity 3`` ...).
+The run is deterministic for a given seed and number of envs (environment i is seeded with
+seed + i; each env runs a fixed share of the episodes), up to RRT* paths planned under a time
+budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import fields
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+from envs.space_manipulator import SpaceManipulatorEnv, Scenario, aggregate_metrics
+
+METRIC_ROWS = (
+    ("ASR", "ASR", ""),
+    ("APE", "APE", "m"),
+    ("AOE", "AOE", "rad"),
+    ("ABAE", "ABAE", "rad"),
+    ("collision rate", "collision_rate", ""),
+    ("mean first success step", "mean_first_success_step", "step"),
+)
+
+
+def _make_env(env_kwargs: Dict[str, Any]):
+    return lambda: SpaceManipulatorEnv(**env_kwargs)
+
+
+def make_vec_env(n_envs: int, env_kwargs: Dict[str, Any]):
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    fns = [_make_env(env_kwargs) for _ in range(n_envs)]
+    return DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns, start_method="fork")
+
+
+def evaluate_expert(
+    episodes: int = 1000,
+    seed: int = 0,
+    n_envs: int = 1,
+    env_kwargs: Optional[Dict[str, Any]] = None,
+    expert_kwargs: Optional[Dict[str, Any]] = None,
+    progress: bool = False,
+) -> Dict[str, Any]:
+    """Run the RRT*+PID prior for ``episodes`` episodes; return aggregate and per-episode metrics."""
+    from sb3_dacmp.experts import paper_prior
+
+    if episodes < 1 or n_envs < 1:
+        raise ValueError(f"episodes and n_envs must be >= 1, got {episodes}, {n_envs}")
+    env_kwargs = dict(env_kwargs or {})
+    venv = make_vec_env(n_envs, env_kwargs)
+    expert = paper_prior(n_envs, **dict(expert_kwargs or {}))
+    quota = [episodes // n_envs + (i < episodes % n_envs) for i in range(n_envs)]
+    per_env: List[List[Dict[str, Any]]] = [[] for _ in range(n_envs)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, unit="ep", file=sys.stderr)
+    try:
+        venv.seed(seed)
+        venv.reset()
+        infos = list(venv.reset_infos)
+        plan_status = [None] * n_envs
+        for i in range(n_envs):
+            expert.reset(i, infos[i])
+            plan_status[i] = expert.status[i]["manipulator"]
+        while any(len(per_env[i]) < quota[i] for i in range(n_envs)):
+            proposal = expert.act(infos)
+            actions = [{k: v[i] for k, v in proposal.items()} for i in range(n_envs)]
+            _, _, dones, step_infos = venv.step(actions)
+            infos = list(step_infos)
+            for i in np.flatnonzero(dones):
+                if len(per_env[i]) < quota[i]:
+                    record = dict(step_infos[i]["episode_metrics"])
+                    record["planning_status"] = plan_status[i]["status"]
+                    record["planning_time"] = plan_status[i]["planning_time"]
+                    per_env[i].append(record)
+                    if bar is not None:
+                        bar.update(1)
+                infos[i] = venv.reset_infos[i]
+                expert.reset(i, infos[i])
+                plan_status[i] = expert.status[i]["manipulator"]
+    finally:
+        if bar is not None:
+            bar.close()
+        venv.close()
+        expert.close()
+    records = [r for rows in per_env for r in rows]
+    result = aggregate_metrics(records)
+    times = np.array([r["planning_time"] for r in records])
+    statuses = [r["planning_status"] for r in records]
+    result["planning"] = {
+        "status_counts": {s: statuses.count(s) for s in sorted(set(statuses))},
+        "median_time_s": float(np.median(times)),
+        "p95_time_s": float(np.percentile(times, 95)),
+    }
+    result["config"] = {"policy": "RRT*+PID", "episodes": episodes, "seed": seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
+                        "expert_kwargs": dict(expert_kwargs or {})}
+    result["per_episode"] = records
+    return result
+
+
+def format_table(result: Dict[str, Any], title: str) -> str:
+    lines = [title, f"{'metric':<26}{'value':>12}  unit"]
+    for label, key, unit in METRIC_ROWS:
+        lines.append(f"{label:<26}{result[key]:>12.4f}  {unit}")
+    if "planning" in result:
+        p = result["planning"]
+        lines.append(f"{'planning median / p95':<26}{p['median_time_s']:>7.3f} / {p['p95_time_s']:.3f}  s")
+        lines.append(f"{'planning outcomes':<26}{json.dumps(p['status_counts'])}")
+    return "\n".join(lines)
+
+
+def _scenario_flags(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("robustness scenarios (see envs/space_manipulator/scenario.py)")
+    for f in fields(Scenario):
+        kind = int if f.name in ("disturbance_step", "obs_error_steps") else float
+        group.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=None, dest=f.name, help=f"default {f.default}")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.evaluate", description=__doc__.split("\n\n")[0])
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--expert", action="store_true", help="evaluate the RRT*+PID baseline (the paper's prior policy)")
+    parser.add_argument("--episodes", type=int, default=1000, help="evaluation episodes (default 1000, the paper's N_e)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--n-envs", type=int, default=1, help="parallel environments (subprocesses when > 1)")
+    parser.add_argument("--episode-steps", type=int, default=50)
+    parser.add_argument("--planning-time", type=float, default=0.5, help="RRT* time budget per episode (s)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the results (with per-episode rows) as JSON")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _scenario_flags(parser)
+    args = parser.parse_args(argv)
+    env_kwargs: Dict[str, Any] = {"episode_steps": args.episode_steps}
+    env_kwargs.update({f.name: getattr(args, f.name) for f in fields(Scenario) if getattr(args, f.name) is not None})
+    try:
+        SpaceManipulatorEnv(**env_kwargs).close()  # validate flags before starting workers
+        result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs,
+                                 {"planning_time": args.planning_time, "seed": args.seed}, progress=not args.no_progress)
+    except ValueError as e:
+        parser.error(str(e))
+    print(format_table(result, f"RRT*+PID over {args.episodes} episodes (seed {args.seed})"))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2, default=float))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

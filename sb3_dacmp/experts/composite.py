@@ -1,0 +1,58 @@
+"""One expert per agent, combined; any part can be off (the paper's "w/o RRT*", "w/o PID")."""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Mapping, Optional, Sequence
+
+import numpy as np
+
+from .base import ExpertPolicy, ExpertSpec, make_expert
+
+
+class CompositeExpert(ExpertPolicy):
+    """Combine experts keyed by agent name; ``None`` switches that agent's expert off.
+
+    :param experts: ``{agent: ExpertPolicy | config dict | class path | None}``
+    """
+
+    def __init__(self, n_envs: int = 1, experts: Optional[Mapping[str, ExpertSpec]] = None):
+        experts = dict(experts or {})
+        parts = {a: make_expert(spec, n_envs) for a, spec in experts.items()}
+        super().__init__(n_envs, experts={a: (p.to_config() if p is not None else None) for a, p in parts.items()})
+        for agent, part in parts.items():
+            if part is not None and agent not in part.agents:
+                raise ValueError(f"expert for {agent!r} is a {type(part).__name__}, which acts for {part.agents}")
+        self.parts = parts
+        self.agents = tuple(a for a, p in parts.items() if p is not None)
+
+    def _reset(self, env_index: int, info: Mapping[str, Any]) -> None:
+        for part in self.parts.values():
+            if part is not None:
+                part.reset(env_index, info)
+        self.status[env_index] = {a: dict(p.status[env_index]) for a, p in self.parts.items() if p is not None}
+
+    def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
+        out: Dict[str, np.ndarray] = {}
+        for agent, part in self.parts.items():
+            if part is not None:
+                out[agent] = part.act(infos)[agent]
+        return out
+
+    def close(self) -> None:
+        for part in self.parts.values():
+            if part is not None:
+                part.close()
+
+
+def paper_prior(n_envs: int = 1, arm: bool = True, base: bool = True, **rrt_kwargs) -> CompositeExpert:
+    """The paper's prior: RRT* for the manipulator and the attitude PID for the base."""
+    from .pid import PIDExpert
+    from .rrt import RRTStarArmExpert
+
+    return CompositeExpert(
+        n_envs,
+        experts={
+            "manipulator": RRTStarArmExpert(n_envs, **rrt_kwargs) if arm else None,
+            "base": PIDExpert(n_envs) if base else None,
+        },
+    )

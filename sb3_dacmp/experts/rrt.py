@@ -1,0 +1,225 @@
+"""RRT* joint-space prior for the manipulator (paper, section 3.3.1), with OMPL.
+
+Per episode, under the fixed-base assumption the paper makes:
+
+1. Goal configurations: the robot model's fixed-base inverse kinematics of the target pose
+   (taken from the reset info, bus frame), every solution with its 2pi-equivalents of joints 1-2
+   (``kinematics.equivalent_configurations``), collision-free ones only, nearest first by the
+   largest joint displacement.
+2. Path: the nearest goal whose straight joint-space segment is valid (then the path is already
+   optimal for the path-length objective and no planning is needed); if there is none, OMPL's
+   RRTstar in the 6-D joint space to the nearest goal within ``planning_time`` seconds. Validity = no self-collision and no contact with the bus or
+   panels, checked on a PyBullet client of the expert's own holding the same model, the bus at
+   rest at the origin; motions are checked at ``resolution`` rad.
+3. Time parameterisation: the path is followed at the joint speed limit (each segment takes
+   max|dq|/2 s), sampled at the 0.1 s control steps; the action drives the arm from its
+   measured joint angles to the next sample (so small tracking errors are corrected), and after
+   the path ends keeps steering to the goal configuration (zero once there).
+
+Failures never raise inside a rollout and are reported in ``status[i]`` (``"no_ik"``: no
+collision-free IK solution -> the expert holds the arm still; ``"failed"``: no valid path in the
+time budget -> it moves along the straight segment as far as that is collision-free and stops
+there, so the prior never drives the arm into the bus or itself).
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+from typing import Any, Dict, Mapping, Optional, Sequence
+
+import numpy as np
+
+from envs.space_manipulator import model
+from envs.space_manipulator.kinematics import equivalent_configurations, inverse_kinematics, quat_to_matrix
+from envs.space_manipulator.robot import SpaceRobotSim
+
+from .base import ExpertPolicy
+
+CONTROL_DT = 0.1
+VMAX = model.JOINT_VELOCITY_LIMIT
+
+
+_OMPL_SEEDED = False
+
+
+def _quiet_ompl(seed: int) -> None:
+    """Silence OMPL's console output; seed its sampler once per process (it allows only that)."""
+    global _OMPL_SEEDED
+    from ompl import util as ou
+
+    ou.setLogLevel(ou.LOG_NONE)
+    if not _OMPL_SEEDED:
+        ou.RNG.setSeed(int(seed) + 1)  # OMPL rejects seed 0
+        _OMPL_SEEDED = True
+
+
+class JointSpaceChecker:
+    """Fixed-base collision checks of arm configurations on a private PyBullet client."""
+
+    def __init__(self):
+        self.sim = SpaceRobotSim()
+        self.sim.reset(model.HOME_JOINT_ANGLES)
+        self.checks = 0
+
+    def valid(self, q: Sequence[float]) -> bool:
+        self.checks += 1
+        c, sim = self.sim.client, self.sim
+        for j, v in zip(sim.joint_indices, q):
+            c.resetJointState(sim.body, j, float(v), 0.0)
+        return not sim.contacts(refresh=True)
+
+    def segment_valid(self, a: np.ndarray, b: np.ndarray, resolution: float) -> bool:
+        return self.valid_prefix(a, b, resolution) == 1.0
+
+    def valid_prefix(self, a: np.ndarray, b: np.ndarray, resolution: float) -> float:
+        """Largest fraction s in [0, 1] such that the segment a -> a + s (b - a) is valid."""
+        n = max(1, int(np.ceil(np.abs(b - a).max() / resolution)))
+        for k in range(n + 1):
+            if not self.valid(a + (b - a) * k / n):
+                return max(0, k - 1) / n
+        return 1.0
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+def time_parameterise(path: np.ndarray, steps: int) -> np.ndarray:
+    """Joint references at control steps 0..steps along ``path`` at the joint speed limit."""
+    seg = np.abs(np.diff(path, axis=0)).max(axis=1) / VMAX  # seconds per segment
+    t_knots = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.minimum(np.arange(steps + 1) * CONTROL_DT, t_knots[-1])
+    return np.stack([np.interp(t, t_knots, path[:, j]) for j in range(6)], axis=1)
+
+
+class RRTStarArmExpert(ExpertPolicy):
+    """The RRT* arm prior as a batched expert for the ``manipulator`` agent.
+
+    :param planning_time: OMPL time budget per episode (s)
+    :param resolution: joint-space collision-check resolution along motions (rad)
+    :param horizon: control steps of reference kept per episode (>= the episode length)
+    :param seed: seed of the IK restarts and, once per process, of OMPL's sampler. Planning
+        stops on a time budget, so an RRT* path (not a straight one) can differ between runs.
+    """
+
+    agents = ("manipulator",)
+
+    def __init__(self, n_envs: int = 1, planning_time: float = 0.5, resolution: float = 0.05, horizon: int = 200, seed: int = 0):
+        super().__init__(n_envs, planning_time=planning_time, resolution=resolution, horizon=horizon, seed=seed)
+        if not planning_time > 0:
+            raise ValueError(f"planning_time must be > 0 s, got {planning_time!r}")
+        if not 0 < resolution <= 0.5:
+            raise ValueError(f"resolution must be in (0, 0.5] rad, got {resolution!r}")
+        self.planning_time = float(planning_time)
+        self.resolution = float(resolution)
+        self.horizon = int(horizon)
+        self.rng = np.random.default_rng(seed)
+        self.checker = JointSpaceChecker()
+        self.refs: list = [None] * self.n_envs
+        self.goals: list = [None] * self.n_envs
+        self.steps = [0] * self.n_envs
+        _quiet_ompl(seed)
+
+    # ---------------------------------------------------------------------------------------
+    def goal_candidates(self, info: Mapping[str, Any], q0: np.ndarray) -> list:
+        """Collision-free fixed-base IK solutions of the target (bus frame at reset), nearest first."""
+        pos = np.asarray(info["target_pos_base"]) - np.array(model.MOUNT_POS)
+        rot = quat_to_matrix(np.asarray(info["target_quat_base"]))
+        seeds = [q0]
+        if info.get("goal_joint_angles") is not None:  # the env's own IK solution, if published
+            seeds.append(np.asarray(info["goal_joint_angles"], dtype=float))
+        sols = inverse_kinematics(pos, rot, self.rng, seeds=np.stack(seeds))
+        cands = sorted((c for s in sols for c in equivalent_configurations(s)), key=lambda c: np.abs(c - q0).max())
+        return [c for c in cands if self.checker.valid(c)]
+
+    def goal_configuration(self, info: Mapping[str, Any], q0: np.ndarray) -> Optional[np.ndarray]:
+        """The nearest collision-free IK solution (by the largest joint displacement), or None."""
+        cands = self.goal_candidates(info, q0)
+        return cands[0] if cands else None
+
+    def plan(self, q0: np.ndarray, goal: np.ndarray) -> tuple:
+        """A valid joint-space path from ``q0`` to ``goal``: (path (n, 6), status, seconds)."""
+        t0 = time.perf_counter()
+        if self.checker.segment_valid(q0, goal, self.resolution):
+            return np.stack([q0, goal]), "straight", time.perf_counter() - t0
+        path = self._rrtstar(q0, goal)
+        status = "rrtstar" if path is not None else "failed"
+        if path is None:  # go along the straight segment as far as it is collision-free
+            s = self.checker.valid_prefix(q0, goal, self.resolution)
+            path = np.stack([q0, q0 + s * (goal - q0)])
+        return path, status, time.perf_counter() - t0
+
+    def plan_to_target(self, info: Mapping[str, Any], q0: np.ndarray) -> tuple:
+        """Goal choice and plan: the nearest IK solution reachable along a straight segment if
+        any (already optimal, no planning), else RRT* to the nearest one.
+
+        :return: (goal or None, path or None, status, seconds)
+        """
+        t0 = time.perf_counter()
+        cands = self.goal_candidates(info, q0)
+        if not cands:
+            return None, None, "no_ik", time.perf_counter() - t0
+        for c in cands:
+            if self.checker.segment_valid(q0, c, self.resolution):
+                return c, np.stack([q0, c]), "straight", time.perf_counter() - t0
+        path, status, _ = self.plan(q0, cands[0])
+        return cands[0], path, status, time.perf_counter() - t0
+
+    def _rrtstar(self, q0: np.ndarray, goal: np.ndarray) -> Optional[np.ndarray]:
+        from ompl import base as ob
+        from ompl import geometric as og
+
+        space = ob.RealVectorStateSpace(6)
+        bounds = ob.RealVectorBounds(6)
+        for j in range(6):
+            bounds.setLow(j, -float(model.JOINT_LIMITS[j]))
+            bounds.setHigh(j, float(model.JOINT_LIMITS[j]))
+        space.setBounds(bounds)
+        ss = og.SimpleSetup(space)
+        checker = self.checker
+        ss.setStateValidityChecker(lambda s: checker.valid([s[j] for j in range(6)]))
+        si = ss.getSpaceInformation()
+        si.setStateValidityCheckingResolution(self.resolution / space.getMaximumExtent())
+        start, end = space.allocState(), space.allocState()
+        for j in range(6):
+            start[j], end[j] = float(q0[j]), float(goal[j])
+        ss.setStartAndGoalStates(start, end)
+        ss.setPlanner(og.RRTstar(si))
+        ss.solve(self.planning_time)
+        path = None
+        if ss.haveExactSolutionPath():
+            p = ss.getSolutionPath()
+            path = np.array([[p.getState(i)[j] for j in range(6)] for i in range(p.getStateCount())])
+        # Release every OMPL object now, so nothing is left for nanobind to report at exit.
+        del ss, si, space, bounds, start, end
+        gc.collect()
+        return path
+
+    # ---------------------------------------------------------------------------------------
+    def _reset(self, env_index: int, info: Mapping[str, Any]) -> None:
+        q0 = np.asarray(info["joint_angles"], dtype=float)
+        self.steps[env_index] = 0
+        try:
+            goal, path, status, seconds = self.plan_to_target(info, q0)
+        except Exception as e:  # never raise inside a rollout: hold still and report
+            goal, path, status, seconds = None, None, "error", 0.0
+            self.status[env_index] = {"status": status, "planning_time": seconds, "error": repr(e)}
+        else:
+            self.status[env_index] = {"status": status, "planning_time": seconds}
+        self.goals[env_index] = goal
+        self.refs[env_index] = None if path is None else time_parameterise(path, self.horizon)
+
+    def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
+        out = np.zeros((self.n_envs, 6))
+        for i, info in enumerate(infos):
+            ref = self.refs[i]
+            if ref is None:
+                continue  # no IK: hold still
+            k = min(self.steps[i] + 1, len(ref) - 1)
+            q = np.asarray(info["joint_angles"], dtype=float)
+            out[i] = np.clip((ref[k] - q) / CONTROL_DT, -VMAX, VMAX) / VMAX
+            self.steps[i] += 1
+        return {"manipulator": out}
+
+    def close(self) -> None:
+        self.checker.close()

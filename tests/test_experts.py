@@ -1,0 +1,129 @@
+"""The prior policy: IK goal, RRT* paths, time parameterisation, PID, composite, failures."""
+
+import numpy as np
+import pytest
+
+from envs.space_manipulator import SpaceManipulatorEnv, model
+from envs.space_manipulator.kinematics import forward_kinematics, quat_to_matrix
+from envs.wrappers import ManipulatorOnlyWrapper
+from sb3_dacmp.experts import AttitudePID, CompositeExpert, PIDExpert, RRTStarArmExpert, make_expert, paper_prior
+from sb3_dacmp.experts.rrt import time_parameterise
+
+
+@pytest.fixture(scope="module")
+def arm():
+    e = RRTStarArmExpert(n_envs=1, planning_time=1.0)
+    yield e
+    e.close()
+
+
+def test_ik_goal_reaches_the_target_under_the_fixed_base(arm):
+    env = SpaceManipulatorEnv()
+    for seed in range(3):
+        _, info = env.reset(seed=seed)
+        goal = arm.goal_configuration(info, info["joint_angles"])
+        pos, rot = forward_kinematics(goal)
+        np.testing.assert_allclose(pos + np.array(model.MOUNT_POS), info["target_pos_base"], atol=1e-5)
+        np.testing.assert_allclose(rot, quat_to_matrix(info["target_quat_base"]), atol=1e-5)
+        assert arm.checker.valid(goal)
+    env.close()
+
+
+def test_rrtstar_path_around_an_obstacle_is_collision_free_and_time_parameterised(arm):
+    # A pair of valid configurations whose straight segment collides (found by a seeded search).
+    q0 = np.array([2.257, -1.482, 2.527, -1.185, 0.002, -0.988])
+    goal = np.array([2.606, -0.377, 1.036, -0.609, 0.509, -0.482])
+    assert arm.checker.valid(q0) and arm.checker.valid(goal)
+    assert not arm.checker.segment_valid(q0, goal, 0.02)
+    path, status, seconds = arm.plan(q0, goal)
+    assert status == "rrtstar" and seconds > 0
+    np.testing.assert_allclose(path[0], q0)
+    np.testing.assert_allclose(path[-1], goal)
+    for a, b in zip(path[:-1], path[1:]):
+        assert arm.checker.segment_valid(a, b, 0.01)  # finer than the planner's resolution
+    ref = time_parameterise(path, 200)
+    speeds = np.abs(np.diff(ref, axis=0)) / 0.1
+    assert speeds.max() <= model.JOINT_VELOCITY_LIMIT + 1e-9
+    np.testing.assert_allclose(ref[-1], goal)
+
+
+def test_expert_actions_are_inside_the_action_space_and_reach_a_straight_target():
+    env = SpaceManipulatorEnv()
+    expert = paper_prior(1)
+    _, info = env.reset(seed=0)
+    expert.reset(0, info)
+    assert expert.status[0]["manipulator"]["status"] == "straight"
+    for _ in range(50):
+        a = expert.act([info])
+        act = {k: v[0] for k, v in a.items()}
+        assert env.action_space.contains({k: v.astype(np.float32) for k, v in act.items()})
+        _, _, _, _, info = env.step(act)
+    # the fixed-base plan ends at the goal configuration (the free base makes the pose miss)
+    np.testing.assert_allclose(info["joint_angles"], info["goal_joint_angles"], atol=1e-3)
+    expert.close()
+    env.close()
+
+
+def test_planning_failure_is_reported_and_handled():
+    expert = RRTStarArmExpert(n_envs=2, planning_time=0.05)
+    info = {
+        "joint_angles": model.HOME_JOINT_ANGLES,
+        "target_pos_base": np.array([0.0, -0.4, 3.0]),  # 2.4 m above the mount: out of reach
+        "target_quat_base": np.array([0, 0, 0, 1.0]),
+    }
+    expert.reset(1, info)
+    assert expert.status[1]["status"] == "no_ik"
+    a = expert.act([info, info])["manipulator"]
+    np.testing.assert_array_equal(a[1], np.zeros(6))  # holds still
+    # a goal that cannot be reached without collision within the budget: straight fallback
+    blocked = model.HOME_JOINT_ANGLES.copy()
+    blocked[1] = 0.6  # upper arm inside the bus
+    path, status, _ = expert.plan(model.HOME_JOINT_ANGLES, blocked)
+    assert status == "failed" and len(path) == 2
+    # ... and stops where the straight segment would first collide
+    assert expert.checker.segment_valid(path[0], path[1], 0.01)
+    assert np.abs(path[1] - path[0]).max() < np.abs(blocked - path[0]).max()
+    expert.close()
+
+
+def test_pid_sign_saturation_and_per_step_derivative():
+    pid = AttitudePID()
+    # positive roll -> negative torque about x, saturated at 0.1 N m (0.0067 rad saturates)
+    np.testing.assert_allclose(pid.torque(np.array([0.01, 0.0, 0.0])), [-0.1, 0.0, 0.0])
+    pid.reset(None)
+    small = pid.torque(np.array([0.0, 1e-4, 0.0]))
+    assert small[1] == pytest.approx(-(15 + 2.5) * 1e-4)  # first step: no derivative kick
+    nxt = pid.torque(np.array([0.0, 2e-4, 0.0]))
+    assert nxt[1] == pytest.approx(-(15 * 2e-4 + 2.5 * 3e-4 + 800 * 1e-4))
+    assert pid({"base_euler": np.array([0.0, 0.0, -1.0])})[2] == pytest.approx(1.0)  # normalised
+    with pytest.raises(ValueError, match="kd"):
+        AttitudePID(kd=-1)
+
+
+def test_pid_holds_the_bus_better_than_no_torque():
+    errs = {}
+    for name, ctrl in (("pid", AttitudePID()), ("none", None)):
+        env = ManipulatorOnlyWrapper(SpaceManipulatorEnv(), base_controller=ctrl)
+        env.reset(seed=0)
+        for t in range(50):
+            _, _, _, _, info = env.step(np.array([0.6, 0.4, 0, 0, 0, 0]) if t < 8 else np.zeros(6))
+        errs[name] = info["e_att"]
+    assert errs["pid"] < 0.8 * errs["none"]
+
+
+def test_expert_config_is_plain_data_and_parts_can_be_off():
+    expert = paper_prior(2, arm=False)
+    assert expert.agents == ("base",)
+    cfg = expert.to_config()
+    import json
+
+    rebuilt = make_expert(json.loads(json.dumps(cfg)), n_envs=2)
+    assert isinstance(rebuilt, CompositeExpert) and rebuilt.agents == ("base",)
+    out = rebuilt.act([{"base_euler": np.zeros(3)}] * 2)
+    assert set(out) == {"base"} and out["base"].shape == (2, 3)
+    with pytest.raises(ValueError, match="cannot be imported"):
+        make_expert({"class": "nowhere.Expert"})
+    with pytest.raises(ValueError, match="acts for"):
+        CompositeExpert(1, experts={"manipulator": PIDExpert(1)})
+    with pytest.raises(ValueError, match="one info per env"):
+        rebuilt.act([{}])
