@@ -31,8 +31,8 @@ def test_ik_goal_reaches_the_target_under_the_fixed_base(arm):
 
 def test_rrtstar_path_around_an_obstacle_is_collision_free_and_time_parameterised(arm):
     # A pair of valid configurations whose straight segment collides (found by a seeded search).
-    q0 = np.array([2.257, -1.482, 2.527, -1.185, 0.002, -0.988])
-    goal = np.array([2.606, -0.377, 1.036, -0.609, 0.509, -0.482])
+    q0 = np.array([0.459, -1.144, -1.189, 0.798, -1.767, 0.82])
+    goal = np.array([1.02, -1.729, -1.955, 0.597, -2.324, 0.406])
     assert arm.checker.valid(q0) and arm.checker.valid(goal)
     assert not arm.checker.segment_valid(q0, goal, 0.02)
     path, status, seconds = arm.plan(q0, goal)

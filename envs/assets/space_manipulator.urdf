@@ -9,63 +9,63 @@
     <inertial><origin xyz="0 0 0" rpy="0 -0 0"/><mass value="100"/><inertia ixx="41.6" ixy="0" ixz="0" iyy="52.9" iyz="0" izz="52.9"/></inertial>
     <visual><origin xyz="0 0 0" rpy="0 -0 0"/><geometry><box size="1.2 1.2 1.2"/></geometry><material name="gold"/></visual>
     <collision><origin xyz="0 0 0" rpy="0 -0 0"/><geometry><box size="1.2 1.2 1.2"/></geometry></collision>
-    <visual><origin xyz="0.7 0 0" rpy="-0 1.57079633 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry><material name="grey"/></visual>
-    <collision><origin xyz="0.7 0 0" rpy="-0 1.57079633 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry></collision>
+    <visual><origin xyz="0.7 0 0" rpy="-0 1.57079633 0"/><geometry><capsule radius="0.02" length="0.16"/></geometry><material name="grey"/></visual>
+    <collision><origin xyz="0.7 0 0" rpy="-0 1.57079633 0"/><geometry><capsule radius="0.02" length="0.16"/></geometry></collision>
     <visual><origin xyz="1.6 0 0" rpy="0 -0 0"/><geometry><box size="1.6 0.8 0.03"/></geometry><material name="panel"/></visual>
     <collision><origin xyz="1.6 0 0" rpy="0 -0 0"/><geometry><box size="1.6 0.8 0.03"/></geometry></collision>
-    <visual><origin xyz="-0.7 0 0" rpy="-0 -1.57079633 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry><material name="grey"/></visual>
-    <collision><origin xyz="-0.7 0 0" rpy="-0 -1.57079633 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry></collision>
+    <visual><origin xyz="-0.7 0 0" rpy="-0 -1.57079633 0"/><geometry><capsule radius="0.02" length="0.16"/></geometry><material name="grey"/></visual>
+    <collision><origin xyz="-0.7 0 0" rpy="-0 -1.57079633 0"/><geometry><capsule radius="0.02" length="0.16"/></geometry></collision>
     <visual><origin xyz="-1.6 0 0" rpy="0 -0 0"/><geometry><box size="1.6 0.8 0.03"/></geometry><material name="panel"/></visual>
     <collision><origin xyz="-1.6 0 0" rpy="0 -0 0"/><geometry><box size="1.6 0.8 0.03"/></geometry></collision>
   </link>
   <link name="ur5_base">
     <inertial><origin xyz="0 0 0.043" rpy="0 -0 0"/><mass value="4"/><inertia ixx="0.00606533333" ixy="0" ixz="0" iyy="0.00606533333" iyz="0" izz="0.0072"/></inertial>
-    <visual><origin xyz="0 0 0.043" rpy="0 -0 -1.57079633"/><geometry><cylinder radius="0.06" length="0.086"/></geometry><material name="grey"/></visual>
-    <collision><origin xyz="0 0 0.043" rpy="0 -0 -1.57079633"/><geometry><cylinder radius="0.06" length="0.086"/></geometry></collision>
+    <visual><origin xyz="0 0 0.043" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.06" length="0"/></geometry><material name="grey"/></visual>
+    <collision><origin xyz="0 0 0.043" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.06" length="0"/></geometry></collision>
   </link>
   <joint name="mount_joint" type="fixed"><parent link="bus"/><child link="ur5_base"/><origin xyz="0 -0.4 0.6" rpy="0 0 0"/></joint>
   <link name="shoulder_link">
     <inertial><origin xyz="0 -0.00193 0.063549" rpy="1.57079633 -0 0"/><mass value="3.7"/><inertia ixx="0.014972" ixy="0" ixz="0" iyy="0.014972" iyz="0" izz="0.010406"/></inertial>
-    <visual><origin xyz="0 -0.04 0.089159" rpy="1.57079633 1.57079633 0"/><geometry><cylinder radius="0.06" length="0.2"/></geometry><material name="grey"/></visual>
-    <collision><origin xyz="0 -0.04 0.089159" rpy="1.57079633 1.57079633 0"/><geometry><cylinder radius="0.06" length="0.2"/></geometry></collision>
-    <visual><origin xyz="0 -1.5308085e-18 0.064159" rpy="0 -6.123234e-17 -1.57079633"/><geometry><cylinder radius="0.06" length="0.05"/></geometry><material name="grey"/></visual>
-    <collision><origin xyz="0 -1.5308085e-18 0.064159" rpy="0 -6.123234e-17 -1.57079633"/><geometry><cylinder radius="0.06" length="0.05"/></geometry></collision>
+    <visual><origin xyz="0 -0.04 0.089159" rpy="1.57079633 1.57079633 0"/><geometry><capsule radius="0.06" length="0.08"/></geometry><material name="grey"/></visual>
+    <collision><origin xyz="0 -0.04 0.089159" rpy="1.57079633 1.57079633 0"/><geometry><capsule radius="0.06" length="0.08"/></geometry></collision>
+    <visual><origin xyz="0 -1.5308085e-18 0.064159" rpy="0 -6.123234e-17 -1.57079633"/><geometry><capsule radius="0.06" length="0"/></geometry><material name="grey"/></visual>
+    <collision><origin xyz="0 -1.5308085e-18 0.064159" rpy="0 -6.123234e-17 -1.57079633"/><geometry><capsule radius="0.06" length="0"/></geometry></collision>
   </link>
   <joint name="shoulder_pan_joint" type="revolute"><parent link="ur5_base"/><child link="shoulder_link"/><origin xyz="0 0 0" rpy="0 -0 0"/><axis xyz="0 0 1"/><limit lower="-6.28318531" upper="6.28318531" effort="150" velocity="2"/><dynamics damping="0" friction="0"/></joint>
   <link name="upper_arm_link">
     <inertial><origin xyz="-0.2125 0 0.11336" rpy="0 -0 0"/><mass value="8.393"/><inertia ixx="0.015107" ixy="0" ixz="0" iyy="0.133886" iyz="0" izz="0.133886"/></inertial>
-    <visual><origin xyz="-0.2125 0 0.136" rpy="-0 -1.57079633 0"/><geometry><cylinder radius="0.05" length="0.425"/></geometry><material name="blue"/></visual>
-    <collision><origin xyz="-0.2125 0 0.136" rpy="-0 -1.57079633 0"/><geometry><cylinder radius="0.05" length="0.425"/></geometry></collision>
-    <visual><origin xyz="-0.425 0 0.123" rpy="0 -0 -1.57079633"/><geometry><cylinder radius="0.05" length="0.126"/></geometry><material name="blue"/></visual>
-    <collision><origin xyz="-0.425 0 0.123" rpy="0 -0 -1.57079633"/><geometry><cylinder radius="0.05" length="0.126"/></geometry></collision>
+    <visual><origin xyz="-0.2125 0 0.136" rpy="-0 -1.57079633 0"/><geometry><capsule radius="0.05" length="0.325"/></geometry><material name="blue"/></visual>
+    <collision><origin xyz="-0.2125 0 0.136" rpy="-0 -1.57079633 0"/><geometry><capsule radius="0.05" length="0.325"/></geometry></collision>
+    <visual><origin xyz="-0.425 0 0.123" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.05" length="0.026"/></geometry><material name="blue"/></visual>
+    <collision><origin xyz="-0.425 0 0.123" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.05" length="0.026"/></geometry></collision>
   </link>
   <joint name="shoulder_lift_joint" type="revolute"><parent link="shoulder_link"/><child link="upper_arm_link"/><origin xyz="0 0 0.089159" rpy="1.57079633 -0 0"/><axis xyz="0 0 1"/><limit lower="-6.28318531" upper="6.28318531" effort="150" velocity="2"/><dynamics damping="0" friction="0"/></joint>
   <link name="forearm_link">
     <inertial><origin xyz="-0.24225 0 0.0265" rpy="0 -0 0"/><mass value="2.275"/><inertia ixx="0.004095" ixy="0" ixz="0" iyy="0.031217" iyz="0" izz="0.031217"/></inertial>
-    <visual><origin xyz="0 0 0.015" rpy="0 -0 -1.57079633"/><geometry><cylinder radius="0.05" length="0.09"/></geometry><material name="grey"/></visual>
-    <collision><origin xyz="0 0 0.015" rpy="0 -0 -1.57079633"/><geometry><cylinder radius="0.05" length="0.09"/></geometry></collision>
-    <visual><origin xyz="-0.196125 0 0.0165" rpy="-0 -1.57079633 0"/><geometry><cylinder radius="0.04" length="0.39225"/></geometry><material name="grey"/></visual>
-    <collision><origin xyz="-0.196125 0 0.0165" rpy="-0 -1.57079633 0"/><geometry><cylinder radius="0.04" length="0.39225"/></geometry></collision>
-    <visual><origin xyz="-0.39225 0 0.01" rpy="0 -0 -1.57079633"/><geometry><cylinder radius="0.045" length="0.08"/></geometry><material name="grey"/></visual>
-    <collision><origin xyz="-0.39225 0 0.01" rpy="0 -0 -1.57079633"/><geometry><cylinder radius="0.045" length="0.08"/></geometry></collision>
+    <visual><origin xyz="0 0 0.015" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.05" length="0"/></geometry><material name="grey"/></visual>
+    <collision><origin xyz="0 0 0.015" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.05" length="0"/></geometry></collision>
+    <visual><origin xyz="-0.196125 0 0.0165" rpy="-0 -1.57079633 0"/><geometry><capsule radius="0.04" length="0.31225"/></geometry><material name="grey"/></visual>
+    <collision><origin xyz="-0.196125 0 0.0165" rpy="-0 -1.57079633 0"/><geometry><capsule radius="0.04" length="0.31225"/></geometry></collision>
+    <visual><origin xyz="-0.39225 0 0.01" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.045" length="0"/></geometry><material name="grey"/></visual>
+    <collision><origin xyz="-0.39225 0 0.01" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.045" length="0"/></geometry></collision>
   </link>
   <joint name="elbow_joint" type="revolute"><parent link="upper_arm_link"/><child link="forearm_link"/><origin xyz="-0.425 0 0" rpy="0 -0 0"/><axis xyz="0 0 1"/><limit lower="-6.28318531" upper="6.28318531" effort="150" velocity="2"/><dynamics damping="0" friction="0"/></joint>
   <link name="wrist_1_link">
     <inertial><origin xyz="0 -0.01634 0.10735" rpy="1.57079633 -0 0"/><mass value="1.219"/><inertia ixx="0.0020139" ixy="0" ixz="0" iyy="0.0021942" iyz="0" izz="0.0020139"/></inertial>
-    <visual><origin xyz="0 -1.5308085e-19 0.10665" rpy="0 -6.123234e-17 -1.57079633"/><geometry><cylinder radius="0.045" length="0.095"/></geometry><material name="blue"/></visual>
-    <collision><origin xyz="0 -1.5308085e-19 0.10665" rpy="0 -6.123234e-17 -1.57079633"/><geometry><cylinder radius="0.045" length="0.095"/></geometry></collision>
+    <visual><origin xyz="0 -1.5308085e-19 0.10665" rpy="0 -6.123234e-17 -1.57079633"/><geometry><capsule radius="0.045" length="0.005"/></geometry><material name="blue"/></visual>
+    <collision><origin xyz="0 -1.5308085e-19 0.10665" rpy="0 -6.123234e-17 -1.57079633"/><geometry><capsule radius="0.045" length="0.005"/></geometry></collision>
   </link>
   <joint name="wrist_1_joint" type="revolute"><parent link="forearm_link"/><child link="wrist_1_link"/><origin xyz="-0.39225 0 0" rpy="0 -0 0"/><axis xyz="0 0 1"/><limit lower="-3.14159265" upper="3.14159265" effort="28" velocity="2"/><dynamics damping="0" friction="0"/></joint>
   <link name="wrist_2_link">
     <inertial><origin xyz="0 0.01634 0.09285" rpy="-1.57079633 -0 0"/><mass value="1.219"/><inertia ixx="0.001831" ixy="0" ixz="0" iyy="0.0021942" iyz="0" izz="0.001831"/></inertial>
-    <visual><origin xyz="0 3.061617e-19 0.08965" rpy="3.14159265 -6.123234e-17 1.57079633"/><geometry><cylinder radius="0.04" length="0.09"/></geometry><material name="grey"/></visual>
-    <collision><origin xyz="0 3.061617e-19 0.08965" rpy="3.14159265 -6.123234e-17 1.57079633"/><geometry><cylinder radius="0.04" length="0.09"/></geometry></collision>
+    <visual><origin xyz="0 3.061617e-19 0.08965" rpy="3.14159265 -6.123234e-17 1.57079633"/><geometry><capsule radius="0.04" length="0.01"/></geometry><material name="grey"/></visual>
+    <collision><origin xyz="0 3.061617e-19 0.08965" rpy="3.14159265 -6.123234e-17 1.57079633"/><geometry><capsule radius="0.04" length="0.01"/></geometry></collision>
   </link>
   <joint name="wrist_2_joint" type="revolute"><parent link="wrist_1_link"/><child link="wrist_2_link"/><origin xyz="0 0 0.10915" rpy="1.57079633 -0 0"/><axis xyz="0 0 1"/><limit lower="-3.14159265" upper="3.14159265" effort="28" velocity="2"/><dynamics damping="0" friction="0"/></joint>
   <link name="wrist_3_link">
     <inertial><origin xyz="0 0 0.081141" rpy="0 -0 0"/><mass value="0.1879"/><inertia ixx="8.06e-05" ixy="0" ixz="0" iyy="8.06e-05" iyz="0" izz="0.000132"/></inertial>
-    <visual><origin xyz="0 0 0.0523" rpy="0 -0 -1.57079633"/><geometry><cylinder radius="0.04" length="0.06"/></geometry><material name="blue"/></visual>
-    <collision><origin xyz="0 0 0.0523" rpy="0 -0 -1.57079633"/><geometry><cylinder radius="0.04" length="0.06"/></geometry></collision>
+    <visual><origin xyz="0 0 0.0523" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.04" length="0"/></geometry><material name="blue"/></visual>
+    <collision><origin xyz="0 0 0.0523" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.04" length="0"/></geometry></collision>
   </link>
   <joint name="wrist_3_joint" type="revolute"><parent link="wrist_2_link"/><child link="wrist_3_link"/><origin xyz="0 0 0.09465" rpy="-1.57079633 -0 0"/><axis xyz="0 0 1"/><limit lower="-3.14159265" upper="3.14159265" effort="28" velocity="2"/><dynamics damping="0" friction="0"/></joint>
 </robot>

@@ -155,12 +155,24 @@ def matrix_to_rpy(r: np.ndarray) -> Tuple[float, float, float]:
 # Collision / visual geometry
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class Cylinder:
-    """A cylinder between two points (given in the owning frame) with a radius."""
+class Capsule:
+    """A capsule spanning ``start`` to ``end`` (outer extent, caps included) with a radius.
+
+    The segment between the cap centres is the span shortened by the radius at both ends, so
+    the capsule fits inside the cylinder of the same span and radius. Capsules keep collision
+    queries exact and cheap (segment distances), for PyBullet and the batched backend alike.
+    """
 
     start: Tuple[float, float, float]
     end: Tuple[float, float, float]
     radius: float
+
+    def segment(self) -> Tuple[np.ndarray, np.ndarray]:
+        a, b = np.asarray(self.start, float), np.asarray(self.end, float)
+        span = np.linalg.norm(b - a)
+        axis = (b - a) / span
+        inset = min(self.radius, span / 2)
+        return a + inset * axis, b - inset * axis
 
     def origin(self) -> Tuple[np.ndarray, np.ndarray]:
         """Centre and rotation whose z axis runs from ``start`` to ``end``."""
@@ -174,7 +186,9 @@ class Cylinder:
 
     @property
     def length(self) -> float:
-        return float(np.linalg.norm(np.subtract(self.end, self.start)))
+        """Length of the segment between the cap centres (URDF ``<capsule length>``)."""
+        p, q = self.segment()
+        return float(np.linalg.norm(q - p))
 
 
 @dataclass(frozen=True)
@@ -186,25 +200,25 @@ class Box:
 # Arm link shapes, in DH frame i. The UR5 links are offset along the joint axes (shoulder
 # offset 0.136 m, elbow offset 0.1197 m) which the DH table folds into d4; the shapes keep the
 # offsets so that the arm can fold without its links interpenetrating, as the real arm can.
-LINK_SHAPES: Tuple[Tuple[Cylinder, ...], ...] = (
+LINK_SHAPES: Tuple[Tuple[Capsule, ...], ...] = (
     (  # shoulder: joint-2 housing along z1, and the column above the base
-        Cylinder((0, 0, -0.06), (0, 0, 0.14), 0.06),
-        Cylinder((0, -0.05, 0), (0, 0, 0), 0.06),
+        Capsule((0, 0, -0.06), (0, 0, 0.14), 0.06),
+        Capsule((0, -0.05, 0), (0, 0, 0), 0.06),
     ),
     (  # upper arm: tube at the shoulder offset, elbow housing along z2
-        Cylinder((0.425, 0, 0.136), (0.0, 0, 0.136), 0.05),
-        Cylinder((0, 0, 0.06), (0, 0, 0.186), 0.05),
+        Capsule((0.425, 0, 0.136), (0.0, 0, 0.136), 0.05),
+        Capsule((0, 0, 0.06), (0, 0, 0.186), 0.05),
     ),
     (  # forearm: elbow housing, tube at the elbow offset, wrist-1 housing along z3
-        Cylinder((0.39225, 0, -0.03), (0.39225, 0, 0.06), 0.05),
-        Cylinder((0.39225, 0, 0.0165), (0.0, 0, 0.0165), 0.04),
-        Cylinder((0, 0, -0.03), (0, 0, 0.05), 0.045),
+        Capsule((0.39225, 0, -0.03), (0.39225, 0, 0.06), 0.05),
+        Capsule((0.39225, 0, 0.0165), (0.0, 0, 0.0165), 0.04),
+        Capsule((0, 0, -0.03), (0, 0, 0.05), 0.045),
     ),
-    (Cylinder((0, -0.05, 0), (0, 0.045, 0), 0.045),),  # wrist 1, along the joint-4 axis
-    (Cylinder((0, -0.04, 0), (0, 0.05, 0), 0.04),),  # wrist 2, along the joint-5 axis
-    (Cylinder((0, 0, -0.06), (0, 0, 0.0), 0.04),),  # wrist 3 and flange, along the joint-6 axis
+    (Capsule((0, -0.05, 0), (0, 0.045, 0), 0.045),),  # wrist 1, along the joint-4 axis
+    (Capsule((0, -0.04, 0), (0, 0.05, 0), 0.04),),  # wrist 2, along the joint-5 axis
+    (Capsule((0, 0, -0.06), (0, 0, 0.0), 0.04),),  # wrist 3 and flange, along the joint-6 axis
 )
-UR5_BASE_SHAPE = Cylinder((0, 0, 0), (0, 0, UR5_BASE_HEIGHT), UR5_BASE_RADIUS)
+UR5_BASE_SHAPE = Capsule((0, 0, 0), (0, 0, UR5_BASE_HEIGHT), UR5_BASE_RADIUS)
 
 
 def bus_shapes() -> List[object]:
@@ -212,7 +226,7 @@ def bus_shapes() -> List[object]:
     half = BUS_SIZE / 2
     shapes: List[object] = [Box((0.0, 0.0, 0.0), (BUS_SIZE,) * 3)]
     for sign in (1.0, -1.0):
-        shapes.append(Cylinder((sign * half, 0, 0), (sign * (half + BOOM_LENGTH), 0, 0), BOOM_RADIUS))
+        shapes.append(Capsule((sign * half, 0, 0), (sign * (half + BOOM_LENGTH), 0, 0), BOOM_RADIUS))
         cx = sign * (half + BOOM_LENGTH + PANEL_SIZE[0] / 2)
         shapes.append(Box((cx, 0.0, 0.0), PANEL_SIZE))
     return shapes
@@ -262,9 +276,9 @@ def _origin(xyz: Sequence[float], rot: np.ndarray | None = None) -> str:
 
 def _geometry_xml(shape: object, frame: np.ndarray, material: str) -> List[str]:
     """Visual + collision elements of ``shape`` given in ``frame`` (4x4, owning link frame)."""
-    if isinstance(shape, Cylinder):
+    if isinstance(shape, Capsule):
         c, r = shape.origin()
-        geom = f'<cylinder radius="{shape.radius:.9g}" length="{shape.length:.9g}"/>'
+        geom = f'<capsule radius="{shape.radius:.9g}" length="{shape.length:.9g}"/>'
     else:
         assert isinstance(shape, Box)
         c, r = np.asarray(shape.center, float), np.eye(3)
@@ -302,7 +316,7 @@ def build_urdf() -> str:
         _inertial_xml(inertials[0]),
     ]
     for k, shape in enumerate(bus_shapes()):
-        material = "gold" if k == 0 else ("grey" if isinstance(shape, Cylinder) else "panel")
+        material = "gold" if k == 0 else ("grey" if isinstance(shape, Capsule) else "panel")
         lines += _geometry_xml(shape, eye, material)
     lines += ["  </link>", '  <link name="ur5_base">', _inertial_xml(inertials[1])]
     lines += _geometry_xml(UR5_BASE_SHAPE, eye, "grey")

@@ -97,6 +97,7 @@ class RRTStarArmExpert(ExpertPolicy):
 
     :param planning_time: OMPL time budget per episode (s)
     :param resolution: joint-space collision-check resolution along motions (rad)
+    :param max_motion: RRT* range, the longest tree edge (rad)
     :param horizon: control steps of reference kept per episode (>= the episode length)
     :param seed: seed of the IK restarts and, once per process, of OMPL's sampler. Planning
         stops on a time budget, so an RRT* path (not a straight one) can differ between runs.
@@ -104,8 +105,21 @@ class RRTStarArmExpert(ExpertPolicy):
 
     agents = ("manipulator",)
 
-    def __init__(self, n_envs: int = 1, planning_time: float = 0.5, resolution: float = 0.05, horizon: int = 200, seed: int = 0):
-        super().__init__(n_envs, planning_time=planning_time, resolution=resolution, horizon=horizon, seed=seed)
+    def __init__(
+        self,
+        n_envs: int = 1,
+        planning_time: float = 0.5,
+        resolution: float = 0.05,
+        max_motion: float = 0.5,
+        horizon: int = 200,
+        seed: int = 0,
+    ):
+        super().__init__(
+            n_envs, planning_time=planning_time, resolution=resolution, max_motion=max_motion, horizon=horizon, seed=seed
+        )
+        if not max_motion > 0:
+            raise ValueError(f"max_motion must be > 0 rad, got {max_motion!r}")
+        self.max_motion = float(max_motion)
         if not planning_time > 0:
             raise ValueError(f"planning_time must be > 0 s, got {planning_time!r}")
         if not 0 < resolution <= 0.5:
@@ -184,14 +198,23 @@ class RRTStarArmExpert(ExpertPolicy):
         for j in range(6):
             start[j], end[j] = float(q0[j]), float(goal[j])
         ss.setStartAndGoalStates(start, end)
-        ss.setPlanner(og.RRTstar(si))
+        planner = og.RRTstar(si)
+        # Tuned for an expensive Python validity checker (about 20 000 checks/s): OMPL's
+        # defaults (range = 20 % of the 24 rad extent, k-nearest rewiring of ~300 neighbours)
+        # spent the whole budget on long-motion checks and found no path for 7 of 7 hard
+        # start/goal pairs in 0.5 s; with these settings all 7 were solved in 0.5 s.
+        planner.setRange(self.max_motion)
+        planner.setKNearest(False)
+        planner.setRewireFactor(0.3)
+        planner.setGoalBias(0.1)
+        ss.setPlanner(planner)
         ss.solve(self.planning_time)
         path = None
         if ss.haveExactSolutionPath():
             p = ss.getSolutionPath()
             path = np.array([[p.getState(i)[j] for j in range(6)] for i in range(p.getStateCount())])
         # Release every OMPL object now, so nothing is left for nanobind to report at exit.
-        del ss, si, space, bounds, start, end
+        del ss, si, space, bounds, start, end, planner
         gc.collect()
         return path
 
