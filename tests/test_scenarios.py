@@ -10,14 +10,26 @@ from envs.space_manipulator.momentum import system_momentum
 HOLD = {"manipulator": np.zeros(6), "base": np.zeros(3)}
 
 
-def make(**kw):
-    env = SpaceManipulatorEnv(**kw)
+@pytest.fixture(params=["pybullet", "momentum"])
+def backend(request):
+    return request.param
+
+
+def make(backend="pybullet", **kw):
+    env = SpaceManipulatorEnv(backend=backend, **kw)
     obs, info = env.reset(seed=0)
     return env, obs, info
 
 
-def test_target_spin_rotates_the_target_at_the_given_rate():
-    env, _, info0 = make(target_spin=0.2)
+def angular_momentum(env):
+    if env.backend_name == "momentum":
+        return np.linalg.norm(env.core.backend.L[0])
+    s = env.sim.link_states()
+    return np.linalg.norm(system_momentum(s["com"], s["rot"], s["lin_vel"], s["ang_vel"])[2])
+
+
+def test_target_spin_rotates_the_target_at_the_given_rate(backend):
+    env, _, info0 = make(backend, target_spin=0.2)
     for _ in range(10):
         _, _, _, _, info = env.step(HOLD)
     angle = rotation_angle(quat_to_matrix(info0["target_quat"]).T @ quat_to_matrix(info["target_quat"]))
@@ -25,19 +37,18 @@ def test_target_spin_rotates_the_target_at_the_given_rate():
     np.testing.assert_allclose(info["target_pos"], info0["target_pos"])
 
 
-def test_disturbance_is_an_impulse_of_magnitude_times_duration():
-    env, _, _ = make(disturbance_torque=10.0, disturbance_duration=0.0155, disturbance_step=2)
+def test_disturbance_is_an_impulse_of_magnitude_times_duration(backend):
+    env, _, _ = make(backend, disturbance_torque=10.0, disturbance_duration=0.0155, disturbance_step=2)
     for t in range(4):
         env.step(HOLD)
-        s = env.sim.link_states()
-        l = np.linalg.norm(system_momentum(s["com"], s["rot"], s["lin_vel"], s["ang_vel"])[2])
+        l = angular_momentum(env)
         if t < 2:
             assert l < 1e-9
     assert l == pytest.approx(10.0 * 0.0155, rel=0.01)
 
 
-def test_observation_delay_repeats_the_previous_observation():
-    env, _, _ = make(obs_delay=1.0)
+def test_observation_delay_repeats_the_previous_observation(backend):
+    env, _, _ = make(backend, obs_delay=1.0)
     move = {"manipulator": np.full(6, 0.5), "base": np.zeros(3)}
     first, *_ = env.step(move)
     for _ in range(3):
@@ -45,23 +56,23 @@ def test_observation_delay_repeats_the_previous_observation():
         np.testing.assert_array_equal(obs["manipulator"], first["manipulator"])
 
 
-def test_action_delay_repeats_the_previous_action():
-    env, _, _ = make(action_delay=1.0)
+def test_action_delay_repeats_the_previous_action(backend):
+    env, _, _ = make(backend, action_delay=1.0)
     _, _, _, _, info = env.step({"manipulator": np.full(6, 0.5), "base": np.zeros(3)})
     _, _, _, _, info2 = env.step({"manipulator": np.full(6, -0.5), "base": np.zeros(3)})
     np.testing.assert_allclose(info2["joint_velocity_command"], np.full(6, 1.0))
 
 
-def test_efficiency_losses_scale_joint_velocities_and_bus_torque():
-    env, _, _ = make(arm_efficiency_loss=0.5, base_efficiency_loss=0.25)
+def test_efficiency_losses_scale_joint_velocities_and_bus_torque(backend):
+    env, _, _ = make(backend, arm_efficiency_loss=0.5, base_efficiency_loss=0.25)
     _, _, _, _, info = env.step({"manipulator": np.full(6, 0.5), "base": np.ones(3)})
     np.testing.assert_allclose(info["joint_velocity_command"], np.full(6, 0.5))
     np.testing.assert_allclose(info["joint_velocities"], np.full(6, 0.5), atol=1e-3)
     np.testing.assert_allclose(info["bus_torque"], np.full(3, 0.075))
 
 
-def test_saturated_reaction_wheels_cannot_push_further():
-    env, _, info = make(wheel_capacity=3.0, wheel_saturation=1.0)
+def test_saturated_reaction_wheels_cannot_push_further(backend):
+    env, _, info = make(backend, wheel_capacity=3.0, wheel_saturation=1.0)
     h = info["wheel_momentum"]
     np.testing.assert_allclose(np.abs(h), 3.0)
     # a torque tau changes h by -tau dt: the sign of -h would push |h| beyond capacity
@@ -72,7 +83,7 @@ def test_saturated_reaction_wheels_cannot_push_further():
     np.testing.assert_allclose(np.abs(info["wheel_momentum"]), 3.0 - 0.01)
 
 
-def test_bus_mass_variation_scales_mass_and_inertia_and_is_undone():
+def test_bus_mass_variation_scales_mass_and_inertia():
     env, _, _ = make(base_mass_variation=-0.5)
     mass, diag, _, _ = env.sim.dynamics_info(-1)
     assert mass == pytest.approx(50.0)
@@ -87,9 +98,9 @@ def test_bus_mass_variation_scales_mass_and_inertia_and_is_undone():
 
 
 @pytest.mark.parametrize("kind", ["pos", "ori"])
-def test_target_observation_error_decays_to_zero_at_step_30(kind):
+def test_target_observation_error_decays_to_zero_at_step_30(kind, backend):
     kw = {"target_pos_obs_error": 0.2} if kind == "pos" else {"target_ori_obs_error": 0.3}
-    env, obs, info = make(**kw)
+    env, obs, info = make(backend, **kw)
     true_target = info["target_pos"] - env.origin
 
     def seen_error(o, i):

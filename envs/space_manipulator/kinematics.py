@@ -33,31 +33,24 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """Quaternion (x, y, z, w) with w >= 0 of rotation matrices (Shepperd's method)."""
-    r = np.asarray(r, dtype=float)
-    batch = r.shape[:-2]
-    m = r.reshape(-1, 3, 3)
-    tr = np.trace(m, axis1=1, axis2=2)
-    diag = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], -1)
-    choice = np.argmax(np.concatenate([diag, tr[:, None]], -1), -1)
-    out = np.empty((m.shape[0], 4))
-    for k in range(m.shape[0]):
-        a = m[k]
-        c = choice[k]
-        if c == 3:
-            s = 2.0 * np.sqrt(1.0 + tr[k])
-            out[k] = [(a[2, 1] - a[1, 2]) / s, (a[0, 2] - a[2, 0]) / s, (a[1, 0] - a[0, 1]) / s, s / 4]
-        else:
-            i, j, l = c, (c + 1) % 3, (c + 2) % 3
-            s = 2.0 * np.sqrt(1.0 + a[i, i] - a[j, j] - a[l, l])
-            v = np.empty(4)
-            v[i] = s / 4
-            v[j] = (a[j, i] + a[i, j]) / s
-            v[l] = (a[l, i] + a[i, l]) / s
-            v[3] = (a[l, j] - a[j, l]) / s
-            out[k] = v
-    out *= np.where(out[:, 3:4] < 0, -1.0, 1.0)
-    return out.reshape(batch + (4,))
+    """Quaternion (x, y, z, w) with w >= 0 of rotation matrices (Shepperd's method, vectorised)."""
+    m = np.asarray(r, dtype=float)
+    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    tr = m00 + m11 + m22
+    # The four candidate formulas, each well conditioned where its pivot is largest.
+    cands = np.stack(
+        [
+            np.stack([1 + m00 - m11 - m22, m[..., 1, 0] + m[..., 0, 1], m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] - m[..., 1, 2]], -1),
+            np.stack([m[..., 1, 0] + m[..., 0, 1], 1 - m00 + m11 - m22, m[..., 2, 1] + m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0]], -1),
+            np.stack([m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] + m[..., 1, 2], 1 - m00 - m11 + m22, m[..., 1, 0] - m[..., 0, 1]], -1),
+            np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + tr], -1),
+        ],
+        -2,
+    )
+    choice = np.argmax(np.stack([m00, m11, m22, tr], -1), -1)
+    q = np.take_along_axis(cands, choice[..., None, None], -2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return q * np.where(q[..., 3:4] < 0, -1.0, 1.0)
 
 
 def rotation_angle(r: np.ndarray) -> np.ndarray:
@@ -137,17 +130,16 @@ def dh_frames(q: np.ndarray) -> np.ndarray:
     """Homogeneous transforms of DH frames 0..6 in the arm base frame, shape (..., 7, 4, 4)."""
     q = np.asarray(q, dtype=float)
     batch = q.shape[:-1]
+    ct, st = np.cos(q), np.sin(q)
+    t = np.zeros(batch + (6, 4, 4))  # the six joint transforms at once
+    t[..., 0, 0], t[..., 0, 1], t[..., 0, 2], t[..., 0, 3] = ct, -st * _CA, st * _SA, _A * ct
+    t[..., 1, 0], t[..., 1, 1], t[..., 1, 2], t[..., 1, 3] = st, ct * _CA, -ct * _SA, _A * st
+    t[..., 2, 1], t[..., 2, 2], t[..., 2, 3], t[..., 3, 3] = _SA, _CA, _D, 1.0
     out = np.empty(batch + (7, 4, 4))
     out[..., 0, :, :] = np.eye(4)
-    ct, st = np.cos(q), np.sin(q)
-    for i in range(6):
-        t = np.zeros(batch + (4, 4))
-        c, s = ct[..., i], st[..., i]
-        t[..., 0, 0], t[..., 0, 1], t[..., 0, 2], t[..., 0, 3] = c, -s * _CA[i], s * _SA[i], _A[i] * c
-        t[..., 1, 0], t[..., 1, 1], t[..., 1, 2], t[..., 1, 3] = s, c * _CA[i], -c * _SA[i], _A[i] * s
-        t[..., 2, 1], t[..., 2, 2], t[..., 2, 3] = _SA[i], _CA[i], _D[i]
-        t[..., 3, 3] = 1.0
-        out[..., i + 1, :, :] = out[..., i, :, :] @ t
+    out[..., 1, :, :] = t[..., 0, :, :]
+    for i in range(1, 6):
+        out[..., i + 1, :, :] = out[..., i, :, :] @ t[..., i, :, :]
     return out
 
 
@@ -201,60 +193,95 @@ def pose_error(pos: np.ndarray, rot: np.ndarray, target_pos: np.ndarray, target_
     return e_pos, e_ori
 
 
-def inverse_kinematics(
-    target_pos: np.ndarray,
-    target_rot: np.ndarray,
-    rng: np.random.Generator,
-    n_seeds: int = 24,
-    seeds: Optional[np.ndarray] = None,
-    max_iters: int = 100,
-    tol: float = 1e-6,
-) -> np.ndarray:
-    """Fixed-base UR5 inverse kinematics by damped least squares from several seeds.
+def analytic_ik(target_pos: np.ndarray, target_rot: np.ndarray, tol: float = 1e-6) -> Tuple[np.ndarray, np.ndarray]:
+    """All (up to 8) closed-form UR5 inverse-kinematics solutions, batched over targets.
 
-    :param target_pos: flange position in the arm base frame (3,)
-    :param target_rot: flange rotation in the arm base frame (3, 3)
-    :param rng: random generator for the seeds
-    :param n_seeds: number of random seeds (uniform in [-pi, pi)^6) besides ``seeds``
-    :param seeds: optional extra seeds (k, 6), tried first
-    :param max_iters: iterations per seed
-    :param tol: accepted pose residual (m for position, rad for orientation)
-    :return: distinct solutions (n, 6), wrapped to [-pi, pi), ordered by the seed that found
-        them (``seeds`` first); empty (0, 6) if the pose is out of reach.
+    Derived for the standard DH table (joints 2-4 parallel, a1 = a4 = a5 = a6 = 0), as in
+    Hawkins, *Analytic Inverse Kinematics for the Universal Robots UR-5/UR-10 Arms* (2013):
+
+    * theta1: the wrist centre p5 = p6 - d6 z6 lies at distance d4 from the base along
+      z1 = (s1, -c1, 0): p5x s1 - p5y c1 = d4 (two solutions);
+    * theta5: likewise p6 . z1 = d4 + d6 c5 (two solutions, +-acos);
+    * theta6: z1 seen from the flange frame is (s5 c6, -s5 s6, c5);
+    * theta2, theta3, theta4: the planar 3R chain in frame 1 to the frame-4 origin (two
+      elbow solutions) and the remaining rotation about the parallel axes.
+
+    :param target_pos: (P, 3) flange positions in the arm base frame
+    :param target_rot: (P, 3, 3) flange rotations
+    :param tol: accepted pose residual of a solution (checked by forward kinematics)
+    :return: configurations (P, 8, 6) wrapped to [-pi, pi), and validity flags (P, 8)
     """
-    target_pos = np.asarray(target_pos, dtype=float)
-    target_rot = np.asarray(target_rot, dtype=float)
-    q = rng.uniform(-np.pi, np.pi, size=(n_seeds, 6))
-    if seeds is not None:
-        q = np.concatenate([np.atleast_2d(seeds).astype(float), q], 0)
-    lam = np.full(len(q), 1e-2)
-    eye = np.eye(6)
+    p6 = np.asarray(target_pos, float)
+    rot = np.asarray(target_rot, float)
+    n = len(p6)
+    d1, _, _, d4, d5, d6 = model.DH_D
+    a2, a3 = model.DH_A[1], model.DH_A[2]
+    x6, y6, z6 = rot[:, :, 0], rot[:, :, 1], rot[:, :, 2]
+    p5 = p6 - d6 * z6
+    rad = np.hypot(p5[:, 0], p5[:, 1])
+    ok1 = rad >= d4
+    psi = np.arctan2(p5[:, 1], p5[:, 0])
+    phi = np.arcsin(np.clip(d4 / np.where(rad > 0, rad, 1.0), -1.0, 1.0))
+    q = np.zeros((n, 2, 2, 2, 6))
+    valid = np.broadcast_to(ok1[:, None, None, None], (n, 2, 2, 2)).copy()
+    for a, t1 in enumerate((psi + phi, psi + np.pi - phi)):
+        s1, c1 = np.sin(t1), np.cos(t1)
+        c5 = (p6[:, 0] * s1 - p6[:, 1] * c1 - d4) / d6
+        valid[:, a] &= (np.abs(c5) <= 1.0 + 1e-12)[:, None, None]
+        t5_abs = np.arccos(np.clip(c5, -1.0, 1.0))
+        for b, t5 in enumerate((t5_abs, -t5_abs)):
+            s5 = np.sin(t5)
+            singular = np.abs(s5) < 1e-9
+            s5_safe = np.where(singular, 1.0, s5)
+            t6 = np.where(
+                singular,
+                0.0,
+                np.arctan2(-(y6[:, 0] * s1 - y6[:, 1] * c1) / s5_safe, (x6[:, 0] * s1 - x6[:, 1] * c1) / s5_safe),
+            )
+            # T14 = T01^-1 T06 (T45 T56)^-1, with the known theta1, theta5, theta6.
+            t01 = _dh_single(t1, 0)
+            t46 = _dh_single(t5, 4) @ _dh_single(t6, 5)
+            t06 = np.zeros((n, 4, 4))
+            t06[:, :3, :3], t06[:, :3, 3], t06[:, 3, 3] = rot, p6, 1.0
+            t14 = np.linalg.inv(t01) @ t06 @ np.linalg.inv(t46)
+            px, py = t14[:, 0, 3], t14[:, 1, 3]
+            c3 = (px**2 + py**2 - a2**2 - a3**2) / (2 * a2 * a3)
+            ok3 = np.abs(c3) <= 1.0 + 1e-12
+            t3_abs = np.arccos(np.clip(c3, -1.0, 1.0))
+            for c, t3 in enumerate((t3_abs, -t3_abs)):
+                t2 = np.arctan2(py, px) - np.arctan2(a3 * np.sin(t3), a2 + a3 * np.cos(t3))
+                t234 = np.arctan2(t14[:, 1, 0], t14[:, 0, 0])
+                q[:, a, b, c] = np.stack([t1, t2, t3, t234 - t2 - t3, t5, t6], -1)
+                valid[:, a, b, c] &= ok3
+    q = wrap_angle(q.reshape(n, 8, 6))
+    valid = valid.reshape(n, 8)
+    pos, r = forward_kinematics(q)
+    e_pos = np.abs(pos - p6[:, None]).max(-1)
+    e_rot = np.abs(rotation_log(rot[:, None] @ np.swapaxes(r, -1, -2))).max(-1)
+    return q, valid & (e_pos < tol) & (e_rot < tol)
 
-    def residual(qq):
-        p, r = forward_kinematics(qq)
-        e = np.concatenate([target_pos - p, rotation_log(target_rot @ np.swapaxes(r, -1, -2))], -1)
-        return e
 
-    err = residual(q)
-    cost = np.einsum("ij,ij->i", err, err)
-    for _ in range(max_iters):
-        if np.all(np.abs(err).max(-1) < tol):
-            break
-        jac = jacobian(q)
-        jt = np.swapaxes(jac, -1, -2)
-        step = np.linalg.solve(jt @ jac + lam[:, None, None] * eye, (jt @ err[..., None]))[..., 0]
-        q_new = q + step
-        err_new = residual(q_new)
-        cost_new = np.einsum("ij,ij->i", err_new, err_new)
-        better = cost_new < cost
-        q = np.where(better[:, None], q_new, q)
-        err = np.where(better[:, None], err_new, err)
-        cost = np.where(better, cost_new, cost)
-        lam = np.clip(np.where(better, lam * 0.3, lam * 10.0), 1e-9, 1e6)
-    ok = np.abs(err).max(-1) < tol
-    sols = wrap_angle(q[ok])
+def _dh_single(theta: np.ndarray, i: int) -> np.ndarray:
+    """The DH transform of joint i (0-based) for a batch of angles."""
+    c, s = np.cos(theta), np.sin(theta)
+    t = np.zeros(np.shape(theta) + (4, 4))
+    t[..., 0, 0], t[..., 0, 1], t[..., 0, 2], t[..., 0, 3] = c, -s * _CA[i], s * _SA[i], _A[i] * c
+    t[..., 1, 0], t[..., 1, 1], t[..., 1, 2], t[..., 1, 3] = s, c * _CA[i], -c * _SA[i], _A[i] * s
+    t[..., 2, 1], t[..., 2, 2], t[..., 2, 3], t[..., 3, 3] = _SA[i], _CA[i], _D[i], 1.0
+    return t
+
+
+def distinct_solutions(q: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """The distinct converged configurations (n, 6) of one target, in seed order."""
     distinct: list = []
-    for s in sols:
+    for s in q[ok]:
         if all(np.abs(wrap_angle(s - d)).max() > 1e-3 for d in distinct):
             distinct.append(s)
     return np.array(distinct).reshape(-1, 6)
+
+
+def inverse_kinematics(target_pos: np.ndarray, target_rot: np.ndarray) -> np.ndarray:
+    """The distinct fixed-base UR5 inverse-kinematics solutions (n <= 8, 6) of one flange pose in
+    the arm base frame, wrapped to [-pi, pi); empty (0, 6) if the pose is out of reach."""
+    q, ok = analytic_ik(np.asarray(target_pos, float)[None], np.asarray(target_rot, float)[None])
+    return distinct_solutions(q[0], ok[0])

@@ -1,16 +1,19 @@
-"""System momentum from body states and the model's inertial parameters (Umetani & Yoshida 1989).
+"""Momentum of the free-floating system (Umetani & Yoshida 1989) and the batched backend built on it.
 
-Independent of any simulator: it takes each body's centre-of-mass position, inertial-frame
-rotation and velocities, with masses and principal inertias from ``model.link_inertials()``.
+``system_momentum`` / ``system_inertia`` are independent of any simulator: they take each body's
+centre-of-mass position, inertial-frame rotation and velocities, with masses and principal
+inertias from ``model.link_inertials()``. ``MomentumBackend`` integrates the same model for a
+batch of environments.
 """
 
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
 from . import model
+from .kinematics import quat_to_matrix
 
 
 def system_momentum(com, rot, lin_vel, ang_vel, inertials: Sequence[model.Inertial] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -43,3 +46,198 @@ def system_inertia(com, rot, inertials: Sequence[model.Inertial] = None) -> np.n
         r = com[k] - c
         total += rot[k] @ np.diag(inertial.diag) @ rot[k].T + inertial.mass * (r @ r * np.eye(3) - np.outer(r, r))
     return total
+
+
+# ============================================================================================
+# Batched momentum-model backend
+# ============================================================================================
+# Constant model data, in the frames the kinematics uses: links 1..6 in their DH frames, the
+# bus and the UR5 base in the bus frame.
+_LINK_MASS = np.array(model.LINK_MASSES)
+_LINK_COM = np.array(model.LINK_COMS)
+_LINK_DIAG = np.array([model.link_inertia_diagonal(i) for i in range(6)])
+_MOUNT = np.array(model.MOUNT_POS)
+
+
+def _skew_sq(r: np.ndarray) -> np.ndarray:
+    """|r|^2 E - r r^T (the parallel-axis term), batched over leading dimensions."""
+    return np.einsum("...i,...i->...", r, r)[..., None, None] * np.eye(3) - r[..., :, None] * r[..., None, :]
+
+
+def momentum_matrices(q: np.ndarray, bus_mass_scale: np.ndarray) -> Tuple[np.ndarray, np.ndarray, Dict[str, np.ndarray]]:
+    """System inertia I (B, 3, 3) and coupling H (B, 3, 6) in the bus frame, about the system
+    centre of mass, such that the angular momentum is L = I omega_bus + H qdot (with the linear
+    momentum zero). Also returns kinematic by-products (flange pose, centre of mass).
+
+    H_j = sum over links i >= j of [ m_i r_i x (z_j x (p_i - o_j)) + I_i z_j ], with r_i = p_i - c;
+    the sums are accumulated from the tip (suffix sums) so no (link, joint) grid is formed.
+    """
+    from .kinematics import dh_frames
+
+    frames = dh_frames(q)  # (B, 7, 4, 4) in the arm base frame
+    rot = frames[:, 1:, :3, :3]  # link i = DH frame i
+    origin = frames[:, :, :3, 3] + _MOUNT  # joint j+1 axis origin = DH frame j origin
+    p = np.einsum("bnij,nj->bni", rot, _LINK_COM) + origin[:, 1:]  # link COMs (B, 6, 3)
+    m_fixed = model.BUS_MASS * bus_mass_scale + model.UR5_BASE_MASS
+    fixed_com = (model.UR5_BASE_MASS * (_MOUNT + np.array(model.UR5_BASE_COM)))[None] / m_fixed[:, None]
+    total = m_fixed + _LINK_MASS.sum()
+    c = (m_fixed[:, None] * fixed_com + np.einsum("n,bni->bi", _LINK_MASS, p)) / total[:, None]
+    r = p - c[:, None]  # (B, 6, 3)
+    inertia_links = np.einsum("bnij,nj,bnkj->bnik", rot, _LINK_DIAG, rot)  # (B, 6, 3, 3)
+    # Fixed part: bus inertia (scaled) + UR5 base, moved to the system COM.
+    bus_i = np.diag(model.BUS_INERTIA)[None] * bus_mass_scale[:, None, None] + np.diag(model.UR5_BASE_INERTIA)
+    r_bus = -c
+    r_base = _MOUNT + np.array(model.UR5_BASE_COM) - c
+    i_sys = (
+        bus_i
+        + (model.BUS_MASS * bus_mass_scale)[:, None, None] * _skew_sq(r_bus)
+        + model.UR5_BASE_MASS * _skew_sq(r_base)
+        + (inertia_links + _LINK_MASS[None, :, None, None] * _skew_sq(r)).sum(1)
+    )
+    # Suffix sums over links i >= j.
+    mr = _LINK_MASS[None, :, None] * r
+    a_suf = np.cumsum((mr * r).sum(-1)[:, ::-1], 1)[:, ::-1]  # sum m |r|^2
+    v_suf = np.cumsum(mr[:, ::-1], 1)[:, ::-1]  # sum m r
+    q_suf = np.cumsum((mr[..., :, None] * r[..., None, :])[:, ::-1], 1)[:, ::-1]  # sum m r r^T
+    i_suf = np.cumsum(inertia_links[:, ::-1], 1)[:, ::-1]  # sum I_i
+    z = frames[:, :6, :3, 2]  # joint axes (B, 6, 3)
+    s = origin[:, :6] - c[:, None]  # joint origins relative to the COM
+    h = (
+        z * a_suf[..., None]
+        - z * np.einsum("bji,bji->bj", v_suf, s)[..., None]
+        - np.einsum("bjik,bjk->bji", q_suf, z)
+        + s * np.einsum("bji,bji->bj", v_suf, z)[..., None]
+        + np.einsum("bjik,bjk->bji", i_suf, z)
+    )  # (B, 6 joints, 3)
+    flange = frames[:, 6]
+    extra = {"com": c, "ee_pos": flange[:, :3, 3] + _MOUNT, "ee_rot": flange[:, :3, :3]}
+    return i_sys, np.swapaxes(h, 1, 2), extra
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+         aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], -1)
+
+
+class MomentumBackend:
+    """Batched free-floating dynamics under kinematic joint-velocity control, exact in momentum.
+
+    With the commanded joint velocities realised, the state of env b is (q, bus attitude, L):
+    the linear momentum is zero, so the system centre of mass never moves (the bus position
+    follows from it), and the angular momentum L about it changes only by the bus torque,
+    dL/dt = R tau_body. The bus angular velocity (bus frame) solves I(q) omega = R^T L - H(q) qdot.
+    Each control step holds qdot, so q(t) = q0 + qdot t exactly; (bus quaternion, L) are
+    integrated with one classical RK4 step per control step (model evaluated at q0, the
+    midpoint and the end; ``shared/notes/physics.md``: this matched PyBullet at 1 kHz within
+    6e-4 rad). Torque given per substep (impulses) enters through its mean over the step, which
+    keeps the angular impulse exact. Collisions come from ``collision.py`` on the same shapes as
+    the URDF; they are detected and reported, not resolved (no contact forces), and the applied
+    joint torques are not modelled (``joint_torques`` is NaN).
+    """
+
+    name = "momentum"
+    vectorized = True
+
+    def __init__(self, num_envs: int = 1, control_dt: float = 0.1, n_substeps: int = 100):
+        self.num_envs = num_envs
+        self.control_dt = control_dt
+        self.n_substeps = n_substeps  # resolution of per-substep torque profiles (impulses)
+        n = num_envs
+        self.q = np.tile(model.HOME_JOINT_ANGLES, (n, 1))
+        self.qdot = np.zeros((n, 6))
+        self.quat = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+        self.L = np.zeros((n, 3))
+        self.com0 = np.zeros((n, 3))  # inertial position of the system COM (fixed)
+        self.mass_scale = np.ones(n)
+        self._cache = None
+        self._end = None  # (q, momentum_matrices(q)) at the end of the last step
+
+    def reset(self, i: int, q0: np.ndarray) -> None:
+        self.q[i] = q0
+        self.qdot[i] = 0.0
+        self.quat[i] = (0.0, 0.0, 0.0, 1.0)
+        self.L[i] = 0.0
+        _, _, extra = momentum_matrices(self.q[i : i + 1], self.mass_scale[i : i + 1])
+        self.com0[i] = extra["com"][0]
+        self._cache = None
+        self._end = None
+
+    def set_bus_mass_scale(self, i: int, scale: float) -> None:
+        self.mass_scale[i] = scale
+        self._cache = None
+        self._end = None
+
+    def in_collision(self, env_indices: np.ndarray, q: np.ndarray) -> np.ndarray:
+        from .collision import in_collision
+
+        return in_collision(np.asarray(q, float).reshape(-1, 6))
+
+    def _omega_body(self, i_sys, h, quat, L, qdot):
+        rot = quat_to_matrix(quat)
+        rhs = np.einsum("bji,bj->bi", rot, L) - np.einsum("bij,bj->bi", h, qdot)
+        return np.linalg.solve(i_sys, rhs[..., None])[..., 0]
+
+    def step(self, qdot: np.ndarray, torques: np.ndarray) -> np.ndarray:
+        dt = self.control_dt
+        tau = np.asarray(torques, float)
+        if tau.ndim == 3:
+            tau = tau.mean(1)
+        q0 = self.q
+        if self._end is not None and np.array_equal(self._end[0], q0):
+            start = self._end[1][:2]  # the previous step's end-point evaluation
+        else:
+            start = momentum_matrices(q0, self.mass_scale)[:2]
+        end = momentum_matrices(q0 + qdot * dt, self.mass_scale)
+        mats = [start, momentum_matrices(q0 + qdot * 0.5 * dt, self.mass_scale)[:2], end[:2]]
+
+        def f(k, quat, L):
+            i_sys, h = mats[k]
+            w = self._omega_body(i_sys, h, quat, L, qdot)
+            dquat = 0.5 * _quat_mul(quat, np.concatenate([w, np.zeros((len(w), 1))], -1))
+            dL = np.einsum("bij,bj->bi", quat_to_matrix(quat), tau)
+            return dquat, dL
+
+        y_q, y_l = self.quat, self.L
+        k1 = f(0, y_q, y_l)
+        k2 = f(1, y_q + 0.5 * dt * k1[0], y_l + 0.5 * dt * k1[1])
+        k3 = f(1, y_q + 0.5 * dt * k2[0], y_l + 0.5 * dt * k2[1])
+        k4 = f(2, y_q + dt * k3[0], y_l + dt * k3[1])
+        quat = y_q + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        self.quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+        self.L = y_l + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        self.q = q0 + qdot * dt
+        self.qdot = np.array(qdot, dtype=float)
+        self._cache = None
+        self._end = (self.q.copy(), end)
+        return np.full((self.num_envs, 6), np.nan)
+
+    def state(self) -> Dict[str, np.ndarray]:
+        if self._cache is None:
+            if self._end is not None and np.array_equal(self._end[0], self.q):
+                i_sys, h, extra = self._end[1]
+            else:
+                i_sys, h, extra = momentum_matrices(self.q, self.mass_scale)
+            rot = quat_to_matrix(self.quat)
+            w_body = self._omega_body(i_sys, h, self.quat, self.L, self.qdot)
+            bus_pos = self.com0 - np.einsum("bij,bj->bi", rot, extra["com"])
+            self._cache = {
+                "q": self.q.copy(),
+                "qdot": self.qdot.copy(),
+                "bus_pos": bus_pos,
+                "bus_quat": self.quat.copy(),
+                "bus_ang_vel": np.einsum("bij,bj->bi", rot, w_body),
+                "ee_pos": bus_pos + np.einsum("bij,bj->bi", rot, extra["ee_pos"]),
+                "ee_rot": rot @ extra["ee_rot"],
+            }
+        return self._cache
+
+    def contacts(self) -> List[List[Tuple[str, str]]]:
+        from .collision import contact_pairs
+
+        return contact_pairs(self.q)
+
+    def close(self) -> None:
+        pass

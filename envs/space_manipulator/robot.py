@@ -277,3 +277,49 @@ class SpaceRobotSim:
             self.close()
         except Exception:
             pass
+
+
+class PyBulletBackend:
+    """``num_envs`` independent :class:`SpaceRobotSim` (one PyBullet client each), batched.
+
+    The reference backend: full rigid-body dynamics with contacts, both actuation modes, and
+    rendering. See ``core.py`` for the backend interface.
+    """
+
+    name = "pybullet"
+    vectorized = False
+
+    def __init__(self, num_envs: int = 1, physics_dt: float = DEFAULT_PHYSICS_DT, control_dt: float = 0.1, actuation: str = "kinematic"):
+        self.sims = [SpaceRobotSim(physics_dt=physics_dt, control_dt=control_dt, actuation=actuation) for _ in range(num_envs)]
+        self.num_envs = num_envs
+        self.control_dt = control_dt
+        self.n_substeps = self.sims[0].n_substeps
+
+    def reset(self, i: int, q0: np.ndarray) -> None:
+        self.sims[i].reset(q0)
+
+    def set_bus_mass_scale(self, i: int, scale: float) -> None:
+        self.sims[i].set_bus_mass_scale(scale)
+
+    def in_collision(self, env_indices: np.ndarray, q: np.ndarray) -> np.ndarray:
+        return np.array([self.sims[i].in_collision_at(qq) for i, qq in zip(env_indices, q)], dtype=bool)
+
+    def step(self, qdot: np.ndarray, torques: np.ndarray) -> np.ndarray:
+        return np.stack([sim.step(qdot[i], torques[i]) for i, sim in enumerate(self.sims)])
+
+    def state(self) -> Dict[str, np.ndarray]:
+        rows = []
+        for sim in self.sims:
+            q, qdot = sim.joint_state()
+            pos, quat, _, ang = sim.bus_state()
+            ee_pos, ee_rot = sim.flange_pose()
+            rows.append((q, qdot, pos, quat, ang, ee_pos, ee_rot))
+        keys = ("q", "qdot", "bus_pos", "bus_quat", "bus_ang_vel", "ee_pos", "ee_rot")
+        return {k: np.stack([r[n] for r in rows]) for n, k in enumerate(keys)}
+
+    def contacts(self) -> List[List[Tuple[str, str]]]:
+        return [sim.contacts() for sim in self.sims]
+
+    def close(self) -> None:
+        for sim in self.sims:
+            sim.close()

@@ -91,66 +91,86 @@ def _range(lo, hi, lo_open, hi_open) -> str:
     return f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
 
 
-class EpisodeScenario:
-    """The per-episode state of a :class:`Scenario` (random draws, wheel momentum)."""
+class ScenarioState:
+    """Per-episode state of a :class:`Scenario` for a batch of ``num_envs`` environments.
 
-    def __init__(self, scenario: Scenario, rng: np.random.Generator, control_dt: float, n_substeps: int):
+    Random parts are drawn per env at its reset (``draw``), in a fixed order from that env's
+    generator, so an episode depends only on its env's seed, never on the batch size.
+    """
+
+    def __init__(self, scenario: Scenario, num_envs: int, control_dt: float, n_substeps: int):
         self.cfg = scenario
+        self.num_envs = num_envs
         self.control_dt = control_dt
         self.n_substeps = n_substeps
-        s = scenario
-        # Draw everything up front in a fixed order so that each scenario is reproducible.
-        self.spin_axis = random_unit_vector(rng)
-        self.disturbance_dir = random_unit_vector(rng)
+        zeros = lambda: np.zeros((num_envs, 3))  # noqa: E731
+        self.spin_axis, self.disturbance_dir = zeros(), zeros()
+        self.pos_error, self.ori_error, self.wheel_momentum = zeros(), zeros(), zeros()
+
+    def draw(self, i: int, rng: np.random.Generator) -> None:
+        s = self.cfg
+        self.spin_axis[i] = random_unit_vector(rng)
+        self.disturbance_dir[i] = random_unit_vector(rng)
         signs = rng.choice([-1.0, 1.0], size=3)
-        self.pos_error = random_unit_vector(rng) * s.target_pos_obs_error
-        self.ori_error = random_unit_vector(rng) * s.target_ori_obs_error
-        self.wheel_momentum = signs * s.wheel_saturation * (s.wheel_capacity or 0.0)
-        self._rng = rng
+        self.pos_error[i] = random_unit_vector(rng) * s.target_pos_obs_error
+        self.ori_error[i] = random_unit_vector(rng) * s.target_ori_obs_error
+        self.wheel_momentum[i] = signs * s.wheel_saturation * (s.wheel_capacity or 0.0)
 
     # --- target --------------------------------------------------------------------------
-    def target_rotation(self, step: int, rot0: np.ndarray) -> np.ndarray:
+    def target_rotation(self, step: np.ndarray, rot0: np.ndarray) -> np.ndarray:
+        """True target rotations (B, 3, 3) at env steps ``step`` (B,)."""
         if not self.cfg.target_spin:
             return rot0
-        return axis_angle_to_matrix(self.spin_axis * self.cfg.target_spin * step * self.control_dt) @ rot0
+        angle = self.cfg.target_spin * np.asarray(step, float) * self.control_dt
+        return axis_angle_to_matrix(self.spin_axis * angle[:, None]) @ rot0
 
-    def perceived_target(self, step: int, pos: np.ndarray, rot: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        fade = max(0.0, 1.0 - step / self.cfg.obs_error_steps)
-        if fade == 0.0 or not (self.cfg.target_pos_obs_error or self.cfg.target_ori_obs_error):
+    def perceived_target(self, step: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """The target the agents observe: offset by the decaying observation error."""
+        if not (self.cfg.target_pos_obs_error or self.cfg.target_ori_obs_error):
             return pos, rot
+        fade = np.maximum(0.0, 1.0 - np.asarray(step, float) / self.cfg.obs_error_steps)[:, None]
         return pos + fade * self.pos_error, axis_angle_to_matrix(fade * self.ori_error) @ rot
 
     # --- delays ----------------------------------------------------------------------------
-    def repeat_action(self, step: int) -> bool:
-        return step >= 1 and self.cfg.action_delay > 0 and self._rng.uniform() < self.cfg.action_delay
+    @staticmethod
+    def _repeat(prob: float, step: np.ndarray, rngs) -> np.ndarray:
+        if prob <= 0:
+            return np.zeros(len(step), bool)
+        draws = np.array([rng.uniform() for rng in rngs])
+        return (np.asarray(step) >= 1) & (draws < prob)
 
-    def repeat_observation(self, step: int) -> bool:
-        return step >= 1 and self.cfg.obs_delay > 0 and self._rng.uniform() < self.cfg.obs_delay
+    def repeat_action(self, step: np.ndarray, rngs) -> np.ndarray:
+        return self._repeat(self.cfg.action_delay, step, rngs)
+
+    def repeat_observation(self, step: np.ndarray, rngs) -> np.ndarray:
+        return self._repeat(self.cfg.obs_delay, step, rngs)
 
     # --- actuation -------------------------------------------------------------------------
     def joint_velocities(self, commanded: np.ndarray) -> np.ndarray:
         return (1.0 - self.cfg.arm_efficiency_loss) * commanded
 
-    def bus_torques(self, step: int, commanded: np.ndarray, bus_ang_vel_body: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """Bus-frame torques for each substep of control step ``step`` (0-based).
+    def bus_torques(self, step: np.ndarray, commanded: np.ndarray, bus_ang_vel_body: np.ndarray):
+        """Bus-frame torques for control steps ``step`` (B,) (0-based).
 
-        :return: (n_substeps, 3) torques on the bus, and the control torque actually delivered
-            by the actuators (3,) (after efficiency loss and wheel saturation)
+        :return: torques on the bus, (B, 3) held for the step or (B, n_substeps, 3) per substep
+            while a disturbance impulse is active, and the control torque actually delivered by
+            the actuators (B, 3) (after efficiency loss and wheel saturation)
         """
         tau = (1.0 - self.cfg.base_efficiency_loss) * np.asarray(commanded, dtype=float)
-        extra = np.zeros(3)
+        total = tau
         if self.cfg.wheel_capacity is not None:
             cap = self.cfg.wheel_capacity
             h = self.wheel_momentum
             h_new = np.clip(h - tau * self.control_dt, -cap, cap)
             tau = (h - h_new) / self.control_dt
-            extra = -np.cross(bus_ang_vel_body, h)  # gyroscopic torque of the wheels
+            total = tau - np.cross(bus_ang_vel_body, h)  # gyroscopic torque of the wheels
             self.wheel_momentum = h_new
-        out = np.tile(tau + extra, (self.n_substeps, 1))
         if self.cfg.disturbance_torque:
             dt = self.control_dt / self.n_substeps
-            t0 = step * self.control_dt + dt * np.arange(self.n_substeps)
+            t0 = np.asarray(step, float)[:, None] * self.control_dt + dt * np.arange(self.n_substeps)
             start = self.cfg.disturbance_step * self.control_dt
             overlap = np.clip(np.minimum(t0 + dt, start + self.cfg.disturbance_duration) - np.maximum(t0, start), 0.0, dt)
-            out += (overlap / dt)[:, None] * (self.cfg.disturbance_torque * self.disturbance_dir)
-        return out, tau
+            if overlap.any():
+                impulse = (overlap / dt)[:, :, None] * (self.cfg.disturbance_torque * self.disturbance_dir)[:, None, :]
+                return total[:, None, :] + impulse, tau
+        return total, tau

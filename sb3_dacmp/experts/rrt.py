@@ -99,7 +99,7 @@ class RRTStarArmExpert(ExpertPolicy):
     :param resolution: joint-space collision-check resolution along motions (rad)
     :param max_motion: RRT* range, the longest tree edge (rad)
     :param horizon: control steps of reference kept per episode (>= the episode length)
-    :param seed: seed of the IK restarts and, once per process, of OMPL's sampler. Planning
+    :param seed: seed, once per process, of OMPL's sampler. Planning
         stops on a time budget, so an RRT* path (not a straight one) can differ between runs.
     """
 
@@ -127,7 +127,6 @@ class RRTStarArmExpert(ExpertPolicy):
         self.planning_time = float(planning_time)
         self.resolution = float(resolution)
         self.horizon = int(horizon)
-        self.rng = np.random.default_rng(seed)
         self.checker = JointSpaceChecker()
         self.refs: list = [None] * self.n_envs
         self.goals: list = [None] * self.n_envs
@@ -139,10 +138,7 @@ class RRTStarArmExpert(ExpertPolicy):
         """Collision-free fixed-base IK solutions of the target (bus frame at reset), nearest first."""
         pos = np.asarray(info["target_pos_base"]) - np.array(model.MOUNT_POS)
         rot = quat_to_matrix(np.asarray(info["target_quat_base"]))
-        seeds = [q0]
-        if info.get("goal_joint_angles") is not None:  # the env's own IK solution, if published
-            seeds.append(np.asarray(info["goal_joint_angles"], dtype=float))
-        sols = inverse_kinematics(pos, rot, self.rng, seeds=np.stack(seeds))
+        sols = inverse_kinematics(pos, rot)
         cands = sorted((c for s in sols for c in equivalent_configurations(s)), key=lambda c: np.abs(c - q0).max())
         return [c for c in cands if self.checker.valid(c)]
 

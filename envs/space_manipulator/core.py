@@ -1,0 +1,393 @@
+"""The task logic of ``SpaceManipulator-v0`` for a batch of environments, on any physics backend.
+
+One :class:`SpaceManipulatorCore` holds the per-env task state as arrays (targets, previous
+errors and commands, success runs, histories, scenario state) and turns backend states into
+observations, rewards and infos. The Gymnasium env is a core of one env; the SB3 vector env
+(``vec_env.py``) a core of many. A backend (``robot.PyBulletBackend``,
+``momentum.MomentumBackend``) provides, batched:
+
+* ``num_envs``, ``n_substeps``, ``control_dt``, ``vectorized`` (whether batched queries are cheap);
+* ``reset(i, q0)`` (bus at rest at the origin, arm at rest at q0) and ``set_bus_mass_scale(i, s)``;
+* ``in_collision(env_indices (K,), q (K, 6)) -> bool (K,)`` for arm configurations of those envs
+  with the bus at its reset pose;
+* ``step(qdot (B, 6), torques (B, 3) | (B, n_substeps, 3)) -> joint torques (B, 6)``;
+* ``state() -> dict`` of arrays ``q, qdot, bus_pos, bus_quat, bus_ang_vel, ee_pos, ee_rot``;
+* ``contacts() -> list`` (per env) of contact pairs after the last step.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Mapping, Optional, Tuple
+
+import numpy as np
+
+from . import model, task
+from .kinematics import analytic_ik, distinct_solutions, equivalent_configurations, matrix_to_quat, quat_to_matrix, rot6
+from .scenario import Scenario, ScenarioState
+
+AGENTS = ("manipulator", "base")
+ACTION_DIMS = {"manipulator": 6, "base": 3}
+OBS_DIMS = {"manipulator": 41, "base": 15}
+RESET_OPTIONS = ("target_pos", "target_quat", "joint_angles")
+
+
+def check_vector(value, n: int, name: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an array of {n} finite numbers, got {value!r}") from None
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be an array of {n} finite numbers, got {value!r}")
+    return arr
+
+
+def check_joint_angles(value, name: str) -> np.ndarray:
+    q = check_vector(value, 6, name)
+    if np.any(np.abs(q) > model.JOINT_LIMITS):
+        raise ValueError(
+            f"{name} must lie within the joint ranges +-{np.round(model.JOINT_LIMITS, 4).tolist()} rad, got {q.tolist()}"
+        )
+    return q
+
+
+def check_action(action, name: str = "action") -> Dict[str, np.ndarray]:
+    """One env's action dict, validated (never clipped beyond float round-off)."""
+    if not isinstance(action, Mapping) or set(action) != set(AGENTS):
+        got = sorted(action) if isinstance(action, Mapping) else type(action).__name__
+        raise ValueError(f"{name} must be a dict with keys {list(AGENTS)} (one entry per agent), got {got}")
+    out = {}
+    for k in AGENTS:
+        try:
+            a = np.asarray(action[k], dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name}['{k}'] must be an array of {ACTION_DIMS[k]} numbers in [-1, 1]") from None
+        if a.shape != (ACTION_DIMS[k],):
+            raise ValueError(f"{name}['{k}'] must have shape ({ACTION_DIMS[k]},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}['{k}'] must be finite, got {a.tolist()}")
+        if np.any(np.abs(a) > 1.0 + 1e-6):
+            raise ValueError(f"{name}['{k}'] must lie in [-1, 1] (normalised units), got {a.tolist()}")
+        out[k] = np.clip(a, -1.0, 1.0)  # only float round-off beyond +-1 reaches here
+    return out
+
+
+class SpaceManipulatorCore:
+    """Batched task state and logic (see module docstring)."""
+
+    def __init__(
+        self,
+        backend,
+        episode_steps: int = 50,
+        workspace: Tuple[float, float] = (0.25, 0.65),
+        initial_joint_angles: Optional[np.ndarray] = None,
+        reward_config: Optional[task.RewardConfig] = None,
+        max_target_tries: int = 200,
+        scenario: Optional[Scenario] = None,
+    ):
+        if isinstance(episode_steps, bool) or not isinstance(episode_steps, (int, np.integer)) or episode_steps < 1:
+            raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
+        if not (len(workspace) == 2 and 0 <= workspace[0] < workspace[1]):
+            raise ValueError(f"workspace must be (inner, outer) radii with 0 <= inner < outer, got {workspace!r}")
+        self.backend = backend
+        self.num_envs = n = backend.num_envs
+        self.control_dt = backend.control_dt
+        self.episode_steps = int(episode_steps)
+        self.workspace = (float(workspace[0]), float(workspace[1]))
+        self.reward_config = reward_config or task.DEFAULT_REWARD
+        self.max_target_tries = int(max_target_tries)
+        q0 = model.HOME_JOINT_ANGLES if initial_joint_angles is None else initial_joint_angles
+        self.initial_joint_angles = check_joint_angles(q0, "initial_joint_angles")
+        self.scenario = scenario or Scenario()
+        self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
+        self.origin = np.array(model.MOUNT_POS)  # arm mount at reset, in the inertial frame
+        self.rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
+
+        self.t = np.zeros(n, int)
+        self.target_pos0 = np.zeros((n, 3))
+        self.target_rot0 = np.tile(np.eye(3), (n, 1, 1))
+        self.goal = np.full((n, 6), np.nan)
+        self.qdot_cmd = np.zeros((n, 6))
+        self.action = np.zeros((n, 9))
+        self.bus_torque = np.zeros((n, 3))
+        self.success_run = np.zeros(n, int)
+        self.joint_limited = np.zeros((n, 6), bool)
+        self.joint_torques = np.zeros((n, 6))
+        self.collision_pairs: List[list] = [[] for _ in range(n)]
+        self.history = {k: np.zeros((n, self.episode_steps)) for k in ("e_pos", "e_ori", "e_att", "collision")}
+        self.prev: Dict[str, np.ndarray] = {}
+        self.obs = {k: np.zeros((n, OBS_DIMS[k]), np.float32) for k in AGENTS}
+        self.state: Dict[str, np.ndarray] = {}
+        self.started = np.zeros(n, bool)
+
+    # =========================================================================================
+    # reset
+    # =========================================================================================
+    def reset_env(self, i: int, rng: np.random.Generator, options: Optional[Mapping[str, Any]] = None) -> None:
+        """Start a new episode in env ``i`` with generator ``rng`` (kept for the episode)."""
+        self.reset_envs([i], [rng], [options])
+
+    def reset_envs(self, idx, rngs, options_list) -> None:
+        """Start new episodes in envs ``idx``, each with its generator and reset options.
+
+        Each env draws from its own generator in a fixed order (scenario draws, then one target
+        per try), so an episode depends only on its env's seed; the inverse kinematics of all
+        envs' targets is solved in one batch.
+        """
+        idx = list(idx)
+        q0s, fixed = {}, {}
+        for i, rng, options in zip(idx, rngs, options_list):
+            options = dict(options or {})
+            unknown = sorted(set(options) - set(RESET_OPTIONS))
+            if unknown:
+                raise ValueError(f"unknown reset option(s) {unknown}; accepted options are {list(RESET_OPTIONS)}")
+            if ("target_pos" in options) != ("target_quat" in options):
+                raise ValueError("reset options 'target_pos' and 'target_quat' must be given together")
+            q0 = self.initial_joint_angles
+            if "joint_angles" in options:
+                q0 = check_joint_angles(options["joint_angles"], "options['joint_angles']")
+            if "target_pos" in options:
+                pos = check_vector(options["target_pos"], 3, "options['target_pos']")
+                quat = check_vector(options["target_quat"], 4, "options['target_quat']")
+                if abs(np.linalg.norm(quat) - 1.0) > 1e-3:
+                    raise ValueError(f"options['target_quat'] must be a unit quaternion (x, y, z, w), got {quat.tolist()}")
+                fixed[i] = (pos, quat_to_matrix(quat))
+            self.rngs[i] = rng
+            self.sc.draw(i, rng)
+            self.backend.set_bus_mass_scale(i, 1.0 + self.scenario.base_mass_variation)
+            self.backend.reset(i, q0)
+            q0s[i] = q0
+        hit = self.backend.in_collision(np.array(idx), np.stack([q0s[i] for i in idx]))
+        if hit.any():
+            q0 = q0s[idx[int(np.flatnonzero(hit)[0])]]
+            raise ValueError(f"the initial joint angles {np.round(q0, 4).tolist()} put the arm in collision")
+
+        targets: Dict[int, tuple] = {}
+        goals: Dict[int, Optional[np.ndarray]] = {}
+        if fixed:  # given targets: solved once, kept whether reachable or not
+            keys = list(fixed)
+            draws = {i: fixed[i] for i in keys}
+            goals.update(self._reachable(draws, q0s))
+            targets.update({i: fixed[i] for i in keys})
+        pending = [i for i in idx if i not in fixed]
+        for _ in range(self.max_target_tries):
+            if not pending:
+                break
+            draws = {}
+            for i in pending:
+                draws[i] = task.sample_target(self.rngs[i], self.origin, *self.workspace)
+            found = self._reachable(draws, q0s)
+            for i in pending:
+                if found[i] is not None:
+                    targets[i], goals[i] = draws[i], found[i]
+            pending = [i for i in pending if found[i] is None]
+        if pending:
+            raise RuntimeError(f"no reachable target found in {self.max_target_tries} draws")
+
+        for i in idx:
+            self.target_pos0[i], self.target_rot0[i] = targets[i]
+            self.goal[i] = np.nan if goals[i] is None else goals[i]
+            self.t[i] = 0
+            self.qdot_cmd[i] = 0.0
+            self.action[i] = 0.0
+            self.bus_torque[i] = 0.0
+            self.success_run[i] = 0
+            self.joint_limited[i] = False
+            self.joint_torques[i] = 0.0
+            self.collision_pairs[i] = []
+            for h in self.history.values():
+                h[i] = 0.0
+            self.started[i] = True
+
+    def _reachable(self, draws: Dict[int, tuple], q0s: Dict[int, np.ndarray]) -> Dict[int, Optional[np.ndarray]]:
+        """Per env: the nearest collision-free fixed-base IK solution of its drawn target (by the
+        largest joint displacement), or None.
+
+        At reset the bus frame is the inertial frame, so the arm base frame is the inertial
+        frame shifted by the mount offset.
+        """
+        keys = list(draws)
+        pos = np.stack([draws[i][0] for i in keys]) - self.origin
+        rot = np.stack([draws[i][1] for i in keys])
+        q, ok = analytic_ik(pos, rot)
+        per_env = {}
+        for n, i in enumerate(keys):
+            sols = [c for s in distinct_solutions(q[n], ok[n]) for c in equivalent_configurations(s)]
+            per_env[i] = sorted(sols, key=lambda c: np.abs(c - q0s[i]).max())
+        result: Dict[int, Optional[np.ndarray]] = {i: None for i in keys}
+        if self.backend.vectorized:  # one call for every candidate of every env
+            owners = [i for i in keys for _ in per_env[i]]
+            if owners:
+                hit = self.backend.in_collision(np.array(owners), np.stack([c for i in keys for c in per_env[i]]))
+                for i, c, h in zip(owners, [c for i in keys for c in per_env[i]], hit):
+                    if result[i] is None and not h:
+                        result[i] = c
+        else:  # one query at a time, stopping at the first free candidate
+            for i in keys:
+                for c in per_env[i]:
+                    if not self.backend.in_collision(np.array([i]), c[None])[0]:
+                        result[i] = c
+                        break
+        return result
+
+    def refresh(self, idx: np.ndarray) -> None:
+        """Read the backend state after resets of envs ``idx``: errors, previous values, obs."""
+        state = self._read_state()
+        if not self.prev:
+            self.prev = {k: v.copy() for k, v in state.items()}
+        for k, v in state.items():
+            self.prev[k][idx] = v[idx]
+        self.state = state
+        obs = self._observe(state)
+        for k in AGENTS:
+            self.obs[k][idx] = obs[k][idx]
+
+    # =========================================================================================
+    # step
+    # =========================================================================================
+    def step(self, actions: Dict[str, np.ndarray]) -> Tuple[np.ndarray, np.ndarray, List[Dict[str, Any]]]:
+        """Advance every env one control step.
+
+        :param actions: validated, normalised actions ``{"manipulator": (B, 6), "base": (B, 3)}``
+        :return: rewards (B,), truncated flags (B,), infos (list of B dicts)
+        """
+        if not self.started.all():
+            raise RuntimeError("call reset() before step()")
+        if np.any(self.t >= self.episode_steps):
+            raise RuntimeError("the episode is over (truncated); call reset()")
+        sc, t = self.sc, self.t.copy()
+        a = np.concatenate([actions["manipulator"], actions["base"]], axis=1)
+        repeat = sc.repeat_action(t, self.rngs)
+        a = np.where(repeat[:, None], self.action, a)
+        self.action = a
+
+        # Physical scaling (section 3.2.2), faults, joint stops.
+        qdot = sc.joint_velocities(model.JOINT_VELOCITY_LIMIT * a[:, :6])
+        q = self.state["q"]
+        lo = (-model.JOINT_LIMITS - q) / self.control_dt
+        hi = (model.JOINT_LIMITS - q) / self.control_dt
+        self.joint_limited = (qdot < lo) | (qdot > hi)
+        qdot = np.clip(qdot, lo, hi)
+        bus_rot = self.prev["bus_rot"]
+        omega_body = np.einsum("nji,nj->ni", bus_rot, self.prev["bus_ang_vel"])
+        torques, delivered = sc.bus_torques(t, model.BUS_TORQUE_LIMIT * a[:, 6:], omega_body)
+        self.joint_torques = self.backend.step(qdot, torques)
+
+        self.t += 1
+        prev_qdot_cmd, self.qdot_cmd = self.qdot_cmd, qdot
+        self.bus_torque = delivered
+        state = self._read_state()
+        self.collision_pairs = self.backend.contacts()
+        collision = np.array([bool(c) for c in self.collision_pairs])
+
+        cfg, prev = self.reward_config, self.prev
+        terms_m = task.manipulator_reward_terms(state["e_pos"], state["e_ori"], prev["e_ori"], qdot, prev_qdot_cmd, cfg)
+        terms_b = task.base_reward_terms(state["e_att"], prev["e_att"], state["euler"], prev["euler"], cfg)
+        r_m, r_b = sum(terms_m.values()), sum(terms_b.values())
+        ok = task.within_thresholds(state["e_pos"], state["e_ori"], state["e_att"], cfg)
+        self.success_run = np.where(ok, self.success_run + 1, 0)
+        col = self.t - 1
+        rows = np.arange(self.num_envs)
+        for k in ("e_pos", "e_ori", "e_att"):
+            self.history[k][rows, col] = state[k]
+        self.history["collision"][rows, col] = collision
+        self.prev = state
+        self.state = state
+
+        obs = self._observe(state)
+        keep = sc.repeat_observation(t, self.rngs)
+        for k in AGENTS:
+            self.obs[k] = np.where(keep[:, None], self.obs[k], obs[k])
+        truncated = self.t >= self.episode_steps
+        infos = self.infos()
+        for i in range(self.num_envs):
+            info = infos[i]
+            info["rewards"] = {"manipulator": float(r_m[i]), "base": float(r_b[i])}
+            info["reward_terms"] = {
+                "manipulator": {k: float(v[i]) for k, v in terms_m.items()},
+                "base": {k: float(v[i]) for k, v in terms_b.items()},
+            }
+            if truncated[i]:
+                h = {k: v[i] for k, v in self.history.items()}
+                info["episode_metrics"] = task.episode_metrics(h["e_pos"], h["e_ori"], h["e_att"], h["collision"] > 0, cfg)
+        return r_m + r_b, truncated, infos
+
+    # =========================================================================================
+    # state, observation, info
+    # =========================================================================================
+    def _read_state(self) -> Dict[str, np.ndarray]:
+        s = dict(self.backend.state())
+        s["bus_rot"] = quat_to_matrix(s["bus_quat"])
+        s["target_pos"] = self.target_pos0.copy()
+        s["target_rot"] = self.sc.target_rotation(self.t, self.target_rot0)
+        s["e_pos"], s["e_ori"] = task.pose_errors(s["ee_pos"], s["ee_rot"], s["target_pos"], s["target_rot"])
+        s["e_att"], s["euler"] = task.attitude_error(s["bus_rot"])
+        return s
+
+    def _observe(self, s: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        tpos, trot = self.sc.perceived_target(self.t, s["target_pos"], s["target_rot"])
+        e_pos, e_ori = task.pose_errors(s["ee_pos"], s["ee_rot"], tpos, trot)
+        ee_rot_t = np.swapaxes(s["ee_rot"], -1, -2)
+        manip = np.concatenate(
+            [
+                s["ee_pos"] - self.origin,
+                rot6(s["ee_rot"]),
+                tpos - self.origin,
+                rot6(trot),
+                tpos - s["ee_pos"],
+                rot6(ee_rot_t @ trot),
+                e_pos[:, None],
+                e_ori[:, None],
+                s["q"],
+                s["qdot"],
+            ],
+            axis=1,
+        )
+        base = np.concatenate([rot6(s["bus_rot"]), s["q"][:, :3], s["qdot"][:, :3], self.bus_torque], axis=1)
+        return {"manipulator": manip.astype(np.float32), "base": base.astype(np.float32)}
+
+    def observation(self, i: int) -> Dict[str, np.ndarray]:
+        return {k: self.obs[k][i].copy() for k in AGENTS}
+
+    def infos(self) -> List[Dict[str, Any]]:
+        """One info dict per env (fresh arrays, safe to keep)."""
+        s = self.state
+        bus_rot_t = np.swapaxes(s["bus_rot"], -1, -2)
+        rel = np.einsum("nij,nj->ni", bus_rot_t, s["target_pos"] - s["bus_pos"])
+        arrays = {
+            "joint_angles": s["q"],
+            "joint_velocities": s["qdot"],
+            "joint_velocity_command": self.qdot_cmd,
+            "joint_limited": self.joint_limited,
+            "joint_torques": self.joint_torques,
+            "bus_torque": self.bus_torque,
+            "base_pos": s["bus_pos"],
+            "base_quat": s["bus_quat"],
+            "base_euler": s["euler"],
+            "base_ang_vel": s["bus_ang_vel"],
+            "ee_pos": s["ee_pos"],
+            "ee_quat": matrix_to_quat(s["ee_rot"]),
+            "target_pos": s["target_pos"],
+            "target_quat": matrix_to_quat(s["target_rot"]),
+            "target_pos_base": rel,
+            "target_quat_base": matrix_to_quat(bus_rot_t @ s["target_rot"]),
+            "goal_joint_angles": self.goal,
+            "wheel_momentum": self.sc.wheel_momentum,
+        }
+        arrays = {k: np.array(v, copy=True) for k, v in arrays.items()}  # one copy, rows are views
+        success = self.success_run >= task.SUCCESS_HOLD_STEPS
+        out = []
+        for i in range(self.num_envs):
+            info = {k: v[i] for k, v in arrays.items()}
+            if np.isnan(info["goal_joint_angles"]).any():
+                info["goal_joint_angles"] = None
+            info.update(
+                step=int(self.t[i]),
+                e_pos=float(s["e_pos"][i]),
+                e_ori=float(s["e_ori"][i]),
+                e_att=float(s["e_att"][i]),
+                is_success=bool(success[i]),
+                collision=bool(self.collision_pairs[i]),
+                collision_pairs=list(self.collision_pairs[i]),
+            )
+            out.append(info)
+        return out

@@ -1,0 +1,160 @@
+"""``SpaceManipulatorVecEnv``: the environment as a native Stable-Baselines3 ``VecEnv``.
+
+The batch *is* the vector env: one :class:`~envs.space_manipulator.core.SpaceManipulatorCore`
+of ``num_envs`` environments on one backend (no Python env object per environment). Spaces,
+rewards, info keys, scenarios and metrics are those of ``SpaceManipulator-v0`` (same code).
+With ``backend="momentum"`` (default) the physics is the batched momentum model; with
+``backend="pybullet"`` it is one PyBullet client per env, stepped in this process.
+
+SB3 conventions: actions are a list with one action dict per env (a dict of (num_envs, dim)
+arrays is accepted too); finished episodes reset automatically, their last observation in
+``info["terminal_observation"]`` and ``info["TimeLimit.truncated"] = True``; the new episode's
+reset info is in ``reset_infos``. Env i is seeded with ``seed + i`` at the next ``reset()``, with
+the same generator construction as Gymnasium, so env i of a seeded vector env replays
+``SpaceManipulatorEnv().reset(seed=seed + i)`` on the same backend.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+from gymnasium.utils import seeding
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from .core import ACTION_DIMS, AGENTS, SpaceManipulatorCore
+from .env import check_scenario_kwargs, make_backend, make_spaces
+from .robot import DEFAULT_PHYSICS_DT
+
+
+class SpaceManipulatorVecEnv(VecEnv):
+    """Batched ``SpaceManipulator-v0`` (see module docstring).
+
+    :param num_envs: number of environments in the batch
+    :param backend: ``"momentum"`` (default, fast) or ``"pybullet"``
+    :param kwargs: as for :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
+        (``episode_steps``, ``physics_dt``, ``actuation``, ``workspace``, ``initial_joint_angles``,
+        ``reward_config``, ``max_target_tries`` and the scenario keywords)
+    """
+
+    def __init__(
+        self,
+        num_envs: int = 16,
+        backend: str = "momentum",
+        episode_steps: int = 50,
+        physics_dt: float = DEFAULT_PHYSICS_DT,
+        actuation: str = "kinematic",
+        workspace=(0.25, 0.65),
+        initial_joint_angles=None,
+        reward_config=None,
+        max_target_tries: int = 200,
+        **scenario_kwargs: Any,
+    ):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorVecEnv")
+        self.backend_name = backend
+        self._backend = make_backend(backend, int(num_envs), physics_dt, actuation)
+        self.core = SpaceManipulatorCore(
+            self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario
+        )
+        obs_space, act_space = make_spaces()
+        self.render_mode = None  # no renderer here: render with the PyBullet env
+        super().__init__(int(num_envs), obs_space, act_space)
+        self._actions: Optional[Dict[str, np.ndarray]] = None
+        self._started = False
+
+    # ------------------------------------------------------------------------------------------
+    def _rng(self, i: int) -> np.random.Generator:
+        seed = self._seeds[i]
+        if seed is None and self._started:
+            return self.core.rngs[i]  # continue the env's own stream
+        rng, _ = seeding.np_random(seed)
+        return rng
+
+    def reset(self):
+        idx = np.arange(self.num_envs)
+        self.core.reset_envs(idx, [self._rng(i) for i in idx], [self._options[i] or None for i in idx])
+        self._started = True
+        self.core.refresh(idx)
+        self.reset_infos = self.core.infos()
+        self._reset_seeds()
+        self._reset_options()
+        return self._obs()
+
+    def _obs(self) -> Dict[str, np.ndarray]:
+        return {k: self.core.obs[k].copy() for k in AGENTS}
+
+    def step_async(self, actions) -> None:
+        self._actions = self._stack_actions(actions)
+
+    def step_wait(self):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        rewards, dones, infos = self.core.step(self._actions)
+        obs = self._obs()
+        done_idx = np.flatnonzero(dones)
+        for i in done_idx:
+            infos[i]["terminal_observation"] = {k: v[i].copy() for k, v in obs.items()}
+            infos[i]["TimeLimit.truncated"] = True
+        if len(done_idx):
+            self.core.reset_envs(done_idx, [self._rng(i) for i in done_idx], [self._options[i] or None for i in done_idx])
+            self.core.refresh(done_idx)
+            fresh = self.core.infos()
+            for i in done_idx:
+                self.reset_infos[i] = fresh[i]
+            obs = self._obs()
+        return obs, rewards.astype(np.float32), dones.copy(), infos
+
+    def _stack_actions(self, actions) -> Dict[str, np.ndarray]:
+        """(num_envs, dim) arrays per agent from a list of dicts (or a dict of arrays), validated."""
+        n = self.num_envs
+        if isinstance(actions, Mapping):
+            per_agent = {k: actions.get(k) for k in AGENTS}
+            if set(actions) != set(AGENTS):
+                raise ValueError(f"actions must be a list of {n} dicts with keys {list(AGENTS)}, or such a dict of arrays")
+        else:
+            if len(actions) != n or not all(isinstance(a, Mapping) and set(a) == set(AGENTS) for a in actions):
+                raise ValueError(f"actions must be a list of {n} dicts with keys {list(AGENTS)} (one per env)")
+            per_agent = {k: [a[k] for a in actions] for k in AGENTS}
+        out = {}
+        for k in AGENTS:
+            try:
+                arr = np.asarray(per_agent[k], dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"actions['{k}'] must be numbers in [-1, 1]") from None
+            if arr.shape != (n, ACTION_DIMS[k]):
+                raise ValueError(f"actions['{k}'] must have shape ({n}, {ACTION_DIMS[k]}), got {arr.shape}")
+            bad = ~np.isfinite(arr).all(1) | (np.abs(arr) > 1.0 + 1e-6).any(1)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"action['{k}'] of env {i} must be finite and lie in [-1, 1], got {arr[i].tolist()}")
+            out[k] = np.clip(arr, -1.0, 1.0)
+        return out
+
+    # ------------------------------------------------------------------------------------------
+    def close(self) -> None:
+        self._backend.close()
+
+    def get_images(self) -> Sequence[Optional[np.ndarray]]:
+        return [None] * self.num_envs
+
+    def _indices(self, indices) -> List[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        if isinstance(indices, int):
+            return [indices]
+        return list(indices)
+
+    def get_attr(self, attr_name: str, indices=None) -> List[Any]:
+        value = getattr(self.core, attr_name) if hasattr(self.core, attr_name) else getattr(self, attr_name)
+        return [value for _ in self._indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        raise AttributeError(f"SpaceManipulatorVecEnv does not set per-env attributes ({attr_name!r}); build a new one")
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> List[Any]:
+        raise AttributeError(f"SpaceManipulatorVecEnv has no per-env objects to call {method_name!r} on")
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> List[bool]:
+        return [False for _ in self._indices(indices)]
