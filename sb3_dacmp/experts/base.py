@@ -65,7 +65,10 @@ ExpertSpec = Union[ExpertPolicy, Mapping[str, Any], None]
 
 
 def make_expert(spec: ExpertSpec, n_envs: int = 1) -> Optional[ExpertPolicy]:
-    """An expert from an instance (returned as is), a config dict or a class-path string."""
+    """An expert from an instance (returned as is), a config dict or a class-path string.
+
+    The path may also name a factory function ``f(n_envs=..., **kwargs) -> ExpertPolicy``
+    (e.g. ``"sb3_dacmp.experts.paper_prior"``)."""
     if spec is None or isinstance(spec, ExpertPolicy):
         return spec
     if isinstance(spec, str):
@@ -78,6 +81,9 @@ def make_expert(spec: ExpertSpec, n_envs: int = 1) -> Optional[ExpertPolicy]:
         cls = getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError, ValueError) as e:
         raise ValueError(f"expert class {path!r} cannot be imported: {e}") from None
-    if not (isinstance(cls, type) and issubclass(cls, ExpertPolicy)):
-        raise ValueError(f"expert class {path!r} is not an ExpertPolicy")
-    return cls(n_envs=n_envs, **dict(spec.get("kwargs", {})))
+    if isinstance(cls, type) and not issubclass(cls, ExpertPolicy) or not callable(cls):
+        raise ValueError(f"expert class {path!r} is not an ExpertPolicy (or a factory returning one)")
+    expert = cls(n_envs=n_envs, **dict(spec.get("kwargs", {})))
+    if not isinstance(expert, ExpertPolicy):
+        raise ValueError(f"expert factory {path!r} returned {type(expert).__name__}, not an ExpertPolicy")
+    return expert

@@ -54,6 +54,39 @@ def _quiet_ompl(seed: int) -> None:
         _OMPL_SEEDED = True
 
 
+class GeometryChecker:
+    """Fixed-base collision checks from the model's primitive shapes (``envs...collision``),
+    vectorised: a whole segment is checked in one call. Same shapes as the URDF; agreement with
+    PyBullet's checks is tested. Much faster than a PyBullet query per configuration."""
+
+    def __init__(self):
+        from envs.space_manipulator.collision import in_collision
+
+        self._in_collision = in_collision
+        self.checks = 0
+
+    def valid(self, q: Sequence[float]) -> bool:
+        self.checks += 1
+        return not bool(self._in_collision(np.asarray(q, float)[None])[0])
+
+    def valid_many(self, qs: np.ndarray) -> np.ndarray:
+        self.checks += len(qs)
+        return ~self._in_collision(np.asarray(qs, float).reshape(-1, 6))
+
+    def segment_valid(self, a: np.ndarray, b: np.ndarray, resolution: float) -> bool:
+        return self.valid_prefix(a, b, resolution) == 1.0
+
+    def valid_prefix(self, a: np.ndarray, b: np.ndarray, resolution: float) -> float:
+        n = max(1, int(np.ceil(np.abs(b - a).max() / resolution)))
+        qs = a + (b - a) * (np.arange(n + 1) / n)[:, None]
+        self.checks += n + 1
+        hit = np.flatnonzero(self._in_collision(qs))
+        return 1.0 if len(hit) == 0 else max(0, int(hit[0]) - 1) / n
+
+    def close(self) -> None:
+        pass
+
+
 class JointSpaceChecker:
     """Fixed-base collision checks of arm configurations on a private PyBullet client."""
 
@@ -68,6 +101,9 @@ class JointSpaceChecker:
         for j, v in zip(sim.joint_indices, q):
             c.resetJointState(sim.body, j, float(v), 0.0)
         return not sim.contacts(refresh=True)
+
+    def valid_many(self, qs: np.ndarray) -> np.ndarray:
+        return np.array([self.valid(q) for q in qs], dtype=bool)
 
     def segment_valid(self, a: np.ndarray, b: np.ndarray, resolution: float) -> bool:
         return self.valid_prefix(a, b, resolution) == 1.0
@@ -98,6 +134,8 @@ class RRTStarArmExpert(ExpertPolicy):
     :param planning_time: OMPL time budget per episode (s)
     :param resolution: joint-space collision-check resolution along motions (rad)
     :param max_motion: RRT* range, the longest tree edge (rad)
+    :param checker: ``"pybullet"`` (a private PyBullet client, the reference) or ``"geometry"``
+        (the batched primitive-shape check, for fast training rollouts)
     :param horizon: control steps of reference kept per episode (>= the episode length)
     :param seed: seed, once per process, of OMPL's sampler. Planning
         stops on a time budget, so an RRT* path (not a straight one) can differ between runs.
@@ -113,10 +151,14 @@ class RRTStarArmExpert(ExpertPolicy):
         max_motion: float = 0.5,
         horizon: int = 200,
         seed: int = 0,
+        checker: str = "pybullet",
     ):
         super().__init__(
-            n_envs, planning_time=planning_time, resolution=resolution, max_motion=max_motion, horizon=horizon, seed=seed
+            n_envs, planning_time=planning_time, resolution=resolution, max_motion=max_motion, horizon=horizon, seed=seed,
+            checker=checker,
         )
+        if checker not in ("pybullet", "geometry"):
+            raise ValueError(f"checker must be 'pybullet' or 'geometry', got {checker!r}")
         if not max_motion > 0:
             raise ValueError(f"max_motion must be > 0 rad, got {max_motion!r}")
         self.max_motion = float(max_motion)
@@ -127,7 +169,7 @@ class RRTStarArmExpert(ExpertPolicy):
         self.planning_time = float(planning_time)
         self.resolution = float(resolution)
         self.horizon = int(horizon)
-        self.checker = JointSpaceChecker()
+        self.checker = JointSpaceChecker() if checker == "pybullet" else GeometryChecker()
         self.refs: list = [None] * self.n_envs
         self.goals: list = [None] * self.n_envs
         self.steps = [0] * self.n_envs
@@ -140,7 +182,10 @@ class RRTStarArmExpert(ExpertPolicy):
         rot = quat_to_matrix(np.asarray(info["target_quat_base"]))
         sols = inverse_kinematics(pos, rot)
         cands = sorted((c for s in sols for c in equivalent_configurations(s)), key=lambda c: np.abs(c - q0).max())
-        return [c for c in cands if self.checker.valid(c)]
+        if not cands:
+            return []
+        ok = self.checker.valid_many(np.stack(cands))
+        return [c for c, v in zip(cands, ok) if v]
 
     def goal_configuration(self, info: Mapping[str, Any], q0: np.ndarray) -> Optional[np.ndarray]:
         """The nearest collision-free IK solution (by the largest joint displacement), or None."""

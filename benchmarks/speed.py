@@ -1,0 +1,121 @@
+"""Speed, side by side in one run: ``python -m benchmarks.speed [--quick]``.
+
+Prints (1) env steps/s of the PyBullet env (default 1 ms physics) and of the batched momentum
+backend at batch 1, 16, 64, 256 (random actions, resets included), with the ratio to PyBullet;
+(2) expert planning time per episode (RRT*+PID reset: IK, straight check / RRT*) with the
+PyBullet and the geometry collision checker; (3) a profile of full DualPPO training iterations
+of the paper's size (C = 80 000 transitions from 64 envs, minibatch 8 000, 9 epochs, paper
+networks, TESG guidance with the RRT*+PID expert) split into simulation, policy inference,
+expert, relabelling (not implemented yet: 0) and gradient steps; and the projected wall-clock
+of a paper-scale run (150 iterations = 12 M steps). ``--quick`` shrinks every count (a smoke test).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from envs.space_manipulator import SpaceManipulatorEnv
+from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+
+def pybullet_rate(steps: int) -> float:
+    env = SpaceManipulatorEnv()
+    env.action_space.seed(0)
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        if env.step(env.action_space.sample())[3]:
+            env.reset()
+    rate = steps / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def batched_rate(batch: int, steps: int) -> float:
+    venv = SpaceManipulatorVecEnv(batch)
+    venv.seed(0)
+    venv.reset()
+    rng = np.random.default_rng(0)
+    n = max(50, steps // batch)
+    acts = [{"manipulator": rng.uniform(-1, 1, (batch, 6)), "base": rng.uniform(-1, 1, (batch, 3))} for _ in range(n)]
+    t0 = time.perf_counter()
+    for a in acts:
+        venv.step(a)
+    return n * batch / (time.perf_counter() - t0)
+
+
+def planning_time(checker: str, episodes: int) -> tuple:
+    from sb3_dacmp.experts import paper_prior
+
+    env = SpaceManipulatorEnv(backend="momentum")
+    expert = paper_prior(1, checker=checker)
+    times = []
+    for k in range(episodes):
+        _, info = env.reset(seed=k)
+        t0 = time.perf_counter()
+        expert.reset(0, info)
+        times.append(time.perf_counter() - t0)
+    expert.close()
+    return float(np.median(times)), float(np.percentile(times, 95))
+
+
+def training_profile(iterations: int, n_envs: int, n_steps: int, batch_size: int) -> dict:
+    from sb3_dacmp import DualPPO
+
+    venv = SpaceManipulatorVecEnv(n_envs)
+    model = DualPPO(
+        "DualAgentPolicy", venv, n_steps=n_steps, batch_size=batch_size, n_epochs=9,
+        expert={"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}}, seed=0,
+    )
+    rows = []
+    t_start = time.perf_counter()
+    for _ in range(iterations):
+        t0 = time.perf_counter()
+        model.learn(n_steps * n_envs, reset_num_timesteps=False)
+        total = time.perf_counter() - t0
+        rows.append(dict(model.timings, total_s=total))
+    elapsed = time.perf_counter() - t_start
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    mean["elapsed_s"] = elapsed
+    return mean
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small counts (smoke test)")
+    parser.add_argument("--iterations", type=int, default=2, help="DualPPO iterations to profile")
+    args = parser.parse_args(argv)
+    q = args.quick
+    steps = 300 if q else 3000
+    pb = pybullet_rate(steps // 3 if q else 1500)
+    print(f"{'env':<28}{'steps/s':>10}{'x PyBullet':>12}")
+    print(f"{'PyBullet, 1 ms physics':<28}{pb:>10.0f}{1.0:>12.1f}")
+    for b in (1, 16, 64, 256):
+        r = batched_rate(b, steps * 4)
+        print(f"{'momentum backend, batch ' + str(b):<28}{r:>10.0f}{r / pb:>12.1f}")
+    print()
+    for checker in ("pybullet", "geometry"):
+        med, p95 = planning_time(checker, 20 if q else 200)
+        print(f"expert planning per episode ({checker} checker): median {med * 1000:.1f} ms, p95 {p95 * 1000:.1f} ms")
+    print()
+    n_envs, n_steps, batch = (8, 50, 200) if q else (64, 1250, 8000)
+    prof = training_profile(1 if q else args.iterations, n_envs, n_steps, batch)
+    c = n_envs * n_steps
+    print(f"DualPPO iteration, C = {c} transitions ({n_envs} envs x {n_steps} steps), minibatch {batch}, 9 epochs:")
+    other = prof["total_s"] - prof["rollout_env_s"] - prof["rollout_inference_s"] - prof["rollout_expert_s"] - prof["update_s"]
+    for label, key in (("simulation (env.step)", "rollout_env_s"), ("policy inference", "rollout_inference_s"),
+                       ("expert (plans + actions)", "rollout_expert_s"), ("gradient steps (both agents)", "update_s")):
+        print(f"  {label:<30}{prof[key]:>8.1f} s  ({prof[key] / prof['total_s']:.0%})")
+    print(f"  {'relabelling':<30}{0.0:>8.1f} s  (not implemented yet)")
+    print(f"  {'other (buffers, logging)':<30}{other:>8.1f} s  ({other / prof['total_s']:.0%})")
+    print(f"  {'total per iteration':<30}{prof['total_s']:>8.1f} s")
+    paper_iters = 2.4e5 * 50 / c
+    print(f"projected paper-scale run ({paper_iters:.0f} iterations, 12 M steps): {paper_iters * prof['total_s'] / 60:.0f} min")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

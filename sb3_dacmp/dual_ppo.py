@@ -1,0 +1,360 @@
+"""``DualPPO``: one PPO learner per agent sharing one environment, with prior-policy guidance.
+
+The paper's method (sections 3.1–3.3, Appendix B): fill a buffer of C = ``n_steps * n_envs``
+transitions, with TESG choosing per env and timestep whether the agents' or the expert's
+actions are executed; then for each agent run ``n_epochs`` passes of ``C / batch_size``
+minibatch updates of the clipped objective (paper: 9 x 10 = 90 gradient steps, minibatch
+8 000, C = 80 000); flush. Each agent has its own critic, its own GAE (gamma, lambda) on its
+own reward (``info["rewards"][agent]``), and bootstraps timeouts with its own critic.
+
+SB3 keywords keep their meaning (``n_steps``, ``batch_size``, ``n_epochs``, ``gamma``,
+``gae_lambda``, ``clip_range``, ``learning_rate`` — the actor's — , ``ent_coef``, ``vf_coef``,
+``max_grad_norm``, ``policy_kwargs``, ``seed``, ``verbose``, ``tensorboard_log``); new ones:
+``critic_learning_rate``, ``guidance``, ``expert``, ``k_g``, ``guidance_p0``, ``guidance_span``,
+``guidance_agents``. ``policy_kwargs`` apply to every agent, ``policy_kwargs["agent_kwargs"]``
+overrides per agent.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Type, Union
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import FloatSchedule, explained_variance, safe_mean
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped
+from torch.nn import functional as F
+
+from .experts.base import ExpertPolicy, make_expert
+from .guidance import Guidance, GuidanceSchedule
+from .policies import DualAgentPolicy
+
+METRIC_KEYS = (("ASR", "success"), ("APE", "ape"), ("AOE", "aoe"), ("ABAE", "abae"))
+
+
+class DualPPO(OnPolicyAlgorithm):
+    """Dual-agent PPO with TESG prior guidance (see module docstring).
+
+    :param policy: ``"DualAgentPolicy"`` or the class
+    :param env: a vector env or env (id) with Dict observation and action spaces, one entry per agent
+    :param learning_rate: actor learning rate (schedule allowed); paper 2e-4
+    :param critic_learning_rate: critic learning rate (schedule allowed); paper 1e-4
+    :param n_steps: steps per env per rollout (buffer C = n_steps * n_envs)
+    :param batch_size: minibatch size N
+    :param n_epochs: passes over the buffer per update (gradient steps = n_epochs * C / N)
+    :param gamma: discount; :param gae_lambda: GAE lambda; :param clip_range: PPO clip epsilon
+    :param guidance: ``"tesg"``, ``"linear"`` or ``"none"``
+    :param expert: an ExpertPolicy, its config ``{"class": ..., "kwargs": ...}`` / class or factory
+        path, or None (needed unless ``guidance="none"``)
+    :param k_g: guidance updates (paper 15); ``guidance_p0``, ``guidance_span``: p(k) = p0 + span k/k_g
+    :param guidance_agents: agents whose actions the guidance may replace (default: the expert's)
+    """
+
+    policy_aliases = {"DualAgentPolicy": DualAgentPolicy}
+    policy: DualAgentPolicy
+
+    def __init__(
+        self,
+        policy: Union[str, Type[DualAgentPolicy]],
+        env: Union[GymEnv, str, None],
+        learning_rate: Union[float, Schedule] = 2e-4,
+        critic_learning_rate: Union[float, Schedule] = 1e-4,
+        n_steps: int = 1250,
+        batch_size: int = 8000,
+        n_epochs: int = 9,
+        gamma: float = 0.96,
+        gae_lambda: float = 0.95,
+        clip_range: Union[float, Schedule] = 0.1,
+        normalize_advantage: bool = True,
+        ent_coef: float = 0.0,
+        vf_coef: float = 0.5,
+        max_grad_norm: float = 0.5,
+        guidance: str = "tesg",
+        expert: Union[ExpertPolicy, Dict[str, Any], str, None] = None,
+        k_g: int = 15,
+        guidance_p0: float = 0.3,
+        guidance_span: float = 0.5,
+        guidance_agents: Optional[Sequence[str]] = None,
+        stats_window_size: int = 100,
+        tensorboard_log: Optional[str] = None,
+        policy_kwargs: Optional[Dict[str, Any]] = None,
+        verbose: int = 0,
+        seed: Optional[int] = None,
+        device: Union[th.device, str] = "cpu",
+        _init_setup_model: bool = True,
+    ):
+        if env is not None and isinstance(env, VecEnv) and not is_vecenv_wrapped(env, VecMonitor):
+            env = VecMonitor(env)
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            ent_coef=ent_coef,
+            vf_coef=vf_coef,
+            max_grad_norm=max_grad_norm,
+            use_sde=False,
+            sde_sample_freq=-1,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            _init_setup_model=False,
+            supported_action_spaces=(spaces.Dict,),
+        )
+        self.critic_learning_rate = critic_learning_rate
+        self.batch_size = batch_size
+        self.n_epochs = n_epochs
+        self.clip_range = clip_range
+        self.normalize_advantage = normalize_advantage
+        self.guidance_mode = guidance
+        self.k_g, self.guidance_p0, self.guidance_span = k_g, guidance_p0, guidance_span
+        self.guidance_agents = list(guidance_agents) if guidance_agents is not None else None
+        if isinstance(expert, ExpertPolicy):
+            self.expert_config = expert.to_config()
+            self._expert_instance: Optional[ExpertPolicy] = expert
+        else:
+            self.expert_config = expert
+            self._expert_instance = None
+        self.n_updates_done = 0  # k of Eq. (24): completed updates
+        if _init_setup_model:
+            self._setup_model()
+
+    # ==========================================================================================
+    def _setup_model(self) -> None:
+        for name, v in (("n_steps", self.n_steps), ("batch_size", self.batch_size), ("n_epochs", self.n_epochs)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.env is not None and self.batch_size > self.n_steps * self.n_envs:
+            raise ValueError(
+                f"batch_size ({self.batch_size}) must not exceed the buffer n_steps * n_envs ({self.n_steps * self.n_envs})"
+            )
+        self._setup_lr_schedule()
+        self.critic_lr_schedule = FloatSchedule(self.critic_learning_rate)
+        self.clip_range_schedule = FloatSchedule(self.clip_range)
+        self.set_random_seed(self.seed)
+        self.policy = self.policy_class(
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            critic_lr_schedule=self.critic_lr_schedule,
+            **self.policy_kwargs,
+        ).to(self.device)
+        self.agents = self.policy.agents
+        self.rollout_buffer = {
+            a: RolloutBuffer(
+                self.n_steps, self.observation_space[a], self.action_space[a], device=self.device,
+                gamma=self.gamma, gae_lambda=self.gae_lambda, n_envs=self.n_envs,
+            )
+            for a in self.agents
+        }
+        self.guidance = Guidance(
+            self.guidance_mode, GuidanceSchedule(self.k_g, self.guidance_p0, self.guidance_span), self.guidance_agents
+        )
+        if self.guidance_mode != "none" and self.expert_config is None and self._expert_instance is None:
+            raise ValueError(f"guidance={self.guidance_mode!r} needs an expert (expert=...), or use guidance='none'")
+        self.expert: Optional[ExpertPolicy] = None
+        if self.guidance_mode != "none":
+            inst = self._expert_instance
+            self.expert = inst if inst is not None and inst.n_envs == self.n_envs else make_expert(self.expert_config, self.n_envs)
+            unknown = [a for a in self.expert.agents if a not in self.agents]
+            if unknown:
+                raise ValueError(f"the expert acts for {unknown}, which the env's action space does not have")
+        self._guidance_rng = np.random.default_rng(self.seed)
+        self._expert_infos: Optional[List[Dict[str, Any]]] = None
+
+    def _excluded_save_params(self) -> List[str]:
+        return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_guidance_rng", "_expert_infos", "timings"]
+
+    def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
+        return ["policy"] + [f"policy.policies.{a}.optimizer" for a in self.policy.agents], []
+
+    def _update_learning_rate(self, optimizers) -> None:
+        actor, critic = self.lr_schedule(self._current_progress_remaining), self.critic_lr_schedule(self._current_progress_remaining)
+        self.logger.record("train/learning_rate", actor)
+        self.logger.record("train/critic_lr", critic)
+        for opt in optimizers:
+            for group in opt.param_groups:
+                group["lr"] = critic if group.get("name") == "critic" else actor
+
+    # ==========================================================================================
+    def _base_env(self) -> VecEnv:
+        return self.env.unwrapped if hasattr(self.env, "unwrapped") else self.env
+
+    def _reset_expert(self, indices, infos) -> None:
+        if self.expert is None:
+            return
+        for i in indices:
+            self.expert.reset(int(i), infos[i])
+
+    def collect_rollouts(self, env: VecEnv, callback: BaseCallback, rollout_buffer, n_rollout_steps: int) -> bool:
+        assert self._last_obs is not None, "No previous observation was provided"
+        self.policy.set_training_mode(False)
+        for buf in rollout_buffer.values():
+            buf.reset()
+        callback.on_rollout_start()
+        k = self.n_updates_done
+        guided = self.expert is not None and self.guidance.active(k)
+        if self._expert_infos is None:  # first rollout after reset(): episodes just started
+            self._expert_infos = [dict(i) for i in self._base_env().reset_infos]
+            self._reset_expert(range(self.n_envs), self._expert_infos)
+        expert_share, episodes, terms = [], [], {}
+        timer = {"inference": 0.0, "expert": 0.0, "env": 0.0}
+        n_steps = 0
+        while n_steps < n_rollout_steps:
+            t0 = time.perf_counter()
+            raw = self._last_obs
+            self.policy.update_normalizers(raw)
+            with th.no_grad():
+                obs_t = self.policy.agent_obs(raw)
+                actions_t, values, log_probs = self.policy(obs_t)
+            actions = {a: v.cpu().numpy() for a, v in actions_t.items()}
+            executed, share = actions, np.zeros(self.n_envs)
+            t1 = time.perf_counter()
+            timer["inference"] += t1 - t0
+            if guided:
+                proposal = self.expert.act(self._expert_infos)
+                timer["expert"] += time.perf_counter() - t1
+                executed, share = self.guidance.mix(k, actions, proposal, self._guidance_rng)
+                with th.no_grad():  # the executed action's log-probability under the current policy
+                    for a in executed:
+                        if executed[a] is not actions[a]:
+                            act_t = th.as_tensor(executed[a], device=self.device).float()
+                            _, lp, _ = self.policy.evaluate_actions(a, obs_t[a], act_t)
+                            log_probs[a] = lp
+            expert_share.append(share.mean())
+            env_actions = []
+            for i in range(self.n_envs):
+                env_actions.append({a: np.clip(executed[a][i], self.action_space[a].low, self.action_space[a].high) for a in self.agents})
+            t2 = time.perf_counter()
+            new_obs, _, dones, infos = env.step(env_actions)
+            timer["env"] += time.perf_counter() - t2
+            self.num_timesteps += self.n_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+            n_steps += 1
+
+            rewards = {a: np.array([info["rewards"][a] for info in infos], dtype=np.float32) for a in self.agents}
+            for info in infos:
+                for a, tt in info.get("reward_terms", {}).items():
+                    for name, v in tt.items():
+                        terms.setdefault(f"{a}/{name}", []).append(v)
+            done_idx = np.flatnonzero(dones)
+            for i in done_idx:
+                info = infos[i]
+                if "episode_metrics" in info:
+                    episodes.append(info["episode_metrics"])
+                if info.get("terminal_observation") is not None and info.get("TimeLimit.truncated", False):
+                    term = self.policy.agent_obs({a: np.asarray(info["terminal_observation"][a])[None] for a in self.agents})
+                    with th.no_grad():
+                        for a in self.agents:
+                            rewards[a][i] += self.gamma * float(self.policy.predict_values(a, term[a])[0, 0])
+            for a in self.agents:
+                rollout_buffer[a].add(obs_t[a].cpu().numpy(), executed[a], rewards[a], self._last_episode_starts, values[a], log_probs[a])
+            self._last_obs = new_obs
+            self._last_episode_starts = dones
+            # the expert sees the latest info; new episodes start from their reset info
+            self._expert_infos = list(infos)
+            if len(done_idx):
+                resets = self._base_env().reset_infos
+                for i in done_idx:
+                    self._expert_infos[i] = resets[i]
+                if guided:  # once guidance has ended (p(k) = 1 for good) the expert rests
+                    t3 = time.perf_counter()
+                    self._reset_expert(done_idx, self._expert_infos)
+                    timer["expert"] += time.perf_counter() - t3
+
+        with th.no_grad():
+            last = self.policy.agent_obs(new_obs)
+            for a in self.agents:
+                rollout_buffer[a].compute_returns_and_advantage(last_values=self.policy.predict_values(a, last[a]), dones=dones)
+        self.logger.record("guidance/p", self.guidance.schedule(k) if self.guidance_mode != "none" else 1.0)
+        self.logger.record("guidance/expert_fraction", float(np.mean(expert_share)))
+        self.timings = {f"rollout_{k}_s": v for k, v in timer.items()}
+        for name, v in timer.items():
+            self.logger.record(f"time/{name}_s", v)
+        if episodes:
+            for key, field in METRIC_KEYS:
+                self.logger.record(f"rollout/{key}", float(np.mean([e[field] for e in episodes])))
+            self.logger.record("rollout/collision_rate", float(np.mean([e["collision"] for e in episodes])))
+        for name, vals in terms.items():
+            self.logger.record(f"reward/{name}", float(np.mean(vals)))
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    # ==========================================================================================
+    def train(self) -> None:
+        t0 = time.perf_counter()
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(list(self.policy.optimizers().values()))
+        clip_range = self.clip_range_schedule(self._current_progress_remaining)
+        for agent in self.agents:
+            self._train_agent(agent, clip_range)
+        self.n_updates_done += 1
+        self._n_updates += self.n_epochs
+        self.logger.record("train/n_updates", self.n_updates_done, exclude="tensorboard")
+        self.logger.record("train/clip_range", clip_range)
+        self.timings = dict(getattr(self, "timings", {}), update_s=time.perf_counter() - t0)
+        self.logger.record("time/update_s", self.timings["update_s"])
+
+    def _train_agent(self, agent: str, clip_range: float) -> None:
+        buf: RolloutBuffer = self.rollout_buffer[agent]
+        opt = self.policy.policies[agent].optimizer
+        params = list(self.policy.policies[agent].parameters())
+        pg_losses, value_losses, entropy_losses, clip_fractions, kls = [], [], [], [], []
+        for _ in range(self.n_epochs):
+            for data in buf.get(self.batch_size):
+                values, log_prob, entropy = self.policy.evaluate_actions(agent, data.observations, data.actions)
+                values = values.flatten()
+                adv = data.advantages
+                if self.normalize_advantage and len(adv) > 1:
+                    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+                ratio = th.exp(log_prob - data.old_log_prob)
+                policy_loss = -th.min(adv * ratio, adv * th.clamp(ratio, 1 - clip_range, 1 + clip_range)).mean()
+                value_loss = F.mse_loss(data.returns, values)
+                entropy_loss = -th.mean(entropy) if entropy is not None else -th.mean(-log_prob)
+                loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+                opt.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+                opt.step()
+                with th.no_grad():
+                    log_ratio = log_prob - data.old_log_prob
+                    kls.append(th.mean((th.exp(log_ratio) - 1) - log_ratio).item())
+                pg_losses.append(policy_loss.item())
+                value_losses.append(value_loss.item())
+                entropy_losses.append(entropy_loss.item())
+                clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
+        ev = explained_variance(buf.values.flatten(), buf.returns.flatten())
+        p = f"train/{agent}"
+        self.logger.record(f"{p}/policy_loss", float(np.mean(pg_losses)))
+        self.logger.record(f"{p}/value_loss", float(np.mean(value_losses)))
+        self.logger.record(f"{p}/entropy", float(-np.mean(entropy_losses)))
+        self.logger.record(f"{p}/approx_kl", float(np.mean(kls)))
+        self.logger.record(f"{p}/clip_frac", float(np.mean(clip_fractions)))
+        self.logger.record(f"{p}/explained_var", float(ev))
+        self.logger.record(f"{p}/std", float(th.exp(self.policy.policies[agent].log_std).mean().item()))
+
+    # ==========================================================================================
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
+        """One action dict for one observation; a list of dicts for a batch."""
+        return self.policy.predict(observation, state, episode_start, deterministic)
+
+    def learn(self, total_timesteps: int, callback=None, log_interval: int = 1, tb_log_name: str = "DualPPO",
+              reset_num_timesteps: bool = True, progress_bar: bool = False):
+        if reset_num_timesteps or self._last_obs is None:  # the env is reset: episodes start anew
+            self._expert_infos = None
+        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)

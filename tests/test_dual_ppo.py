@@ -1,0 +1,185 @@
+"""DualPPO in the sb3-contrib spirit: tiny networks, a few hundred steps, round trips."""
+
+import os
+
+import numpy as np
+import pytest
+import torch as th
+
+from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+from sb3_dacmp import DualAgentPolicy, DualPPO
+from sb3_dacmp.experts import ExpertPolicy
+from sb3_dacmp.guidance import Guidance, GuidanceSchedule
+
+FAST_EXPERT = {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}}
+TINY = dict(net_arch=[16, 16])
+
+
+def make_model(n_envs=4, **kw):
+    venv = SpaceManipulatorVecEnv(n_envs, episode_steps=10)
+    args = dict(n_steps=20, batch_size=40, n_epochs=2, expert=FAST_EXPERT, k_g=2, policy_kwargs=TINY, seed=0)
+    args.update(kw)
+    return DualPPO("DualAgentPolicy", venv, **args)
+
+
+def test_learn_runs_on_the_real_env_with_per_agent_networks():
+    model = make_model(policy_kwargs=dict(net_arch=[16, 16], agent_kwargs={"base": {"net_arch": [8]}}))
+    model.learn(160)
+    assert model.num_timesteps == 160 and model.n_updates_done == 2
+    base = model.policy.policies["base"].mlp_extractor.policy_net
+    assert [m.out_features for m in base if isinstance(m, th.nn.Linear)] == [8]
+    groups = {g["name"]: g["lr"] for g in model.policy.policies["manipulator"].optimizer.param_groups}
+    assert groups == {"actor": 2e-4, "critic": 1e-4}
+
+
+def test_paper_network_sizes_by_default():
+    model = make_model(policy_kwargs={})
+    sizes = {
+        a: [m.out_features for m in model.policy.policies[a].mlp_extractor.value_net if isinstance(m, th.nn.Linear)]
+        for a in ("manipulator", "base")
+    }
+    assert sizes == {"manipulator": [256, 256, 128], "base": [32, 128, 32]}
+    assert isinstance(model.policy.policies["base"].mlp_extractor.policy_net[1], th.nn.Tanh)
+
+
+def test_save_load_round_trip(tmp_path):
+    model = make_model()
+    model.learn(80)
+    obs = model.env.reset()
+    before, _ = model.predict(obs, deterministic=True)
+    path = tmp_path / "dual.zip"
+    model.save(path)
+    loaded = DualPPO.load(path, env=None)
+    after, _ = loaded.predict(obs, deterministic=True)
+    for b, a in zip(before, after):
+        for k in b:
+            np.testing.assert_allclose(b[k], a[k], atol=1e-6)
+    for agent in ("manipulator", "base"):
+        s0 = model.policy.policies[agent].optimizer.state_dict()["state"]
+        s1 = loaded.policy.policies[agent].optimizer.state_dict()["state"]
+        assert s0.keys() == s1.keys() and len(s0) > 0
+        for key in s0:
+            th.testing.assert_close(s0[key]["exp_avg"], s1[key]["exp_avg"])
+        np.testing.assert_allclose(
+            model.policy.normalizers[agent].mean.numpy(), loaded.policy.normalizers[agent].mean.numpy()
+        )
+    assert loaded.n_updates_done == model.n_updates_done and loaded.guidance.mode == "tesg"
+    assert loaded.expert_config == model.expert_config
+    # learning continues after load, with an env
+    loaded.set_env(SpaceManipulatorVecEnv(4, episode_steps=10))
+    loaded.learn(80, reset_num_timesteps=False)
+    assert loaded.n_updates_done == model.n_updates_done + 1
+
+
+def test_single_observation_gives_one_action_dict():
+    model = make_model()
+    obs = model.env.reset()
+    action, _ = model.predict({k: v[0] for k, v in obs.items()})
+    assert set(action) == {"manipulator", "base"} and action["manipulator"].shape == (6,)
+    assert np.all(np.abs(action["manipulator"]) <= 1)
+
+
+def test_tesg_schedule_values_and_measured_expert_fraction():
+    sched = GuidanceSchedule(k_g=15)
+    assert sched(0) == pytest.approx(0.3) and sched(15) == pytest.approx(0.8) and sched(16) == 1.0
+    assert sched(7) == pytest.approx(0.3 + 0.5 * 7 / 15)
+    g = Guidance("tesg", sched)
+    rng = np.random.default_rng(0)
+    agent = {"manipulator": np.zeros((1000, 6)), "base": np.zeros((1000, 3))}
+    expert = {"manipulator": np.ones((1000, 6)), "base": np.ones((1000, 3))}
+    shares = []
+    for _ in range(20):
+        out, share = g.mix(5, agent, expert, rng)
+        # one draw shared by both agents: rows switch together
+        np.testing.assert_array_equal(out["manipulator"][:, 0], out["base"][:, 0])
+        shares.append(share.mean())
+    assert np.mean(shares) == pytest.approx(1 - sched(5), abs=0.01)
+    assert g.mix(16, agent, expert, rng)[1].sum() == 0  # guidance over
+
+
+def test_linear_blending_mixes():
+    g = Guidance("linear", GuidanceSchedule(k_g=10))
+    out, share = g.mix(0, {"base": np.full((2, 3), 1.0)}, {"base": np.full((2, 3), -1.0)}, np.random.default_rng(0))
+    np.testing.assert_allclose(out["base"], 0.3 * 1.0 + 0.7 * -1.0)
+    np.testing.assert_allclose(share, 0.7)
+
+
+class CountingExpert(ExpertPolicy):
+    """A user's own expert: always commands +0.5 on the arm, counts its resets."""
+
+    agents = ("manipulator",)
+
+    def __init__(self, n_envs=1):
+        super().__init__(n_envs)
+        self.resets = 0
+
+    def _reset(self, env_index, info):
+        self.resets += 1
+
+    def _act(self, infos):
+        return {"manipulator": np.full((self.n_envs, 6), 0.5)}
+
+
+def test_executed_expert_actions_are_stored_with_current_log_probs():
+    expert = CountingExpert(n_envs=4)
+    model = make_model(expert=expert, k_g=4, guidance_p0=0.0, guidance_span=0.0)  # p(k) = 0: expert always
+    _, callback = model._setup_learn(80, callback=None)
+    assert model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=20)
+    buf = model.rollout_buffer["manipulator"]
+    np.testing.assert_allclose(buf.actions, 0.5)  # every stored manipulator action is the expert's
+    assert not np.allclose(model.rollout_buffer["base"].actions, 0.5)  # the base agent acts itself
+    assert model.logger.name_to_value["guidance/expert_fraction"] == 1.0
+    assert expert.resets == 4 * 3  # initial episodes + one new episode per env every 10 steps
+    with th.no_grad():  # stored log-probabilities are the current policy's, of the executed actions
+        obs = th.as_tensor(buf.observations.reshape(-1, 41))
+        _, lp, _ = model.policy.evaluate_actions("manipulator", obs, th.as_tensor(buf.actions.reshape(-1, 6)))
+    np.testing.assert_allclose(lp.numpy(), buf.log_probs.reshape(-1), rtol=1e-5, atol=1e-5)
+
+
+def test_guidance_none_needs_no_expert_and_guidance_needs_one():
+    model = make_model(guidance="none", expert=None)
+    model.learn(80)
+    assert model.expert is None
+    with pytest.raises(ValueError, match="needs an expert"):
+        make_model(expert=None)
+    with pytest.raises(ValueError, match="guidance must be one of"):
+        make_model(guidance="sometimes")
+    with pytest.raises(ValueError, match="batch_size"):
+        make_model(batch_size=10_000)
+
+
+def test_tensorboard_has_per_agent_tags(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    model = make_model(tensorboard_log=str(tmp_path))
+    model.learn(120)
+    run = next(p for p in tmp_path.iterdir() if p.is_dir())
+    acc = EventAccumulator(str(run))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for tag in ("train/manipulator/policy_loss", "train/base/value_loss", "train/base/approx_kl",
+                "train/manipulator/entropy", "train/manipulator/clip_frac", "train/base/explained_var",
+                "guidance/p", "guidance/expert_fraction", "rollout/ASR", "rollout/ABAE",
+                "reward/manipulator/pose", "reward/base/attitude"):
+        assert tag in tags, tag
+
+
+def test_eval_and_checkpoint_callbacks_work(tmp_path):
+    from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+
+    model = make_model()
+    eval_env = SpaceManipulatorVecEnv(2, episode_steps=10)
+    cb = [EvalCallback(eval_env, n_eval_episodes=2, eval_freq=20, verbose=0),
+          CheckpointCallback(save_freq=20, save_path=str(tmp_path), name_prefix="dual")]
+    model.learn(80, callback=cb)
+    assert any(p.suffix == ".zip" for p in tmp_path.iterdir())
+    assert cb[0].last_mean_reward != -np.inf
+
+
+def test_same_seed_same_result():
+    a = make_model()
+    a.learn(80)
+    b = make_model()
+    b.learn(80)
+    for (n1, p1), (n2, p2) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
+        th.testing.assert_close(p1, p2)
