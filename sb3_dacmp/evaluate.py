@@ -43,6 +43,40 @@ def make_vec_env(n_envs: int, env_kwargs: Dict[str, Any]):
     return DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns, start_method="fork")
 
 
+def _run_episodes(venv, episodes: int, n_envs: int, act, on_reset, on_done, progress: bool) -> List[Dict[str, Any]]:
+    """Step ``venv`` until each env has finished its share of ``episodes``; per-episode metrics."""
+    quota = [episodes // n_envs + (i < episodes % n_envs) for i in range(n_envs)]
+    per_env: List[List[Dict[str, Any]]] = [[] for _ in range(n_envs)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, unit="ep", file=sys.stderr)
+    try:
+        obs = venv.reset()
+        infos = list(venv.reset_infos)
+        for i in range(n_envs):
+            on_reset(i, infos[i])
+        while any(len(per_env[i]) < quota[i] for i in range(n_envs)):
+            obs, _, dones, step_infos = venv.step(act(obs, infos))
+            infos = list(step_infos)
+            for i in np.flatnonzero(dones):
+                if len(per_env[i]) < quota[i]:
+                    per_env[i].append(on_done(i, step_infos[i]))
+                    if bar is not None:
+                        bar.update(1)
+                infos[i] = venv.reset_infos[i]
+                on_reset(i, infos[i])
+    finally:
+        if bar is not None:
+            bar.close()
+    return [r for rows in per_env for r in rows]
+
+
+def _metrics(i: int, info: Dict[str, Any]) -> Dict[str, Any]:
+    return dict(info["episode_metrics"])
+
+
 def evaluate_expert(
     episodes: int = 1000,
     seed: int = 0,
@@ -59,43 +93,28 @@ def evaluate_expert(
     env_kwargs = dict(env_kwargs or {})
     venv = make_vec_env(n_envs, env_kwargs)
     expert = paper_prior(n_envs, **dict(expert_kwargs or {}))
-    quota = [episodes // n_envs + (i < episodes % n_envs) for i in range(n_envs)]
-    per_env: List[List[Dict[str, Any]]] = [[] for _ in range(n_envs)]
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    status: List[Dict[str, Any]] = [{} for _ in range(n_envs)]
 
-        bar = tqdm(total=episodes, unit="ep", file=sys.stderr)
+    def on_reset(i, info):
+        expert.reset(i, info)
+        status[i] = dict(expert.status[i]["manipulator"])
+
+    def act(obs, infos):
+        proposal = expert.act(infos)
+        return [{k: v[i] for k, v in proposal.items()} for i in range(n_envs)]
+
+    def with_plan(i, info):
+        record = _metrics(i, info)
+        record["planning_status"] = status[i]["status"]
+        record["planning_time"] = status[i]["planning_time"]
+        return record
+
     try:
         venv.seed(seed)
-        venv.reset()
-        infos = list(venv.reset_infos)
-        plan_status = [None] * n_envs
-        for i in range(n_envs):
-            expert.reset(i, infos[i])
-            plan_status[i] = expert.status[i]["manipulator"]
-        while any(len(per_env[i]) < quota[i] for i in range(n_envs)):
-            proposal = expert.act(infos)
-            actions = [{k: v[i] for k, v in proposal.items()} for i in range(n_envs)]
-            _, _, dones, step_infos = venv.step(actions)
-            infos = list(step_infos)
-            for i in np.flatnonzero(dones):
-                if len(per_env[i]) < quota[i]:
-                    record = dict(step_infos[i]["episode_metrics"])
-                    record["planning_status"] = plan_status[i]["status"]
-                    record["planning_time"] = plan_status[i]["planning_time"]
-                    per_env[i].append(record)
-                    if bar is not None:
-                        bar.update(1)
-                infos[i] = venv.reset_infos[i]
-                expert.reset(i, infos[i])
-                plan_status[i] = expert.status[i]["manipulator"]
+        records = _run_episodes(venv, episodes, n_envs, act, on_reset, with_plan, progress)
     finally:
-        if bar is not None:
-            bar.close()
         venv.close()
         expert.close()
-    records = [r for rows in per_env for r in rows]
     result = aggregate_metrics(records)
     times = np.array([r["planning_time"] for r in records])
     statuses = [r["planning_status"] for r in records]
@@ -106,6 +125,41 @@ def evaluate_expert(
     }
     result["config"] = {"policy": "RRT*+PID", "episodes": episodes, "seed": seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
                         "expert_kwargs": dict(expert_kwargs or {})}
+    result["per_episode"] = records
+    return result
+
+
+def load_model(path: Path):
+    """A saved model of an algorithm this package provides (DualPPO), with a clear error."""
+    from sb3_dacmp import DualPPO
+
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"--model {path}: no such file")
+    try:
+        return DualPPO.load(path, device="cpu")
+    except Exception as e:  # SB3 raises many kinds for a foreign or damaged zip
+        raise ValueError(f"--model {path}: not a DualPPO model saved by this package ({type(e).__name__}: {e})") from None
+
+
+def evaluate_model(
+    model, episodes: int = 1000, seed: int = 0, n_envs: int = 1, env_kwargs: Optional[Dict[str, Any]] = None,
+    deterministic: bool = True, progress: bool = False,
+) -> Dict[str, Any]:
+    """Evaluate a trained dual-agent model (its ``predict``) with the paper's metrics."""
+    env_kwargs = dict(env_kwargs or {})
+    venv = make_vec_env(n_envs, env_kwargs)
+    try:
+        venv.seed(seed)
+        records = _run_episodes(
+            venv, episodes, n_envs, lambda obs, infos: model.predict(obs, deterministic=deterministic)[0],
+            lambda i, info: None, _metrics, progress,
+        )
+    finally:
+        venv.close()
+    result = aggregate_metrics(records)
+    result["config"] = {"policy": type(model).__name__, "episodes": episodes, "seed": seed, "n_envs": n_envs,
+                        "env_kwargs": env_kwargs, "deterministic": deterministic}
     result["per_episode"] = records
     return result
 
@@ -132,24 +186,34 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.evaluate", description=__doc__.split("\n\n")[0])
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--expert", action="store_true", help="evaluate the RRT*+PID baseline (the paper's prior policy)")
+    what.add_argument("--model", type=Path, help="evaluate a saved model (DualPPO .zip)")
     parser.add_argument("--episodes", type=int, default=1000, help="evaluation episodes (default 1000, the paper's N_e)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--n-envs", type=int, default=1, help="parallel environments (subprocesses when > 1)")
     parser.add_argument("--episode-steps", type=int, default=50)
     parser.add_argument("--planning-time", type=float, default=0.5, help="RRT* time budget per episode (s)")
+    parser.add_argument("--backend", choices=("pybullet", "momentum"), default="pybullet", help="physics of the evaluation env")
+    parser.add_argument("--stochastic", action="store_true", help="sample model actions instead of the mean")
     parser.add_argument("--json", type=Path, default=None, help="also write the results (with per-episode rows) as JSON")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _scenario_flags(parser)
     args = parser.parse_args(argv)
-    env_kwargs: Dict[str, Any] = {"episode_steps": args.episode_steps}
+    env_kwargs: Dict[str, Any] = {"episode_steps": args.episode_steps, "backend": args.backend}
     env_kwargs.update({f.name: getattr(args, f.name) for f in fields(Scenario) if getattr(args, f.name) is not None})
     try:
         SpaceManipulatorEnv(**env_kwargs).close()  # validate flags before starting workers
-        result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs,
-                                 {"planning_time": args.planning_time, "seed": args.seed}, progress=not args.no_progress)
+        if args.expert:
+            result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs,
+                                     {"planning_time": args.planning_time, "seed": args.seed}, progress=not args.no_progress)
+            title = "RRT*+PID"
+        else:
+            model = load_model(args.model)
+            result = evaluate_model(model, args.episodes, args.seed, args.n_envs, env_kwargs,
+                                    deterministic=not args.stochastic, progress=not args.no_progress)
+            title = f"{args.model}"
     except ValueError as e:
         parser.error(str(e))
-    print(format_table(result, f"RRT*+PID over {args.episodes} episodes (seed {args.seed})"))
+    print(format_table(result, f"{title} over {args.episodes} episodes (seed {args.seed}, {args.backend} physics)"))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2, default=float))

@@ -1,0 +1,101 @@
+"""Learning benchmark: ``python -m benchmarks.learning --name dacmp --iterations 40 [--guidance none] [--resume]``.
+
+Trains DualPPO with the paper's hyperparameters (C = 80 000 from 64 momentum-backend envs,
+minibatch 8 000, 9 epochs, gamma 0.96, lambda 0.95, clip 0.1, paper networks and learning rates,
+TESG with k_g = 15 and the RRT*+PID expert) for a given number of updates, writes the learning
+curve (ASR, ABAE, APE, AOE of the rollout episodes per update) to
+``benchmarks/results/<name>_curve.csv``, checkpoints to ``runs/<name>/`` every update (``--resume``
+continues from there), and finally evaluates the deterministic policy over ``--eval-episodes``
+episodes on the PyBullet env (``<name>_eval.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+from sb3_dacmp import DualPPO
+from sb3_dacmp.evaluate import evaluate_model
+
+RESULTS = Path("benchmarks/results")
+
+
+class CurveCallback(BaseCallback):
+    """Collects the rollout episodes' metrics at the end of each rollout."""
+
+    def __init__(self):
+        super().__init__()
+        self.rows = []
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        eps = self.locals.get("episodes") or []
+        if eps:
+            row = {"update": self.model.n_updates_done, "timesteps": self.model.num_timesteps}
+            for key, field in (("ASR", "success"), ("ABAE", "abae"), ("APE", "ape"), ("AOE", "aoe")):
+                row[key] = float(np.mean([e[field] for e in eps]))
+            row["expert_fraction"] = self.model.logger.name_to_value.get("guidance/expert_fraction", 0.0)
+            self.rows.append(row)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--name", required=True)
+    parser.add_argument("--iterations", type=int, default=40, help="updates (each C = 80 000 transitions)")
+    parser.add_argument("--guidance", choices=("tesg", "linear", "none"), default="tesg")
+    parser.add_argument("--n-envs", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-episodes", type=int, default=1000)
+    parser.add_argument("--resume", action="store_true")
+    args = parser.parse_args(argv)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    run_dir = Path("runs") / args.name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    n_steps = 80_000 // args.n_envs
+    venv = SpaceManipulatorVecEnv(args.n_envs)
+    ckpt = run_dir / "model.zip"
+    curve_path = RESULTS / f"{args.name}_curve.csv"
+    rows = []
+    if args.resume and ckpt.exists():
+        model = DualPPO.load(ckpt, env=venv, device="cpu")
+        if curve_path.exists():
+            rows = list(csv.DictReader(curve_path.open()))
+    else:
+        expert = {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}} if args.guidance != "none" else None
+        model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=8000, n_epochs=9, guidance=args.guidance,
+                        expert=expert, seed=args.seed, tensorboard_log=str(run_dir / "tb"))
+    cb = CurveCallback()
+    t0 = time.time()
+    while model.n_updates_done < args.iterations:
+        model.learn(n_steps * args.n_envs, callback=cb, reset_num_timesteps=False, tb_log_name="dualppo")
+        rows += cb.rows
+        cb.rows = []
+        model.save(ckpt)
+        with curve_path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        last = rows[-1]
+        print(f"update {model.n_updates_done}: ASR {float(last['ASR']):.3f} ABAE {float(last['ABAE']):.4f} "
+              f"APE {float(last['APE']):.4f} AOE {float(last['AOE']):.4f} ({time.time() - t0:.0f} s)", flush=True)
+    if args.eval_episodes:
+        res = evaluate_model(model, args.eval_episodes, seed=12345, n_envs=2, env_kwargs={"backend": "pybullet"})
+        res.pop("per_episode")
+        res["config"].update(name=args.name, guidance=args.guidance, updates=model.n_updates_done,
+                             timesteps=int(model.num_timesteps))
+        (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
+        print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
