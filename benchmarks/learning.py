@@ -52,6 +52,7 @@ def main(argv=None) -> int:
     parser.add_argument("--name", required=True)
     parser.add_argument("--iterations", type=int, default=40, help="updates (each C = 80 000 transitions)")
     parser.add_argument("--guidance", choices=("tesg", "linear", "none"), default="tesg")
+    parser.add_argument("--her-updates", type=int, default=70, help="updates with hindsight relabelling (paper 70)")
     parser.add_argument("--n-envs", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=1000)
@@ -72,7 +73,7 @@ def main(argv=None) -> int:
     else:
         expert = {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}} if args.guidance != "none" else None
         model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=8000, n_epochs=9, guidance=args.guidance,
-                        expert=expert, seed=args.seed, tensorboard_log=str(run_dir / "tb"))
+                        expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"))
     cb = CurveCallback()
     t0 = time.time()
     while model.n_updates_done < args.iterations:

@@ -18,6 +18,7 @@ overrides per agent.
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Type, Union
 
 import numpy as np
@@ -26,9 +27,9 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, RolloutBufferSamples, Schedule
 from stable_baselines3.common.utils import FloatSchedule, explained_variance, safe_mean
-from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped, unwrap_vec_normalize
 from torch.nn import functional as F
 
 from .experts.base import ExpertPolicy, make_expert
@@ -54,6 +55,12 @@ class DualPPO(OnPolicyAlgorithm):
         path, or None (needed unless ``guidance="none"``)
     :param k_g: guidance updates (paper 15); ``guidance_p0``, ``guidance_span``: p(k) = p0 + span k/k_g
     :param guidance_agents: agents whose actions the guidance may replace (default: the expert's)
+    :param her_updates: hindsight relabelling during the first ``her_updates`` updates (paper 70;
+        0 disables): each finished episode whose final pose the relabeller accepts is added once
+        more to its agent's training data with that pose as the goal
+    :param relabeller: ``"auto"`` (the env's ``relabeller`` attribute, if it has one), None, or an
+        object with ``agent``, ``info_keys`` and ``relabel(obs, infos) -> (obs', rewards') | None``
+        (see :class:`envs.space_manipulator.relabel.HindsightRelabeller`)
     """
 
     policy_aliases = {"DualAgentPolicy": DualAgentPolicy}
@@ -81,6 +88,8 @@ class DualPPO(OnPolicyAlgorithm):
         guidance_p0: float = 0.3,
         guidance_span: float = 0.5,
         guidance_agents: Optional[Sequence[str]] = None,
+        her_updates: int = 70,
+        relabeller: Any = "auto",
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -120,6 +129,12 @@ class DualPPO(OnPolicyAlgorithm):
         self.guidance_mode = guidance
         self.k_g, self.guidance_p0, self.guidance_span = k_g, guidance_p0, guidance_span
         self.guidance_agents = list(guidance_agents) if guidance_agents is not None else None
+        if isinstance(her_updates, bool) or not isinstance(her_updates, (int, np.integer)) or her_updates < 0:
+            raise ValueError(f"her_updates must be an integer >= 0 (0 disables relabelling), got {her_updates!r}")
+        self.her_updates = int(her_updates)
+        if not (relabeller is None or relabeller == "auto" or hasattr(relabeller, "relabel")):
+            raise ValueError(f"relabeller must be 'auto', None or an object with a relabel() method, got {relabeller!r}")
+        self._relabeller_arg = relabeller
         if isinstance(expert, ExpertPolicy):
             self.expert_config = expert.to_config()
             self._expert_instance: Optional[ExpertPolicy] = expert
@@ -172,9 +187,35 @@ class DualPPO(OnPolicyAlgorithm):
                 raise ValueError(f"the expert acts for {unknown}, which the env's action space does not have")
         self._guidance_rng = np.random.default_rng(self.seed)
         self._expert_infos: Optional[List[Dict[str, Any]]] = None
+        self.relabeller = self._make_relabeller()
+        self._her_data: Optional[Dict[str, th.Tensor]] = None
+
+    def _make_relabeller(self):
+        arg = getattr(self, "_relabeller_arg", "auto")
+        if arg != "auto":
+            rel = arg
+        elif self.env is None:
+            return None
+        else:
+            try:
+                rel = self.env.get_attr("relabeller", indices=[0])[0]
+            except AttributeError:
+                rel = None
+        if rel is not None and rel.agent not in self.agents:
+            raise ValueError(f"the relabeller acts for agent {rel.agent!r}, which the env does not have")
+        vn = unwrap_vec_normalize(self.env) if self.env is not None else None
+        if rel is not None and vn is not None and vn.norm_obs:
+            warnings.warn("hindsight relabelling needs raw observations; it is off under VecNormalize(norm_obs=True)")
+            rel = None
+        return rel
+
+    def set_env(self, env, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset)
+        self.relabeller = self._make_relabeller()
 
     def _excluded_save_params(self) -> List[str]:
-        return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_guidance_rng", "_expert_infos", "timings"]
+        return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_guidance_rng", "_expert_infos", "timings",
+                                                      "relabeller", "_relabeller_arg", "_her_data"]
 
     def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
         return ["policy"] + [f"policy.policies.{a}.optimizer" for a in self.policy.agents], []
@@ -208,6 +249,9 @@ class DualPPO(OnPolicyAlgorithm):
         if self._expert_infos is None:  # first rollout after reset(): episodes just started
             self._expert_infos = [dict(i) for i in self._base_env().reset_infos]
             self._reset_expert(range(self.n_envs), self._expert_infos)
+        her = self.relabeller is not None and k < self.her_updates
+        record = self._start_recording(n_rollout_steps) if her else None
+        self._her_data = None
         expert_share, episodes, terms = [], [], {}
         timer = {"inference": 0.0, "expert": 0.0, "env": 0.0}
         n_steps = 0
@@ -239,6 +283,8 @@ class DualPPO(OnPolicyAlgorithm):
             t2 = time.perf_counter()
             new_obs, _, dones, infos = env.step(env_actions)
             timer["env"] += time.perf_counter() - t2
+            if record is not None:
+                self._record_step(record, n_steps, raw, infos, dones)
             self.num_timesteps += self.n_envs
             callback.update_locals(locals())
             if not callback.on_step():
@@ -280,6 +326,13 @@ class DualPPO(OnPolicyAlgorithm):
             last = self.policy.agent_obs(new_obs)
             for a in self.agents:
                 rollout_buffer[a].compute_returns_and_advantage(last_values=self.policy.predict_values(a, last[a]), dones=dones)
+        if record is not None:
+            t4 = time.perf_counter()
+            self._her_data = self._relabel(record, rollout_buffer[self.relabeller.agent])
+            timer["relabel"] = time.perf_counter() - t4
+            n_her = 0 if self._her_data is None else len(self._her_data["actions"])
+            self.logger.record("her/episodes", 0 if self._her_data is None else self._her_data["episodes"])
+            self.logger.record("her/transitions", n_her)
         self.logger.record("guidance/p", self.guidance.schedule(k) if self.guidance_mode != "none" else 1.0)
         self.logger.record("guidance/expert_fraction", float(np.mean(expert_share)))
         self.timings = {f"rollout_{k}_s": v for k, v in timer.items()}
@@ -294,6 +347,86 @@ class DualPPO(OnPolicyAlgorithm):
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
+
+    # ==========================================================================================
+    # hindsight relabelling
+    # ==========================================================================================
+    def _start_recording(self, n_rollout_steps: int) -> Dict[str, Any]:
+        agent = self.relabeller.agent
+        dim = self.observation_space[agent].shape[0]
+        return {
+            "obs": np.zeros((n_rollout_steps, self.n_envs, dim), np.float32),
+            "starts": np.zeros((n_rollout_steps, self.n_envs), bool),
+            "infos": {key: [] for key in self.relabeller.info_keys},
+            "ends": {},  # (step, env) -> (raw terminal observation, truncated?)
+        }
+
+    def _record_step(self, record: Dict[str, Any], t: int, raw_obs, infos, dones) -> None:
+        agent = self.relabeller.agent
+        record["obs"][t] = raw_obs[agent]
+        record["starts"][t] = self._last_episode_starts
+        for key, rows in record["infos"].items():
+            rows.append(np.stack([np.asarray(info[key]) for info in infos]))
+        for i in np.flatnonzero(dones):
+            term = infos[i].get("terminal_observation")
+            if term is not None:
+                record["ends"][(t, int(i))] = (np.asarray(term[agent], np.float32), bool(infos[i].get("TimeLimit.truncated", False)))
+
+    def _relabel(self, record: Dict[str, Any], buf: RolloutBuffer) -> Optional[Dict[str, Any]]:
+        """Relabelled copies of the rollout's complete episodes, with values, log-probabilities
+        (under the current policy), GAE advantages and returns, ready to join the buffer."""
+        agent = self.relabeller.agent
+        infos = {key: np.stack(rows) for key, rows in record["infos"].items()}
+        episodes = []  # (obs' (L+1, D), rewards' (L,), actions (L, A), truncated)
+        n_steps = record["obs"].shape[0]
+        for i in range(self.n_envs):
+            start = None
+            for t in range(n_steps):
+                if record["starts"][t, i]:
+                    start = t
+                end = record["ends"].get((t, i))
+                if end is None:
+                    continue
+                if start is not None:  # the episode began inside this rollout
+                    obs = np.concatenate([record["obs"][start : t + 1, i], end[0][None]])
+                    out = self.relabeller.relabel(obs, {key: v[start : t + 1, i] for key, v in infos.items()})
+                    if out is not None:
+                        episodes.append((out[0], out[1], buf.actions[start : t + 1, i], end[1]))
+                start = None
+        if not episodes:
+            return None
+        lengths = [len(e[1]) for e in episodes]
+        obs_all = self.policy.agent_obs({agent: np.concatenate([e[0] for e in episodes])})[agent]
+        with th.no_grad():
+            values_all = self.policy.predict_values(agent, obs_all).flatten().cpu().numpy()
+        keep = np.concatenate([np.r_[np.ones(n, bool), False] for n in lengths])  # drop terminal observations
+        actions = th.as_tensor(np.concatenate([e[2] for e in episodes]), device=self.device).float()
+        with th.no_grad():
+            _, log_prob, _ = self.policy.evaluate_actions(agent, obs_all[th.as_tensor(keep)], actions)
+        advantages, offset = [], 0
+        for (obs, rewards, _, truncated), n in zip(episodes, lengths):
+            v = values_all[offset : offset + n + 1]
+            offset += n + 1
+            r = rewards.astype(np.float64)
+            next_v = np.r_[v[1:n], v[n] if truncated else 0.0]  # a timeout bootstraps from its own critic
+            delta = r + self.gamma * next_v - v[:n]
+            adv, acc = np.zeros(n), 0.0
+            for t in range(n - 1, -1, -1):
+                acc = delta[t] + self.gamma * self.gae_lambda * acc
+                adv[t] = acc
+            advantages.append(adv)
+        adv = np.concatenate(advantages)
+        values = values_all[keep]
+        as_t = lambda x: th.as_tensor(np.asarray(x, np.float32), device=self.device)  # noqa: E731
+        return {
+            "observations": obs_all[th.as_tensor(keep)],
+            "actions": actions,
+            "old_values": as_t(values),
+            "old_log_prob": log_prob.flatten(),
+            "advantages": as_t(adv),
+            "returns": as_t(adv + values),
+            "episodes": len(episodes),
+        }
 
     # ==========================================================================================
     def train(self) -> None:
@@ -315,8 +448,15 @@ class DualPPO(OnPolicyAlgorithm):
         opt = self.policy.policies[agent].optimizer
         params = list(self.policy.policies[agent].parameters())
         pg_losses, value_losses, entropy_losses, clip_fractions, kls = [], [], [], [], []
+        data_all = next(buf.get(None))._asdict()  # the whole buffer, flattened
+        extra = self._her_data if self.relabeller is not None and agent == self.relabeller.agent else None
+        if extra is not None:
+            data_all = {key: th.cat([v, extra[key]]) for key, v in data_all.items()}
+        n = len(data_all["actions"])
         for _ in range(self.n_epochs):
-            for data in buf.get(self.batch_size):
+            perm = th.as_tensor(np.random.permutation(n), device=self.device)
+            for start in range(0, n, self.batch_size):
+                data = RolloutBufferSamples(**{key: v[perm[start : start + self.batch_size]] for key, v in data_all.items()})
                 values, log_prob, entropy = self.policy.evaluate_actions(agent, data.observations, data.actions)
                 values = values.flatten()
                 adv = data.advantages

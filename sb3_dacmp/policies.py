@@ -156,7 +156,7 @@ class DualAgentPolicy(BasePolicy):
     def agent_obs(self, obs: Dict[str, np.ndarray]) -> Dict[str, th.Tensor]:
         """Normalised per-agent observation tensors from raw observations (numpy or tensors)."""
         out = {}
-        for agent in self.agents:
+        for agent in (a for a in self.agents if a in obs):  # any subset of the agents
             x = th.as_tensor(np.asarray(obs[agent]) if not isinstance(obs[agent], th.Tensor) else obs[agent], device=self.device).float()
             out[agent] = self.normalize(agent, x)
         return out

@@ -1,5 +1,6 @@
 """DualPPO in the sb3-contrib spirit: tiny networks, a few hundred steps, round trips."""
 
+import copy
 import os
 
 import numpy as np
@@ -7,6 +8,8 @@ import pytest
 import torch as th
 
 from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+from stable_baselines3.common.callbacks import BaseCallback
+
 from sb3_dacmp import DualAgentPolicy, DualPPO
 from sb3_dacmp.experts import ExpertPolicy
 from sb3_dacmp.guidance import Guidance, GuidanceSchedule
@@ -183,3 +186,71 @@ def test_same_seed_same_result():
     b.learn(80)
     for (n1, p1), (n2, p2) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
         th.testing.assert_close(p1, p2)
+
+
+class RecordRollout(BaseCallback):
+    """Keeps what the relabeller needs, taken independently from the rollout's locals."""
+
+    def __init__(self):
+        super().__init__()
+        self.rollouts, self.her, self.normalizers = [], [], []
+
+    def _on_rollout_start(self):
+        self.steps = []
+
+    def _on_step(self):
+        loc = self.locals
+        terms = {int(i): np.asarray(loc["infos"][i]["terminal_observation"]["manipulator"]) for i in np.flatnonzero(loc["dones"])}
+        cmds = np.stack([info["joint_velocity_command"] for info in loc["infos"]])
+        self.steps.append((np.array(loc["raw"]["manipulator"]), cmds, terms))
+        return True
+
+    def _on_rollout_end(self):
+        self.rollouts.append(self.steps)
+        self.her.append(self.model._her_data)
+        self.normalizers.append(copy.deepcopy(self.model.policy.normalizers["manipulator"]))
+
+
+def test_hindsight_relabelling_adds_recomputed_episodes_for_the_first_updates():
+    from envs.space_manipulator.relabel import HindsightRelabeller
+
+    wide = HindsightRelabeller(workspace=(0.0, 5.0))  # every final pose accepted
+    model = make_model(n_envs=2, n_steps=10, batch_size=20, guidance="none", expert=None, her_updates=1, relabeller=wide)
+    cb = RecordRollout()
+    model.learn(40, callback=cb)
+    first, second = cb.her
+    assert second is None  # relabelling ends after her_updates updates
+    assert first["episodes"] == 2 and len(first["actions"]) == 20
+    # an independent replay of the first rollout's two episodes (policy as after the first rollout)
+    steps = cb.rollouts[0]
+    ref_obs, ref_rewards = [], []
+    for i in range(2):
+        obs = np.stack([s[0][i] for s in steps] + [steps[-1][2][i]])
+        cmds = np.stack([s[1][i] for s in steps])
+        new_obs, rewards = wide.relabel(obs, {"joint_velocity_command": cmds})
+        assert new_obs[-1, 27] < 1e-6  # the goal is the final flange pose
+        ref_obs.append(new_obs[:-1])
+        ref_rewards.append(rewards)
+    got = first["observations"]
+    assert got.shape == (20, 41)
+    # the rewards went into the returns: rewards = returns[t] - gamma * V(next) with V taken from old_values
+    returns, values = first["returns"].numpy(), first["old_values"].numpy()
+    np.testing.assert_allclose(returns - values, first["advantages"].numpy(), atol=1e-5)
+    for i in range(2):
+        r = ref_rewards[i]
+        ret = returns[10 * i : 10 * i + 10]
+        v = values[10 * i : 10 * i + 10]
+        adv = ret - v
+        # GAE recursion: adv[t] = r[t] + gamma V[t+1] - V[t] + gamma lambda adv[t+1] (t < last)
+        lhs = adv[:-1] - model.gamma * model.gae_lambda * adv[1:]
+        np.testing.assert_allclose(lhs, r[:-1] + model.gamma * v[1:] - v[:-1], atol=1e-4)
+        # the relabelled observations, normalised with the statistics of that moment
+        expected = cb.normalizers[0](th.as_tensor(ref_obs[i])).numpy()
+        np.testing.assert_allclose(got[10 * i : 10 * i + 10].numpy(), expected, atol=1e-4)
+
+
+def test_her_updates_and_relabeller_are_validated():
+    with pytest.raises(ValueError, match="her_updates"):
+        make_model(her_updates=-1)
+    with pytest.raises(ValueError, match="relabeller"):
+        make_model(relabeller=42)

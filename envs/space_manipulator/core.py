@@ -345,6 +345,12 @@ class SpaceManipulatorCore:
         base = np.concatenate([rot6(s["bus_rot"]), s["q"][:, :3], s["qdot"][:, :3], self.bus_torque], axis=1)
         return {"manipulator": manip.astype(np.float32), "base": base.astype(np.float32)}
 
+    def make_relabeller(self):
+        """A :class:`~envs.space_manipulator.relabel.HindsightRelabeller` with this task's reward and workspace."""
+        from .relabel import HindsightRelabeller
+
+        return HindsightRelabeller(self.reward_config, self.workspace)
+
     def observation(self, i: int) -> Dict[str, np.ndarray]:
         return {k: self.obs[k][i].copy() for k in AGENTS}
 

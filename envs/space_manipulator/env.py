@@ -147,6 +147,11 @@ class SpaceManipulatorEnv(gym.Env):
     def episode_steps(self) -> int:
         return self.core.episode_steps
 
+    @property
+    def relabeller(self):
+        """Hindsight relabeller for this env's manipulator episodes (``relabel.HindsightRelabeller``)."""
+        return self.core.make_relabeller()
+
     def reset(self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None):
         super().reset(seed=seed)
         self.core.reset_env(0, self.np_random, options)

@@ -139,6 +139,11 @@ class SpaceManipulatorVecEnv(VecEnv):
     def get_images(self) -> Sequence[Optional[np.ndarray]]:
         return [None] * self.num_envs
 
+    @property
+    def relabeller(self):
+        """Hindsight relabeller for these envs' manipulator episodes (``relabel.HindsightRelabeller``)."""
+        return self.core.make_relabeller()
+
     def _indices(self, indices) -> List[int]:
         if indices is None:
             return list(range(self.num_envs))

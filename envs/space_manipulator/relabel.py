@@ -1,0 +1,106 @@
+"""Hindsight relabelling of manipulator episodes (paper, Appendix A: "HER epochs").
+
+An episode whose final end-effector pose lies in the target-sampling workspace is replayed
+with that pose as its goal: every manipulator observation is rebuilt for the new target and
+every manipulator reward recomputed with the task's own reward function
+(:func:`task.manipulator_reward_terms`). The dynamics do not depend on the target, so the
+replayed episode is exactly the one the env would have produced had it drawn that target
+(``tests/test_relabel.py`` checks this against the env itself).
+
+The relabeller works on what a learner records anyway: the agent's raw observations
+``o_0 .. o_T`` (``o_T`` the terminal observation) and, per step, the executed joint-velocity
+command ``info["joint_velocity_command"]`` (the smoothness term needs the command, which the
+measured joint velocities in the observation match only up to the joint stops).
+
+Manipulator observation layout (41 values, see ``core.SpaceManipulatorCore._observe``), positions
+relative to the arm mount at reset, rotations in the continuous 6-D form (first two columns):
+``[0:3]`` flange position, ``[3:9]`` flange rotation, ``[9:12]`` target position, ``[12:18]``
+target rotation, ``[18:21]`` target − flange, ``[21:27]`` R_ee^T R_target, ``[27]`` e_pos,
+``[28]`` e_ori, ``[29:35]`` q, ``[35:41]`` q̇. Scenario effects on the *observation* (perception
+noise, delays) are not replayed: relabelling assumes the default scenario, as in training.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Mapping, Optional, Tuple
+
+import numpy as np
+
+from . import task
+from .kinematics import rot6
+
+SLICES = {
+    "ee_pos": slice(0, 3),
+    "ee_rot6": slice(3, 9),
+    "target_pos": slice(9, 12),
+    "target_rot6": slice(12, 18),
+    "delta_pos": slice(18, 21),
+    "delta_rot6": slice(21, 27),
+    "e_pos": slice(27, 28),
+    "e_ori": slice(28, 29),
+}
+OBS_DIM = 41
+
+
+def rotation_from_rot6(x: np.ndarray) -> np.ndarray:
+    """Rotation matrices from the 6-D form (Gram–Schmidt on the two columns, third by cross product)."""
+    x = np.asarray(x, dtype=float)
+    a, b = x[..., 0:3], x[..., 3:6]
+    c1 = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b - np.sum(c1 * b, axis=-1, keepdims=True) * c1
+    c2 = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    c3 = np.cross(c1, c2)
+    return np.stack([c1, c2, c3], axis=-1)
+
+
+class HindsightRelabeller:
+    """Relabels manipulator episodes with their achieved final pose (see module docstring).
+
+    :param reward_config: the env's reward coefficients
+    :param workspace: (inner, outer) radius of the target hemisphere shell around the arm mount
+    """
+
+    agent = "manipulator"
+    info_keys = ("joint_velocity_command",)
+
+    def __init__(self, reward_config: task.RewardConfig = task.DEFAULT_REWARD, workspace: Tuple[float, float] = (0.25, 0.65)):
+        self.reward_config = reward_config
+        self.workspace = (float(workspace[0]), float(workspace[1]))
+
+    def in_workspace(self, pos_rel: np.ndarray) -> bool:
+        """Whether a position relative to the mount lies in the upper hemisphere shell targets are drawn from."""
+        r = float(np.linalg.norm(pos_rel))
+        return self.workspace[0] <= r <= self.workspace[1] and float(pos_rel[2]) >= 0.0
+
+    def relabel(self, obs: np.ndarray, infos: Mapping[str, np.ndarray]) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+        """Replay one episode with its final flange pose as the goal.
+
+        :param obs: raw manipulator observations ``(T + 1, 41)``, the last one terminal
+        :param infos: ``{"joint_velocity_command": (T, 6)}``, the executed commands per step
+        :return: relabelled observations ``(T + 1, 41)`` and rewards ``(T,)``, or None when the
+            final pose lies outside the workspace (the episode is not replayed)
+        """
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim != 2 or obs.shape[1] != OBS_DIM or len(obs) < 2:
+            raise ValueError(f"obs must have shape (T + 1, {OBS_DIM}) with T >= 1, got {obs.shape}")
+        cmd = np.asarray(infos["joint_velocity_command"], dtype=np.float64)
+        if cmd.shape != (len(obs) - 1, 6):
+            raise ValueError(f"infos['joint_velocity_command'] must have shape ({len(obs) - 1}, 6), got {cmd.shape}")
+        goal_pos = obs[-1, SLICES["ee_pos"]]
+        if not self.in_workspace(goal_pos):
+            return None
+        goal_rot = rotation_from_rot6(obs[-1, SLICES["ee_rot6"]])
+        ee_pos = obs[:, SLICES["ee_pos"]]
+        ee_rot = rotation_from_rot6(obs[:, SLICES["ee_rot6"]])
+        e_pos, e_ori = task.pose_errors(ee_pos, ee_rot, goal_pos, goal_rot)
+        new = obs.copy()
+        new[:, SLICES["target_pos"]] = goal_pos
+        new[:, SLICES["target_rot6"]] = rot6(goal_rot)
+        new[:, SLICES["delta_pos"]] = goal_pos - ee_pos
+        new[:, SLICES["delta_rot6"]] = rot6(np.swapaxes(ee_rot, -1, -2) @ goal_rot)
+        new[:, SLICES["e_pos"]] = e_pos[:, None]
+        new[:, SLICES["e_ori"]] = e_ori[:, None]
+        prev_cmd = np.vstack([np.zeros((1, 6)), cmd[:-1]])  # the command is zero at reset
+        terms = task.manipulator_reward_terms(e_pos[1:], e_ori[1:], e_ori[:-1], cmd, prev_cmd, self.reward_config)
+        rewards = sum(terms.values())
+        return new.astype(np.float32), np.asarray(rewards, dtype=np.float32)

@@ -1,0 +1,73 @@
+"""Hindsight relabelling reproduces the env's own observations and rewards for the new goal."""
+
+import numpy as np
+import pytest
+
+from envs.space_manipulator.env import SpaceManipulatorEnv
+from envs.space_manipulator.kinematics import matrix_to_quat
+from envs.space_manipulator.relabel import HindsightRelabeller, rotation_from_rot6
+
+
+def run(env, actions, seed, options=None):
+    obs, info = env.reset(seed=seed, options=options)
+    manip, cmds, rewards, smooth = [obs["manipulator"]], [], [], []
+    for a in actions:
+        obs, _, _, _, info = env.step(a)
+        manip.append(obs["manipulator"])
+        cmds.append(info["joint_velocity_command"])
+        rewards.append(info["rewards"]["manipulator"])
+        smooth.append(info["reward_terms"]["manipulator"]["smooth"])
+    run.smooth = np.array(smooth)
+    return np.array(manip), np.array(cmds), np.array(rewards)
+
+
+@pytest.mark.parametrize("backend", ["momentum", "pybullet"])
+def test_relabelled_episode_matches_the_env_with_that_goal(backend):
+    rng = np.random.default_rng(3)
+    env = SpaceManipulatorEnv(backend=backend, episode_steps=20)
+    # a smooth motion bending the elbow (so the flange ends inside the workspace), with command
+    # jumps every 7 steps large enough to trigger the smoothness penalty
+    actions, jump = [], rng.choice([-1, 1], 6)
+    for t in range(20):
+        m = 0.15 * np.sin(0.3 * t + np.arange(6)) + 0.15 * (np.arange(6) == 2)
+        if t % 7 in (0, 1):  # a jump and back: |change| up to 4 rad/s
+            m = m + (0.6 if t % 7 == 0 else -0.6) * jump
+        else:
+            jump = rng.choice([-1, 1], 6)
+        actions.append({"manipulator": np.clip(m, -1, 1), "base": rng.uniform(-1, 1, 3)})
+    obs, cmds, rewards = run(env, actions, seed=11)
+    relabeller = env.relabeller
+    out = relabeller.relabel(obs, {"joint_velocity_command": cmds})
+    assert out is not None, "the final pose of this motion lies in the workspace"
+    new_obs, new_rewards = out
+    assert not np.allclose(new_rewards, rewards, atol=1e-3)  # the goal did change
+
+    goal_pos = env.origin + obs[-1, 0:3].astype(float)
+    goal_quat = matrix_to_quat(rotation_from_rot6(obs[-1, 3:9]))
+    ref_obs, ref_cmds, ref_rewards = run(env, actions, seed=11, options={"target_pos": goal_pos, "target_quat": goal_quat})
+    np.testing.assert_allclose(ref_cmds, cmds)
+    assert (run.smooth < 0).any(), "the motion should exercise the smoothness penalty"
+    np.testing.assert_allclose(new_obs, ref_obs, atol=2e-5)
+    np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
+    assert new_obs[-1, 27] < 1e-5 and new_obs[-1, 28] < 1e-3  # the final pose is the goal
+    env.close()
+
+
+def test_final_pose_outside_the_workspace_is_not_relabelled():
+    r = HindsightRelabeller()
+    obs = np.zeros((3, 41), np.float32)
+    obs[:, 3] = obs[:, 7] = 1.0  # identity rotation in 6-D form
+    obs[-1, 0:3] = [0.0, 0.0, -0.4]  # below the mount: outside the upper hemisphere shell
+    assert r.relabel(obs, {"joint_velocity_command": np.zeros((2, 6))}) is None
+    obs[-1, 0:3] = [0.0, 0.0, 0.4]
+    assert r.relabel(obs, {"joint_velocity_command": np.zeros((2, 6))}) is not None
+    obs[-1, 0:3] = [0.0, 0.0, 0.9]  # beyond the outer radius
+    assert r.relabel(obs, {"joint_velocity_command": np.zeros((2, 6))}) is None
+
+
+def test_relabel_rejects_bad_shapes():
+    r = HindsightRelabeller()
+    with pytest.raises(ValueError, match="obs must have shape"):
+        r.relabel(np.zeros((3, 40)), {"joint_velocity_command": np.zeros((2, 6))})
+    with pytest.raises(ValueError, match="joint_velocity_command"):
+        r.relabel(np.zeros((3, 41)), {"joint_velocity_command": np.zeros((3, 6))})
