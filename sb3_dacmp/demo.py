@@ -23,14 +23,8 @@ def joint_space_policy(obs, info):
     return {"manipulator": qdot / 2.0, "base": np.zeros(3)}
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=50, help="episode length (default 50)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--gif", default="demo.gif", help="output GIF path (default demo.gif)")
-    args = parser.parse_args(argv)
-    env = SpaceManipulatorEnv(render_mode="rgb_array", episode_steps=args.steps)
-    infos = record_episode(env, joint_space_policy, args.gif, seed=args.seed)
+def print_episode(infos) -> None:
+    """The per-step errors of one recorded episode and its metrics, as a table on stdout."""
     print(f"{'step':>4} {'e_pos [m]':>10} {'e_ori [rad]':>11} {'e_att [rad]':>11} {'success':>7} {'collision':>9}")
     for info in infos:
         print(
@@ -39,6 +33,17 @@ def main(argv=None) -> int:
         )
     m = infos[-1]["episode_metrics"]
     print(f"episode: success={bool(m['success'])} APE={m['ape']:.4f} m AOE={m['aoe']:.4f} rad ABAE={m['abae']:.4f} rad")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=50, help="episode length (default 50)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--gif", default="demo.gif", help="output GIF path (default demo.gif)")
+    args = parser.parse_args(argv)
+    env = SpaceManipulatorEnv(render_mode="rgb_array", episode_steps=args.steps)
+    infos = record_episode(env, joint_space_policy, args.gif, seed=args.seed)
+    print_episode(infos)
     print(f"wrote {args.gif}")
     env.close()
     return 0

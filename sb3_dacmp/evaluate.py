@@ -39,6 +39,10 @@ def _make_env(env_kwargs: Dict[str, Any]):
 def make_vec_env(n_envs: int, env_kwargs: Dict[str, Any]):
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
+    if env_kwargs.get("backend") == "momentum":  # one batched env; env i seeded like SpaceManipulatorEnv(seed + i)
+        from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+        return SpaceManipulatorVecEnv(n_envs, **env_kwargs)
     fns = [_make_env(env_kwargs) for _ in range(n_envs)]
     return DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns, start_method="fork")
 

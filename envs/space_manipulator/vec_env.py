@@ -64,6 +64,32 @@ class SpaceManipulatorVecEnv(VecEnv):
         self._actions: Optional[Dict[str, np.ndarray]] = None
         self._started = False
 
+    @classmethod
+    def from_env_fns(cls, env_fns, **vec_env_kwargs):
+        """A ``vec_env_cls`` for SB3's ``make_vec_env`` (and rl-zoo3): one batched env in place of
+        ``len(env_fns)`` copies of ``SpaceManipulator-v0``, built with the keywords the first
+        env was made with (``env.spec.kwargs``). Anything else — another env, or one wrapped by
+        more than a ``Monitor`` — goes to ``DummyVecEnv(env_fns)`` unchanged."""
+        from gymnasium.wrappers import PassiveEnvChecker, OrderEnforcing
+        from stable_baselines3.common.monitor import Monitor
+        from stable_baselines3.common.vec_env import DummyVecEnv
+
+        from .env import SpaceManipulatorEnv
+
+        probe = env_fns[0]()
+        layer = probe
+        while not isinstance(layer, SpaceManipulatorEnv) and isinstance(layer, (Monitor, PassiveEnvChecker, OrderEnforcing)):
+            layer = layer.env
+        ours = isinstance(layer, SpaceManipulatorEnv) and layer.spec is not None
+        kwargs = dict(layer.spec.kwargs) if ours else {}
+        probe.close()
+        if not ours:
+            return DummyVecEnv(env_fns, **vec_env_kwargs)
+        kwargs.pop("render_mode", None)
+        kwargs.pop("render_size", None)
+        kwargs.setdefault("backend", "momentum")
+        return cls(len(env_fns), **kwargs)
+
     # ------------------------------------------------------------------------------------------
     def _rng(self, i: int) -> np.random.Generator:
         seed = self._seeds[i]

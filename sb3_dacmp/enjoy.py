@@ -1,0 +1,76 @@
+"""Replay a trained model and render it: ``python -m sb3_dacmp.enjoy --model run.zip --gif replay.gif``.
+
+The model may also be found the rl-zoo3 way, ``--folder logs --algo dualppo --env
+SpaceManipulator-v0 [--exp-id N]`` (the latest experiment by default). Each episode runs on the
+PyBullet env with the deterministic policy (``--stochastic`` samples), prints the per-step
+errors and is written to a GIF (``replay.gif``; ``replay_1.gif``, ... for further episodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+from typing import Optional
+
+import envs  # noqa: F401  (registers the ids)
+from envs.space_manipulator import SpaceManipulatorEnv
+from envs.space_manipulator.rendering import record_episode
+
+from .demo import print_episode
+from .evaluate import load_model
+
+
+def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] = None) -> Path:
+    """``folder/algo/env_id_<exp_id>/env_id.zip`` as rl-zoo3 writes it; the latest experiment if
+    ``exp_id`` is None."""
+    base = Path(folder) / algo
+    pattern = re.compile(rf"^{re.escape(env_id)}_(\d+)$")
+    runs = sorted((int(m.group(1)), p) for p in base.glob(f"{env_id}_*") if (m := pattern.match(p.name)))
+    if exp_id is not None:
+        runs = [r for r in runs if r[0] == exp_id]
+    if not runs:
+        what = f"experiment {exp_id}" if exp_id is not None else "experiment"
+        raise ValueError(f"--folder {folder}: no {what} of {algo} on {env_id} under {base}")
+    path = runs[-1][1] / f"{env_id}.zip"
+    if not path.exists():
+        raise ValueError(f"--folder {folder}: {path} does not exist (did the run finish?)")
+    return path
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.enjoy", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", type=Path, help="a saved DualPPO model (.zip)")
+    parser.add_argument("--folder", type=Path, help="an rl-zoo3 log folder (with --algo, --env)")
+    parser.add_argument("--algo", default="dualppo")
+    parser.add_argument("--env", default="SpaceManipulator-v0")
+    parser.add_argument("--exp-id", type=int, default=None, help="experiment number (default: the latest)")
+    parser.add_argument("--episodes", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=50, help="episode length (default 50; the paper's figure 6 uses 100)")
+    parser.add_argument("--gif", type=Path, default=Path("replay.gif"))
+    parser.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
+    args = parser.parse_args(argv)
+    if (args.model is None) == (args.folder is None):
+        parser.error("give exactly one of --model or --folder")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    try:
+        path = args.model if args.model is not None else find_zoo_model(args.folder, args.algo, args.env, args.exp_id)
+        model = load_model(path)
+        env = SpaceManipulatorEnv(render_mode="rgb_array", episode_steps=args.steps)
+    except ValueError as e:
+        parser.error(str(e))
+    policy = lambda obs, info: model.predict(obs, deterministic=not args.stochastic)[0]  # noqa: E731
+    for n in range(args.episodes):
+        gif = args.gif if n == 0 else args.gif.with_name(f"{args.gif.stem}_{n}{args.gif.suffix}")
+        infos = record_episode(env, policy, gif, seed=args.seed + n)
+        print(f"episode {n} (seed {args.seed + n}) of {path}")
+        print_episode(infos)
+        print(f"wrote {gif}")
+    env.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,53 @@
+"""The rl-zoo3 entry point, the zoo config and the replay command."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from sb3_dacmp import DualPPO
+from sb3_dacmp.enjoy import find_zoo_model
+from sb3_dacmp.enjoy import main as enjoy_main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_zoo_config_holds_the_paper_values():
+    cfg = yaml.safe_load((ROOT / "zoo_configs" / "dualppo.yml").read_text())["SpaceManipulator-v0"]
+    assert cfg["n_envs"] * cfg["n_steps"] == 80_000  # C
+    assert cfg["batch_size"] == 8000 and cfg["n_epochs"] * cfg["n_envs"] * cfg["n_steps"] // cfg["batch_size"] == 90
+    assert (cfg["gamma"], cfg["gae_lambda"], cfg["clip_range"]) == (0.96, 0.95, 0.1)
+    assert (cfg["learning_rate"], cfg["critic_learning_rate"]) == (2e-4, 1e-4)
+    assert cfg["n_timesteps"] == 2.4e5 * 50 and cfg["k_g"] == 15 and cfg["her_updates"] == 70
+
+
+def test_zoo_train_entry_point_trains_and_saves(tmp_path):
+    cmd = [
+        sys.executable, "-m", "sb3_dacmp.train", "--algo", "dualppo", "--env", "SpaceManipulator-v0",
+        "-conf", str(ROOT / "zoo_configs" / "dualppo.yml"), "-n", "400", "--seed", "3", "--eval-freq", "-1",
+        "-f", str(tmp_path / "logs"), "-tb", str(tmp_path / "tb"),
+        "-params", "n_envs:4", "n_steps:50", "batch_size:100", "n_epochs:1", "policy_kwargs:\"dict(net_arch=[16])\"",
+    ]
+    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    path = find_zoo_model(tmp_path / "logs", "dualppo", "SpaceManipulator-v0")
+    model = DualPPO.load(path)
+    assert model.num_timesteps == 400 and model.n_updates_done == 2 and model.guidance_mode == "tesg"
+    assert model.n_envs == 4 and model.n_steps == 50
+    assert list((tmp_path / "tb").rglob("events.out.tfevents*"))
+
+    gif = tmp_path / "replay.gif"
+    assert enjoy_main(["--folder", str(tmp_path / "logs"), "--gif", str(gif), "--steps", "5"]) == 0
+    assert gif.stat().st_size > 0
+
+
+def test_find_zoo_model_explains_what_is_missing(tmp_path):
+    with pytest.raises(ValueError, match="no experiment of dualppo"):
+        find_zoo_model(tmp_path, "dualppo", "SpaceManipulator-v0")
+    (tmp_path / "dualppo" / "SpaceManipulator-v0_2").mkdir(parents=True)
+    with pytest.raises(ValueError, match="does not exist"):
+        find_zoo_model(tmp_path, "dualppo", "SpaceManipulator-v0")
+    with pytest.raises(ValueError, match="no experiment 5"):
+        find_zoo_model(tmp_path, "dualppo", "SpaceManipulator-v0", exp_id=5)

@@ -1,0 +1,28 @@
+# DualPPO hyperparameters in rl-zoo3 format: the paper's values (Appendix A, Table A.1).
+# Train: python -m sb3_dacmp.train --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml
+SpaceManipulator-v0:
+  # 2.4e5 training episodes x 50 steps (Table A.1: M = 2.4e5)
+  n_timesteps: !!float 1.2e7
+  policy: DualAgentPolicy
+  # 64 batched envs x 1250 steps = C = 80 000 transitions per update
+  n_envs: 64
+  n_steps: 1250
+  batch_size: 8000          # N
+  n_epochs: 9               # 9 passes x 10 minibatches = K_update = 90 gradient steps
+  gamma: 0.96
+  gae_lambda: 0.95
+  clip_range: 0.1
+  learning_rate: !!float 2e-4         # actor
+  critic_learning_rate: !!float 1e-4  # critic
+  ent_coef: 0.0
+  guidance: tesg
+  k_g: 15                   # p(k) = 0.3 + 0.5 k / 15, then 1
+  expert:
+    class: sb3_dacmp.experts.paper_prior   # RRT* (OMPL) + attitude PID
+    kwargs:
+      checker: geometry
+  her_updates: 70           # HER epochs
+  # manipulator (256, 256, 128), base (32, 128, 32), Tanh: the policy's defaults
+  policy_kwargs: "dict()"
+  env_kwargs:
+    backend: momentum       # the batched, validated momentum model (see README, Speed)
