@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test venv benchmark clean
+.PHONY: run demo test venv benchmark clean
 
 venv: $(STAMP)
 
@@ -18,7 +18,19 @@ $(STAMP): setup.cfg pyproject.toml
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
+# The main job: train DACMP with the paper's configuration through rl-zoo3 (TensorBoard logs in
+# logs/tensorboard, the model in logs/dualppo/SpaceManipulator-v0_<n>/), then evaluate it over
+# DACMP_EVAL_EPISODES PyBullet episodes and render one episode to dacmp.gif.
+# Shorter budget: `DACMP_TIMESTEPS=160000 make run` (the paper's 1.2e7 steps take ~1.5 h on 2 cores).
+DACMP_TIMESTEPS ?=
+DACMP_EVAL_EPISODES ?= 1000
 run: $(STAMP)
+	$(PY) -m sb3_dacmp.train --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml \
+		-f logs -tb logs/tensorboard --eval-freq -1 --progress $(if $(DACMP_TIMESTEPS),-n $(DACMP_TIMESTEPS))
+	$(PY) -m sb3_dacmp.evaluate --folder logs --episodes $(DACMP_EVAL_EPISODES) --n-envs 2 --json logs/dacmp_eval.json
+	$(PY) -m sb3_dacmp.enjoy --folder logs --gif dacmp.gif
+
+demo: $(STAMP)
 	$(PY) -m sb3_dacmp.demo --gif demo.gif
 
 test: $(STAMP)

@@ -56,6 +56,8 @@ def main(argv=None) -> int:
     parser.add_argument("--n-envs", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=1000)
+    parser.add_argument("--eval-every", type=int, default=5, help="deterministic evaluation every N updates (0: never)")
+    parser.add_argument("--curve-episodes", type=int, default=256, help="episodes of each periodic evaluation (momentum backend)")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -78,16 +80,22 @@ def main(argv=None) -> int:
     t0 = time.time()
     while model.n_updates_done < args.iterations:
         model.learn(n_steps * args.n_envs, callback=cb, reset_num_timesteps=False, tb_log_name="dualppo")
+        if args.eval_every and model.n_updates_done % args.eval_every == 0:
+            ev = evaluate_model(model, args.curve_episodes, seed=777, n_envs=64, env_kwargs={"backend": "momentum"})
+            for key in ("ASR", "ABAE", "APE", "AOE"):
+                cb.rows[-1][f"eval_{key}"] = ev[key]
         rows += cb.rows
         cb.rows = []
         model.save(ckpt)
         with curve_path.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            fields = list(dict.fromkeys(k for r in rows for k in r))
+            w = csv.DictWriter(f, fieldnames=fields, restval="")
             w.writeheader()
             w.writerows(rows)
         last = rows[-1]
+        ev = f" | eval ASR {float(last['eval_ASR']):.3f} APE {float(last['eval_APE']):.4f}" if last.get("eval_ASR", "") != "" else ""
         print(f"update {model.n_updates_done}: ASR {float(last['ASR']):.3f} ABAE {float(last['ABAE']):.4f} "
-              f"APE {float(last['APE']):.4f} AOE {float(last['AOE']):.4f} ({time.time() - t0:.0f} s)", flush=True)
+              f"APE {float(last['APE']):.4f} AOE {float(last['AOE']):.4f}{ev} ({time.time() - t0:.0f} s)", flush=True)
     if args.eval_episodes:
         res = evaluate_model(model, args.eval_episodes, seed=12345, n_envs=2, env_kwargs={"backend": "pybullet"})
         res.pop("per_episode")

@@ -181,7 +181,17 @@ class DualPPO(OnPolicyAlgorithm):
         self.expert: Optional[ExpertPolicy] = None
         if self.guidance_mode != "none":
             inst = self._expert_instance
-            self.expert = inst if inst is not None and inst.n_envs == self.n_envs else make_expert(self.expert_config, self.n_envs)
+            if inst is not None:
+                self.expert_config = inst.to_config()
+            try:
+                self.expert = inst if inst is not None and inst.n_envs == self.n_envs else make_expert(self.expert_config, self.n_envs)
+            except ValueError as e:
+                if not getattr(self, "_lenient_expert", False):
+                    raise
+                # load(): a model can predict and evaluate without its expert (e.g. one defined in
+                # a user's script); guided learning asks for it (load(..., expert=...)).
+                warnings.warn(f"the saved expert could not be rebuilt ({e}); pass load(..., expert=...) to continue guided learning")
+                self.expert = None
             unknown = [a for a in self.expert.agents if a not in self.agents]
             if unknown:
                 raise ValueError(f"the expert acts for {unknown}, which the env's action space does not have")
@@ -215,7 +225,7 @@ class DualPPO(OnPolicyAlgorithm):
 
     def _excluded_save_params(self) -> List[str]:
         return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_guidance_rng", "_expert_infos", "timings",
-                                                      "relabeller", "_relabeller_arg", "_her_data"]
+                                                      "relabeller", "_relabeller_arg", "_her_data", "_lenient_expert", "rollout_stats"]
 
     def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
         return ["policy"] + [f"policy.policies.{a}.optimizer" for a in self.policy.agents], []
@@ -245,7 +255,12 @@ class DualPPO(OnPolicyAlgorithm):
             buf.reset()
         callback.on_rollout_start()
         k = self.n_updates_done
-        guided = self.expert is not None and self.guidance.active(k)
+        guided = self.guidance_mode != "none" and self.guidance.active(k)
+        if guided and self.expert is None:
+            raise RuntimeError(
+                f"guidance {self.guidance_mode!r} is active at update {k} but the expert {self.expert_config!r} "
+                "could not be built; load the model with DualPPO.load(path, env, expert=<ExpertPolicy>)"
+            )
         if self._expert_infos is None:  # first rollout after reset(): episodes just started
             self._expert_infos = [dict(i) for i in self._base_env().reset_infos]
             self._reset_expert(range(self.n_envs), self._expert_infos)
@@ -333,8 +348,18 @@ class DualPPO(OnPolicyAlgorithm):
             n_her = 0 if self._her_data is None else len(self._her_data["actions"])
             self.logger.record("her/episodes", 0 if self._her_data is None else self._her_data["episodes"])
             self.logger.record("her/transitions", n_her)
-        self.logger.record("guidance/p", self.guidance.schedule(k) if self.guidance_mode != "none" else 1.0)
-        self.logger.record("guidance/expert_fraction", float(np.mean(expert_share)))
+        # the latest rollout's guidance and episode statistics, also after the logger has dumped them
+        self.rollout_stats = {
+            "update": k,
+            "p": self.guidance.schedule(k) if self.guidance_mode != "none" else 1.0,
+            "expert_fraction": float(np.mean(expert_share)),
+            "episodes": len(episodes),
+            "her_episodes": 0 if self._her_data is None else self._her_data["episodes"],
+        }
+        if episodes:
+            self.rollout_stats.update({key: float(np.mean([e[field] for e in episodes])) for key, field in METRIC_KEYS})
+        self.logger.record("guidance/p", self.rollout_stats["p"])
+        self.logger.record("guidance/expert_fraction", self.rollout_stats["expert_fraction"])
         self.timings = {f"rollout_{k}_s": v for k, v in timer.items()}
         for name, v in timer.items():
             self.logger.record(f"time/{name}_s", v)
@@ -492,6 +517,20 @@ class DualPPO(OnPolicyAlgorithm):
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
         """One action dict for one observation; a list of dicts for a batch."""
         return self.policy.predict(observation, state, episode_start, deterministic)
+
+    @classmethod
+    def load(cls, path, env=None, device="auto", custom_objects=None, print_system_info=False, force_reset=True,
+             expert: Optional[ExpertPolicy] = None, **kwargs):
+        """SB3's ``load``; ``expert=`` supplies the expert (an ExpertPolicy) instead of rebuilding the
+        saved one from its class path, and an expert that cannot be rebuilt only warns (prediction
+        and evaluation do not need it)."""
+        kwargs["_lenient_expert"] = True
+        if expert is not None:
+            if not isinstance(expert, ExpertPolicy):
+                raise ValueError(f"expert must be an ExpertPolicy instance, got {type(expert).__name__}")
+            kwargs["_expert_instance"] = expert
+        return super().load(path, env=env, device=device, custom_objects=custom_objects,
+                            print_system_info=print_system_info, force_reset=force_reset, **kwargs)
 
     def learn(self, total_timesteps: int, callback=None, log_interval: int = 1, tb_log_name: str = "DualPPO",
               reset_num_timesteps: bool = True, progress_bar: bool = False):

@@ -9,33 +9,14 @@ errors and is written to a GIF (``replay.gif``; ``replay_1.gif``, ... for furthe
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
-from typing import Optional
 
 import envs  # noqa: F401  (registers the ids)
 from envs.space_manipulator import SpaceManipulatorEnv
 from envs.space_manipulator.rendering import record_episode
 
 from .demo import print_episode
-from .evaluate import load_model
-
-
-def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] = None) -> Path:
-    """``folder/algo/env_id_<exp_id>/env_id.zip`` as rl-zoo3 writes it; the latest experiment if
-    ``exp_id`` is None."""
-    base = Path(folder) / algo
-    pattern = re.compile(rf"^{re.escape(env_id)}_(\d+)$")
-    runs = sorted((int(m.group(1)), p) for p in base.glob(f"{env_id}_*") if (m := pattern.match(p.name)))
-    if exp_id is not None:
-        runs = [r for r in runs if r[0] == exp_id]
-    if not runs:
-        what = f"experiment {exp_id}" if exp_id is not None else "experiment"
-        raise ValueError(f"--folder {folder}: no {what} of {algo} on {env_id} under {base}")
-    path = runs[-1][1] / f"{env_id}.zip"
-    if not path.exists():
-        raise ValueError(f"--folder {folder}: {path} does not exist (did the run finish?)")
-    return path
+from .evaluate import find_zoo_model, load_model
 
 
 def main(argv=None) -> int:

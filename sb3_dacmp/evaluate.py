@@ -1,8 +1,9 @@
 """Evaluate a policy on ``SpaceManipulator-v0`` with the paper's metrics (section 4.1).
 
-``python -m sb3_dacmp.evaluate --expert [--episodes 1000] [--seed 0] [--n-envs 2] [--json out.json]
-[scenario flags]`` evaluates the non-learning RRT*+PID baseline (the paper's prior policy) and
-prints ASR, APE, AOE, ABAE, collision rate and mean time to first success as a table. Every
+``python -m sb3_dacmp.evaluate --expert | --model run.zip | --folder logs [--episodes 1000] [--seed 0]
+[--n-envs 2] [--backend pybullet] [--json out.json] [scenario flags]`` evaluates the non-learning
+RRT*+PID baseline (the paper's prior policy), a saved DualPPO model, or the latest model of an
+rl-zoo3 log folder, and prints ASR, APE, AOE, ABAE, collision rate and mean time to first success as a table. Every
 robustness scenario of the env is a flag (``--target-spin 0.1``, ``--wheel-capacity 3`` ...).
 The run is deterministic for a given seed and number of envs (environment i is seeded with
 seed + i; each env runs a fixed share of the episodes), up to RRT* paths planned under a time
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from dataclasses import fields
 from pathlib import Path
@@ -146,6 +148,23 @@ def load_model(path: Path):
         raise ValueError(f"--model {path}: not a DualPPO model saved by this package ({type(e).__name__}: {e})") from None
 
 
+def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] = None) -> Path:
+    """``folder/algo/env_id_<exp_id>/env_id.zip`` as rl-zoo3 writes it; the latest experiment if
+    ``exp_id`` is None."""
+    base = Path(folder) / algo
+    pattern = re.compile(rf"^{re.escape(env_id)}_(\d+)$")
+    runs = sorted((int(m.group(1)), p) for p in base.glob(f"{env_id}_*") if (m := pattern.match(p.name)))
+    if exp_id is not None:
+        runs = [r for r in runs if r[0] == exp_id]
+    if not runs:
+        what = f"experiment {exp_id}" if exp_id is not None else "experiment"
+        raise ValueError(f"--folder {folder}: no {what} of {algo} on {env_id} under {base}")
+    path = runs[-1][1] / f"{env_id}.zip"
+    if not path.exists():
+        raise ValueError(f"--folder {folder}: {path} does not exist (did the run finish?)")
+    return path
+
+
 def evaluate_model(
     model, episodes: int = 1000, seed: int = 0, n_envs: int = 1, env_kwargs: Optional[Dict[str, Any]] = None,
     deterministic: bool = True, progress: bool = False,
@@ -191,6 +210,10 @@ def main(argv=None) -> int:
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--expert", action="store_true", help="evaluate the RRT*+PID baseline (the paper's prior policy)")
     what.add_argument("--model", type=Path, help="evaluate a saved model (DualPPO .zip)")
+    what.add_argument("--folder", type=Path, help="evaluate the model of an rl-zoo3 log folder (with --algo, --env, --exp-id)")
+    parser.add_argument("--algo", default="dualppo")
+    parser.add_argument("--env", default="SpaceManipulator-v0")
+    parser.add_argument("--exp-id", type=int, default=None, help="rl-zoo3 experiment number (default: the latest)")
     parser.add_argument("--episodes", type=int, default=1000, help="evaluation episodes (default 1000, the paper's N_e)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--n-envs", type=int, default=1, help="parallel environments (subprocesses when > 1)")
@@ -211,6 +234,8 @@ def main(argv=None) -> int:
                                      {"planning_time": args.planning_time, "seed": args.seed}, progress=not args.no_progress)
             title = "RRT*+PID"
         else:
+            if args.folder is not None:
+                args.model = find_zoo_model(args.folder, args.algo, args.env, args.exp_id)
             model = load_model(args.model)
             result = evaluate_model(model, args.episodes, args.seed, args.n_envs, env_kwargs,
                                     deterministic=not args.stochastic, progress=not args.no_progress)

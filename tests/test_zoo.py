@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from sb3_dacmp import DualPPO
-from sb3_dacmp.enjoy import find_zoo_model
+from sb3_dacmp.evaluate import find_zoo_model
 from sb3_dacmp.enjoy import main as enjoy_main
 
 ROOT = Path(__file__).resolve().parents[1]
