@@ -6,8 +6,9 @@ backend at batch 1, 16, 64, 256 (random actions, resets included), with the rati
 PyBullet and the geometry collision checker; (3) a profile of full DualPPO training iterations
 of the paper's size (C = 80 000 transitions from 64 envs, minibatch 8 000, 9 epochs, paper
 networks, TESG guidance with the RRT*+PID expert) split into simulation, policy inference,
-expert, relabelling (not implemented yet: 0) and gradient steps; and the projected wall-clock
-of a paper-scale run (150 iterations = 12 M steps). ``--quick`` shrinks every count (a smoke test).
+expert, hindsight relabelling and gradient steps (during the first 15 updates, when guidance and
+relabelling are both on, i.e. the most expensive ones); and the projected wall-clock of a
+paper-scale run (150 iterations = 12 M steps, guidance for 15 and relabelling for 70 of them). ``--quick`` shrinks every count (a smoke test).
 """
 
 from __future__ import annotations
@@ -105,15 +106,17 @@ def main(argv=None) -> int:
     prof = training_profile(1 if q else args.iterations, n_envs, n_steps, batch)
     c = n_envs * n_steps
     print(f"DualPPO iteration, C = {c} transitions ({n_envs} envs x {n_steps} steps), minibatch {batch}, 9 epochs:")
-    other = prof["total_s"] - prof["rollout_env_s"] - prof["rollout_inference_s"] - prof["rollout_expert_s"] - prof["update_s"]
+    relabel = prof.get("rollout_relabel_s", 0.0)
+    other = prof["total_s"] - prof["rollout_env_s"] - prof["rollout_inference_s"] - prof["rollout_expert_s"] - prof["update_s"] - relabel
     for label, key in (("simulation (env.step)", "rollout_env_s"), ("policy inference", "rollout_inference_s"),
                        ("expert (plans + actions)", "rollout_expert_s"), ("gradient steps (both agents)", "update_s")):
         print(f"  {label:<30}{prof[key]:>8.1f} s  ({prof[key] / prof['total_s']:.0%})")
-    print(f"  {'relabelling':<30}{0.0:>8.1f} s  (not implemented yet)")
+    print(f"  {'relabelling (not in gradient)':<30}{relabel:>8.1f} s  ({relabel / prof['total_s']:.0%})")
     print(f"  {'other (buffers, logging)':<30}{other:>8.1f} s  ({other / prof['total_s']:.0%})")
     print(f"  {'total per iteration':<30}{prof['total_s']:>8.1f} s")
     paper_iters = 2.4e5 * 50 / c
-    print(f"projected paper-scale run ({paper_iters:.0f} iterations, 12 M steps): {paper_iters * prof['total_s'] / 60:.0f} min")
+    print(f"upper bound of a paper-scale run ({paper_iters:.0f} iterations, 12 M steps, all at this cost): "
+          f"{paper_iters * prof['total_s'] / 60:.0f} min")
     return 0
 
 

@@ -32,6 +32,7 @@ from stable_baselines3.common.utils import FloatSchedule, explained_variance, sa
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped, unwrap_vec_normalize
 from torch.nn import functional as F
 
+from .buffers import HindsightRecorder, hindsight_samples
 from .experts.base import ExpertPolicy, make_expert
 from .guidance import Guidance, GuidanceSchedule
 from .policies import DualAgentPolicy
@@ -265,7 +266,10 @@ class DualPPO(OnPolicyAlgorithm):
             self._expert_infos = [dict(i) for i in self._base_env().reset_infos]
             self._reset_expert(range(self.n_envs), self._expert_infos)
         her = self.relabeller is not None and k < self.her_updates
-        record = self._start_recording(n_rollout_steps) if her else None
+        record = None
+        if her:
+            agent = self.relabeller.agent
+            record = HindsightRecorder(self.relabeller, n_rollout_steps, self.n_envs, self.observation_space[agent].shape[0])
         self._her_data = None
         expert_share, episodes, terms = [], [], {}
         timer = {"inference": 0.0, "expert": 0.0, "env": 0.0}
@@ -299,7 +303,7 @@ class DualPPO(OnPolicyAlgorithm):
             new_obs, _, dones, infos = env.step(env_actions)
             timer["env"] += time.perf_counter() - t2
             if record is not None:
-                self._record_step(record, n_steps, raw, infos, dones)
+                record.record(n_steps, raw, self._last_episode_starts, infos, dones)
             self.num_timesteps += self.n_envs
             callback.update_locals(locals())
             if not callback.on_step():
@@ -343,7 +347,9 @@ class DualPPO(OnPolicyAlgorithm):
                 rollout_buffer[a].compute_returns_and_advantage(last_values=self.policy.predict_values(a, last[a]), dones=dones)
         if record is not None:
             t4 = time.perf_counter()
-            self._her_data = self._relabel(record, rollout_buffer[self.relabeller.agent])
+            agent = self.relabeller.agent
+            replays = record.relabelled_episodes(rollout_buffer[agent].actions)
+            self._her_data = hindsight_samples(replays, self.policy, agent, self.gamma, self.gae_lambda, self.device)
             timer["relabel"] = time.perf_counter() - t4
             n_her = 0 if self._her_data is None else len(self._her_data["actions"])
             self.logger.record("her/episodes", 0 if self._her_data is None else self._her_data["episodes"])
@@ -372,86 +378,6 @@ class DualPPO(OnPolicyAlgorithm):
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
-
-    # ==========================================================================================
-    # hindsight relabelling
-    # ==========================================================================================
-    def _start_recording(self, n_rollout_steps: int) -> Dict[str, Any]:
-        agent = self.relabeller.agent
-        dim = self.observation_space[agent].shape[0]
-        return {
-            "obs": np.zeros((n_rollout_steps, self.n_envs, dim), np.float32),
-            "starts": np.zeros((n_rollout_steps, self.n_envs), bool),
-            "infos": {key: [] for key in self.relabeller.info_keys},
-            "ends": {},  # (step, env) -> (raw terminal observation, truncated?)
-        }
-
-    def _record_step(self, record: Dict[str, Any], t: int, raw_obs, infos, dones) -> None:
-        agent = self.relabeller.agent
-        record["obs"][t] = raw_obs[agent]
-        record["starts"][t] = self._last_episode_starts
-        for key, rows in record["infos"].items():
-            rows.append(np.stack([np.asarray(info[key]) for info in infos]))
-        for i in np.flatnonzero(dones):
-            term = infos[i].get("terminal_observation")
-            if term is not None:
-                record["ends"][(t, int(i))] = (np.asarray(term[agent], np.float32), bool(infos[i].get("TimeLimit.truncated", False)))
-
-    def _relabel(self, record: Dict[str, Any], buf: RolloutBuffer) -> Optional[Dict[str, Any]]:
-        """Relabelled copies of the rollout's complete episodes, with values, log-probabilities
-        (under the current policy), GAE advantages and returns, ready to join the buffer."""
-        agent = self.relabeller.agent
-        infos = {key: np.stack(rows) for key, rows in record["infos"].items()}
-        episodes = []  # (obs' (L+1, D), rewards' (L,), actions (L, A), truncated)
-        n_steps = record["obs"].shape[0]
-        for i in range(self.n_envs):
-            start = None
-            for t in range(n_steps):
-                if record["starts"][t, i]:
-                    start = t
-                end = record["ends"].get((t, i))
-                if end is None:
-                    continue
-                if start is not None:  # the episode began inside this rollout
-                    obs = np.concatenate([record["obs"][start : t + 1, i], end[0][None]])
-                    out = self.relabeller.relabel(obs, {key: v[start : t + 1, i] for key, v in infos.items()})
-                    if out is not None:
-                        episodes.append((out[0], out[1], buf.actions[start : t + 1, i], end[1]))
-                start = None
-        if not episodes:
-            return None
-        lengths = [len(e[1]) for e in episodes]
-        obs_all = self.policy.agent_obs({agent: np.concatenate([e[0] for e in episodes])})[agent]
-        with th.no_grad():
-            values_all = self.policy.predict_values(agent, obs_all).flatten().cpu().numpy()
-        keep = np.concatenate([np.r_[np.ones(n, bool), False] for n in lengths])  # drop terminal observations
-        actions = th.as_tensor(np.concatenate([e[2] for e in episodes]), device=self.device).float()
-        with th.no_grad():
-            _, log_prob, _ = self.policy.evaluate_actions(agent, obs_all[th.as_tensor(keep)], actions)
-        advantages, offset = [], 0
-        for (obs, rewards, _, truncated), n in zip(episodes, lengths):
-            v = values_all[offset : offset + n + 1]
-            offset += n + 1
-            r = rewards.astype(np.float64)
-            next_v = np.r_[v[1:n], v[n] if truncated else 0.0]  # a timeout bootstraps from its own critic
-            delta = r + self.gamma * next_v - v[:n]
-            adv, acc = np.zeros(n), 0.0
-            for t in range(n - 1, -1, -1):
-                acc = delta[t] + self.gamma * self.gae_lambda * acc
-                adv[t] = acc
-            advantages.append(adv)
-        adv = np.concatenate(advantages)
-        values = values_all[keep]
-        as_t = lambda x: th.as_tensor(np.asarray(x, np.float32), device=self.device)  # noqa: E731
-        return {
-            "observations": obs_all[th.as_tensor(keep)],
-            "actions": actions,
-            "old_values": as_t(values),
-            "old_log_prob": log_prob.flatten(),
-            "advantages": as_t(adv),
-            "returns": as_t(adv + values),
-            "episodes": len(episodes),
-        }
 
     # ==========================================================================================
     def train(self) -> None:
