@@ -193,7 +193,7 @@ class DualPPO(OnPolicyAlgorithm):
                 # a user's script); guided learning asks for it (load(..., expert=...)).
                 warnings.warn(f"the saved expert could not be rebuilt ({e}); pass load(..., expert=...) to continue guided learning")
                 self.expert = None
-            unknown = [a for a in self.expert.agents if a not in self.agents]
+            unknown = [a for a in (self.expert.agents if self.expert is not None else ()) if a not in self.agents]
             if unknown:
                 raise ValueError(f"the expert acts for {unknown}, which the env's action space does not have")
         self._guidance_rng = np.random.default_rng(self.seed)

@@ -159,3 +159,20 @@ def test_bus_mass_variation_agrees_between_backends():
         env.close()
     r = quat_to_matrix(infos["pybullet"]["base_quat"]).T @ quat_to_matrix(infos["momentum"]["base_quat"])
     assert rotation_angle(r) < 0.002 and infos["momentum"]["e_att"] > 0.01
+
+
+def test_momentum_env_renders_its_state_like_the_pybullet_env():
+    frames = {}
+    for backend in ("pybullet", "momentum"):
+        env = SpaceManipulatorEnv(backend=backend, render_mode="rgb_array", render_size=(96, 72))
+        env.reset(seed=2)
+        first = env.render()
+        for t in range(10):
+            info = env.step({"manipulator": np.array([0.3, -0.3, 0.3, 0.3, 0.3, 0.3]), "base": np.zeros(3)})[4]
+            assert not info["collision"]  # the backends agree only without contact forces
+        frames[backend] = (first, env.render())
+        env.close()
+    (pb0, pb1), (mo0, mo1) = frames["pybullet"], frames["momentum"]
+    moved = np.abs(mo1.astype(int) - mo0.astype(int)).mean()
+    assert moved > 1.0  # the picture follows the arm
+    assert np.abs(mo1.astype(int) - pb1.astype(int)).mean() < 0.1 * moved  # and shows the same state

@@ -254,3 +254,60 @@ def test_her_updates_and_relabeller_are_validated():
         make_model(her_updates=-1)
     with pytest.raises(ValueError, match="relabeller"):
         make_model(relabeller=42)
+
+
+@pytest.mark.parametrize("vec", ["dummy", "subproc", "vecnormalize"])
+def test_learns_on_sb3_vector_envs_of_the_gym_env(vec):
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+
+    import envs  # noqa: F401
+
+    cls = SubprocVecEnv if vec == "subproc" else DummyVecEnv
+    kwargs = {"start_method": "fork"} if vec == "subproc" else {}
+    venv = make_vec_env("SpaceManipulator-v0", n_envs=2, seed=0, vec_env_cls=cls, vec_env_kwargs=kwargs,
+                        env_kwargs={"backend": "momentum", "episode_steps": 10})
+    if vec == "vecnormalize":
+        venv = VecNormalize(venv)
+    args = dict(n_steps=10, batch_size=20, n_epochs=1, expert=FAST_EXPERT, policy_kwargs=TINY, seed=0)
+    if vec == "vecnormalize":
+        with pytest.warns(UserWarning, match="relabelling needs raw observations"):
+            model = DualPPO("DualAgentPolicy", venv, **args)
+        assert model.relabeller is None
+    else:
+        model = DualPPO("DualAgentPolicy", venv, **args)
+        assert model.relabeller is not None  # found through get_attr on the wrapped gym env
+    model.learn(40)
+    assert model.num_timesteps == 40 and model.n_updates_done == 2
+    venv.close()
+
+
+class HoldStill(ExpertPolicy):
+    """An expert defined in a test module: zero joint velocities and zero torque."""
+
+    agents = ("manipulator", "base")
+
+    def _reset(self, env_index, info):
+        pass
+
+    def _act(self, infos):
+        return {"manipulator": np.zeros((self.n_envs, 6)), "base": np.zeros((self.n_envs, 3))}
+
+
+def test_load_with_an_expert_that_cannot_be_rebuilt(tmp_path):
+    model = make_model(n_envs=2, expert=HoldStill(2))
+    model.learn(40)
+    model.save(tmp_path / "m.zip")
+    model.expert_config = {"class": "no_such_module.Expert", "kwargs": {}}
+    model.save(tmp_path / "broken.zip")
+    env = SpaceManipulatorVecEnv(2, episode_steps=10)
+    with pytest.warns(UserWarning, match="could not be rebuilt"):
+        loaded = DualPPO.load(tmp_path / "broken.zip", env=env)
+    loaded.predict(env.reset())  # predicting needs no expert
+    with pytest.raises(RuntimeError, match="expert="):
+        loaded.learn(40, reset_num_timesteps=False)
+    again = DualPPO.load(tmp_path / "broken.zip", env=env, expert=HoldStill(2))
+    again.learn(40, reset_num_timesteps=False)
+    assert again.n_updates_done == 2 and again.expert_config["class"].endswith("HoldStill")
+    with pytest.raises(ValueError, match="ExpertPolicy instance"):
+        DualPPO.load(tmp_path / "m.zip", env=env, expert="sb3_dacmp.experts.paper_prior")

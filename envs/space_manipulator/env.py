@@ -117,8 +117,6 @@ class SpaceManipulatorEnv(gym.Env):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorEnv")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        if render_mode is not None and backend != "pybullet":
-            raise ValueError("rendering needs backend='pybullet'")
         self.render_mode = render_mode
         self.render_size = tuple(render_size)
         self.backend_name = backend
@@ -128,6 +126,7 @@ class SpaceManipulatorEnv(gym.Env):
         )
         self.observation_space, self.action_space = make_spaces()
         self._marker = None
+        self._render_sim = None  # the PyBullet sim that draws the state (its own one for other backends)
 
     # Convenient views of the core.
     @property
@@ -157,11 +156,22 @@ class SpaceManipulatorEnv(gym.Env):
         self.core.reset_env(0, self.np_random, options)
         self.core.refresh(np.array([0]))
         if self.render_mode == "rgb_array":
+            sim = self._renderer()
             pos = self.core.target_pos0[0]
             if self._marker is None:
-                self._marker = self.sim.add_marker(pos, self.core.target_rot0[0])
-            self.sim.move_marker(self._marker, pos)
+                self._marker = sim.add_marker(pos, self.core.target_rot0[0])
+            sim.move_marker(self._marker, pos)
         return self.core.observation(0), self.core.infos()[0]
+
+    def _renderer(self):
+        if self._render_sim is None:
+            if self.backend_name == "pybullet":
+                self._render_sim = self.sim
+            else:  # another backend: a PyBullet client used only to draw its state
+                from .robot import SpaceRobotSim
+
+                self._render_sim = SpaceRobotSim()
+        return self._render_sim
 
     def step(self, action: Mapping[str, np.ndarray]):
         if not self.core.started[0]:
@@ -173,10 +183,16 @@ class SpaceManipulatorEnv(gym.Env):
     def render(self) -> Optional[np.ndarray]:
         if self.render_mode != "rgb_array":
             return None
-        return self.sim.render(*self.render_size)
+        sim = self._renderer()
+        if self.backend_name != "pybullet":
+            s = self.core.state
+            sim.set_pose(s["bus_pos"][0], s["bus_quat"][0], s["q"][0])
+        return sim.render(*self.render_size)
 
     def close(self) -> None:
         self._backend.close()
+        if self._render_sim is not None and self.backend_name != "pybullet":
+            self._render_sim.close()
 
     @staticmethod
     def compute_manipulator_reward(*args, **kwargs):

@@ -148,6 +148,14 @@ class SpaceRobotSim:
         for j, q in zip(self.joint_indices, joint_angles):
             c.resetJointState(self.body, j, float(q), 0.0)
 
+    def set_pose(self, bus_pos: Sequence[float], bus_quat: Sequence[float], joint_angles: Sequence[float]) -> None:
+        """Place the system at a configuration, at rest (to draw another backend's state)."""
+        c = self.client
+        c.resetBasePositionAndOrientation(self.body, list(map(float, bus_pos)), list(map(float, bus_quat)))
+        c.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0])
+        for j, q in zip(self.joint_indices, joint_angles):
+            c.resetJointState(self.body, j, float(q), 0.0)
+
     # ---------------------------------------------------------------------------------------
     def step(self, joint_velocities: np.ndarray, bus_torques: np.ndarray) -> np.ndarray:
         """Advance one control step.
