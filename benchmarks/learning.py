@@ -28,11 +28,14 @@ RESULTS = Path("benchmarks/results")
 
 
 class CurveCallback(BaseCallback):
-    """Collects the rollout episodes' metrics at the end of each rollout."""
+    """Per update: the rollout episodes' metrics (at the end of each rollout), then — once the
+    update is done, i.e. at the start of the next rollout and at the end — a checkpoint, the
+    periodic deterministic evaluation and the CSV."""
 
-    def __init__(self):
+    def __init__(self, rows, args, ckpt: Path, curve_path: Path, t0: float):
         super().__init__()
-        self.rows = []
+        self.rows, self.args, self.ckpt, self.curve_path, self.t0 = rows, args, ckpt, curve_path, t0
+        self.pending = None
 
     def _on_step(self) -> bool:
         return True
@@ -43,8 +46,36 @@ class CurveCallback(BaseCallback):
             row = {"update": self.model.n_updates_done, "timesteps": self.model.num_timesteps}
             for key, field in (("ASR", "success"), ("ABAE", "abae"), ("APE", "ape"), ("AOE", "aoe")):
                 row[key] = float(np.mean([e[field] for e in eps]))
-            row["expert_fraction"] = self.model.logger.name_to_value.get("guidance/expert_fraction", 0.0)
-            self.rows.append(row)
+            row["expert_fraction"] = self.model.rollout_stats["expert_fraction"]
+            row["her_episodes"] = self.model.rollout_stats["her_episodes"]
+            self.pending = row
+
+    def _on_rollout_start(self) -> None:
+        self._finish_update()
+
+    def _on_training_end(self) -> None:
+        self._finish_update()
+
+    def _finish_update(self) -> None:
+        row, self.pending = self.pending, None
+        if row is None:
+            return
+        args, model = self.args, self.model
+        model.save(self.ckpt)
+        if args.eval_every and model.n_updates_done % args.eval_every == 0:
+            ev = evaluate_model(model, args.curve_episodes, seed=777, n_envs=min(64, args.curve_episodes), env_kwargs={"backend": "momentum"})
+            for key in ("ASR", "ABAE", "APE", "AOE"):
+                row[f"eval_{key}"] = ev[key]
+                model.logger.record(f"eval/{key}", ev[key])
+        self.rows.append(row)
+        with self.curve_path.open("w", newline="") as f:
+            fields = list(dict.fromkeys(k for r in self.rows for k in r))
+            w = csv.DictWriter(f, fieldnames=fields, restval="")
+            w.writeheader()
+            w.writerows(self.rows)
+        ev = f" | eval ASR {row['eval_ASR']:.3f} APE {row['eval_APE']:.4f} AOE {row['eval_AOE']:.4f}" if "eval_ASR" in row else ""
+        print(f"update {model.n_updates_done}: ASR {row['ASR']:.3f} ABAE {row['ABAE']:.4f} APE {row['APE']:.4f} "
+              f"AOE {row['AOE']:.4f}{ev} ({time.time() - self.t0:.0f} s)", flush=True)
 
 
 def main(argv=None) -> int:
@@ -54,6 +85,8 @@ def main(argv=None) -> int:
     parser.add_argument("--guidance", choices=("tesg", "linear", "none"), default="tesg")
     parser.add_argument("--her-updates", type=int, default=70, help="updates with hindsight relabelling (paper 70)")
     parser.add_argument("--n-envs", type=int, default=64)
+    parser.add_argument("--n-steps", type=int, default=None, help="steps per env per update (default 80 000 / n-envs)")
+    parser.add_argument("--batch-size", type=int, default=8000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=1000)
     parser.add_argument("--eval-every", type=int, default=5, help="deterministic evaluation every N updates (0: never)")
@@ -63,7 +96,7 @@ def main(argv=None) -> int:
     RESULTS.mkdir(parents=True, exist_ok=True)
     run_dir = Path("runs") / args.name
     run_dir.mkdir(parents=True, exist_ok=True)
-    n_steps = 80_000 // args.n_envs
+    n_steps = args.n_steps or 80_000 // args.n_envs
     venv = SpaceManipulatorVecEnv(args.n_envs)
     ckpt = run_dir / "model.zip"
     curve_path = RESULTS / f"{args.name}_curve.csv"
@@ -74,30 +107,15 @@ def main(argv=None) -> int:
             rows = list(csv.DictReader(curve_path.open()))
     else:
         expert = {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}} if args.guidance != "none" else None
-        model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=8000, n_epochs=9, guidance=args.guidance,
+        model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance,
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"))
-    cb = CurveCallback()
     t0 = time.time()
-    while model.n_updates_done < args.iterations:
-        model.learn(n_steps * args.n_envs, callback=cb, reset_num_timesteps=False, tb_log_name="dualppo")
-        if args.eval_every and model.n_updates_done % args.eval_every == 0:
-            ev = evaluate_model(model, args.curve_episodes, seed=777, n_envs=64, env_kwargs={"backend": "momentum"})
-            for key in ("ASR", "ABAE", "APE", "AOE"):
-                cb.rows[-1][f"eval_{key}"] = ev[key]
-        rows += cb.rows
-        cb.rows = []
-        model.save(ckpt)
-        with curve_path.open("w", newline="") as f:
-            fields = list(dict.fromkeys(k for r in rows for k in r))
-            w = csv.DictWriter(f, fieldnames=fields, restval="")
-            w.writeheader()
-            w.writerows(rows)
-        last = rows[-1]
-        ev = f" | eval ASR {float(last['eval_ASR']):.3f} APE {float(last['eval_APE']):.4f}" if last.get("eval_ASR", "") != "" else ""
-        print(f"update {model.n_updates_done}: ASR {float(last['ASR']):.3f} ABAE {float(last['ABAE']):.4f} "
-              f"APE {float(last['APE']):.4f} AOE {float(last['AOE']):.4f}{ev} ({time.time() - t0:.0f} s)", flush=True)
+    cb = CurveCallback(rows, args, ckpt, curve_path, t0)
+    remaining = (args.iterations - model.n_updates_done) * n_steps * args.n_envs
+    if remaining > 0:  # one learn() call: SB3's logger and progress bookkeeping stay whole
+        model.learn(remaining, callback=cb, reset_num_timesteps=not args.resume, tb_log_name="dualppo")
     if args.eval_episodes:
-        res = evaluate_model(model, args.eval_episodes, seed=12345, n_envs=2, env_kwargs={"backend": "pybullet"})
+        res = evaluate_model(model, args.eval_episodes, seed=0, n_envs=2, env_kwargs={"backend": "pybullet"})
         res.pop("per_episode")
         res["config"].update(name=args.name, guidance=args.guidance, updates=model.n_updates_done,
                              timesteps=int(model.num_timesteps))

@@ -462,4 +462,7 @@ class DualPPO(OnPolicyAlgorithm):
               reset_num_timesteps: bool = True, progress_bar: bool = False):
         if reset_num_timesteps or self._last_obs is None:  # the env is reset: episodes start anew
             self._expert_infos = None
-        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+        super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+        if log_interval is not None and self.logger.name_to_value:  # SB3 dumps before train(): flush the last update's train/*
+            self.logger.dump(step=self.num_timesteps)
+        return self

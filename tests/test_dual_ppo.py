@@ -311,3 +311,13 @@ def test_load_with_an_expert_that_cannot_be_rebuilt(tmp_path):
     assert again.n_updates_done == 2 and again.expert_config["class"].endswith("HoldStill")
     with pytest.raises(ValueError, match="ExpertPolicy instance"):
         DualPPO.load(tmp_path / "m.zip", env=env, expert="sb3_dacmp.experts.paper_prior")
+
+
+def test_train_metrics_of_the_last_update_reach_tensorboard(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    model = make_model(tensorboard_log=str(tmp_path))
+    model.learn(80)  # one rollout, one update: SB3 alone would never dump its train/* values
+    acc = EventAccumulator(str(next(p for p in tmp_path.iterdir() if p.is_dir())))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("train/manipulator/policy_loss")] == [80]
