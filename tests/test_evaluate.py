@@ -34,3 +34,26 @@ def test_bad_flags_get_a_clear_error(capsys):
     assert "obs_delay must be in [0.0, 1.0]" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         evaluate.main(["--episodes", "1"])  # neither --expert nor a model
+
+
+def test_evaluate_a_saved_model_and_reject_bad_model_files(tmp_path, capsys):
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2, episode_steps=10), n_steps=10, batch_size=20,
+                    guidance="none", policy_kwargs=dict(net_arch=[8]), seed=0)
+    path = tmp_path / "m.zip"
+    model.save(path)
+    args = ["--model", str(path), "--episodes", "3", "--episode-steps", "10", "--backend", "momentum", "--no-progress"]
+    assert evaluate.main(args + ["--json", str(tmp_path / "a.json")]) == 0
+    assert evaluate.main(args + ["--json", str(tmp_path / "b.json")]) == 0
+    a, b = (json.loads((tmp_path / f"{n}.json").read_text()) for n in "ab")
+    assert a["per_episode"] == b["per_episode"] and a["config"]["policy"] == "DualPPO"  # same seed, same result
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        evaluate.main(["--model", str(tmp_path / "missing.zip"), "--episodes", "1"])
+    assert "--model" in capsys.readouterr().err
+    (tmp_path / "junk.zip").write_text("not a model")
+    with pytest.raises(SystemExit):
+        evaluate.main(["--model", str(tmp_path / "junk.zip"), "--episodes", "1"])
+    assert "not a DualPPO model" in capsys.readouterr().err
