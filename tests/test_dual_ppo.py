@@ -321,3 +321,17 @@ def test_train_metrics_of_the_last_update_reach_tensorboard(tmp_path):
     acc = EventAccumulator(str(next(p for p in tmp_path.iterdir() if p.is_dir())))
     acc.Reload()
     assert [e.step for e in acc.Scalars("train/manipulator/policy_loss")] == [80]
+
+
+def test_paper_metrics_callback_logs_periodic_evaluations(tmp_path):
+    from sb3_dacmp.callbacks import PaperMetricsCallback
+
+    model = make_model(n_envs=2, n_steps=10, batch_size=20)
+    cb = PaperMetricsCallback(eval_every=2, episodes=4, env_kwargs={"backend": "momentum", "episode_steps": 10},
+                              best_model_path=str(tmp_path / "best.zip"))
+    model.learn(100, callback=cb)  # 5 updates: evaluations after updates 2 and 4
+    assert [r["update"] for r in cb.history] == [2, 4]
+    assert all(0.0 <= r["ASR"] <= 1.0 and r["APE"] > 0 for r in cb.history)
+    assert (tmp_path / "best.zip").exists()
+    with pytest.raises(ValueError, match="eval_every"):
+        PaperMetricsCallback(eval_every=0)

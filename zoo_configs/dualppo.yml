@@ -26,3 +26,8 @@ SpaceManipulator-v0:
   policy_kwargs: "dict()"
   env_kwargs:
     backend: momentum       # the batched, validated momentum model (see README, Speed)
+  # eval/ASR, eval/APE, eval/AOE, eval/ABAE in TensorBoard every 5 updates (256 episodes)
+  callback:
+    - sb3_dacmp.callbacks.PaperMetricsCallback:
+        eval_every: 5
+        episodes: 256
