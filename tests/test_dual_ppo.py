@@ -335,3 +335,11 @@ def test_paper_metrics_callback_logs_periodic_evaluations(tmp_path):
     assert (tmp_path / "best.zip").exists()
     with pytest.raises(ValueError, match="eval_every"):
         PaperMetricsCallback(eval_every=0)
+
+
+def test_progress_bar(capsys):
+    model = make_model(n_envs=2, n_steps=10, batch_size=20)
+    model.learn(40, progress_bar=True)  # SB3's tqdm/rich bar with ETA
+    assert model.num_timesteps == 40
+    out = capsys.readouterr()
+    assert "40/40" in out.out + out.err  # the bar reached the budget
