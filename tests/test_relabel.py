@@ -71,3 +71,35 @@ def test_relabel_rejects_bad_shapes():
         r.relabel(np.zeros((3, 40)), {"joint_velocity_command": np.zeros((2, 6))})
     with pytest.raises(ValueError, match="joint_velocity_command"):
         r.relabel(np.zeros((3, 41)), {"joint_velocity_command": np.zeros((3, 6))})
+
+
+def test_collision_penalty_is_an_opt_in_term_that_relabelling_keeps():
+    from envs.space_manipulator.task import RewardConfig
+
+    def drive(env, options=None):
+        obs, _ = env.reset(seed=11, options=options)
+        manip, cmds, cols, rewards, terms = [obs["manipulator"]], [], [], [], []
+        for t in range(20):
+            obs, _, _, _, info = env.step({"manipulator": -0.6 * (np.arange(6) == 1), "base": np.zeros(3)})
+            manip.append(obs["manipulator"])
+            cmds.append(info["joint_velocity_command"])
+            cols.append(info["collision"])
+            rewards.append(info["rewards"]["manipulator"])
+            terms.append(info["reward_terms"]["manipulator"])
+        return np.array(manip), np.array(cmds), np.array(cols), np.array(rewards), terms
+
+    plain = SpaceManipulatorEnv(backend="momentum", episode_steps=20)
+    *_, plain_terms = drive(plain)
+    assert "collision" not in plain_terms[0]  # the paper's reward by default
+    env = SpaceManipulatorEnv(backend="momentum", episode_steps=20, reward_config={"k_collision": 0.5})
+    obs, cmds, cols, rewards, terms = drive(env)
+    assert cols.any() and not cols.all()  # the shoulder swings the arm through the bus (no contact forces here)
+    np.testing.assert_array_equal([t["collision"] for t in terms], -0.5 * cols)
+    relabeller = HindsightRelabeller(env.core.reward_config, workspace=(0.0, 5.0))
+    assert relabeller.info_keys == ("joint_velocity_command", "collision")
+    _, new_rewards = relabeller.relabel(obs, {"joint_velocity_command": cmds, "collision": cols})
+    goal = {"target_pos": env.origin + obs[-1, 0:3].astype(float), "target_quat": matrix_to_quat(rotation_from_rot6(obs[-1, 3:9]))}
+    *_, ref_rewards, _ = drive(env, goal)
+    np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
+    with pytest.raises(ValueError, match="unknown key"):
+        SpaceManipulatorEnv(backend="momentum", reward_config={"k_colision": 1.0})

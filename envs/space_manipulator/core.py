@@ -93,6 +93,14 @@ class SpaceManipulatorCore:
         self.control_dt = backend.control_dt
         self.episode_steps = int(episode_steps)
         self.workspace = (float(workspace[0]), float(workspace[1]))
+        if isinstance(reward_config, Mapping):  # e.g. from a YAML file
+            names = set(task.RewardConfig.__dataclass_fields__)
+            unknown = sorted(set(reward_config) - names)
+            if unknown:
+                raise ValueError(f"reward_config has unknown key(s) {unknown}; accepted keys are {sorted(names)}")
+            reward_config = task.RewardConfig(**{k: float(v) for k, v in reward_config.items()})
+        if reward_config is not None and not isinstance(reward_config, task.RewardConfig):
+            raise ValueError(f"reward_config must be a RewardConfig or a dict of its fields, got {type(reward_config).__name__}")
         self.reward_config = reward_config or task.DEFAULT_REWARD
         self.max_target_tries = int(max_target_tries)
         q0 = model.HOME_JOINT_ANGLES if initial_joint_angles is None else initial_joint_angles
@@ -280,7 +288,7 @@ class SpaceManipulatorCore:
         collision = np.array([bool(c) for c in self.collision_pairs])
 
         cfg, prev = self.reward_config, self.prev
-        terms_m = task.manipulator_reward_terms(state["e_pos"], state["e_ori"], prev["e_ori"], qdot, prev_qdot_cmd, cfg)
+        terms_m = task.manipulator_reward_terms(state["e_pos"], state["e_ori"], prev["e_ori"], qdot, prev_qdot_cmd, cfg, collision)
         terms_b = task.base_reward_terms(state["e_att"], prev["e_att"], state["euler"], prev["euler"], cfg)
         r_m, r_b = sum(terms_m.values()), sum(terms_b.values())
         ok = task.within_thresholds(state["e_pos"], state["e_ori"], state["e_att"], cfg)

@@ -61,11 +61,12 @@ class HindsightRelabeller:
     """
 
     agent = "manipulator"
-    info_keys = ("joint_velocity_command",)
 
     def __init__(self, reward_config: task.RewardConfig = task.DEFAULT_REWARD, workspace: Tuple[float, float] = (0.25, 0.65)):
         self.reward_config = reward_config
         self.workspace = (float(workspace[0]), float(workspace[1]))
+        # the collision flags too when the reward has a collision term (they do not depend on the goal)
+        self.info_keys = ("joint_velocity_command",) + (("collision",) if reward_config.k_collision else ())
 
     def in_workspace(self, pos_rel: np.ndarray) -> bool:
         """Whether a position relative to the mount lies in the upper hemisphere shell targets are drawn from."""
@@ -76,7 +77,8 @@ class HindsightRelabeller:
         """Replay one episode with its final flange pose as the goal.
 
         :param obs: raw manipulator observations ``(T + 1, 41)``, the last one terminal
-        :param infos: ``{"joint_velocity_command": (T, 6)}``, the executed commands per step
+        :param infos: ``{"joint_velocity_command": (T, 6)}``, the executed commands per step (and
+            ``"collision": (T,)`` when the reward penalises collisions)
         :return: relabelled observations ``(T + 1, 41)`` and rewards ``(T,)``, or None when the
             final pose lies outside the workspace (the episode is not replayed)
         """
@@ -101,6 +103,7 @@ class HindsightRelabeller:
         new[:, SLICES["e_pos"]] = e_pos[:, None]
         new[:, SLICES["e_ori"]] = e_ori[:, None]
         prev_cmd = np.vstack([np.zeros((1, 6)), cmd[:-1]])  # the command is zero at reset
-        terms = task.manipulator_reward_terms(e_pos[1:], e_ori[1:], e_ori[:-1], cmd, prev_cmd, self.reward_config)
+        collision = infos.get("collision")
+        terms = task.manipulator_reward_terms(e_pos[1:], e_ori[1:], e_ori[:-1], cmd, prev_cmd, self.reward_config, collision)
         rewards = sum(terms.values())
         return new.astype(np.float32), np.asarray(rewards, dtype=np.float32)

@@ -32,6 +32,10 @@ class RewardConfig:
     k_var: float = 2.5  # base attitude variation reward coefficient
     k_done_b: float = 0.2  # base completion reward coefficient
     eps_att: float = 0.05  # rad
+    # Not in the paper (its reward ignores contacts): a penalty per step in which the arm touches
+    # itself, the bus or a panel. The momentum backend has no contact forces, so without it a
+    # policy trained there may learn to pass through the bus; 0 keeps the paper's reward.
+    k_collision: float = 0.0
 
     def as_dict(self) -> Dict[str, float]:
         return asdict(self)
@@ -66,22 +70,29 @@ def attitude_error(bus_rot) -> Tuple[np.ndarray, np.ndarray]:
 # Rewards (section 3.2.3; Eqs. 11-15 for the manipulator, 16-20 for the base)
 # --------------------------------------------------------------------------------------------
 def manipulator_reward_terms(
-    e_pos, e_ori, prev_e_ori, joint_velocities, prev_joint_velocities, cfg: RewardConfig = DEFAULT_REWARD
+    e_pos, e_ori, prev_e_ori, joint_velocities, prev_joint_velocities, cfg: RewardConfig = DEFAULT_REWARD,
+    collision=None,
 ) -> Dict[str, np.ndarray]:
-    """The four terms of r^m from errors and the executed joint velocities (rad/s).
+    """The four terms of r^m from errors and the executed joint velocities (rad/s), plus a
+    ``collision`` term ``-k_collision * collision`` when ``cfg.k_collision`` is not 0.
 
     The orientation-alignment term rewards the *decrease* of the orientation error,
     ``k_aln * max(e_ori[t-1] - e_ori[t], 0)``. The paper prints ``max(|e[t-1] - e[t]|, 0)``,
     which would reward a growing error just as much; we implement the evident intent.
     """
     dq = np.abs(np.asarray(joint_velocities) - np.asarray(prev_joint_velocities))
-    return {
+    terms = {
         "pose": -(cfg.k_pos * e_pos + cfg.k_ori * e_ori),  # Eq. (12)
         "smooth": -cfg.k_smth * np.maximum(dq - cfg.delta_qdot, 0.0).sum(-1),  # Eq. (13)
         "align": cfg.k_aln * np.maximum(np.asarray(prev_e_ori) - e_ori, 0.0),  # Eq. (14), decrease
         "done": cfg.k_done_m  # Eq. (15)
         * (np.maximum((cfg.eps_pos - e_pos) / cfg.eps_pos, 0.0) + np.maximum((cfg.eps_ori - e_ori) / cfg.eps_ori, 0.0)),
     }
+    if cfg.k_collision:
+        if collision is None:
+            raise ValueError("reward_config.k_collision is set: pass the per-step collision flags")
+        terms["collision"] = -cfg.k_collision * np.asarray(collision, dtype=float)
+    return terms
 
 
 def compute_manipulator_reward(
