@@ -1,4 +1,4 @@
-"""Learning benchmark: ``python -m benchmarks.learning --name dacmp --iterations 40 [--guidance none] [--resume]``.
+"""Learning benchmark: ``python -m benchmarks.learning --name dacmp --iterations 100 [--guidance none] [--resume]``.
 
 Trains DualPPO with the paper's hyperparameters (C = 80 000 from 64 momentum-backend envs,
 minibatch 8 000, 9 epochs, gamma 0.96, lambda 0.95, clip 0.1, paper networks and learning rates,
@@ -6,7 +6,8 @@ TESG with k_g = 15 and the RRT*+PID expert) for a given number of updates, write
 curve (ASR, ABAE, APE, AOE of the rollout episodes per update) to
 ``benchmarks/results/<name>_curve.csv``, checkpoints to ``runs/<name>/`` every update (``--resume``
 continues from there), and finally evaluates the deterministic policy over ``--eval-episodes``
-episodes on the PyBullet env (``<name>_eval.json``).
+episodes on the PyBullet env (``<name>_eval.json``). ``--from-model M --k-collision 0.5`` fine-tunes a
+saved model with the opt-in collision penalty of the manipulator reward.
 """
 
 from __future__ import annotations
@@ -84,6 +85,8 @@ def main(argv=None) -> int:
     parser.add_argument("--iterations", type=int, default=40, help="updates (each C = 80 000 transitions)")
     parser.add_argument("--guidance", choices=("tesg", "linear", "none"), default="tesg")
     parser.add_argument("--her-updates", type=int, default=70, help="updates with hindsight relabelling (paper 70)")
+    parser.add_argument("--k-collision", type=float, default=0.0, help="collision penalty of the manipulator reward (0: the paper's reward)")
+    parser.add_argument("--from-model", type=Path, default=None, help="start from this saved model (fine-tuning) instead of from scratch")
     parser.add_argument("--n-envs", type=int, default=64)
     parser.add_argument("--n-steps", type=int, default=None, help="steps per env per update (default 80 000 / n-envs)")
     parser.add_argument("--batch-size", type=int, default=8000)
@@ -97,12 +100,13 @@ def main(argv=None) -> int:
     run_dir = Path("runs") / args.name
     run_dir.mkdir(parents=True, exist_ok=True)
     n_steps = args.n_steps or 80_000 // args.n_envs
-    venv = SpaceManipulatorVecEnv(args.n_envs)
+    venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision})
     ckpt = run_dir / "model.zip"
     curve_path = RESULTS / f"{args.name}_curve.csv"
     rows = []
-    if args.resume and ckpt.exists():
-        model = DualPPO.load(ckpt, env=venv, device="cpu")
+    if args.resume and ckpt.exists() or args.from_model is not None:
+        model = DualPPO.load(ckpt if args.resume and ckpt.exists() else args.from_model, env=venv, device="cpu")
+        args.resume = True
         if curve_path.exists():
             rows = list(csv.DictReader(curve_path.open()))
     else:
