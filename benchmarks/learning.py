@@ -18,7 +18,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
@@ -42,14 +41,10 @@ class CurveCallback(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
-        eps = self.locals.get("episodes") or []
-        if eps:
-            row = {"update": self.model.n_updates_done, "timesteps": self.model.num_timesteps}
-            for key, field in (("ASR", "success"), ("ABAE", "abae"), ("APE", "ape"), ("AOE", "aoe")):
-                row[key] = float(np.mean([e[field] for e in eps]))
-            row["expert_fraction"] = self.model.rollout_stats["expert_fraction"]
-            row["her_episodes"] = self.model.rollout_stats["her_episodes"]
-            self.pending = row
+        stats = self.model.rollout_stats
+        if stats["episodes"]:
+            self.pending = {"update": self.model.n_updates_done, "timesteps": self.model.num_timesteps,
+                            **{key: stats[key] for key in ("ASR", "ABAE", "APE", "AOE", "expert_fraction", "her_episodes")}}
 
     def _on_rollout_start(self) -> None:
         self._finish_update()

@@ -202,7 +202,7 @@ class DualPPO(OnPolicyAlgorithm):
         self._her_data: Optional[Dict[str, th.Tensor]] = None
 
     def _make_relabeller(self):
-        arg = getattr(self, "_relabeller_arg", "auto")
+        arg = self._relabeller_arg
         if arg != "auto":
             rel = arg
         elif self.env is None:
@@ -265,9 +265,8 @@ class DualPPO(OnPolicyAlgorithm):
         if self._expert_infos is None:  # first rollout after reset(): episodes just started
             self._expert_infos = [dict(i) for i in self._base_env().reset_infos]
             self._reset_expert(range(self.n_envs), self._expert_infos)
-        her = self.relabeller is not None and k < self.her_updates
         record = None
-        if her:
+        if self.relabeller is not None and k < self.her_updates:
             agent = self.relabeller.agent
             record = HindsightRecorder(self.relabeller, n_rollout_steps, self.n_envs, self.observation_space[agent].shape[0])
         self._her_data = None
@@ -351,28 +350,29 @@ class DualPPO(OnPolicyAlgorithm):
             replays = record.relabelled_episodes(rollout_buffer[agent].actions)
             self._her_data = hindsight_samples(replays, self.policy, agent, self.gamma, self.gae_lambda, self.device)
             timer["relabel"] = time.perf_counter() - t4
-            n_her = 0 if self._her_data is None else len(self._her_data["actions"])
-            self.logger.record("her/episodes", 0 if self._her_data is None else self._her_data["episodes"])
-            self.logger.record("her/transitions", n_her)
+        her = self._her_data or {"episodes": 0, "actions": ()}
         # the latest rollout's guidance and episode statistics, also after the logger has dumped them
         self.rollout_stats = {
             "update": k,
             "p": self.guidance.schedule(k) if self.guidance_mode != "none" else 1.0,
             "expert_fraction": float(np.mean(expert_share)),
             "episodes": len(episodes),
-            "her_episodes": 0 if self._her_data is None else self._her_data["episodes"],
+            "her_episodes": her["episodes"],
         }
         if episodes:
             self.rollout_stats.update({key: float(np.mean([e[field] for e in episodes])) for key, field in METRIC_KEYS})
+            self.rollout_stats["collision_rate"] = float(np.mean([e["collision"] for e in episodes]))
+        if record is not None:
+            self.logger.record("her/episodes", her["episodes"])
+            self.logger.record("her/transitions", len(her["actions"]))
         self.logger.record("guidance/p", self.rollout_stats["p"])
         self.logger.record("guidance/expert_fraction", self.rollout_stats["expert_fraction"])
         self.timings = {f"rollout_{k}_s": v for k, v in timer.items()}
         for name, v in timer.items():
             self.logger.record(f"time/{name}_s", v)
         if episodes:
-            for key, field in METRIC_KEYS:
-                self.logger.record(f"rollout/{key}", float(np.mean([e[field] for e in episodes])))
-            self.logger.record("rollout/collision_rate", float(np.mean([e["collision"] for e in episodes])))
+            for key in [key for key, _ in METRIC_KEYS] + ["collision_rate"]:
+                self.logger.record(f"rollout/{key}", self.rollout_stats[key])
         for name, vals in terms.items():
             self.logger.record(f"reward/{name}", float(np.mean(vals)))
         callback.update_locals(locals())

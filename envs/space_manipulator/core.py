@@ -23,6 +23,7 @@ import numpy as np
 
 from . import model, task
 from .kinematics import analytic_ik, distinct_solutions, equivalent_configurations, matrix_to_quat, quat_to_matrix, rot6
+from .relabel import HindsightRelabeller
 from .scenario import Scenario, ScenarioState
 
 AGENTS = ("manipulator", "base")
@@ -355,8 +356,6 @@ class SpaceManipulatorCore:
 
     def make_relabeller(self):
         """A :class:`~envs.space_manipulator.relabel.HindsightRelabeller` with this task's reward and workspace."""
-        from .relabel import HindsightRelabeller
-
         return HindsightRelabeller(self.reward_config, self.workspace)
 
     def observation(self, i: int) -> Dict[str, np.ndarray]:
