@@ -1,7 +1,8 @@
 """Speed, side by side in one run: ``python -m benchmarks.speed [--quick]``.
 
 Prints (1) env steps/s of the PyBullet env (default 1 ms physics) and of the batched momentum
-backend at batch 1, 16, 64, 256 (random actions, resets included), with the ratio to PyBullet;
+backend at batch 1, 16, 64, 256 (random actions, resets included), with the ratio to PyBullet,
+and beside it the backend without contacts (the share of the time that contacts cost);
 (2) expert planning time per episode (RRT*+PID reset: IK, straight check / RRT*) with the
 PyBullet and the geometry collision checker; (3) a profile of full DualPPO training iterations
 of the paper's size (C = 80 000 transitions from 64 envs, minibatch 8 000, 9 epochs, paper
@@ -35,8 +36,9 @@ def pybullet_rate(steps: int) -> float:
     return rate
 
 
-def batched_rate(batch: int, steps: int) -> float:
+def batched_rate(batch: int, steps: int, contacts: bool = True) -> float:
     venv = SpaceManipulatorVecEnv(batch)
+    venv.core.backend.contacts_enabled = contacts  # False: the old pass-through model, for the cost of contacts
     venv.seed(0)
     venv.reset()
     rng = np.random.default_rng(0)
@@ -96,7 +98,9 @@ def main(argv=None) -> int:
     print(f"{'PyBullet, 1 ms physics':<28}{pb:>10.0f}{1.0:>12.1f}")
     for b in (1, 16, 64, 256):
         r = batched_rate(b, steps * 4)
-        print(f"{'momentum backend, batch ' + str(b):<28}{r:>10.0f}{r / pb:>12.1f}")
+        r_off = batched_rate(b, steps * 4, contacts=False)
+        print(f"{'momentum backend, batch ' + str(b):<28}{r:>10.0f}{r / pb:>12.1f}"
+              f"   (without contacts {r_off:.0f} steps/s: contacts cost {1 - r / r_off:.0%})")
     print()
     for checker in ("pybullet", "geometry"):
         med, p95 = planning_time(checker, 20 if q else 200)

@@ -3,7 +3,8 @@
 SB3's ``EvalCallback`` reports the mean reward and ``is_success``; this callback evaluates the
 deterministic policy every ``eval_every`` updates over ``episodes`` fresh episodes (a batched
 momentum env of its own, fixed seed, so the points of one run are comparable) and records
-``eval/ASR``, ``eval/APE``, ``eval/AOE``, ``eval/ABAE`` and ``eval/collision_rate``. Usable from
+``eval/ASR``, ``eval/SSR`` (safe success: no contact), ``eval/APE``, ``eval/AOE``, ``eval/ABAE``
+and ``eval/collision_rate``. Usable from
 rl-zoo3 configs::
 
     callback:
@@ -20,7 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from .evaluate import evaluate_model
 
-KEYS = ("ASR", "APE", "AOE", "ABAE", "collision_rate")
+KEYS = ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate")
 
 
 class PaperMetricsCallback(BaseCallback):

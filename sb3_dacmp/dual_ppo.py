@@ -34,6 +34,7 @@ from torch.nn import functional as F
 
 from .buffers import HindsightRecorder, hindsight_samples
 from .experts.base import ExpertPolicy, make_expert
+from .guidance import MODES as GUIDANCE_MODES
 from .guidance import Guidance, GuidanceSchedule
 from .policies import DualAgentPolicy
 
@@ -47,13 +48,19 @@ class DualPPO(OnPolicyAlgorithm):
     :param env: a vector env or env (id) with Dict observation and action spaces, one entry per agent
     :param learning_rate: actor learning rate (schedule allowed); paper 2e-4
     :param critic_learning_rate: critic learning rate (schedule allowed); paper 1e-4
-    :param n_steps: steps per env per rollout (buffer C = n_steps * n_envs)
-    :param batch_size: minibatch size N
+    :param n_steps: steps per env per rollout; default ``buffer_size / n_envs`` (rounded up to a
+        whole step), so the buffer C = n_steps * n_envs is the paper's whatever the env count
+    :param buffer_size: the rollout buffer C used when ``n_steps`` is not given (paper 80 000)
+    :param batch_size: minibatch size N; default C / 10 (the paper's 10 minibatches per epoch:
+        N = 8 000 for C = 80 000)
     :param n_epochs: passes over the buffer per update (gradient steps = n_epochs * C / N)
     :param gamma: discount; :param gae_lambda: GAE lambda; :param clip_range: PPO clip epsilon
-    :param guidance: ``"tesg"``, ``"linear"`` or ``"none"``
+    :param guidance: ``"tesg"``, ``"linear"`` or ``"none"``; default (None): ``"tesg"`` when an
+        expert is given or registered for the env's id (``sb3_dacmp.experts.registry``), else
+        ``"none"`` with a warning
     :param expert: an ExpertPolicy, its config ``{"class": ..., "kwargs": ...}`` / class or factory
-        path, or None (needed unless ``guidance="none"``)
+        path, or None: the expert registered for the env's id (the paper's RRT*+PID for
+        ``SpaceManipulator-v0``)
     :param k_g: guidance updates (paper 15); ``guidance_p0``, ``guidance_span``: p(k) = p0 + span k/k_g
     :param guidance_agents: agents whose actions the guidance may replace (default: the expert's)
     :param her_updates: hindsight relabelling during the first ``her_updates`` updates (paper 70;
@@ -73,8 +80,9 @@ class DualPPO(OnPolicyAlgorithm):
         env: Union[GymEnv, str, None],
         learning_rate: Union[float, Schedule] = 2e-4,
         critic_learning_rate: Union[float, Schedule] = 1e-4,
-        n_steps: int = 1250,
-        batch_size: int = 8000,
+        n_steps: Optional[int] = None,
+        batch_size: Optional[int] = None,
+        buffer_size: int = 80_000,
         n_epochs: int = 9,
         gamma: float = 0.96,
         gae_lambda: float = 0.95,
@@ -83,7 +91,7 @@ class DualPPO(OnPolicyAlgorithm):
         ent_coef: float = 0.0,
         vf_coef: float = 0.5,
         max_grad_norm: float = 0.5,
-        guidance: str = "tesg",
+        guidance: Optional[str] = None,
         expert: Union[ExpertPolicy, Dict[str, Any], str, None] = None,
         k_g: int = 15,
         guidance_p0: float = 0.3,
@@ -99,13 +107,17 @@ class DualPPO(OnPolicyAlgorithm):
         device: Union[th.device, str] = "cpu",
         _init_setup_model: bool = True,
     ):
+        if guidance is not None and guidance not in GUIDANCE_MODES:
+            raise ValueError(f"guidance must be one of {GUIDANCE_MODES} (or None: TESG where an expert is known), got {guidance!r}")
+        if isinstance(buffer_size, bool) or not isinstance(buffer_size, (int, np.integer)) or buffer_size < 1:
+            raise ValueError(f"buffer_size must be an integer >= 1 (the rollout buffer C), got {buffer_size!r}")
         if env is not None and isinstance(env, VecEnv) and not is_vecenv_wrapped(env, VecMonitor):
             env = VecMonitor(env)
         super().__init__(
             policy,
             env,
             learning_rate=learning_rate,
-            n_steps=n_steps,
+            n_steps=1 if n_steps is None else n_steps,
             gamma=gamma,
             gae_lambda=gae_lambda,
             ent_coef=ent_coef,
@@ -123,6 +135,11 @@ class DualPPO(OnPolicyAlgorithm):
             supported_action_spaces=(spaces.Dict,),
         )
         self.critic_learning_rate = critic_learning_rate
+        self.buffer_size = int(buffer_size)
+        if n_steps is None and self.env is not None:
+            self.n_steps = -(-self.buffer_size // self.n_envs)  # paper C whatever the env count
+        if batch_size is None and self.env is not None:
+            batch_size = max(1, (self.n_steps * self.n_envs) // 10)  # 10 minibatches per epoch
         self.batch_size = batch_size
         self.n_epochs = n_epochs
         self.clip_range = clip_range
@@ -136,6 +153,18 @@ class DualPPO(OnPolicyAlgorithm):
         if not (relabeller is None or relabeller == "auto" or hasattr(relabeller, "relabel")):
             raise ValueError(f"relabeller must be 'auto', None or an object with a relabel() method, got {relabeller!r}")
         self._relabeller_arg = relabeller
+        if expert is None and guidance != "none" and self.env is not None:
+            from .experts.registry import default_expert, env_id_of
+
+            expert = default_expert(env_id_of(self.env))
+        if guidance is None:
+            if expert is None and self.env is not None:
+                warnings.warn(
+                    "no expert given and none registered for this env's id "
+                    "(sb3_dacmp.experts.register_default_expert): DualPPO runs without guidance"
+                )
+            guidance = "tesg" if expert is not None else "none"
+            self.guidance_mode = guidance
         if isinstance(expert, ExpertPolicy):
             self.expert_config = expert.to_config()
             self._expert_instance: Optional[ExpertPolicy] = expert
@@ -362,6 +391,7 @@ class DualPPO(OnPolicyAlgorithm):
         if episodes:
             self.rollout_stats.update({key: float(np.mean([e[field] for e in episodes])) for key, field in METRIC_KEYS})
             self.rollout_stats["collision_rate"] = float(np.mean([e["collision"] for e in episodes]))
+            self.rollout_stats["SSR"] = float(np.mean([e["safe_success"] for e in episodes]))
         if record is not None:
             self.logger.record("her/episodes", her["episodes"])
             self.logger.record("her/transitions", len(her["actions"]))
@@ -371,7 +401,7 @@ class DualPPO(OnPolicyAlgorithm):
         for name, v in timer.items():
             self.logger.record(f"time/{name}_s", v)
         if episodes:
-            for key in [key for key, _ in METRIC_KEYS] + ["collision_rate"]:
+            for key in [key for key, _ in METRIC_KEYS] + ["SSR", "collision_rate"]:
                 self.logger.record(f"rollout/{key}", self.rollout_stats[key])
         for name, vals in terms.items():
             self.logger.record(f"reward/{name}", float(np.mean(vals)))

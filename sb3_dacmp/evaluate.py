@@ -26,6 +26,7 @@ from envs.space_manipulator import SpaceManipulatorEnv, Scenario, aggregate_metr
 
 METRIC_ROWS = (
     ("ASR", "ASR", ""),
+    ("safe success rate (SSR)", "SSR", ""),
     ("APE", "APE", "m"),
     ("AOE", "AOE", "rad"),
     ("ABAE", "ABAE", "rad"),

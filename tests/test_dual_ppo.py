@@ -143,8 +143,13 @@ def test_guidance_none_needs_no_expert_and_guidance_needs_one():
     model = make_model(guidance="none", expert=None)
     model.learn(80)
     assert model.expert is None
+    # expert=None on the project's env means the registered paper prior ...
+    assert make_model(expert=None).expert_config["class"] == "sb3_dacmp.experts.paper_prior"
+    # ... and explicit guidance on an env without a registered expert needs one.
+    venv = SpaceManipulatorVecEnv(2, episode_steps=10)
+    venv.env_id = "SomebodyElses-v3"
     with pytest.raises(ValueError, match="needs an expert"):
-        make_model(expert=None)
+        DualPPO("DualAgentPolicy", venv, guidance="tesg", n_steps=20, policy_kwargs=TINY)
     with pytest.raises(ValueError, match="guidance must be one of"):
         make_model(guidance="sometimes")
     with pytest.raises(ValueError, match="batch_size"):
@@ -343,3 +348,42 @@ def test_progress_bar(capsys):
     assert model.num_timesteps == 40
     out = capsys.readouterr()
     assert "40/40" in out.out + out.err  # the bar reached the budget
+
+
+def test_the_design_card_call_runs_with_the_paper_defaults():
+    """``DualPPO("DualAgentPolicy", gym.make(...)).learn(...)`` as the mission states it: the
+    buffer is the paper's C = 80 000 whatever the env count, N = C / 10, and the paper's prior
+    (RRT*+PID) guides without being named. The run itself is shortened (n_steps) for the test."""
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers the id)
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.experts import CompositeExpert
+
+    env = gym.make("envs:SpaceManipulator-v0")
+    model = DualPPO("DualAgentPolicy", env, _init_setup_model=False)
+    assert (model.n_steps, model.n_envs) == (80_000, 1) and model.batch_size == 8_000
+    assert model.guidance_mode == "tesg" and model.expert_config["class"] == "sb3_dacmp.experts.paper_prior"
+    model = DualPPO("DualAgentPolicy", env, n_steps=60, seed=0)
+    assert model.batch_size == 6 and isinstance(model.expert, CompositeExpert)
+    model.learn(60)
+    assert model.n_updates_done == 1 and model.num_timesteps == 60
+    env.close()
+
+
+def test_batched_env_gets_the_paper_buffer_and_prior():
+    venv = SpaceManipulatorVecEnv(64)
+    model = DualPPO("DualAgentPolicy", venv, _init_setup_model=False)
+    assert model.n_steps == 1250 and model.batch_size == 8000 and model.guidance_mode == "tesg"
+    venv3 = SpaceManipulatorVecEnv(3)
+    assert DualPPO("DualAgentPolicy", venv3, _init_setup_model=False).n_steps == 26_667  # C rounded up
+
+
+def test_unknown_env_runs_unguided_with_one_warning_and_bad_guidance_is_named_first():
+    venv = SpaceManipulatorVecEnv(2)
+    venv.env_id = "SomebodyElses-v3"  # as if it were another env with the same spaces
+    with pytest.warns(UserWarning, match="without guidance"):
+        model = DualPPO("DualAgentPolicy", venv, n_steps=10)
+    assert model.guidance_mode == "none" and model.expert is None
+    with pytest.raises(ValueError, match="guidance must be one of"):
+        DualPPO("DualAgentPolicy", venv, guidance="foo", batch_size=10**9)

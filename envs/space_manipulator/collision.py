@@ -9,7 +9,7 @@ shapes collide when their distance is <= 0.
 
 from __future__ import annotations
 
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 
@@ -84,6 +84,11 @@ def capsule_segments(q: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
 def segment_distance(p1, q1, p2, q2) -> np.ndarray:
     """Distance between segments p1-q1 and p2-q2 (batched; closest-point method of Ericson,
     *Real-Time Collision Detection*, 5.1.9)."""
+    return _segment_closest(p1, q1, p2, q2)[0]
+
+
+def _segment_closest(p1, q1, p2, q2) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance between segments p1-q1 and p2-q2 and the closest point on each (batched)."""
     d1, d2, r = q1 - p1, q2 - p2, p1 - p2
     a = np.einsum("...i,...i->...", d1, d1)
     e = np.einsum("...i,...i->...", d2, d2)
@@ -107,7 +112,7 @@ def segment_distance(p1, q1, p2, q2) -> np.ndarray:
     s = np.where(point1, 0.0, s)
     c1 = p1 + d1 * s[..., None]
     c2 = p2 + d2 * t[..., None]
-    return np.linalg.norm(c1 - c2, axis=-1)
+    return np.linalg.norm(c1 - c2, axis=-1), c1, c2
 
 
 def _point_box_distance(p, center, half):
@@ -115,30 +120,54 @@ def _point_box_distance(p, center, half):
     return np.sqrt(np.einsum("...i,...i->...", d, d))
 
 
-def segment_box_distance(a, b, center, half, iters: int = 24) -> np.ndarray:
-    """Distance from segments a-b to axis-aligned boxes (batched). The distance to a convex set
-    is convex along a segment, so a ternary search finds its minimum (the bracket shrinks to
-    0.67^iters of the segment: 24 iterations, < 0.02 mm for these links; the distance error is
-    smaller still, being flat at the minimum)."""
-    lo, hi = np.zeros(a.shape[:-1]), np.ones(a.shape[:-1])
+def segment_box_closest(a, b, center, half) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact distance from segments a-b to axis-aligned boxes (batched), with the closest point
+    on each segment and on each box.
+
+    Along the segment p(s) = a + s (b - a) the squared distance to the box is a convex,
+    piecewise quadratic function of s whose pieces end where a coordinate crosses a face plane
+    (six break points). On each piece the active coordinates are fixed, so its minimiser is
+    closed-form; the smallest of the seven piece minima is the exact distance.
+    """
     d = b - a
-    for _ in range(iters):
-        m1, m2 = lo + (hi - lo) / 3, hi - (hi - lo) / 3
-        f1 = _point_box_distance(a + d * m1[..., None], center, half)
-        f2 = _point_box_distance(a + d * m2[..., None], center, half)
-        left = f1 <= f2
-        hi = np.where(left, m2, hi)
-        lo = np.where(left, lo, m1)
-    return _point_box_distance(a + d * ((lo + hi) / 2)[..., None], center, half)
+    u0 = a - center
+    with np.errstate(divide="ignore", invalid="ignore"):
+        brk = np.concatenate([(-half - u0) / d, (half - u0) / d], -1)  # (..., 6)
+    brk = np.where(np.isfinite(brk), np.clip(brk, 0.0, 1.0), 0.0)
+    knots = np.sort(np.concatenate([np.zeros(brk.shape[:-1] + (1,)), brk, np.ones(brk.shape[:-1] + (1,))], -1), -1)
+    lo, hi = knots[..., :-1], knots[..., 1:]  # (..., 7) pieces
+    mid = (lo + hi) / 2
+    u_mid = u0[..., None, :] + mid[..., None] * d[..., None, :]  # (..., 7, 3)
+    h = half[..., None, :]
+    # On the piece, the excess of coordinate i is alpha_i + s d_i (zero where it is inside).
+    alpha = np.where(u_mid > h, u0[..., None, :] - h, np.where(u_mid < -h, u0[..., None, :] + h, 0.0))
+    dd = np.where((u_mid > h) | (u_mid < -h), d[..., None, :], 0.0)
+    num = -(alpha * dd).sum(-1)
+    den = (dd * dd).sum(-1)
+    s_star = np.clip(np.where(den > 1e-15, num / np.where(den > 1e-15, den, 1.0), lo), lo, hi)
+    f = ((alpha + s_star[..., None] * dd) ** 2).sum(-1)
+    k = np.argmin(f, -1)
+    s = np.take_along_axis(s_star, k[..., None], -1)[..., 0]
+    p = a + d * s[..., None]
+    q = np.clip(p, center - half, center + half)
+    return np.linalg.norm(p - q, axis=-1), p, q
+
+
+def segment_box_distance(a, b, center, half) -> np.ndarray:
+    """Distance from segments a-b to axis-aligned boxes (batched, exact)."""
+    return segment_box_closest(a, b, center, half)[0]
+
+
+EXACT_BELOW = 0.01  # m: capsule-box clearances below this are exact (contact flags use 1 mm)
 
 
 def clearances(q: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Clearances of every checked pair: capsule pairs (N, n_cap_pairs) and arm-capsule /
     bus-box pairs (N, n_box_pairs); <= 0 means contact.
 
-    Capsule pairs are exact. A capsule-box clearance is exact where it is small; where the
-    capsule's bounding sphere is clear of the box it is that sphere's (positive) clearance, a
-    lower bound, which saves the search for the far pairs that dominate.
+    Capsule pairs are exact. A capsule-box clearance is exact where it is below ``EXACT_BELOW``;
+    where the capsule's bounding sphere is farther than that from the box it is that sphere's
+    clearance, a lower bound, which saves the exact computation for the far pairs that dominate.
     """
     a, b = capsule_segments(q)
     i, j = _CAP_PAIRS[:, 0], _CAP_PAIRS[:, 1]
@@ -147,12 +176,109 @@ def clearances(q: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     pa, pb = a[:, ci], b[:, ci]
     mid, half_len = (pa + pb) / 2, np.sqrt(np.einsum("...i,...i->...", pb - pa, pb - pa)) / 2
     box = _point_box_distance(mid, _BOX_C[k], _BOX_H[k]) - half_len - _CAP_R[ci]
-    near = box <= 0
+    near = box <= EXACT_BELOW
     if near.any():
         n_idx, p_idx = np.nonzero(near)
         exact = segment_box_distance(pa[n_idx, p_idx], pb[n_idx, p_idx], _BOX_C[k[p_idx]], _BOX_H[k[p_idx]])
         box[n_idx, p_idx] = exact - _CAP_R[ci[p_idx]]
     return cap, box
+
+
+# --------------------------------------------------------------------------------------------
+# Clearances with their joint-space gradients (for contacts as one-sided kinematic stops)
+# --------------------------------------------------------------------------------------------
+# Every checked pair, capsule pairs first, then capsule-box pairs: the two bodies of each.
+PAIR_BODIES = np.concatenate(
+    [np.stack([_CAP_BODY[_CAP_PAIRS[:, 0]], _CAP_BODY[_CAP_PAIRS[:, 1]]], 1),
+     np.stack([_ARM_BODY[_BOX_PAIRS[:, 0]], np.zeros(len(_BOX_PAIRS), int)], 1)]
+)
+N_PAIRS = len(PAIR_BODIES)
+
+
+def _moves(body: np.ndarray) -> np.ndarray:
+    """(..., 6) whether joint j moves body ``body`` (links 1..6 are bodies 2..7)."""
+    return (body[..., None] >= 2) & (np.arange(6) <= body[..., None] - 2)
+
+
+def _capsule_reach() -> np.ndarray:
+    """(n_caps, 6): an upper bound, over all configurations, on the distance from joint j's axis
+    origin to any point of capsule c that joint j moves (0 where it does not move it): the
+    lengths of the DH translations between the joint and the capsule's link, plus the farthest
+    end of the segment in the link's frame (triangle inequality)."""
+    step = np.hypot(np.array(model.DH_A), np.array(model.DH_D))  # |translation| of DH transform k (frame k-1 -> k)
+    reach = np.zeros((len(_CAP_BODY), 6))
+    for c, body in enumerate(_CAP_BODY):
+        if body < 2:
+            continue
+        link = body - 1  # DH frame index of the link
+        far = max(np.linalg.norm(_ARM_A[c]), np.linalg.norm(_ARM_B[c]))
+        for j in range(link):  # joint j (0-based) turns about DH frame j's z axis
+            reach[c, j] = step[j:link].sum() + far
+    return reach
+
+
+_CAP_REACH = _capsule_reach()
+# Speed bound of a pair: |d clearance / dt| <= sum_j |qdot_j| PAIR_REACH[p, j].
+PAIR_REACH = np.concatenate(
+    [_CAP_REACH[_CAP_PAIRS[:, 0]] + _CAP_REACH[_CAP_PAIRS[:, 1]], _CAP_REACH[_BOX_PAIRS[:, 0]]]
+)
+
+
+def clearance_jacobians(q: np.ndarray, pairs: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
+    """Exact clearances and their gradients with respect to the joint angles, in the bus frame.
+
+    :param q: joint angles (N, 6)
+    :param pairs: optional (N, N_PAIRS) mask of the pairs wanted
+    :return: without ``pairs``, clearances (N, N_PAIRS) and gradients (N, N_PAIRS, 6); with it,
+        the flat lists for the selected (env, pair) entries in row-major order: (M,), (M, 6)
+
+    The gradient is that of the distance between the closest points (envelope theorem):
+    d c / d q_j = n . (v_j(p_a) - v_j(p_b)), with n the unit vector from the closest point of
+    the second shape to that of the first and v_j(p) = z_j x (p - o_j) the velocity that a unit
+    rate of joint j gives a point p of a body it moves.
+    """
+    q = np.atleast_2d(np.asarray(q, float))
+    full = pairs is None
+    if full:
+        pairs = np.ones((len(q), N_PAIRS), bool)
+    env, pair = np.nonzero(pairs)
+    a, b = capsule_segments(q)
+    frames = dh_frames(q)
+    z = frames[:, :6, :3, 2][env]  # joint axes (M, 6, 3)
+    o = (frames[:, :6, :3, 3] + np.array(model.MOUNT_POS))[env]
+    n_cap = len(_CAP_PAIRS)
+    is_cap = pair < n_cap
+    m = len(env)
+    clear = np.empty(m)
+    pa, pb = np.empty((m, 3)), np.empty((m, 3))
+    if is_cap.any():
+        e, pp = env[is_cap], pair[is_cap]
+        i, j = _CAP_PAIRS[pp, 0], _CAP_PAIRS[pp, 1]
+        dist, pa[is_cap], pb[is_cap] = _segment_closest(a[e, i], b[e, i], a[e, j], b[e, j])
+        clear[is_cap] = dist - (_CAP_R[i] + _CAP_R[j])
+    if (~is_cap).any():
+        e, pp = env[~is_cap], pair[~is_cap] - n_cap
+        ci, k = _BOX_PAIRS[pp, 0], _BOX_PAIRS[pp, 1]
+        dist, pa[~is_cap], pb[~is_cap] = segment_box_closest(a[e, ci], b[e, ci], _BOX_C[k], _BOX_H[k])
+        clear[~is_cap] = dist - _CAP_R[ci]
+    diff = pa - pb
+    norm = np.linalg.norm(diff, axis=-1, keepdims=True)
+    n = np.where(norm > 1e-12, diff / np.where(norm > 1e-12, norm, 1.0), 0.0)
+    # n . (z_j x (pa - o_j)) = z_j . ((pa - o_j) x n): one cross product per joint and point.
+    ma, mb = _moves(PAIR_BODIES[pair, 0]), _moves(PAIR_BODIES[pair, 1])  # (M, 6)
+    ga = np.einsum("mjk,mjk->mj", z, np.cross(pa[:, None] - o, n[:, None])) * ma
+    gb = np.einsum("mjk,mjk->mj", z, np.cross(pb[:, None] - o, n[:, None])) * mb
+    grad = ga - gb
+    if full:
+        return clear.reshape(len(q), N_PAIRS), grad.reshape(len(q), N_PAIRS, 6)
+    return clear, grad
+
+
+def pair_names(pair_mask: np.ndarray) -> List[Tuple[str, str]]:
+    """Sorted distinct body-name pairs of the pairs selected by a (N_PAIRS,) mask."""
+    out = {tuple(sorted((BODY_NAMES[PAIR_BODIES[p, 0]], BODY_NAMES[PAIR_BODIES[p, 1]])))
+           for p in np.flatnonzero(pair_mask)}
+    return sorted(out)
 
 
 def in_collision(q: np.ndarray) -> np.ndarray:

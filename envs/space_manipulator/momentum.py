@@ -129,22 +129,31 @@ class MomentumBackend:
     the linear momentum is zero, so the system centre of mass never moves (the bus position
     follows from it), and the angular momentum L about it changes only by the bus torque,
     dL/dt = R tau_body. The bus angular velocity (bus frame) solves I(q) omega = R^T L - H(q) qdot.
-    Each control step holds qdot, so q(t) = q0 + qdot t exactly; (bus quaternion, L) are
-    integrated with one classical RK4 step per control step (model evaluated at q0, the
-    midpoint and the end; ``shared/notes/physics.md``: this matched PyBullet at 1 kHz within
+    A control step holds qdot, so q(t) = q0 + qdot t; (bus quaternion, L) are integrated with one
+    classical RK4 step per straight joint segment (model evaluated at its start, midpoint and
+    end; ``shared/notes/physics.md``: one RK4 step per 0.1 s matched PyBullet at 1 kHz within
     6e-4 rad). Torque given per substep (impulses) enters through its mean over the step, which
-    keeps the angular impulse exact. Collisions come from ``collision.py`` on the same shapes as
-    the URDF; they are detected and reported, not resolved (no contact forces), and the applied
-    joint torques are not modelled (``joint_torques`` is NaN).
+    keeps the angular impulse exact.
+
+    Contacts (``contacts=True``, default) are one-sided kinematic stops (``contact.py``): where
+    the commanded motion would drive the arm into the bus, a panel or itself, the joint path
+    is changed instead, substep by substep; the bus then follows that piecewise-straight path
+    exactly as it follows a free one, so the total angular momentum still changes only by the
+    bus torque. Contact pairs are those touched at any time in the step. ``contacts=False``
+    lets links pass through obstacles (flagged at the end of the step only): the old model, for
+    comparisons. The applied joint torques are not modelled (``joint_torques`` is NaN).
     """
 
     name = "momentum"
     vectorized = True
 
-    def __init__(self, num_envs: int = 1, control_dt: float = 0.1, n_substeps: int = 100):
+    def __init__(self, num_envs: int = 1, control_dt: float = 0.1, n_substeps: int = 100, contacts: bool = True):
+        if not isinstance(contacts, (bool, np.bool_)):
+            raise ValueError(f"contacts must be True or False, got {contacts!r}")
         self.num_envs = num_envs
         self.control_dt = control_dt
         self.n_substeps = n_substeps  # resolution of per-substep torque profiles (impulses)
+        self.contacts_enabled = bool(contacts)
         n = num_envs
         self.q = np.tile(model.HOME_JOINT_ANGLES, (n, 1))
         self.qdot = np.zeros((n, 6))
@@ -154,6 +163,8 @@ class MomentumBackend:
         self.mass_scale = np.ones(n)
         self._cache = None
         self._end = None  # (q, momentum_matrices(q)) at the end of the last step
+        self._clear = None  # clearances at q (contacts): reused as the next step's start
+        self._touched = None  # (B, N_PAIRS) pairs in contact during the last step
 
     def reset(self, i: int, q0: np.ndarray) -> None:
         self.q[i] = q0
@@ -164,6 +175,8 @@ class MomentumBackend:
         self.com0[i] = extra["com"][0]
         self._cache = None
         self._end = None
+        self._clear = None
+        self._touched = None
 
     def set_bus_mass_scale(self, i: int, scale: float) -> None:
         self.mass_scale[i] = scale
@@ -180,18 +193,15 @@ class MomentumBackend:
         rhs = np.einsum("bji,bj->bi", rot, L) - np.einsum("bij,bj->bi", h, qdot)
         return np.linalg.solve(i_sys, rhs[..., None])[..., 0]
 
-    def step(self, qdot: np.ndarray, torques: np.ndarray) -> np.ndarray:
-        dt = self.control_dt
-        tau = np.asarray(torques, float)
-        if tau.ndim == 3:
-            tau = tau.mean(1)
-        q0 = self.q
-        if self._end is not None and np.array_equal(self._end[0], q0):
-            start = self._end[1][:2]  # the previous step's end-point evaluation
-        else:
-            start = momentum_matrices(q0, self.mass_scale)[:2]
-        end = momentum_matrices(q0 + qdot * dt, self.mass_scale)
-        mats = [start, momentum_matrices(q0 + qdot * 0.5 * dt, self.mass_scale)[:2], end[:2]]
+    def _segment(self, quat, L, q0, qdot, dt, tau, scale, start=None):
+        """One RK4 step of (bus quaternion, L) along the straight joint segment q0 + qdot t,
+        t in [0, dt] (dt a scalar or one duration per env). Returns the new quaternion and L
+        and the model at the segment's end."""
+        dtc = np.asarray(dt, float).reshape(-1, 1) if np.ndim(dt) else dt
+        if start is None:
+            start = momentum_matrices(q0, scale)[:2]
+        end = momentum_matrices(q0 + qdot * dtc, scale)
+        mats = [start, momentum_matrices(q0 + qdot * 0.5 * dtc, scale)[:2], end[:2]]
 
         def f(k, quat, L):
             i_sys, h = mats[k]
@@ -200,16 +210,88 @@ class MomentumBackend:
             dL = np.einsum("bij,bj->bi", quat_to_matrix(quat), tau)
             return dquat, dL
 
-        y_q, y_l = self.quat, self.L
-        k1 = f(0, y_q, y_l)
-        k2 = f(1, y_q + 0.5 * dt * k1[0], y_l + 0.5 * dt * k1[1])
-        k3 = f(1, y_q + 0.5 * dt * k2[0], y_l + 0.5 * dt * k2[1])
-        k4 = f(2, y_q + dt * k3[0], y_l + dt * k3[1])
-        quat = y_q + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        self.quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
-        self.L = y_l + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        self.q = q0 + qdot * dt
-        self.qdot = np.array(qdot, dtype=float)
+        k1 = f(0, quat, L)
+        k2 = f(1, quat + 0.5 * dtc * k1[0], L + 0.5 * dtc * k1[1])
+        k3 = f(1, quat + 0.5 * dtc * k2[0], L + 0.5 * dtc * k2[1])
+        k4 = f(2, quat + dtc * k3[0], L + dtc * k3[1])
+        quat = quat + dtc / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+        L = L + dtc / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        return quat, L, end
+
+    def step(self, qdot: np.ndarray, torques: np.ndarray) -> np.ndarray:
+        dt = self.control_dt
+        tau = np.asarray(torques, float)
+        if tau.ndim == 3:
+            tau = tau.mean(1)
+        qdot = np.array(qdot, dtype=float)
+        q0 = self.q
+        if self._end is not None and np.array_equal(self._end[0], q0):
+            start = self._end[1][:2]  # the previous step's end-point evaluation
+        else:
+            start = momentum_matrices(q0, self.mass_scale)[:2]
+        bent = np.zeros(self.num_envs, bool)
+        if self.contacts_enabled:
+            from . import contact
+
+            path = contact.sweep(q0, qdot, dt, self._clear)
+            self._clear, self._touched = path["clearance"], path["touched"]
+            bent = path["constrained"]
+        if not bent.any():
+            quat, L, end = self._segment(self.quat, self.L, q0, qdot, dt, tau, self.mass_scale, start)
+            q_end = q0 + qdot * dt
+        else:
+            quat, L = self.quat.copy(), self.L.copy()
+            q_end = path["q"]
+            straight = np.flatnonzero(~bent)
+            i_end = np.empty((self.num_envs, 3, 3))
+            h_end = np.empty((self.num_envs, 3, 6))
+            extra = {"com": np.empty((self.num_envs, 3)), "ee_pos": np.empty((self.num_envs, 3)), "ee_rot": np.empty((self.num_envs, 3, 3))}
+
+            def store(rows, e):
+                i_end[rows], h_end[rows] = e[0], e[1]
+                for k in extra:
+                    extra[k][rows] = e[2][k]
+
+            if len(straight):
+                st = (start[0][straight], start[1][straight])
+                quat[straight], L[straight], e = self._segment(
+                    quat[straight], L[straight], q0[straight], qdot[straight], dt, tau[straight], self.mass_scale[straight], st)
+                store(straight, e)
+            # Constrained envs: runs of equal substep velocity, integrated run by run.
+            bent_idx = np.flatnonzero(bent)
+            vel = path["velocities"]
+            h = dt / vel.shape[1]
+            runs = []
+            for b in bent_idx:
+                change = np.flatnonzero(np.abs(np.diff(vel[b], axis=0)).max(1) > 0) + 1
+                edges = np.concatenate([[0], change, [vel.shape[1]]])
+                runs.append([(vel[b, lo], (hi - lo) * h) for lo, hi in zip(edges[:-1], edges[1:])])
+            qb = q0[bent_idx].copy()
+            pos = np.zeros(len(bent_idx), int)
+            mats = (start[0][bent_idx], start[1][bent_idx])
+            while True:
+                sel = np.flatnonzero([p < len(r) for p, r in zip(pos, runs)])
+                if not len(sel):
+                    break
+                rows = bent_idx[sel]
+                v_r = np.stack([runs[k][pos[k]][0] for k in sel])
+                d_r = np.array([runs[k][pos[k]][1] for k in sel])
+                quat[rows], L[rows], e = self._segment(
+                    quat[rows], L[rows], qb[sel], v_r, d_r, tau[rows], self.mass_scale[rows], (mats[0][sel], mats[1][sel]))
+                qb[sel] = qb[sel] + v_r * d_r[:, None]
+                mats[0][sel], mats[1][sel] = e[0], e[1]
+                last = np.array([pos[k] + 1 == len(runs[k]) for k in sel])
+                if last.any():
+                    store(rows[last], (e[0][last], e[1][last], {k: v[last] for k, v in e[2].items()}))
+                pos[sel] += 1
+            q_end = q_end.copy()
+            q_end[bent_idx] = qb  # the runs' end (equal to the sweep's up to round-off)
+            end = (i_end, h_end, extra)
+        self.quat, self.L = quat, L
+        self.q = q_end
+        # The joint velocity at the end of the step (the last substep's, where a contact bent it).
+        self.qdot = path["velocities"][:, -1].copy() if bent.any() else qdot
         self._cache = None
         self._end = (self.q.copy(), end)
         return np.full((self.num_envs, 6), np.nan)
@@ -235,8 +317,12 @@ class MomentumBackend:
         return self._cache
 
     def contacts(self) -> List[List[Tuple[str, str]]]:
-        from .collision import contact_pairs
+        """Contact pairs per env: touched at any time in the last step (with contacts), or at
+        its end (without)."""
+        from .collision import contact_pairs, pair_names
 
+        if self.contacts_enabled and self._touched is not None:
+            return [pair_names(t) if t.any() else [] for t in self._touched]
         return contact_pairs(self.q)
 
     def close(self) -> None:

@@ -128,6 +128,7 @@ class SpaceRobotSim:
                 activationState=pybullet.ACTIVATION_STATE_DISABLE_SLEEPING,
             )
         self.joint_indices = list(ARM_LINKS)  # PyBullet joint j connects link j to its parent
+        self._step_contacts = None  # contact pairs seen during the last control step
         # Turn off the default position-hold motors on the joints; we command velocity below.
         c.setJointMotorControlArray(self.body, self.joint_indices, pybullet.VELOCITY_CONTROL, forces=[0.0] * 6)
 
@@ -147,10 +148,12 @@ class SpaceRobotSim:
         c.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0])
         for j, q in zip(self.joint_indices, joint_angles):
             c.resetJointState(self.body, j, float(q), 0.0)
+        self._step_contacts = None
 
     def set_pose(self, bus_pos: Sequence[float], bus_quat: Sequence[float], joint_angles: Sequence[float]) -> None:
         """Place the system at a configuration, at rest (to draw another backend's state)."""
         c = self.client
+        self._step_contacts = None
         c.resetBasePositionAndOrientation(self.body, list(map(float, bus_pos)), list(map(float, bus_quat)))
         c.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0])
         for j, q in zip(self.joint_indices, joint_angles):
@@ -175,12 +178,16 @@ class SpaceRobotSim:
         )
         torques = np.broadcast_to(np.asarray(bus_torques, dtype=float), (self.n_substeps, 3))
         applied = np.zeros(6)
+        touched = set()
         for k in range(self.n_substeps):
             tau = torques[k]
             if tau.any():
                 c.applyExternalTorque(self.body, BUS_LINK, tau.tolist(), pybullet.LINK_FRAME)
             c.stepSimulation()
             applied += [s[3] for s in c.getJointStates(self.body, self.joint_indices)]
+            # Every substep's contacts count: a link can pass a thin panel within one step.
+            touched.update(self._contact_pairs())
+        self._step_contacts = sorted(touched)
         return applied / self.n_substeps
 
     # ---------------------------------------------------------------------------------------
@@ -221,11 +228,16 @@ class SpaceRobotSim:
     def contacts(self, refresh: bool = False) -> List[Tuple[str, str]]:
         """Distinct pairs of links in contact (penetration or touch), by link name.
 
-        After ``step`` the contacts of the last substep are available; ``refresh=True`` runs
-        collision detection on the current state first (for configurations set by hand).
+        After ``step``: the pairs in contact at any substep of that control step.
+        ``refresh=True`` runs collision detection on the current state instead (for
+        configurations set by hand).
         """
-        if refresh:
+        if refresh or self._step_contacts is None:
             self.client.performCollisionDetection()
+            return self._contact_pairs()
+        return list(self._step_contacts)
+
+    def _contact_pairs(self) -> List[Tuple[str, str]]:
         pairs = set()
         for cp in self.client.getContactPoints(self.body, self.body):
             if cp[8] <= 0.0:

@@ -153,7 +153,8 @@ def episode_metrics(
       ``window`` steps; averaged over episodes they are the paper's APE, AOE, ABAE.
     * ``first_success_step``: 1-based step at which the thresholds had first been held for
       ``hold`` consecutive steps (NaN if never).
-    * ``collision``: whether any step reported a collision.
+    * ``collision``: whether any step reported a collision (a contact anywhere inside a step).
+    * ``safe_success``: success in an episode with no contact at all.
     """
     e_pos, e_ori, e_att = (np.asarray(x, dtype=float) for x in (e_pos, e_ori, e_att))
     n = len(e_pos)
@@ -167,25 +168,30 @@ def episode_metrics(
         if run >= hold and np.isnan(first):
             first = float(t + 1)
     w = slice(max(0, n - window), n)
+    collided = bool(np.any(collisions)) if collisions is not None else False
     return {
         "success": float(run >= hold),
         "ape": float(e_pos[w].mean()),
         "aoe": float(e_ori[w].mean()),
         "abae": float(e_att[w].mean()),
         "first_success_step": first,
-        "collision": float(bool(np.any(collisions))) if collisions is not None else 0.0,
+        "collision": float(collided),
+        "safe_success": float(run >= hold and not collided),
         "length": float(n),
     }
 
 
 def aggregate_metrics(episodes: Sequence[Dict[str, float]]) -> Dict[str, float]:
-    """Paper metrics over episodes: ASR, APE, AOE, ABAE, collision rate, mean time to success."""
+    """Paper metrics over episodes (ASR, APE, AOE, ABAE) and the two a space engineer reads
+    first: the safe success rate SSR (success without any contact with the spacecraft or the
+    arm itself) and the collision rate; also the mean time to first success."""
     if not episodes:
         raise ValueError("aggregate_metrics needs at least one episode")
     get = lambda k: np.array([e[k] for e in episodes], dtype=float)  # noqa: E731
     first = get("first_success_step")
     return {
         "ASR": float(get("success").mean()),
+        "SSR": float(np.mean([e.get("safe_success", e["success"] * (1.0 - e["collision"])) for e in episodes])),
         "APE": float(get("ape").mean()),
         "AOE": float(get("aoe").mean()),
         "ABAE": float(get("abae").mean()),

@@ -37,6 +37,8 @@ class SpaceManipulatorVecEnv(VecEnv):
         ``reward_config``, ``max_target_tries`` and the scenario keywords)
     """
 
+    env_id = "SpaceManipulator-v0"  # the Gymnasium id these envs replay (default expert lookup)
+
     def __init__(
         self,
         num_envs: int = 16,
