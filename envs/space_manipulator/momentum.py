@@ -242,7 +242,7 @@ class MomentumBackend:
             q_end = q0 + qdot * dt
         else:
             quat, L = self.quat.copy(), self.L.copy()
-            q_end = path["q"]
+            q_end = path["q"]  # the sweep's end; the runs below retrace the same path
             straight = np.flatnonzero(~bent)
             i_end = np.empty((self.num_envs, 3, 3))
             h_end = np.empty((self.num_envs, 3, 6))
@@ -285,8 +285,6 @@ class MomentumBackend:
                 if last.any():
                     store(rows[last], (e[0][last], e[1][last], {k: v[last] for k, v in e[2].items()}))
                 pos[sel] += 1
-            q_end = q_end.copy()
-            q_end[bent_idx] = qb  # the runs' end (equal to the sweep's up to round-off)
             end = (i_end, h_end, extra)
         self.quat, self.L = quat, L
         self.q = q_end
