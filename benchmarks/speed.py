@@ -36,9 +36,10 @@ def pybullet_rate(steps: int) -> float:
     return rate
 
 
-def batched_rate(batch: int, steps: int, contacts: bool = True) -> float:
+def batched_rate(batch: int, steps: int, contacts: bool = True, engine: str = "numba") -> float:
     venv = SpaceManipulatorVecEnv(batch)
     venv.core.backend.contacts_enabled = contacts  # False: the old pass-through model, for the cost of contacts
+    venv.core.backend.engine = engine  # "numpy": the reference implementation
     venv.seed(0)
     venv.reset()
     rng = np.random.default_rng(0)
@@ -94,13 +95,17 @@ def main(argv=None) -> int:
     q = args.quick
     steps = 300 if q else 3000
     pb = pybullet_rate(steps // 3 if q else 1500)
-    print(f"{'env':<28}{'steps/s':>10}{'x PyBullet':>12}")
-    print(f"{'PyBullet, 1 ms physics':<28}{pb:>10.0f}{1.0:>12.1f}")
+    batched_rate(1, 50)  # loads (or, on the first run after install, compiles) the kernels
+    print("env steps/s (random actions, resets included); momentum backend with contacts unless marked")
+    print(f"{'env':<34}{'steps/s':>10}{'x PyBullet':>12}")
+    print(f"{'PyBullet, 1 ms physics':<34}{pb:>10.0f}{1.0:>12.1f}")
     for b in (1, 16, 64, 256):
         r = batched_rate(b, steps * 4)
+        r_np = batched_rate(b, steps * 4, engine="numpy")
         r_off = batched_rate(b, steps * 4, contacts=False)
-        print(f"{'momentum backend, batch ' + str(b):<28}{r:>10.0f}{r / pb:>12.1f}"
-              f"   (without contacts {r_off:.0f} steps/s: contacts cost {1 - r / r_off:.0%})")
+        print(f"{'momentum compiled, batch ' + str(b):<34}{r:>10.0f}{r / pb:>12.1f}")
+        print(f"{'momentum NumPy, batch ' + str(b):<34}{r_np:>10.0f}{r_np / pb:>12.1f}   (compiled / NumPy {r / r_np:.1f}x)")
+        print(f"{'compiled, no contacts, batch ' + str(b):<34}{r_off:>10.0f}{r_off / pb:>12.1f}   (contacts cost {1 - r / r_off:.0%})")
     print()
     for checker in ("pybullet", "geometry"):
         med, p95 = planning_time(checker, 20 if q else 200)

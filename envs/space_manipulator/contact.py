@@ -73,15 +73,17 @@ def project(v: np.ndarray, grad: np.ndarray, bound: np.ndarray, active: np.ndarr
     gj = np.take_along_axis(grad, jstar[..., None], -1)[..., 0]
     ok = active & (np.abs(gj) > 1e-9)
     rows = np.arange(len(out))
+    going = np.ones(len(out), bool)  # each env iterates until its own rows hold (batch-independent)
     for _ in range(iters):
-        worst = 0.0
+        worst = np.zeros(len(out))
         for r in range(bound.shape[1]):
             deficit = bound[:, r] - np.einsum("kj,kj->k", grad[:, r], out)
-            fix = ok[:, r] & (deficit > 0)
+            fix = going & ok[:, r] & (deficit > 0)
             if fix.any():
-                worst = max(worst, float(deficit[fix].max()))
+                worst[fix] = np.maximum(worst[fix], deficit[fix])
                 out[rows[fix], jstar[fix, r]] += deficit[fix] / gj[fix, r]
-        if worst < 1e-10:
+        going &= worst >= 1e-10
+        if not going.any():
             break
     return out
 

@@ -147,7 +147,10 @@ class MomentumBackend:
     name = "momentum"
     vectorized = True
 
-    def __init__(self, num_envs: int = 1, control_dt: float = 0.1, n_substeps: int = 100, contacts: bool = True):
+    ENGINES = ("numba", "numpy")
+
+    def __init__(self, num_envs: int = 1, control_dt: float = 0.1, n_substeps: int = 100, contacts: bool = True,
+                 engine: str = "numba"):
         if not isinstance(contacts, (bool, np.bool_)):
             raise ValueError(f"contacts must be True or False, got {contacts!r}")
         self.num_envs = num_envs
@@ -165,6 +168,30 @@ class MomentumBackend:
         self._end = None  # (q, momentum_matrices(q)) at the end of the last step
         self._clear = None  # clearances at q (contacts): reused as the next step's start
         self._touched = None  # (B, N_PAIRS) pairs in contact during the last step
+        from .collision import N_PAIRS
+
+        # Compiled engine: the model at the current q (valid where _model_ok), clearances there.
+        self._i0, self._h0 = np.zeros((n, 3, 3)), np.zeros((n, 3, 6))
+        self._com, self._ee_pos, self._ee_rot = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3, 3))
+        self._model_ok = np.zeros(n, bool)
+        self._clear_c = np.zeros((n, N_PAIRS))
+        self._clear_ok = np.zeros(n, bool)
+        self.engine = engine
+
+    @property
+    def engine(self) -> str:
+        """``"numba"``: the compiled kernels (``kernels.py``), one compiled loop over the batch
+        per step; ``"numpy"``: the reference implementation they are tested against. May be
+        switched between steps (the caches of both are dropped)."""
+        return self._engine
+
+    @engine.setter
+    def engine(self, value: str) -> None:
+        if value not in self.ENGINES:
+            raise ValueError(f"engine must be one of {self.ENGINES}, got {value!r}")
+        self._engine = value
+        self._model_ok[:] = self._clear_ok[:] = False
+        self._cache = self._end = self._clear = None
 
     def reset(self, i: int, q0: np.ndarray) -> None:
         self.q[i] = q0
@@ -177,16 +204,83 @@ class MomentumBackend:
         self._end = None
         self._clear = None
         self._touched = None
+        self._model_ok[i] = self._clear_ok[i] = False
 
     def set_bus_mass_scale(self, i: int, scale: float) -> None:
         self.mass_scale[i] = scale
         self._cache = None
         self._end = None
+        self._model_ok[i] = False
+
+    STATE_KEYS = ("q", "qdot", "quat", "L", "com0", "mass_scale")
+
+    def get_state(self) -> Dict[str, np.ndarray]:
+        """Copies of the integrated state (enough to continue the simulation exactly)."""
+        return {k: np.array(getattr(self, k), float) for k in self.STATE_KEYS}
+
+    def set_state(self, state: Dict[str, np.ndarray]) -> None:
+        """Restore a ``get_state`` dict (same batch size); every cache is dropped."""
+        missing = sorted(set(self.STATE_KEYS) - set(state))
+        if missing:
+            raise ValueError(f"state is missing {missing}; expected the keys {self.STATE_KEYS}")
+        for k in self.STATE_KEYS:
+            value = np.array(state[k], float)
+            if value.shape != np.shape(getattr(self, k)):
+                raise ValueError(f"state[{k!r}] has shape {value.shape}, expected {np.shape(getattr(self, k))}")
+            setattr(self, k, value)
+        self._model_ok[:] = self._clear_ok[:] = False
+        self._cache = self._end = self._clear = self._touched = None
+
+    def _refresh_compiled(self, clearances: bool) -> None:
+        """Recompute the compiled engine's model (and clearances) where a reset invalidated it."""
+        from . import kernels
+
+        bad = np.flatnonzero(~self._model_ok)
+        if len(bad):
+            out = [np.empty((len(bad),) + a.shape[1:]) for a in (self._i0, self._h0, self._com, self._ee_pos, self._ee_rot)]
+            kernels.batch_momentum(np.ascontiguousarray(self.q[bad]), np.ascontiguousarray(self.mass_scale[bad]), *out)
+            for dst, src in zip((self._i0, self._h0, self._com, self._ee_pos, self._ee_rot), out):
+                dst[bad] = src
+            self._model_ok[bad] = True
+        bad = np.flatnonzero(~self._clear_ok) if clearances else []
+        if len(bad):
+            out = np.empty((len(bad), self._clear_c.shape[1]))
+            kernels.batch_clearances(np.ascontiguousarray(self.q[bad]), out)
+            self._clear_c[bad] = out
+            self._clear_ok[bad] = True
+
+    def _step_compiled(self, qdot: np.ndarray, tau: np.ndarray) -> None:
+        from . import contact, kernels
+
+        self._refresh_compiled(self.contacts_enabled)
+        n = self.num_envs
+        self.q = np.ascontiguousarray(self.q, dtype=float)
+        self.quat = np.ascontiguousarray(self.quat, dtype=float)
+        self.L = np.ascontiguousarray(self.L, dtype=float)
+        qdot_out = np.empty((n, 6))
+        touched = np.zeros((n, self._clear_c.shape[1]), bool)
+        bent = np.zeros(n, bool)
+        kernels.step_batch(self.q, np.ascontiguousarray(qdot), self.quat, self.L, np.ascontiguousarray(tau),
+                           np.ascontiguousarray(self.mass_scale, dtype=float), float(self.control_dt), contact.N_SUB,
+                           self.contacts_enabled, self._clear_c, self._i0, self._h0, qdot_out, touched, bent,
+                           self._com, self._ee_pos, self._ee_rot)
+        self.qdot = qdot_out
+        self._touched = touched if self.contacts_enabled else None
+        self._cache = None
+        self._end = None
 
     def in_collision(self, env_indices: np.ndarray, q: np.ndarray) -> np.ndarray:
+        q = np.ascontiguousarray(np.asarray(q, float).reshape(-1, 6))
+        if self.engine == "numba":
+            from . import kernels
+            from .collision import N_PAIRS
+
+            out = np.empty((len(q), N_PAIRS))
+            kernels.batch_clearances(q, out)
+            return (out <= 0).any(1)
         from .collision import in_collision
 
-        return in_collision(np.asarray(q, float).reshape(-1, 6))
+        return in_collision(q)
 
     def _omega_body(self, i_sys, h, quat, L, qdot):
         rot = quat_to_matrix(quat)
@@ -225,6 +319,9 @@ class MomentumBackend:
         if tau.ndim == 3:
             tau = tau.mean(1)
         qdot = np.array(qdot, dtype=float)
+        if self.engine == "numba":
+            self._step_compiled(qdot, tau)
+            return np.full((self.num_envs, 6), np.nan)
         q0 = self.q
         if self._end is not None and np.array_equal(self._end[0], q0):
             start = self._end[1][:2]  # the previous step's end-point evaluation
@@ -296,7 +393,11 @@ class MomentumBackend:
 
     def state(self) -> Dict[str, np.ndarray]:
         if self._cache is None:
-            if self._end is not None and np.array_equal(self._end[0], self.q):
+            if self.engine == "numba":
+                self._refresh_compiled(False)
+                i_sys, h = self._i0, self._h0
+                extra = {"com": self._com, "ee_pos": self._ee_pos, "ee_rot": self._ee_rot}
+            elif self._end is not None and np.array_equal(self._end[0], self.q):
                 i_sys, h, extra = self._end[1]
             else:
                 i_sys, h, extra = momentum_matrices(self.q, self.mass_scale)

@@ -1,0 +1,593 @@
+"""Compiled (numba) kernels of the momentum backend: one whole control step per env.
+
+The NumPy implementation (``momentum.py``, ``contact.py``, ``collision.py``) is the reference;
+this module runs the same algorithm, operation for operation, as one compiled loop over the
+batch (``step_batch``), so that no NumPy call overhead is paid per substep, pair or run. Why
+numba: the work is small fixed-size loops (6 joints, 83 pairs, 10 substeps) with data-dependent
+branches (certification, contact rows), which vectorised NumPy pays for in call overhead and
+masking and which a compiled loop does at the cost of its arithmetic; numba compiles plain
+Python loops over NumPy arrays with no build step, caches the machine code on disk
+(``cache=True``: compiled once per installation, not per process or test) and runs the batch
+over the cores with ``prange``. ``tests/test_kernels.py`` holds this path to the NumPy one.
+
+Every function below mirrors a NumPy function named in its docstring; constants are taken from
+the same modules, so the model has one definition.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+# Threads: ``step_batch`` runs the envs of a batch on numba's threads (1.5x at batch 64 on two
+# cores, measured). numba's default choice here is GNU OpenMP, which aborts any child forked
+# after it started ("fork() called from a process already using GNU OpenMP"), e.g. SB3's
+# SubprocVecEnv with start_method="fork"; the built-in workqueue layer is fork-safe (it is not
+# safe for calls from several Python threads at once: set NUMBA_THREADING_LAYER=tbb for that,
+# or numba.set_num_threads(1)). A layer the user chose through the environment is kept.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
+
+from . import collision, contact, model
+from .kinematics import _A, _CA, _D, _SA
+
+# Model data as plain arrays (numba freezes global arrays as constants at compile time).
+DH_A, DH_D, DH_CA, DH_SA = (np.ascontiguousarray(x, dtype=np.float64) for x in (_A, _D, _CA, _SA))
+MOUNT = np.array(model.MOUNT_POS, float)
+LINK_MASS = np.array(model.LINK_MASSES, float)
+LINK_COM = np.array(model.LINK_COMS, float)
+LINK_DIAG = np.array([model.link_inertia_diagonal(i) for i in range(6)], float)
+BUS_MASS = float(model.BUS_MASS)
+BUS_DIAG = np.array(model.BUS_INERTIA, float)
+BASE_MASS = float(model.UR5_BASE_MASS)
+BASE_DIAG = np.array(model.UR5_BASE_INERTIA, float)
+BASE_COM = np.array(model.UR5_BASE_COM, float) + MOUNT  # in the bus frame
+EFFORT = np.array(model.UR5_EFFORT_LIMITS, float)
+
+N_ARM = len(collision._ARM_BODY)
+CAP_LINK = (collision._ARM_BODY - 1).astype(np.int64)  # DH frame carrying arm capsule c
+ARM_A = np.ascontiguousarray(collision._ARM_A, float)
+ARM_B = np.ascontiguousarray(collision._ARM_B, float)
+FIXED_A = np.ascontiguousarray(np.concatenate([[collision._BASE_A], [c[0] for c in collision._BUS_CAPS]]), float)
+FIXED_B = np.ascontiguousarray(np.concatenate([[collision._BASE_B], [c[1] for c in collision._BUS_CAPS]]), float)
+N_CAPS = N_ARM + len(FIXED_A)
+CAP_R = np.ascontiguousarray(collision._CAP_R, float)
+CAP_PAIRS = np.ascontiguousarray(collision._CAP_PAIRS, np.int64)
+BOX_PAIRS = np.ascontiguousarray(collision._BOX_PAIRS, np.int64)
+BOX_C = np.ascontiguousarray(collision._BOX_C, float)
+BOX_H = np.ascontiguousarray(collision._BOX_H, float)
+N_CAP_PAIRS = len(CAP_PAIRS)
+N_PAIRS = collision.N_PAIRS
+PAIR_BODIES = np.ascontiguousarray(collision.PAIR_BODIES, np.int64)
+PAIR_REACH = np.ascontiguousarray(collision.PAIR_REACH, float)
+EXACT_BELOW = collision.EXACT_BELOW
+TOUCH, MARGIN, PGS_ITERS, MAX_ROWS = contact.TOUCH, contact.MARGIN, contact.PGS_ITERS, contact.MAX_ROWS
+
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+
+
+# ----------------------------------------------------------------------------- kinematics
+@njit(**_JIT)
+def dh_frames(q, out):
+    """``kinematics.dh_frames`` for one configuration: out (7, 4, 4)."""
+    out[0] = np.eye(4)
+    t = np.zeros((4, 4))
+    for i in range(6):
+        c, s = np.cos(q[i]), np.sin(q[i])
+        t[0, 0], t[0, 1], t[0, 2], t[0, 3] = c, -s * DH_CA[i], s * DH_SA[i], DH_A[i] * c
+        t[1, 0], t[1, 1], t[1, 2], t[1, 3] = s, c * DH_CA[i], -c * DH_SA[i], DH_A[i] * s
+        t[2, 0], t[2, 1], t[2, 2], t[2, 3] = 0.0, DH_SA[i], DH_CA[i], DH_D[i]
+        t[3, 0], t[3, 1], t[3, 2], t[3, 3] = 0.0, 0.0, 0.0, 1.0
+        for r in range(4):
+            for k in range(4):
+                acc = 0.0
+                for m in range(4):
+                    acc += out[i, r, m] * t[m, k]
+                out[i + 1, r, k] = acc
+
+
+@njit(**_JIT)
+def _skew_sq_add(out, r, w):
+    """out += w (|r|^2 E - r r^T)."""
+    rr = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    for i in range(3):
+        for k in range(3):
+            out[i, k] += w * ((rr if i == k else 0.0) - r[i] * r[k])
+
+
+@njit(**_JIT)
+def momentum_matrices(q, scale, i_sys, h, com, ee_pos, ee_rot):
+    """``momentum.momentum_matrices`` for one configuration: I (3, 3), H (3, 6), the system
+    centre of mass, flange position and rotation (bus frame), written into the outputs."""
+    f = np.empty((7, 4, 4))
+    dh_frames(q, f)
+    p = np.empty((6, 3))
+    il = np.zeros((6, 3, 3))
+    for i in range(6):
+        for a in range(3):
+            acc = f[i + 1, a, 3] + MOUNT[a]
+            for b in range(3):
+                acc += f[i + 1, a, b] * LINK_COM[i, b]
+            p[i, a] = acc
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += f[i + 1, a, k] * LINK_DIAG[i, k] * f[i + 1, b, k]
+                il[i, a, b] = acc
+    m_bus = BUS_MASS * scale
+    m_fixed = m_bus + BASE_MASS
+    total = m_fixed + LINK_MASS.sum()
+    for a in range(3):
+        acc = m_fixed * (BASE_MASS * BASE_COM[a] / m_fixed)
+        for i in range(6):
+            acc += LINK_MASS[i] * p[i, a]
+        com[a] = acc / total
+    r = np.empty((6, 3))
+    for i in range(6):
+        for a in range(3):
+            r[i, a] = p[i, a] - com[a]
+    i_sys[:] = 0.0
+    for a in range(3):
+        i_sys[a, a] = BUS_DIAG[a] * scale + BASE_DIAG[a]
+    _skew_sq_add(i_sys, -com, m_bus)
+    _skew_sq_add(i_sys, BASE_COM - com, BASE_MASS)
+    for i in range(6):
+        for a in range(3):
+            for b in range(3):
+                i_sys[a, b] += il[i, a, b]
+        _skew_sq_add(i_sys, r[i], LINK_MASS[i])
+    # Suffix sums over links i >= j, accumulated from the tip.
+    a_suf = 0.0
+    v_suf = np.zeros(3)
+    q_suf = np.zeros((3, 3))
+    i_suf = np.zeros((3, 3))
+    for j in range(5, -1, -1):
+        m = LINK_MASS[j]
+        a_suf += m * (r[j, 0] * r[j, 0] + r[j, 1] * r[j, 1] + r[j, 2] * r[j, 2])
+        for a in range(3):
+            v_suf[a] += m * r[j, a]
+            for b in range(3):
+                q_suf[a, b] += m * r[j, a] * r[j, b]
+                i_suf[a, b] += il[j, a, b]
+        z = f[j, :3, 2]
+        s = np.empty(3)
+        for a in range(3):
+            s[a] = f[j, a, 3] + MOUNT[a] - com[a]
+        vs = v_suf[0] * s[0] + v_suf[1] * s[1] + v_suf[2] * s[2]
+        vz = v_suf[0] * z[0] + v_suf[1] * z[1] + v_suf[2] * z[2]
+        for a in range(3):
+            qz = q_suf[a, 0] * z[0] + q_suf[a, 1] * z[1] + q_suf[a, 2] * z[2]
+            iz = i_suf[a, 0] * z[0] + i_suf[a, 1] * z[1] + i_suf[a, 2] * z[2]
+            h[a, j] = z[a] * a_suf - z[a] * vs - qz + s[a] * vz + iz
+    for a in range(3):
+        ee_pos[a] = f[6, a, 3] + MOUNT[a]
+        for b in range(3):
+            ee_rot[a, b] = f[6, a, b]
+
+
+# ----------------------------------------------------------------------------- geometry
+@njit(**_JIT)
+def capsule_segments(f, a, b):
+    """``collision.capsule_segments`` for one configuration from its DH frames f (7, 4, 4)."""
+    for c in range(N_ARM):
+        k = CAP_LINK[c]
+        for i in range(3):
+            ai = f[k, i, 3] + MOUNT[i]
+            bi = ai
+            for j in range(3):
+                ai += f[k, i, j] * ARM_A[c, j]
+                bi += f[k, i, j] * ARM_B[c, j]
+            a[c, i], b[c, i] = ai, bi
+    for c in range(len(FIXED_A)):
+        for i in range(3):
+            a[N_ARM + c, i], b[N_ARM + c, i] = FIXED_A[c, i], FIXED_B[c, i]
+
+
+@njit(**_JIT)
+def _clip01(x):
+    return min(max(x, 0.0), 1.0)
+
+
+@njit(**_JIT)
+def segment_closest(p1, q1, p2, q2, c1, c2):
+    """``collision._segment_closest`` for one pair: distance, closest points into c1, c2."""
+    eps = 1e-12
+    a = e = f = c = b = 0.0
+    for i in range(3):
+        d1, d2, r = q1[i] - p1[i], q2[i] - p2[i], p1[i] - p2[i]
+        a += d1 * d1
+        e += d2 * d2
+        f += d2 * r
+        c += d1 * r
+        b += d1 * d2
+    denom = a * e - b * b
+    sa = a if a > eps else 1.0
+    se = e if e > eps else 1.0
+    s = _clip01((b * f - c * e) / (denom if denom > eps else 1.0)) if denom > eps else 0.0
+    t = (b * s + f) / se
+    tc = _clip01(t)
+    if t != tc:
+        s = _clip01((b * tc - c) / sa)
+    t = tc
+    if e <= eps:
+        s = _clip01(-c / sa)
+        t = 0.0
+    if a <= eps:
+        t = _clip01(f / se)
+        s = 0.0
+    dist = 0.0
+    for i in range(3):
+        c1[i] = p1[i] + (q1[i] - p1[i]) * s
+        c2[i] = p2[i] + (q2[i] - p2[i]) * t
+        dist += (c1[i] - c2[i]) ** 2
+    return np.sqrt(dist)
+
+
+@njit(**_JIT)
+def segment_box_closest(a, b, center, half, p, qb):
+    """``collision.segment_box_closest`` for one segment and box: the exact distance, closest
+    points into p (segment) and qb (box)."""
+    d = b - a
+    u0 = a - center
+    knots = np.empty(8)
+    knots[0], knots[7] = 0.0, 1.0
+    for i in range(3):
+        lo_b = (-half[i] - u0[i]) / d[i]
+        hi_b = (half[i] - u0[i]) / d[i]
+        knots[1 + i] = _clip01(lo_b) if np.isfinite(lo_b) else 0.0
+        knots[4 + i] = _clip01(hi_b) if np.isfinite(hi_b) else 0.0
+    knots.sort()
+    best_f, best_s = np.inf, 0.0
+    for k in range(7):
+        lo, hi = knots[k], knots[k + 1]
+        mid = (lo + hi) / 2
+        num = den = 0.0
+        alpha = np.zeros(3)
+        dd = np.zeros(3)
+        for i in range(3):
+            um = u0[i] + mid * d[i]
+            if um > half[i]:
+                alpha[i], dd[i] = u0[i] - half[i], d[i]
+            elif um < -half[i]:
+                alpha[i], dd[i] = u0[i] + half[i], d[i]
+            num -= alpha[i] * dd[i]
+            den += dd[i] * dd[i]
+        s = num / den if den > 1e-15 else lo
+        s = min(max(s, lo), hi)
+        fv = 0.0
+        for i in range(3):
+            fv += (alpha[i] + s * dd[i]) ** 2
+        if fv < best_f:
+            best_f, best_s = fv, s
+    dist = 0.0
+    for i in range(3):
+        p[i] = a[i] + d[i] * best_s
+        qb[i] = min(max(p[i], center[i] - half[i]), center[i] + half[i])
+        dist += (p[i] - qb[i]) ** 2
+    return np.sqrt(dist)
+
+
+@njit(**_JIT)
+def clearances(q, out):
+    """``contact.all_clearances`` (= ``collision.clearances``, capsule pairs then box pairs)
+    for one configuration: exact below ``EXACT_BELOW``, the bounding-sphere lower bound above."""
+    f = np.empty((7, 4, 4))
+    dh_frames(q, f)
+    a = np.empty((N_CAPS, 3))
+    b = np.empty((N_CAPS, 3))
+    capsule_segments(f, a, b)
+    c1, c2 = np.empty(3), np.empty(3)
+    for k in range(N_CAP_PAIRS):
+        i, j = CAP_PAIRS[k, 0], CAP_PAIRS[k, 1]
+        out[k] = segment_closest(a[i], b[i], a[j], b[j], c1, c2) - (CAP_R[i] + CAP_R[j])
+    for k in range(len(BOX_PAIRS)):
+        ci, bx = BOX_PAIRS[k, 0], BOX_PAIRS[k, 1]
+        sq = ln = 0.0
+        for i in range(3):
+            mid = (a[ci, i] + b[ci, i]) / 2
+            ex = max(abs(mid - BOX_C[bx, i]) - BOX_H[bx, i], 0.0)
+            sq += ex * ex
+            ln += (b[ci, i] - a[ci, i]) ** 2
+        val = np.sqrt(sq) - np.sqrt(ln) / 2 - CAP_R[ci]
+        if val <= EXACT_BELOW:
+            val = segment_box_closest(a[ci], b[ci], BOX_C[bx], BOX_H[bx], c1, c2) - CAP_R[ci]
+        out[N_CAP_PAIRS + k] = val
+
+
+@njit(**_JIT)
+def clearance_jacobians(q, pairs, n, clear, grad):
+    """``collision.clearance_jacobians`` for one configuration and the first n entries of the
+    pair list ``pairs``: exact clearances (n,) and joint gradients (n, 6)."""
+    f = np.empty((7, 4, 4))
+    dh_frames(q, f)
+    a = np.empty((N_CAPS, 3))
+    b = np.empty((N_CAPS, 3))
+    capsule_segments(f, a, b)
+    pa, pb, nv = np.empty(3), np.empty(3), np.empty(3)
+    for m in range(n):
+        pr = pairs[m]
+        if pr < N_CAP_PAIRS:
+            i, j = CAP_PAIRS[pr, 0], CAP_PAIRS[pr, 1]
+            clear[m] = segment_closest(a[i], b[i], a[j], b[j], pa, pb) - (CAP_R[i] + CAP_R[j])
+        else:
+            ci, bx = BOX_PAIRS[pr - N_CAP_PAIRS, 0], BOX_PAIRS[pr - N_CAP_PAIRS, 1]
+            clear[m] = segment_box_closest(a[ci], b[ci], BOX_C[bx], BOX_H[bx], pa, pb) - CAP_R[ci]
+        norm = np.sqrt((pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 + (pa[2] - pb[2]) ** 2)
+        for i in range(3):
+            nv[i] = (pa[i] - pb[i]) / norm if norm > 1e-12 else 0.0
+        body_a, body_b = PAIR_BODIES[pr, 0], PAIR_BODIES[pr, 1]
+        for j in range(6):
+            g = 0.0
+            for side in range(2):
+                body = body_a if side == 0 else body_b
+                if body >= 2 and j <= body - 2:
+                    pt = pa if side == 0 else pb
+                    # z_j . ((p - o_j) x n)
+                    rx, ry, rz = pt[0] - f[j, 0, 3] - MOUNT[0], pt[1] - f[j, 1, 3] - MOUNT[1], pt[2] - f[j, 2, 3] - MOUNT[2]
+                    cx, cy, cz = ry * nv[2] - rz * nv[1], rz * nv[0] - rx * nv[2], rx * nv[1] - ry * nv[0]
+                    val = f[j, 0, 2] * cx + f[j, 1, 2] * cy + f[j, 2, 2] * cz
+                    g += val if side == 0 else -val
+            grad[m, j] = g
+
+
+# ----------------------------------------------------------------------------- contacts
+@njit(**_JIT)
+def project(v, grad, bound, k, out):
+    """``contact.project`` for one env and its first k rows (all active)."""
+    out[:] = v
+    jstar = np.empty(k, np.int64)
+    gj = np.empty(k)
+    ok = np.empty(k, np.bool_)
+    for r in range(k):
+        best, arg = -1.0, 0
+        for j in range(6):
+            lever = abs(grad[r, j]) / EFFORT[j]
+            if lever > best:
+                best, arg = lever, j
+        jstar[r], gj[r] = arg, grad[r, arg]
+        ok[r] = abs(gj[r]) > 1e-9
+    for _ in range(PGS_ITERS):
+        worst = 0.0
+        for r in range(k):
+            dot = 0.0
+            for j in range(6):
+                dot += grad[r, j] * out[j]
+            deficit = bound[r] - dot
+            if ok[r] and deficit > 0:
+                worst = max(worst, deficit)
+                out[jstar[r]] += deficit / gj[r]
+        if worst < 1e-10:
+            break
+
+
+@njit(**_JIT)
+def _speed_bound(v, out):
+    for p in range(N_PAIRS):
+        acc = 0.0
+        for j in range(6):
+            acc += abs(v[j]) * PAIR_REACH[p, j]
+        out[p] = acc
+
+
+@njit(**_JIT)
+def repair(q, v, c, reach, h, out):
+    """``contact._repair`` for one env: the command v repaired for one substep."""
+    rows = reach.copy()
+    pairs = np.empty(N_PAIRS, np.int64)
+    clear = np.empty(N_PAIRS)
+    grad = np.empty((N_PAIRS, 6))
+    rho = np.empty(N_PAIRS)
+    for _ in range(3):
+        n = 0
+        for p in range(N_PAIRS):
+            if rows[p]:
+                pairs[n] = p
+                n += 1
+        clearance_jacobians(q, pairs, n, clear, grad)
+        order = np.argsort(clear[:n], kind="mergesort")  # closest first, ties in pair order
+        k = min(MAX_ROWS, n)
+        g = np.empty((k, 6))
+        bnd = np.empty(k)
+        for r in range(k):
+            g[r] = grad[order[r]]
+            bnd[r] = -clear[order[r]] / h
+        project(v, g, bnd, k, out)
+        _speed_bound(out, rho)
+        more = False
+        for p in range(N_PAIRS):
+            if not rows[p] and c[p] <= rho[p] * h + MARGIN:
+                rows[p] = True
+                more = True
+        if not more:
+            return
+
+
+@njit(**_JIT)
+def sweep(q0, v, dt, c_start, n_sub, q_out, vel, touched, c_out):
+    """``contact.sweep`` for one env. Writes the end joint angles, the substep velocities
+    (n_sub, 6), the pairs touched and the end clearances; returns whether the path bent."""
+    h = dt / n_sub
+    q_straight = q0 + v * dt
+    c_end = np.empty(N_PAIRS)
+    clearances(q_straight, c_end)
+    rho = np.empty(N_PAIRS)
+    _speed_bound(v, rho)
+    certified = True
+    any_touch = False
+    for p in range(N_PAIRS):
+        touched[p] = c_start[p] <= TOUCH or c_end[p] <= TOUCH
+        any_touch |= c_start[p] <= TOUCH
+        if not (c_start[p] + c_end[p] > rho[p] * dt):
+            certified = False
+    for s in range(n_sub):
+        vel[s] = v
+    if certified and not any_touch:
+        q_out[:] = q_straight
+        c_out[:] = c_end
+        return False
+    q = q0.copy()
+    c = c_start.copy()
+    free = True
+    reach = np.empty(N_PAIRS, np.bool_)
+    vs = np.empty(6)
+    for s in range(n_sub):
+        remaining = dt - s * h
+        if free:
+            done = True
+            for p in range(N_PAIRS):
+                if not (c[p] + c_end[p] > rho[p] * remaining) or c[p] <= TOUCH:
+                    done = False
+                    break
+            if done:
+                break
+        if s > 0:
+            for p in range(N_PAIRS):
+                touched[p] |= c[p] <= TOUCH
+        need = False
+        for p in range(N_PAIRS):
+            reach[p] = c[p] <= rho[p] * h + MARGIN
+            need |= reach[p]
+        vs[:] = v
+        if need:
+            repair(q, v, c, reach, h, vs)
+            for j in range(6):
+                if abs(vs[j] - v[j]) > 1e-12:
+                    free = False
+        for j in range(6):
+            q[j] += vs[j] * h
+        vel[s] = vs
+        if s + 1 < n_sub:
+            clearances(q, c)
+    if free:
+        q_out[:] = q0 + v * dt
+        c_out[:] = c_end
+    else:
+        q_out[:] = q
+        clearances(q, c_out)
+    for p in range(N_PAIRS):
+        touched[p] |= c_out[p] <= TOUCH
+    return not free
+
+
+# ----------------------------------------------------------------------------- bus motion
+@njit(**_JIT)
+def _rot(quat, out):
+    """``kinematics.quat_to_matrix`` (normalising) for one quaternion (x, y, z, w)."""
+    n = np.sqrt(quat[0] ** 2 + quat[1] ** 2 + quat[2] ** 2 + quat[3] ** 2)
+    x, y, z, w = quat[0] / n, quat[1] / n, quat[2] / n, quat[3] / n
+    out[0, 0], out[0, 1], out[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    out[1, 0], out[1, 1], out[1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    out[2, 0], out[2, 1], out[2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+
+
+@njit(**_JIT)
+def omega_body(i_sys, h, quat, L, qdot, w):
+    """``MomentumBackend._omega_body`` for one env: solves I w = R^T L - H qdot."""
+    r = np.empty((3, 3))
+    _rot(quat, r)
+    rhs = np.empty(3)
+    for a in range(3):
+        acc = r[0, a] * L[0] + r[1, a] * L[1] + r[2, a] * L[2]
+        for j in range(6):
+            acc -= h[a, j] * qdot[j]
+        rhs[a] = acc
+    w[:] = np.linalg.solve(i_sys, rhs)
+
+
+@njit(**_JIT)
+def _deriv(i_sys, h, quat, L, qdot, tau, dq, dl):
+    w = np.empty(3)
+    omega_body(i_sys, h, quat, L, qdot, w)
+    ax, ay, az, aw = quat[0], quat[1], quat[2], quat[3]
+    bx, by, bz = w[0], w[1], w[2]
+    dq[0] = 0.5 * (aw * bx + ay * bz - az * by)
+    dq[1] = 0.5 * (aw * by - ax * bz + az * bx)
+    dq[2] = 0.5 * (aw * bz + ax * by - ay * bx)
+    dq[3] = 0.5 * (-ax * bx - ay * by - az * bz)
+    r = np.empty((3, 3))
+    _rot(quat, r)
+    for a in range(3):
+        dl[a] = r[a, 0] * tau[0] + r[a, 1] * tau[1] + r[a, 2] * tau[2]
+
+
+@njit(**_JIT)
+def segment(quat, L, q0, qdot, dt, tau, scale, i0, h0, i_end, h_end, com, ee_pos, ee_rot):
+    """``MomentumBackend._segment`` for one env: one RK4 step of (quat, L) in place along
+    q0 + qdot t, t in [0, dt]; the model at the segment's end into the outputs."""
+    i_mid, h_mid = np.empty((3, 3)), np.empty((3, 6))
+    c_, p_, r_ = np.empty(3), np.empty(3), np.empty((3, 3))
+    momentum_matrices(q0 + qdot * (0.5 * dt), scale, i_mid, h_mid, c_, p_, r_)
+    momentum_matrices(q0 + qdot * dt, scale, i_end, h_end, com, ee_pos, ee_rot)
+    k1q, k2q, k3q, k4q = np.empty(4), np.empty(4), np.empty(4), np.empty(4)
+    k1l, k2l, k3l, k4l = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    _deriv(i0, h0, quat, L, qdot, tau, k1q, k1l)
+    _deriv(i_mid, h_mid, quat + 0.5 * dt * k1q, L + 0.5 * dt * k1l, qdot, tau, k2q, k2l)
+    _deriv(i_mid, h_mid, quat + 0.5 * dt * k2q, L + 0.5 * dt * k2l, qdot, tau, k3q, k3l)
+    _deriv(i_end, h_end, quat + dt * k3q, L + dt * k3l, qdot, tau, k4q, k4l)
+    quat += dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
+    quat /= np.sqrt((quat * quat).sum())
+    L += dt / 6 * (k1l + 2 * k2l + 2 * k3l + k4l)
+
+
+@njit(parallel=True, **_JIT)
+def step_batch(q, qdot_cmd, quat, L, tau, scale, dt, n_sub, contacts, clear, i0, h0,
+               qdot_out, touched, bent, com, ee_pos, ee_rot):
+    """One control step of every env in place (``MomentumBackend.step``): joint angles q, bus
+    quaternion and momentum L; ``clear`` holds the clearances at q on entry and on exit
+    (contacts only); ``i0``/``h0`` the model at q on entry, at the step's end on exit (with
+    com, ee_pos, ee_rot). Writes the end joint velocity, touched pairs and the bent flags."""
+    for b in prange(len(q)):
+        v = qdot_cmd[b].copy()
+        vel = np.empty((n_sub, 6))
+        q_end = np.empty(6)
+        is_bent = False
+        if contacts:
+            c_end = np.empty(N_PAIRS)
+            is_bent = sweep(q[b], v, dt, clear[b], n_sub, q_end, vel, touched[b], c_end)
+            clear[b] = c_end
+        i_end, h_end = np.empty((3, 3)), np.empty((3, 6))
+        if not is_bent:
+            segment(quat[b], L[b], q[b], v, dt, tau[b], scale[b], i0[b], h0[b], i_end, h_end, com[b], ee_pos[b], ee_rot[b])
+            q_end[:] = q[b] + v * dt
+            qdot_out[b] = v
+        else:
+            h = dt / n_sub
+            qb = q[b].copy()
+            i_s, h_s = i0[b].copy(), h0[b].copy()
+            lo = 0
+            for hi in range(1, n_sub + 1):
+                if hi < n_sub:
+                    same = True
+                    for j in range(6):
+                        if vel[hi, j] != vel[hi - 1, j]:
+                            same = False
+                    if same:
+                        continue
+                d = (hi - lo) * h
+                vr = vel[lo].copy()
+                segment(quat[b], L[b], qb, vr, d, tau[b], scale[b], i_s, h_s, i_end, h_end, com[b], ee_pos[b], ee_rot[b])
+                qb += vr * d
+                i_s[:], h_s[:] = i_end, h_end
+                lo = hi
+            qdot_out[b] = vel[n_sub - 1]
+        q[b] = q_end
+        bent[b] = is_bent
+        i0[b], h0[b] = i_end, h_end
+
+
+@njit(parallel=True, **_JIT)
+def batch_clearances(q, out):
+    """Clearances (N, N_PAIRS) of configurations q (N, 6)."""
+    for b in prange(len(q)):
+        clearances(q[b], out[b])
+
+
+@njit(parallel=True, **_JIT)
+def batch_momentum(q, scale, i_sys, h, com, ee_pos, ee_rot):
+    """``momentum.momentum_matrices`` for a batch, into the outputs."""
+    for b in prange(len(q)):
+        momentum_matrices(q[b], scale[b], i_sys[b], h[b], com[b], ee_pos[b], ee_rot[b])
