@@ -5,7 +5,7 @@ minibatch 8 000, 9 epochs, gamma 0.96, lambda 0.95, clip 0.1, paper networks and
 TESG with k_g = 15 and the RRT*+PID expert) for a given number of updates, writes the learning
 curve (ASR, ABAE, APE, AOE of the rollout episodes per update) to
 ``benchmarks/results/<name>_curve.csv``, checkpoints to ``runs/<name>/`` every update (``--resume``
-continues from there), and finally evaluates the deterministic policy over ``--eval-episodes``
+continues from there exactly: ``DualPPO.load(..., resume=True)``), and finally evaluates the deterministic policy over ``--eval-episodes``
 episodes on the PyBullet env (``<name>_eval.json``). ``--from-model M --k-collision 0.5`` fine-tunes a
 saved model with the opt-in collision penalty of the manipulator reward.
 """
@@ -57,13 +57,13 @@ class CurveCallback(BaseCallback):
         if row is None:
             return
         args, model = self.args, self.model
-        model.save(self.ckpt)
         if args.eval_every and model.n_updates_done % args.eval_every == 0:
             ev = evaluate_model(model, args.curve_episodes, seed=777, n_envs=min(64, args.curve_episodes), env_kwargs={"backend": "momentum"})
             for key in ("ASR", "ABAE", "APE", "AOE"):
                 row[f"eval_{key}"] = ev[key]
                 model.logger.record(f"eval/{key}", ev[key])
         self.rows.append(row)
+        model.save(self.ckpt)  # after the evaluation: a resumed run does not repeat it
         with self.curve_path.open("w", newline="") as f:
             fields = list(dict.fromkeys(k for r in self.rows for k in r))
             w = csv.DictWriter(f, fieldnames=fields, restval="")
@@ -99,8 +99,16 @@ def main(argv=None) -> int:
     ckpt = run_dir / "model.zip"
     curve_path = RESULTS / f"{args.name}_curve.csv"
     rows = []
-    if args.resume and ckpt.exists() or args.from_model is not None:
-        model = DualPPO.load(ckpt if args.resume and ckpt.exists() else args.from_model, env=venv, device="cpu")
+    if args.resume and ckpt.exists():
+        try:  # exact continuation: the env's episodes in flight and the random streams too
+            model = DualPPO.load(ckpt, env=venv, device="cpu", resume=True)
+        except ValueError as e:  # a checkpoint written before resumable checkpoints existed
+            print(f"resuming with fresh episodes ({e})", flush=True)
+            model = DualPPO.load(ckpt, env=venv, device="cpu")
+        if curve_path.exists():
+            rows = list(csv.DictReader(curve_path.open()))
+    elif args.from_model is not None:
+        model = DualPPO.load(args.from_model, env=venv, device="cpu")
         args.resume = True
         if curve_path.exists():
             rows = list(csv.DictReader(curve_path.open()))

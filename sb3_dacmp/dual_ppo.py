@@ -111,6 +111,8 @@ class DualPPO(OnPolicyAlgorithm):
             raise ValueError(f"guidance must be one of {GUIDANCE_MODES} (or None: TESG where an expert is known), got {guidance!r}")
         if isinstance(buffer_size, bool) or not isinstance(buffer_size, (int, np.integer)) or buffer_size < 1:
             raise ValueError(f"buffer_size must be an integer >= 1 (the rollout buffer C), got {buffer_size!r}")
+        if isinstance(env, VecEnv):
+            self._check_env(env)
         if env is not None and isinstance(env, VecEnv) and not is_vecenv_wrapped(env, VecMonitor):
             env = VecMonitor(env)
         super().__init__(
@@ -225,7 +227,8 @@ class DualPPO(OnPolicyAlgorithm):
             unknown = [a for a in (self.expert.agents if self.expert is not None else ()) if a not in self.agents]
             if unknown:
                 raise ValueError(f"the expert acts for {unknown}, which the env's action space does not have")
-        self._guidance_rng = np.random.default_rng(self.seed)
+        if getattr(self, "_guidance_rng", None) is None:  # load() brings the saved generator
+            self._guidance_rng = np.random.default_rng(self.seed)
         self._expert_infos: Optional[List[Dict[str, Any]]] = None
         self.relabeller = self._make_relabeller()
         self._her_data: Optional[Dict[str, th.Tensor]] = None
@@ -244,18 +247,96 @@ class DualPPO(OnPolicyAlgorithm):
         if rel is not None and rel.agent not in self.agents:
             raise ValueError(f"the relabeller acts for agent {rel.agent!r}, which the env does not have")
         vn = unwrap_vec_normalize(self.env) if self.env is not None else None
-        if rel is not None and vn is not None and vn.norm_obs:
-            warnings.warn("hindsight relabelling needs raw observations; it is off under VecNormalize(norm_obs=True)")
-            rel = None
+        if rel is not None and vn is not None and vn.norm_obs and self.her_updates > 0:
+            raise ValueError(
+                "hindsight relabelling needs raw observations, which VecNormalize(norm_obs=True) hides; use "
+                "VecNormalize(norm_obs=False) (DualAgentPolicy normalises each agent's observations itself), "
+                "or turn relabelling off with relabeller=None or her_updates=0")
         return rel
 
+    def _check_env(self, env) -> None:
+        """Refuse wrappers whose effect DualPPO would silently bypass."""
+        vn = unwrap_vec_normalize(env) if env is not None else None
+        if vn is not None and vn.norm_reward:
+            raise ValueError(
+                "DualPPO trains each agent on its own reward from info['rewards'], so VecNormalize(norm_reward=True) "
+                "would have no effect; use VecNormalize(norm_reward=False) (each agent's critic fits its own reward scale)")
+
     def set_env(self, env, force_reset: bool = True) -> None:
+        self._check_env(env)
+        if isinstance(env, VecEnv) and not is_vecenv_wrapped(env, VecMonitor):
+            env = VecMonitor(env)  # as __init__ does: rollout/ep_* need episode infos
         super().set_env(env, force_reset)
         self.relabeller = self._make_relabeller()
 
+    # ==========================================================================================
+    # Exact resume
+    # ==========================================================================================
+    def _in_flight_state(self) -> Dict[str, Any]:
+        """What a run holds between updates besides its parameters: the random streams (torch,
+        NumPy, guidance), the episodes in flight (last observations, the expert's plans and
+        integrators, the env's own state where the env can give it, VecMonitor's counters)."""
+        base = self._base_env() if self.env is not None else None
+        env_state = base.get_state() if base is not None and hasattr(base, "get_state") else None
+        mon = None
+        if self.env is not None and is_vecenv_wrapped(self.env, VecMonitor):
+            layer = self.env
+            while not isinstance(layer, VecMonitor):
+                layer = layer.venv
+            mon = {k: np.copy(getattr(layer, k)) for k in ("episode_returns", "episode_lengths")}
+            mon["episode_count"] = layer.episode_count
+        return {
+            "torch_rng": th.get_rng_state(),
+            "numpy_rng": np.random.get_state(),
+            "last_obs": self._last_obs,
+            "last_episode_starts": self._last_episode_starts,
+            "expert_infos": self._expert_infos,
+            "expert": self.expert.get_state() if self.expert is not None else None,
+            "env": env_state,
+            "monitor": mon,
+        }
+
+    def save(self, path, exclude=None, include=None) -> None:
+        """SB3's ``save``, with the in-flight state of the run added (``_in_flight_state``) so
+        that ``DualPPO.load(path, env, resume=True)`` continues it exactly."""
+        self._resume_state = self._in_flight_state()
+        try:
+            super().save(path, exclude=exclude, include=include)
+        finally:
+            del self._resume_state
+
+    def _resume(self) -> None:
+        state = self.__dict__.pop("_resume_state", None)
+        if state is None:
+            raise ValueError("this file holds no in-flight state (saved before resumable checkpoints); load without resume=True")
+        if self.env is None:
+            raise ValueError("resume=True needs the env to continue on: DualPPO.load(path, env=..., resume=True)")
+        if state["env"] is None:
+            raise ValueError("the run was saved on an env without get_state(), so its episodes in flight cannot be "
+                             "restored; load without resume=True (the env is reset)")
+        base = self._base_env()
+        if not hasattr(base, "set_state"):
+            raise ValueError(f"{type(base).__name__} has no set_state(); resume needs the env type the run was saved on")
+        base.set_state(state["env"])
+        if state["monitor"] is not None:
+            layer = self.env
+            while not isinstance(layer, VecMonitor):
+                layer = layer.venv
+            layer.episode_returns, layer.episode_lengths = state["monitor"]["episode_returns"], state["monitor"]["episode_lengths"]
+            layer.episode_count = state["monitor"]["episode_count"]
+        self._last_obs = state["last_obs"]
+        self._last_episode_starts = state["last_episode_starts"]
+        self._expert_infos = state["expert_infos"]
+        if self.expert is not None and state["expert"] is not None:
+            self.expert.set_state(state["expert"])
+        th.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+
     def _excluded_save_params(self) -> List[str]:
-        return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_guidance_rng", "_expert_infos", "timings",
-                                                      "relabeller", "_relabeller_arg", "_her_data", "_lenient_expert", "rollout_stats"]
+        # Saved besides SB3's: _guidance_rng (its draws continue after load), _relabeller_arg
+        # (None stays None, a custom relabeller is pickled), _resume_state (``save``).
+        return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "timings",
+                                                      "relabeller", "_her_data", "_lenient_expert", "rollout_stats"]
 
     def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
         return ["policy"] + [f"policy.policies.{a}.optimizer" for a in self.policy.agents], []
@@ -317,12 +398,13 @@ class DualPPO(OnPolicyAlgorithm):
                 proposal = self.expert.act(self._expert_infos)
                 timer["expert"] += time.perf_counter() - t1
                 executed, share = self.guidance.mix(k, actions, proposal, self._guidance_rng)
-                with th.no_grad():  # the executed action's log-probability under the current policy
-                    for a in executed:
-                        if executed[a] is not actions[a]:
-                            act_t = th.as_tensor(executed[a], device=self.device).float()
-                            _, lp, _ = self.policy.evaluate_actions(a, obs_t[a], act_t)
-                            log_probs[a] = lp
+                if self.guidance_mode == "tesg":
+                    with th.no_grad():  # the executed action's log-probability under the current policy
+                        for a in executed:
+                            if executed[a] is not actions[a]:
+                                act_t = th.as_tensor(executed[a], device=self.device).float()
+                                _, lp, _ = self.policy.evaluate_actions(a, obs_t[a], act_t)
+                                log_probs[a] = lp
             expert_share.append(share.mean())
             env_actions = []
             for i in range(self.n_envs):
@@ -354,8 +436,11 @@ class DualPPO(OnPolicyAlgorithm):
                     with th.no_grad():
                         for a in self.agents:
                             rewards[a][i] += self.gamma * float(self.policy.predict_values(a, term[a])[0, 0])
+            # TESG trains on the executed action (the agent's or the expert's, Eq. 23); linear
+            # blending (Eq. 22) executes the blend but trains the agent on its own output a_theta.
+            stored = actions if self.guidance_mode == "linear" else executed
             for a in self.agents:
-                rollout_buffer[a].add(obs_t[a].cpu().numpy(), executed[a], rewards[a], self._last_episode_starts, values[a], log_probs[a])
+                rollout_buffer[a].add(obs_t[a].cpu().numpy(), stored[a], rewards[a], self._last_episode_starts, values[a], log_probs[a])
             self._last_obs = new_obs
             self._last_episode_starts = dones
             # the expert sees the latest info; new episodes start from their reset info
@@ -476,17 +561,30 @@ class DualPPO(OnPolicyAlgorithm):
 
     @classmethod
     def load(cls, path, env=None, device="auto", custom_objects=None, print_system_info=False, force_reset=True,
-             expert: Optional[ExpertPolicy] = None, **kwargs):
+             expert: Optional[ExpertPolicy] = None, resume: bool = False, **kwargs):
         """SB3's ``load``; ``expert=`` supplies the expert (an ExpertPolicy) instead of rebuilding the
         saved one from its class path, and an expert that cannot be rebuilt only warns (prediction
-        and evaluation do not need it)."""
+        and evaluation do not need it).
+
+        ``resume=True`` continues the saved run exactly: the env (built with the same arguments)
+        is put back in the saved state, with its episodes in flight, and so are the expert's
+        plans and the random streams (torch and NumPy global generators included); then
+        ``model.learn(remaining, reset_num_timesteps=False)`` goes on as if the run had never
+        stopped. Without it, the env is reset on the next ``learn`` (SB3's behaviour)."""
+        if not isinstance(resume, bool):
+            raise ValueError(f"resume must be True or False, got {resume!r}")
         kwargs["_lenient_expert"] = True
         if expert is not None:
             if not isinstance(expert, ExpertPolicy):
                 raise ValueError(f"expert must be an ExpertPolicy instance, got {type(expert).__name__}")
             kwargs["_expert_instance"] = expert
-        return super().load(path, env=env, device=device, custom_objects=custom_objects,
-                            print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        model = super().load(path, env=env, device=device, custom_objects=custom_objects,
+                             print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        if resume:
+            model._resume()
+        else:
+            model.__dict__.pop("_resume_state", None)
+        return model
 
     def learn(self, total_timesteps: int, callback=None, log_interval: int = 1, tb_log_name: str = "DualPPO",
               reset_num_timesteps: bool = True, progress_bar: bool = False):

@@ -9,8 +9,11 @@ Linear blending (Cao et al. 2023, Eq. 22) — a = w_k a_theta + (1 - w_k) a_prio
 schedule as TESG's p(k) for w_k (0.3 -> 0.8 over k_g updates, then 1), so the two differ only in
 how the prior enters, not in how much of it there is.
 
-The executed action is what the buffer stores, with its log-probability under the current
-policy (recomputed where it differs from the agent's own sample), so the PPO ratio is defined.
+What the agents are trained on (``DualPPO``): under TESG the executed action, the agent's or
+the expert's, with its log-probability under the current policy (recomputed where the expert
+acted), so the PPO ratio is defined; under linear blending the agent's own output a_theta, as in
+the paper's description of Eq. (22): the blend is executed, so the agent must learn actions that
+make up for the prior's share ("compensatory actions", the weakness the paper names).
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ policy is not hard-wired to two agents). Each agent has
 from __future__ import annotations
 
 import copy
+import warnings
 from typing import Any, Dict, List, Optional, Tuple, Type, Union
 
 import numpy as np
@@ -106,6 +107,9 @@ class DualAgentPolicy(BasePolicy):
         policies, normalizers = {}, {}
         for agent in self.agents:
             ob, ac = observation_space[agent], action_space[agent]
+            if net_arch is None and agent not in PAPER_NET_ARCH and "net_arch" not in self.agent_kwargs.get(agent, {}):
+                warnings.warn(f"agent {agent!r} is not one of the paper's {sorted(PAPER_NET_ARCH)}: it gets hidden layers "
+                              "[64, 64]; set policy_kwargs={'agent_kwargs': {agent: {'net_arch': [...]}}} to choose")
             arch = net_arch if net_arch is not None else PAPER_NET_ARCH.get(agent, [64, 64])
             kw = dict(net_arch=copy.deepcopy(arch), activation_fn=activation_fn, **kwargs)
             kw.update(self.agent_kwargs.get(agent, {}))

@@ -185,10 +185,15 @@ def test_eval_and_checkpoint_callbacks_work(tmp_path):
 
 
 def test_same_seed_same_result():
-    a = make_model()
+    """With guidance and relabelling on; the expert is a deterministic script (the RRT*
+    expert's planner has a time budget, so its plans depend on the machine's speed)."""
+    from tests.test_resume import expert as scripted_expert
+
+    a = make_model(expert=scripted_expert(4))
     a.learn(80)
-    b = make_model()
+    b = make_model(expert=scripted_expert(4))
     b.learn(80)
+    assert a.relabeller is not None and a.rollout_stats["expert_fraction"] > 0
     for (n1, p1), (n2, p2) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
         th.testing.assert_close(p1, p2)
 
@@ -272,12 +277,11 @@ def test_learns_on_sb3_vector_envs_of_the_gym_env(vec):
     kwargs = {"start_method": "fork"} if vec == "subproc" else {}
     venv = make_vec_env("SpaceManipulator-v0", n_envs=2, seed=0, vec_env_cls=cls, vec_env_kwargs=kwargs,
                         env_kwargs={"backend": "momentum", "episode_steps": 10})
-    if vec == "vecnormalize":
-        venv = VecNormalize(venv)
+    if vec == "vecnormalize":  # observations only: DualPPO refuses norm_reward (tests/test_surface.py)
+        venv = VecNormalize(venv, norm_reward=False)
     args = dict(n_steps=10, batch_size=20, n_epochs=1, expert=FAST_EXPERT, policy_kwargs=TINY, seed=0)
-    if vec == "vecnormalize":
-        with pytest.warns(UserWarning, match="relabelling needs raw observations"):
-            model = DualPPO("DualAgentPolicy", venv, **args)
+    if vec == "vecnormalize":  # normalised observations cannot be relabelled: relabelling off, said so
+        model = DualPPO("DualAgentPolicy", venv, relabeller=None, **args)
         assert model.relabeller is None
     else:
         model = DualPPO("DualAgentPolicy", venv, **args)

@@ -160,6 +160,11 @@ def test_bad_reset_options_are_rejected(env):
         env.reset(options={"target_pos": [0, -0.4, 1.0], "target_quat": [0, 0, 0, 2]})
     with pytest.raises(ValueError, match="joint ranges"):
         env.reset(options={"joint_angles": [0, 0, 0, 4.0, 0, 0]})
+    mount = np.array([0.0, -0.4, 0.6])  # the arm mount at reset (model.MOUNT_POS)
+    for far in ([10.0, 0.0, 0.0], mount + [0.0, 0.0, 0.7], mount + [0.1, 0.0, 0.0], mount + [0.4, 0.0, -0.1]):
+        with pytest.raises(ValueError, match=r"outside the workspace: targets must be 0.25-0.65 m from the arm mount"):
+            env.reset(options={"target_pos": far, "target_quat": [0, 0, 0, 1]})
+    env.reset(options={"target_pos": mount + [0.0, 0.3, 0.4], "target_quat": [0, 0, 0, 1]})  # 0.5 m above: accepted
 
 
 def test_joint_stop_limits_the_command_and_reports_it():

@@ -91,7 +91,8 @@ def test_collision_penalty_is_an_opt_in_term_that_relabelling_keeps():
     plain = SpaceManipulatorEnv(backend="momentum", episode_steps=20)
     *_, plain_terms = drive(plain)
     assert "collision" not in plain_terms[0]  # the paper's reward by default
-    env = SpaceManipulatorEnv(backend="momentum", episode_steps=20, reward_config={"k_collision": 0.5})
+    # a wide workspace: the episode's final pose becomes the reset target of the replay below
+    env = SpaceManipulatorEnv(backend="momentum", episode_steps=20, reward_config={"k_collision": 0.5}, workspace=(0.0, 5.0))
     obs, cmds, cols, rewards, terms = drive(env)
     assert cols.any() and not cols.all()  # the shoulder swings the arm through the bus (no contact forces here)
     np.testing.assert_array_equal([t["collision"] for t in terms], -0.5 * cols)

@@ -159,6 +159,14 @@ class SpaceManipulatorCore:
                 quat = check_vector(options["target_quat"], 4, "options['target_quat']")
                 if abs(np.linalg.norm(quat) - 1.0) > 1e-3:
                     raise ValueError(f"options['target_quat'] must be a unit quaternion (x, y, z, w), got {quat.tolist()}")
+                rel = pos - self.origin
+                dist = float(np.linalg.norm(rel))
+                lo, hi = self.workspace
+                if not (lo - 1e-9 <= dist <= hi + 1e-9 and rel[2] >= -1e-9):
+                    raise ValueError(
+                        f"options['target_pos'] {np.round(pos, 4).tolist()} lies outside the workspace: targets must be "
+                        f"{lo}-{hi} m from the arm mount {self.origin.tolist()} (it is {dist:.3f} m) and not below it "
+                        f"(z >= {self.origin[2]}); build the env with another workspace=(inner, outer) to widen it")
                 fixed[i] = (pos, quat_to_matrix(quat))
             self.rngs[i] = rng
             self.sc.draw(i, rng)

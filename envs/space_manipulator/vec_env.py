@@ -16,6 +16,7 @@ the same generator construction as Gymnasium, so env i of a seeded vector env re
 
 from __future__ import annotations
 
+import copy
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
@@ -161,6 +162,35 @@ class SpaceManipulatorVecEnv(VecEnv):
         return out
 
     # ------------------------------------------------------------------------------------------
+    _VEC_STATE = ("_seeds", "_options", "_started", "reset_infos", "_actions")
+
+    def get_state(self) -> Dict[str, Any]:
+        """Everything in flight (task state of every env, their generators, the physics), as
+        plain picklable data: ``set_state`` on an env built with the same arguments continues
+        exactly where this one is (the checkpoint of a resumable training run). The momentum
+        backend only: PyBullet's solver state cannot be written out and read back exactly."""
+        if not hasattr(self._backend, "get_state"):
+            raise NotImplementedError(
+                f"the {self.backend_name!r} backend's state cannot be saved; use backend='momentum' for resumable runs")
+        core = {k: copy.deepcopy(v) for k, v in self.core.__dict__.items() if k != "backend"}
+        vec = {k: copy.deepcopy(getattr(self, k, None)) for k in self._VEC_STATE}
+        return {"num_envs": self.num_envs, "backend_name": self.backend_name, "core": core,
+                "backend": self._backend.get_state(), "vec": vec}
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        """Restore a ``get_state`` dict (same number of envs and backend)."""
+        if not hasattr(self._backend, "set_state"):
+            raise NotImplementedError(f"the {self.backend_name!r} backend's state cannot be restored")
+        if not isinstance(state, Mapping) or set(state) != {"num_envs", "backend_name", "core", "backend", "vec"}:
+            raise ValueError("state must be a dict returned by SpaceManipulatorVecEnv.get_state()")
+        if state["num_envs"] != self.num_envs or state["backend_name"] != self.backend_name:
+            raise ValueError(f"state is of {state['num_envs']} {state['backend_name']!r} envs; "
+                             f"this env has {self.num_envs} {self.backend_name!r} envs")
+        self.core.__dict__.update(copy.deepcopy(dict(state["core"])))
+        self._backend.set_state(state["backend"])
+        for k, v in state["vec"].items():
+            setattr(self, k, copy.deepcopy(v))
+
     def close(self) -> None:
         self._backend.close()
 

@@ -16,6 +16,7 @@ builds an expert back from such data.
 
 from __future__ import annotations
 
+import copy
 import importlib
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
@@ -45,6 +46,24 @@ class ExpertPolicy:
         if len(infos) != self.n_envs:
             raise ValueError(f"act() needs one info per env ({self.n_envs}), got {len(infos)}")
         return self._act(infos)
+
+    # Attributes that hold the per-episode state of the envs (plans, integrators): what
+    # ``get_state`` copies so that a resumed training run continues the episodes in flight.
+    state_attrs: Tuple[str, ...] = ()
+
+    def get_state(self) -> Dict[str, Any]:
+        """A deep copy of the in-flight per-env state (``state_attrs`` and ``status``)."""
+        return copy.deepcopy({k: getattr(self, k) for k in ("status",) + tuple(self.state_attrs)})
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        """Restore a ``get_state`` dict of an expert of the same class and ``n_envs``."""
+        want = ("status",) + tuple(self.state_attrs)
+        if set(state) != set(want):
+            raise ValueError(f"expert state has keys {sorted(state)}; a {type(self).__name__} expects {sorted(want)}")
+        if len(state["status"]) != self.n_envs:
+            raise ValueError(f"expert state is for {len(state['status'])} envs, this expert has n_envs={self.n_envs}")
+        for k, v in copy.deepcopy(dict(state)).items():
+            setattr(self, k, v)
 
     def to_config(self) -> Dict[str, Any]:
         cls = type(self)

@@ -38,6 +38,18 @@ class CompositeExpert(ExpertPolicy):
                 out[agent] = part.act(infos)[agent]
         return out
 
+    def get_state(self) -> Dict[str, Any]:
+        return {"status": [dict(x) for x in self.status],
+                "parts": {a: p.get_state() for a, p in self.parts.items() if p is not None}}
+
+    def set_state(self, state) -> None:
+        parts = {a for a, p in self.parts.items() if p is not None}
+        if set(state) != {"status", "parts"} or set(state["parts"]) != parts:
+            raise ValueError(f"expert state must hold 'status' and the parts {sorted(parts)}, got {sorted(state)}")
+        for a in parts:
+            self.parts[a].set_state(state["parts"][a])
+        self.status = [dict(x) for x in state["status"]]
+
     def close(self) -> None:
         for part in self.parts.values():
             if part is not None:

@@ -54,6 +54,7 @@ class PIDExpert(ExpertPolicy):
     """The attitude PID as a batched expert for the ``base`` agent."""
 
     agents = ("base",)
+    state_attrs = ("controllers",)
 
     def __init__(self, n_envs: int = 1, kp: float = 15.0, ki: float = 2.5, kd: float = 800.0):
         super().__init__(n_envs, kp=kp, ki=ki, kd=kd)

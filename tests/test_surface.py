@@ -1,0 +1,74 @@
+"""DualPPO refuses what it would otherwise silently ignore; linear blending in the paper's form."""
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecNormalize
+
+from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+from sb3_dacmp import DualAgentPolicy, DualPPO
+from sb3_dacmp.experts import ExpertPolicy
+
+SMALL = dict(n_steps=10, batch_size=20, n_epochs=1, policy_kwargs=dict(net_arch=[8]), seed=0)
+
+
+def test_norm_reward_is_refused_at_init_and_set_env():
+    with pytest.raises(ValueError, match="norm_reward=True"):
+        DualPPO("DualAgentPolicy", VecNormalize(SpaceManipulatorVecEnv(2), norm_obs=False), guidance="none", **SMALL)
+    m = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), guidance="none", **SMALL)
+    with pytest.raises(ValueError, match="norm_reward=True"):
+        m.set_env(VecNormalize(SpaceManipulatorVecEnv(2), norm_obs=False))
+
+
+def test_norm_obs_with_relabelling_is_refused_unless_relabelling_is_off():
+    venv = lambda: VecNormalize(SpaceManipulatorVecEnv(2), norm_obs=True, norm_reward=False)  # noqa: E731
+    with pytest.raises(ValueError, match="relabeller=None or her_updates=0"):
+        DualPPO("DualAgentPolicy", venv(), guidance="none", **SMALL)
+    assert DualPPO("DualAgentPolicy", venv(), guidance="none", relabeller=None, **SMALL).relabeller is None
+    assert DualPPO("DualAgentPolicy", venv(), guidance="none", her_updates=0, **SMALL).relabeller is not None
+
+
+def test_agent_outside_the_paper_warns_with_the_network_it_gets():
+    obs = spaces.Dict({"gripper": spaces.Box(-1, 1, (4,)), "base": spaces.Box(-1, 1, (3,))})
+    act = spaces.Dict({"gripper": spaces.Box(-1, 1, (2,)), "base": spaces.Box(-1, 1, (3,))})
+    with pytest.warns(UserWarning, match=r"'gripper' is not one of the paper's .* \[64, 64\]"):
+        DualAgentPolicy(obs, act, lambda _: 1e-3)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a chosen network: no warning
+        DualAgentPolicy(obs, act, lambda _: 1e-3, agent_kwargs={"gripper": {"net_arch": [8]}})
+
+
+class Plus(ExpertPolicy):
+    agents = ("manipulator",)
+
+    def _reset(self, i, info):
+        pass
+
+    def _act(self, infos):
+        return {"manipulator": np.full((self.n_envs, 6), 0.5)}
+
+
+class Capture(BaseCallback):
+    def _on_rollout_start(self):
+        self.own, self.executed = [], []
+
+    def _on_step(self):
+        self.own.append(np.array(self.locals["actions"]["manipulator"]))
+        self.executed.append(np.array(self.locals["executed"]["manipulator"]))
+        return True
+
+
+def test_linear_blending_executes_the_blend_and_trains_on_the_agents_own_action():
+    m = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), guidance="linear", expert=Plus(2), k_g=10, **SMALL)
+    cb = Capture()
+    m.learn(20, callback=cb)  # one rollout at k = 0: w = p(0) = 0.3
+    own, executed = np.stack(cb.own), np.stack(cb.executed)
+    np.testing.assert_allclose(executed, 0.3 * np.clip(own, -1, 1) + 0.7 * 0.5, rtol=0, atol=1e-6)
+    # the buffer after train(): flattened env by env (SB3's swap_and_flatten)
+    stored = m.rollout_buffer["manipulator"].actions
+    flat = lambda x: x.transpose(1, 0, 2).reshape(stored.shape)  # noqa: E731
+    np.testing.assert_allclose(stored, flat(own), rtol=0, atol=1e-6)  # a_theta, not the blend
+    assert np.abs(stored - flat(executed)).max() > 0.1
