@@ -44,7 +44,10 @@ class CurveCallback(BaseCallback):
         stats = self.model.rollout_stats
         if stats["episodes"]:
             self.pending = {"update": self.model.n_updates_done, "timesteps": self.model.num_timesteps,
-                            **{key: stats[key] for key in ("ASR", "ABAE", "APE", "AOE", "expert_fraction", "her_episodes")}}
+                            **{key: stats[key] for key in ("ASR", "ABAE", "APE", "AOE", "expert_fraction", "her_episodes")},
+                            **{key: stats[key] for key in ("SSR", "collision_rate") if key in stats},
+                            # exploration: each agent's mean action sigma during this rollout
+                            **{f"std_{a}": float(self.model.policy.policies[a].log_std.exp().mean()) for a in self.model.agents}}
 
     def _on_rollout_start(self) -> None:
         self._finish_update()
@@ -89,6 +92,9 @@ def main(argv=None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=1000)
     parser.add_argument("--eval-every", type=int, default=5, help="deterministic evaluation every N updates (0: never)")
     parser.add_argument("--curve-episodes", type=int, default=256, help="episodes of each periodic evaluation (momentum backend)")
+    parser.add_argument("--log-std-init", type=float, default=0.0, help="initial log sigma of both agents' actions (SB3 default 0)")
+    parser.add_argument("--her-minibatches", choices=("extra", "fixed"), default="extra", help="DualPPO her_minibatches")
+    parser.add_argument("--grad-clip", choices=("joint", "separate"), default="joint", help="DualPPO grad_clip")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -115,7 +121,9 @@ def main(argv=None) -> int:
     else:
         expert = {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}} if args.guidance != "none" else None
         model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance,
-                        expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"))
+                        expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
+                        her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
+                        policy_kwargs={"log_std_init": args.log_std_init})
     t0 = time.time()
     cb = CurveCallback(rows, args, ckpt, curve_path, t0)
     remaining = (args.iterations - model.n_updates_done) * n_steps * args.n_envs
@@ -125,7 +133,8 @@ def main(argv=None) -> int:
         res = evaluate_model(model, args.eval_episodes, seed=0, n_envs=2, env_kwargs={"backend": "pybullet"})
         res.pop("per_episode")
         res["config"].update(name=args.name, guidance=args.guidance, updates=model.n_updates_done,
-                             timesteps=int(model.num_timesteps))
+                             timesteps=int(model.num_timesteps), log_std_init=args.log_std_init,
+                             her_minibatches=args.her_minibatches, grad_clip=args.grad_clip)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))
     return 0

@@ -69,6 +69,13 @@ class DualPPO(OnPolicyAlgorithm):
     :param relabeller: ``"auto"`` (the env's ``relabeller`` attribute, if it has one), None, or an
         object with ``agent``, ``info_keys`` and ``relabel(obs, infos) -> (obs', rewards') | None``
         (see :class:`envs.space_manipulator.relabel.HindsightRelabeller`)
+    :param her_minibatches: how relabelled samples enter the epochs: ``"extra"`` (default so far:
+        minibatches of ``batch_size`` over C plus the relabelled samples, so the relabelled agent
+        takes more gradient steps) or ``"fixed"`` (the same number of minibatches per epoch as
+        without them, C / batch_size, each proportionally larger: K stays the paper's 90)
+    :param grad_clip: ``"joint"`` (SB3: one norm clip of ``max_grad_norm`` over actor and critic
+        together) or ``"separate"`` (the actor's and the critic's gradients clipped each on its own,
+        so the critic's larger gradient does not shrink the actor's step)
     """
 
     policy_aliases = {"DualAgentPolicy": DualAgentPolicy}
@@ -99,6 +106,8 @@ class DualPPO(OnPolicyAlgorithm):
         guidance_agents: Optional[Sequence[str]] = None,
         her_updates: int = 70,
         relabeller: Any = "auto",
+        her_minibatches: str = "extra",
+        grad_clip: str = "joint",
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -155,6 +164,11 @@ class DualPPO(OnPolicyAlgorithm):
         if not (relabeller is None or relabeller == "auto" or hasattr(relabeller, "relabel")):
             raise ValueError(f"relabeller must be 'auto', None or an object with a relabel() method, got {relabeller!r}")
         self._relabeller_arg = relabeller
+        if her_minibatches not in ("extra", "fixed"):
+            raise ValueError(f"her_minibatches must be 'extra' or 'fixed', got {her_minibatches!r}")
+        if grad_clip not in ("joint", "separate"):
+            raise ValueError(f"grad_clip must be 'joint' or 'separate', got {grad_clip!r}")
+        self.her_minibatches, self.grad_clip = her_minibatches, grad_clip
         if expert is None and guidance != "none" and self.env is not None:
             from .experts.registry import default_expert, env_id_of
 
@@ -513,16 +527,22 @@ class DualPPO(OnPolicyAlgorithm):
         buf: RolloutBuffer = self.rollout_buffer[agent]
         opt = self.policy.policies[agent].optimizer
         params = list(self.policy.policies[agent].parameters())
+        # "separate": each parameter group (actor, critic) clipped on its own
+        clip_sets = [g["params"] for g in opt.param_groups] if getattr(self, "grad_clip", "joint") == "separate" else [params]
         pg_losses, value_losses, entropy_losses, clip_fractions, kls = [], [], [], [], []
         data_all = next(buf.get(None))._asdict()  # the whole buffer, flattened
         extra = self._her_data if self.relabeller is not None and agent == self.relabeller.agent else None
         if extra is not None:
             data_all = {key: th.cat([v, extra[key]]) for key, v in data_all.items()}
         n = len(data_all["actions"])
+        batch = self.batch_size
+        if extra is not None and getattr(self, "her_minibatches", "extra") == "fixed":
+            n_mini = -(-buf.buffer_size * buf.n_envs // self.batch_size)  # minibatches per epoch without HER
+            batch = -(-n // n_mini)
         for _ in range(self.n_epochs):
             perm = th.as_tensor(np.random.permutation(n), device=self.device)
-            for start in range(0, n, self.batch_size):
-                data = RolloutBufferSamples(**{key: v[perm[start : start + self.batch_size]] for key, v in data_all.items()})
+            for start in range(0, n, batch):
+                data = RolloutBufferSamples(**{key: v[perm[start : start + batch]] for key, v in data_all.items()})
                 values, log_prob, entropy = self.policy.evaluate_actions(agent, data.observations, data.actions)
                 values = values.flatten()
                 adv = data.advantages
@@ -535,7 +555,8 @@ class DualPPO(OnPolicyAlgorithm):
                 loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
                 opt.zero_grad()
                 loss.backward()
-                th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+                for group in clip_sets:
+                    th.nn.utils.clip_grad_norm_(group, self.max_grad_norm)
                 opt.step()
                 with th.no_grad():
                     log_ratio = log_prob - data.old_log_prob

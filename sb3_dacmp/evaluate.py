@@ -84,6 +84,28 @@ def _metrics(i: int, info: Dict[str, Any]) -> Dict[str, Any]:
     return dict(info["episode_metrics"])
 
 
+EXPERT_KINDS = {"rrt": "RRT*+PID", "gjm": "GJM+PID"}
+
+
+def gjm_failure_cause(record: Dict[str, Any], info: Dict[str, Any], counts: Dict[str, int]) -> str:
+    """Why a generalized-Jacobian episode failed, from its final step and the limits that acted:
+    ``success``; ``collision`` (a contact happened); ``bus_drift`` (the flange ended within the pose
+    thresholds but the bus attitude did not); else the first limit that acted — ``collision_avoid``,
+    ``joint_limit``, ``singular`` (damping on) — or ``slow`` (none did: not converged in time)."""
+    from envs.space_manipulator.task import DEFAULT_REWARD as cfg
+
+    if record["success"]:
+        return "success"
+    if record["collision"]:
+        return "collision"
+    if info["e_pos"] <= cfg.eps_pos and info["e_ori"] <= cfg.eps_ori:
+        return "bus_drift"
+    for k in ("collision_avoid", "joint_limit", "singular"):
+        if counts[k]:
+            return k
+    return "slow"
+
+
 def evaluate_expert(
     episodes: int = 1000,
     seed: int = 0,
@@ -91,15 +113,22 @@ def evaluate_expert(
     env_kwargs: Optional[Dict[str, Any]] = None,
     expert_kwargs: Optional[Dict[str, Any]] = None,
     progress: bool = False,
+    kind: str = "rrt",
 ) -> Dict[str, Any]:
-    """Run the RRT*+PID prior for ``episodes`` episodes; return aggregate and per-episode metrics."""
+    """Run a model-based baseline for ``episodes`` episodes; return aggregate and per-episode
+    metrics. ``kind``: ``"rrt"`` — the paper's RRT*+PID prior; ``"gjm"`` — the generalized-
+    Jacobian servo with the PID (``sb3_dacmp/experts/gjm.py``), each episode with its failure
+    cause (``failure_causes`` counts them)."""
     from sb3_dacmp.experts import paper_prior
+    from sb3_dacmp.experts.gjm import gjm_prior
 
+    if kind not in EXPERT_KINDS:
+        raise ValueError(f"kind must be one of {tuple(EXPERT_KINDS)}, got {kind!r}")
     if episodes < 1 or n_envs < 1:
         raise ValueError(f"episodes and n_envs must be >= 1, got {episodes}, {n_envs}")
     env_kwargs = dict(env_kwargs or {})
     venv = make_vec_env(n_envs, env_kwargs)
-    expert = paper_prior(n_envs, **dict(expert_kwargs or {}))
+    expert = (paper_prior if kind == "rrt" else gjm_prior)(n_envs, **dict(expert_kwargs or {}))
     status: List[Dict[str, Any]] = [{} for _ in range(n_envs)]
 
     def on_reset(i, info):
@@ -114,6 +143,10 @@ def evaluate_expert(
         record = _metrics(i, info)
         record["planning_status"] = status[i]["status"]
         record["planning_time"] = status[i]["planning_time"]
+        if kind == "gjm":
+            counts = dict(expert.parts["manipulator"].counts[i])
+            record.update({f"{k}_steps": v for k, v in counts.items() if k != "steps"})
+            record["failure_cause"] = gjm_failure_cause(record, info, counts)
         return record
 
     try:
@@ -130,7 +163,10 @@ def evaluate_expert(
         "median_time_s": float(np.median(times)),
         "p95_time_s": float(np.percentile(times, 95)),
     }
-    result["config"] = {"policy": "RRT*+PID", "episodes": episodes, "seed": seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
+    if kind == "gjm":
+        causes = [r["failure_cause"] for r in records]
+        result["failure_causes"] = {c: causes.count(c) for c in sorted(set(causes))}
+    result["config"] = {"policy": EXPERT_KINDS[kind], "episodes": episodes, "seed": seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
                         "expert_kwargs": dict(expert_kwargs or {})}
     result["per_episode"] = records
     return result
@@ -168,18 +204,33 @@ def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] =
 
 def evaluate_model(
     model, episodes: int = 1000, seed: int = 0, n_envs: int = 1, env_kwargs: Optional[Dict[str, Any]] = None,
-    deterministic: bool = True, progress: bool = False,
+    deterministic: bool = True, progress: bool = False, threads: Optional[int] = None,
 ) -> Dict[str, Any]:
-    """Evaluate a trained dual-agent model (its ``predict``) with the paper's metrics."""
+    """Evaluate a trained dual-agent model (its ``predict``) with the paper's metrics.
+
+    :param threads: torch threads of this process while it evaluates (restored after); None:
+        1 when the envs run in worker processes (PyBullet, ``n_envs`` > 1), whose cores torch's
+        own threads would otherwise compete for, else unchanged; 0: unchanged
+    """
+    import torch as th
+
     env_kwargs = dict(env_kwargs or {})
+    if threads is None:
+        threads = 1 if n_envs > 1 and env_kwargs.get("backend", "pybullet") != "momentum" else 0
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
+        raise ValueError(f"threads must be an integer >= 0 (0: leave torch's setting), got {threads!r}")
+    before = th.get_num_threads()
     venv = make_vec_env(n_envs, env_kwargs)
     try:
+        if threads:
+            th.set_num_threads(threads)
         venv.seed(seed)
         records = _run_episodes(
             venv, episodes, n_envs, lambda obs, infos: model.predict(obs, deterministic=deterministic)[0],
             lambda i, info: None, _metrics, progress,
         )
     finally:
+        th.set_num_threads(before)
         venv.close()
     result = aggregate_metrics(records)
     result["config"] = {"policy": type(model).__name__, "episodes": episodes, "seed": seed, "n_envs": n_envs,
@@ -196,6 +247,8 @@ def format_table(result: Dict[str, Any], title: str) -> str:
         p = result["planning"]
         lines.append(f"{'planning median / p95':<26}{p['median_time_s']:>7.3f} / {p['p95_time_s']:.3f}  s")
         lines.append(f"{'planning outcomes':<26}{json.dumps(p['status_counts'])}")
+    if "failure_causes" in result:
+        lines.append(f"{'episodes by outcome':<26}{json.dumps(result['failure_causes'])}")
     return "\n".join(lines)
 
 
@@ -209,7 +262,9 @@ def _scenario_flags(parser: argparse.ArgumentParser) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.evaluate", description=__doc__.split("\n\n")[0])
     what = parser.add_mutually_exclusive_group(required=True)
-    what.add_argument("--expert", action="store_true", help="evaluate the RRT*+PID baseline (the paper's prior policy)")
+    what.add_argument("--expert", nargs="?", const="rrt", choices=tuple(EXPERT_KINDS),
+                      help="evaluate a model-based baseline: rrt (default; RRT*+PID, the paper's prior) or gjm "
+                           "(generalized-Jacobian servo + PID)")
     what.add_argument("--model", type=Path, help="evaluate a saved model (DualPPO .zip)")
     what.add_argument("--folder", type=Path, help="evaluate the model of an rl-zoo3 log folder (with --algo, --env, --exp-id)")
     parser.add_argument("--algo", default="dualppo")
@@ -231,9 +286,10 @@ def main(argv=None) -> int:
     try:
         SpaceManipulatorEnv(**env_kwargs).close()  # validate flags before starting workers
         if args.expert:
-            result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs,
-                                     {"planning_time": args.planning_time, "seed": args.seed}, progress=not args.no_progress)
-            title = "RRT*+PID"
+            kwargs = {"planning_time": args.planning_time, "seed": args.seed} if args.expert == "rrt" else {}
+            result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs, kwargs,
+                                     progress=not args.no_progress, kind=args.expert)
+            title = EXPERT_KINDS[args.expert]
         else:
             if args.folder is not None:
                 args.model = find_zoo_model(args.folder, args.algo, args.env, args.exp_id)

@@ -338,9 +338,14 @@ def test_paper_metrics_callback_logs_periodic_evaluations(tmp_path):
     model = make_model(n_envs=2, n_steps=10, batch_size=20)
     cb = PaperMetricsCallback(eval_every=2, episodes=4, env_kwargs={"backend": "momentum", "episode_steps": 10},
                               best_model_path=str(tmp_path / "best.zip"))
-    model.learn(100, callback=cb)  # 5 updates: evaluations after updates 2 and 4
+    model.learn(80, callback=cb)  # 4 updates: evaluations after updates 2 and 4 (the end)
     assert [r["update"] for r in cb.history] == [2, 4]
-    assert all(0.0 <= r["ASR"] <= 1.0 and r["APE"] > 0 for r in cb.history)
+    # the logged figures are those of an independent evaluation of the model at that update
+    from sb3_dacmp.evaluate import evaluate_model
+
+    ref = evaluate_model(model, 4, seed=777, n_envs=4, env_kwargs={"backend": "momentum", "episode_steps": 10})
+    for key in ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate"):
+        assert cb.history[-1][key] == ref[key], key
     assert (tmp_path / "best.zip").exists()
     with pytest.raises(ValueError, match="eval_every"):
         PaperMetricsCallback(eval_every=0)

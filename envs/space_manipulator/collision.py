@@ -165,13 +165,22 @@ def clearances(q: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Clearances of every checked pair: capsule pairs (N, n_cap_pairs) and arm-capsule /
     bus-box pairs (N, n_box_pairs); <= 0 means contact.
 
-    Capsule pairs are exact. A capsule-box clearance is exact where it is below ``EXACT_BELOW``;
-    where the capsule's bounding sphere is farther than that from the box it is that sphere's
-    clearance, a lower bound, which saves the exact computation for the far pairs that dominate.
+    A clearance is exact where it is below ``EXACT_BELOW``; where the bounding spheres of the
+    two shapes (a capsule's: centred at its segment's midpoint, radius half its segment plus its
+    radius) are farther apart than that, it is their clearance, a lower bound, which saves the
+    exact computation for the far pairs that dominate. Contact (<= 0) and the contact module's
+    thresholds (1 mm, 2 mm) are therefore decided on exact values.
     """
     a, b = capsule_segments(q)
     i, j = _CAP_PAIRS[:, 0], _CAP_PAIRS[:, 1]
-    cap = segment_distance(a[:, i], b[:, i], a[:, j], b[:, j]) - (_CAP_R[i] + _CAP_R[j])
+    mid, half_len = (a + b) / 2, np.sqrt(np.einsum("...i,...i->...", b - a, b - a)) / 2
+    gap = mid[:, i] - mid[:, j]
+    cap = np.sqrt(np.einsum("...i,...i->...", gap, gap)) - half_len[:, i] - half_len[:, j] - (_CAP_R[i] + _CAP_R[j])
+    near = cap <= EXACT_BELOW
+    if near.any():
+        n_idx, p_idx = np.nonzero(near)
+        ii, jj = i[p_idx], j[p_idx]
+        cap[n_idx, p_idx] = segment_distance(a[n_idx, ii], b[n_idx, ii], a[n_idx, jj], b[n_idx, jj]) - (_CAP_R[ii] + _CAP_R[jj])
     ci, k = _BOX_PAIRS[:, 0], _BOX_PAIRS[:, 1]
     pa, pb = a[:, ci], b[:, ci]
     mid, half_len = (pa + pb) / 2, np.sqrt(np.einsum("...i,...i->...", pb - pa, pb - pa)) / 2

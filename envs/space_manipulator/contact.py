@@ -6,8 +6,8 @@ joint *path*, and the bus attitude follows from that path through the momentum m
 module computes the path: the commanded joint velocity ``v`` is held for the control step
 except where it would drive two checked shapes into each other.
 
-Method (a velocity-level time-stepping scheme, as rigid-body engines use, on the exact
-clearances of ``collision.py``):
+Method (a velocity-level time-stepping scheme, as rigid-body engines use, on the clearances of
+``collision.py``: exact below 1 cm, lower bounds beyond, which the tests below only need):
 
 1. Certification. Each pair's clearance changes at most at the speed bound
    ``rho = sum_j |v_j| PAIR_REACH[p, j]``. A straight segment of duration T whose two ends have

@@ -316,13 +316,14 @@ class SpaceManipulatorCore:
             self.obs[k] = np.where(keep[:, None], self.obs[k], obs[k])
         truncated = self.t >= self.episode_steps
         infos = self.infos()
+        # Python floats per env from one tolist() per array (cheaper than float(v[i]) each).
+        r_m_l, r_b_l = np.asarray(r_m, float).tolist(), np.asarray(r_b, float).tolist()
+        tm = {k: np.asarray(v, float).tolist() for k, v in terms_m.items()}
+        tb = {k: np.asarray(v, float).tolist() for k, v in terms_b.items()}
         for i in range(self.num_envs):
             info = infos[i]
-            info["rewards"] = {"manipulator": float(r_m[i]), "base": float(r_b[i])}
-            info["reward_terms"] = {
-                "manipulator": {k: float(v[i]) for k, v in terms_m.items()},
-                "base": {k: float(v[i]) for k, v in terms_b.items()},
-            }
+            info["rewards"] = {"manipulator": r_m_l[i], "base": r_b_l[i]}
+            info["reward_terms"] = {"manipulator": {k: v[i] for k, v in tm.items()}, "base": {k: v[i] for k, v in tb.items()}}
             if truncated[i]:
                 h = {k: v[i] for k, v in self.history.items()}
                 info["episode_metrics"] = task.episode_metrics(h["e_pos"], h["e_ori"], h["e_att"], h["collision"] > 0, cfg)
@@ -395,20 +396,17 @@ class SpaceManipulatorCore:
             "wheel_momentum": self.sc.wheel_momentum,
         }
         arrays = {k: np.array(v, copy=True) for k, v in arrays.items()}  # one copy, rows are views
-        success = self.success_run >= task.SUCCESS_HOLD_STEPS
+        rows = {k: list(v) for k, v in arrays.items()}  # the row views, made in one pass per array
+        no_goal = np.isnan(self.goal).any(1).tolist()
+        success = (self.success_run >= task.SUCCESS_HOLD_STEPS).tolist()
+        step, e_pos, e_ori, e_att = (np.asarray(x).tolist() for x in (self.t, s["e_pos"], s["e_ori"], s["e_att"]))
         out = []
         for i in range(self.num_envs):
-            info = {k: v[i] for k, v in arrays.items()}
-            if np.isnan(info["goal_joint_angles"]).any():
+            info = {k: v[i] for k, v in rows.items()}
+            if no_goal[i]:
                 info["goal_joint_angles"] = None
-            info.update(
-                step=int(self.t[i]),
-                e_pos=float(s["e_pos"][i]),
-                e_ori=float(s["e_ori"][i]),
-                e_att=float(s["e_att"][i]),
-                is_success=bool(success[i]),
-                collision=bool(self.collision_pairs[i]),
-                collision_pairs=list(self.collision_pairs[i]),
-            )
+            pairs = self.collision_pairs[i]
+            info.update(step=int(step[i]), e_pos=e_pos[i], e_ori=e_ori[i], e_att=e_att[i], is_success=success[i],
+                        collision=bool(pairs), collision_pairs=list(pairs))
             out.append(info)
         return out

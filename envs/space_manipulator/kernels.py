@@ -228,32 +228,75 @@ def segment_closest(p1, q1, p2, q2, c1, c2):
 
 
 @njit(**_JIT)
+def _cap_pair_distance(a, b, i, j):
+    """``segment_closest`` for capsules i, j of the (n_caps, 3) end-point arrays, distance only
+    (indices instead of row views: no per-pair array objects in the hot loop)."""
+    eps = 1e-12
+    aa = e = f = c = bb = 0.0
+    for k in range(3):
+        d1, d2, r = b[i, k] - a[i, k], b[j, k] - a[j, k], a[i, k] - a[j, k]
+        aa += d1 * d1
+        e += d2 * d2
+        f += d2 * r
+        c += d1 * r
+        bb += d1 * d2
+    denom = aa * e - bb * bb
+    sa = aa if aa > eps else 1.0
+    se = e if e > eps else 1.0
+    s = _clip01((bb * f - c * e) / denom) if denom > eps else 0.0
+    t = (bb * s + f) / se
+    tc = _clip01(t)
+    if t != tc:
+        s = _clip01((bb * tc - c) / sa)
+    t = tc
+    if e <= eps:
+        s = _clip01(-c / sa)
+        t = 0.0
+    if aa <= eps:
+        t = _clip01(f / se)
+        s = 0.0
+    dist = 0.0
+    for k in range(3):
+        x = (a[i, k] + (b[i, k] - a[i, k]) * s) - (a[j, k] + (b[j, k] - a[j, k]) * t)
+        dist += x * x
+    return np.sqrt(dist)
+
+
+@njit(**_JIT)
 def segment_box_closest(a, b, center, half, p, qb):
     """``collision.segment_box_closest`` for one segment and box: the exact distance, closest
     points into p (segment) and qb (box)."""
-    d = b - a
-    u0 = a - center
-    knots = np.empty(8)
+    w = np.empty(20)  # one scratch block: d, u0, the 8 knots, alpha, dd
+    d, u0, knots, alpha, dd = w[0:3], w[3:6], w[6:14], w[14:17], w[17:20]
+    for i in range(3):
+        d[i] = b[i] - a[i]
+        u0[i] = a[i] - center[i]
     knots[0], knots[7] = 0.0, 1.0
     for i in range(3):
         lo_b = (-half[i] - u0[i]) / d[i]
         hi_b = (half[i] - u0[i]) / d[i]
         knots[1 + i] = _clip01(lo_b) if np.isfinite(lo_b) else 0.0
         knots[4 + i] = _clip01(hi_b) if np.isfinite(hi_b) else 0.0
-    knots.sort()
+    for i in range(1, 8):  # insertion sort of the knots
+        x = knots[i]
+        j = i - 1
+        while j >= 0 and knots[j] > x:
+            knots[j + 1] = knots[j]
+            j -= 1
+        knots[j + 1] = x
     best_f, best_s = np.inf, 0.0
     for k in range(7):
         lo, hi = knots[k], knots[k + 1]
         mid = (lo + hi) / 2
         num = den = 0.0
-        alpha = np.zeros(3)
-        dd = np.zeros(3)
         for i in range(3):
             um = u0[i] + mid * d[i]
             if um > half[i]:
                 alpha[i], dd[i] = u0[i] - half[i], d[i]
             elif um < -half[i]:
                 alpha[i], dd[i] = u0[i] + half[i], d[i]
+            else:
+                alpha[i], dd[i] = 0.0, 0.0
             num -= alpha[i] * dd[i]
             den += dd[i] * dd[i]
         s = num / den if den > 1e-15 else lo
@@ -281,9 +324,19 @@ def clearances(q, out):
     b = np.empty((N_CAPS, 3))
     capsule_segments(f, a, b)
     c1, c2 = np.empty(3), np.empty(3)
+    half = np.empty(N_CAPS)
+    for c in range(N_CAPS):
+        half[c] = np.sqrt((b[c, 0] - a[c, 0]) ** 2 + (b[c, 1] - a[c, 1]) ** 2 + (b[c, 2] - a[c, 2]) ** 2) / 2
     for k in range(N_CAP_PAIRS):
         i, j = CAP_PAIRS[k, 0], CAP_PAIRS[k, 1]
-        out[k] = segment_closest(a[i], b[i], a[j], b[j], c1, c2) - (CAP_R[i] + CAP_R[j])
+        sq = 0.0
+        for m in range(3):
+            g = (a[i, m] + b[i, m]) / 2 - (a[j, m] + b[j, m]) / 2
+            sq += g * g
+        val = np.sqrt(sq) - half[i] - half[j] - (CAP_R[i] + CAP_R[j])
+        if val <= EXACT_BELOW:
+            val = _cap_pair_distance(a, b, i, j) - (CAP_R[i] + CAP_R[j])
+        out[k] = val
     for k in range(len(BOX_PAIRS)):
         ci, bx = BOX_PAIRS[k, 0], BOX_PAIRS[k, 1]
         sq = ln = 0.0
@@ -485,31 +538,42 @@ def _rot(quat, out):
 
 
 @njit(**_JIT)
-def omega_body(i_sys, h, quat, L, qdot, w):
-    """``MomentumBackend._omega_body`` for one env: solves I w = R^T L - H qdot."""
-    r = np.empty((3, 3))
+def solve3(m, b, x):
+    """x = m^-1 b for a 3x3 matrix (Cramer's rule; the system inertia is symmetric positive
+    definite and well conditioned, so this agrees with LU to round-off)."""
+    c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
+    c01 = m[1, 2] * m[2, 0] - m[1, 0] * m[2, 2]
+    c02 = m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]
+    det = m[0, 0] * c00 + m[0, 1] * c01 + m[0, 2] * c02
+    x[0] = (b[0] * c00 + b[1] * (m[0, 2] * m[2, 1] - m[0, 1] * m[2, 2]) + b[2] * (m[0, 1] * m[1, 2] - m[0, 2] * m[1, 1])) / det
+    x[1] = (b[0] * c01 + b[1] * (m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0]) + b[2] * (m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2])) / det
+    x[2] = (b[0] * c02 + b[1] * (m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1]) + b[2] * (m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0])) / det
+
+
+@njit(**_JIT)
+def omega_body(i_sys, h, quat, L, qdot, w, r, rhs):
+    """``MomentumBackend._omega_body`` for one env: solves I w = R^T L - H qdot (r, rhs:
+    scratch (3, 3) and (3,); r holds the bus rotation on return)."""
     _rot(quat, r)
-    rhs = np.empty(3)
     for a in range(3):
         acc = r[0, a] * L[0] + r[1, a] * L[1] + r[2, a] * L[2]
         for j in range(6):
             acc -= h[a, j] * qdot[j]
         rhs[a] = acc
-    w[:] = np.linalg.solve(i_sys, rhs)
+    solve3(i_sys, rhs, w)
 
 
 @njit(**_JIT)
-def _deriv(i_sys, h, quat, L, qdot, tau, dq, dl):
-    w = np.empty(3)
-    omega_body(i_sys, h, quat, L, qdot, w)
+def _deriv(i_sys, h, quat, L, qdot, tau, dq, dl, scratch):
+    """d(quat)/dt and dL/dt; scratch (5, 3): w, rhs and the rotation's three rows."""
+    w, rhs, r = scratch[0], scratch[1], scratch[2:5]
+    omega_body(i_sys, h, quat, L, qdot, w, r, rhs)
     ax, ay, az, aw = quat[0], quat[1], quat[2], quat[3]
     bx, by, bz = w[0], w[1], w[2]
     dq[0] = 0.5 * (aw * bx + ay * bz - az * by)
     dq[1] = 0.5 * (aw * by - ax * bz + az * bx)
     dq[2] = 0.5 * (aw * bz + ax * by - ay * bx)
     dq[3] = 0.5 * (-ax * bx - ay * by - az * bz)
-    r = np.empty((3, 3))
-    _rot(quat, r)
     for a in range(3):
         dl[a] = r[a, 0] * tau[0] + r[a, 1] * tau[1] + r[a, 2] * tau[2]
 
@@ -520,17 +584,37 @@ def segment(quat, L, q0, qdot, dt, tau, scale, i0, h0, i_end, h_end, com, ee_pos
     q0 + qdot t, t in [0, dt]; the model at the segment's end into the outputs."""
     i_mid, h_mid = np.empty((3, 3)), np.empty((3, 6))
     c_, p_, r_ = np.empty(3), np.empty(3), np.empty((3, 3))
-    momentum_matrices(q0 + qdot * (0.5 * dt), scale, i_mid, h_mid, c_, p_, r_)
-    momentum_matrices(q0 + qdot * dt, scale, i_end, h_end, com, ee_pos, ee_rot)
-    k1q, k2q, k3q, k4q = np.empty(4), np.empty(4), np.empty(4), np.empty(4)
-    k1l, k2l, k3l, k4l = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    _deriv(i0, h0, quat, L, qdot, tau, k1q, k1l)
-    _deriv(i_mid, h_mid, quat + 0.5 * dt * k1q, L + 0.5 * dt * k1l, qdot, tau, k2q, k2l)
-    _deriv(i_mid, h_mid, quat + 0.5 * dt * k2q, L + 0.5 * dt * k2l, qdot, tau, k3q, k3l)
-    _deriv(i_end, h_end, quat + dt * k3q, L + dt * k3l, qdot, tau, k4q, k4l)
-    quat += dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
-    quat /= np.sqrt((quat * quat).sum())
-    L += dt / 6 * (k1l + 2 * k2l + 2 * k3l + k4l)
+    qs = np.empty(6)
+    for j in range(6):
+        qs[j] = q0[j] + qdot[j] * (0.5 * dt)
+    momentum_matrices(qs, scale, i_mid, h_mid, c_, p_, r_)
+    for j in range(6):
+        qs[j] = q0[j] + qdot[j] * dt
+    momentum_matrices(qs, scale, i_end, h_end, com, ee_pos, ee_rot)
+    kq = np.empty((4, 4))  # the four stages' d(quat)/dt
+    kl = np.empty((4, 3))  # and dL/dt
+    yq, yl = np.empty(4), np.empty(3)
+    scratch = np.empty((5, 3))
+    _deriv(i0, h0, quat, L, qdot, tau, kq[0], kl[0], scratch)
+    for stage in range(1, 4):
+        f = dt if stage == 3 else 0.5 * dt
+        for a in range(4):
+            yq[a] = quat[a] + f * kq[stage - 1, a]
+        for a in range(3):
+            yl[a] = L[a] + f * kl[stage - 1, a]
+        if stage == 3:
+            _deriv(i_end, h_end, yq, yl, qdot, tau, kq[3], kl[3], scratch)
+        else:
+            _deriv(i_mid, h_mid, yq, yl, qdot, tau, kq[stage], kl[stage], scratch)
+    n = 0.0
+    for a in range(4):
+        quat[a] += dt / 6 * (kq[0, a] + 2 * kq[1, a] + 2 * kq[2, a] + kq[3, a])
+        n += quat[a] * quat[a]
+    n = np.sqrt(n)
+    for a in range(4):
+        quat[a] /= n
+    for a in range(3):
+        L[a] += dt / 6 * (kl[0, a] + 2 * kl[1, a] + 2 * kl[2, a] + kl[3, a])
 
 
 @njit(parallel=True, **_JIT)

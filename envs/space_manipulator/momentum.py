@@ -176,6 +176,7 @@ class MomentumBackend:
         self._model_ok = np.zeros(n, bool)
         self._clear_c = np.zeros((n, N_PAIRS))
         self._clear_ok = np.zeros(n, bool)
+        self._com0_due = np.zeros(n, bool)  # reset envs whose com0 the next refresh sets
         self.engine = engine
 
     @property
@@ -189,6 +190,10 @@ class MomentumBackend:
     def engine(self, value: str) -> None:
         if value not in self.ENGINES:
             raise ValueError(f"engine must be one of {self.ENGINES}, got {value!r}")
+        due = np.flatnonzero(self._com0_due)
+        if len(due):  # reset envs whose com0 the compiled engine had not set yet
+            self.com0[due] = momentum_matrices(self.q[due], self.mass_scale[due])[2]["com"]
+            self._com0_due[due] = False
         self._engine = value
         self._model_ok[:] = self._clear_ok[:] = False
         self._cache = self._end = self._clear = None
@@ -198,8 +203,11 @@ class MomentumBackend:
         self.qdot[i] = 0.0
         self.quat[i] = (0.0, 0.0, 0.0, 1.0)
         self.L[i] = 0.0
-        _, _, extra = momentum_matrices(self.q[i : i + 1], self.mass_scale[i : i + 1])
-        self.com0[i] = extra["com"][0]
+        if self.engine == "numpy":
+            _, _, extra = momentum_matrices(self.q[i : i + 1], self.mass_scale[i : i + 1])
+            self.com0[i] = extra["com"][0]
+        else:  # the compiled engine takes com0 from its model refresh, for all reset envs at once
+            self._com0_due[i] = True
         self._cache = None
         self._end = None
         self._clear = None
@@ -216,6 +224,8 @@ class MomentumBackend:
 
     def get_state(self) -> Dict[str, np.ndarray]:
         """Copies of the integrated state (enough to continue the simulation exactly)."""
+        if self._com0_due.any():
+            self._refresh_compiled(False)
         return {k: np.array(getattr(self, k), float) for k in self.STATE_KEYS}
 
     def set_state(self, state: Dict[str, np.ndarray]) -> None:
@@ -228,7 +238,7 @@ class MomentumBackend:
             if value.shape != np.shape(getattr(self, k)):
                 raise ValueError(f"state[{k!r}] has shape {value.shape}, expected {np.shape(getattr(self, k))}")
             setattr(self, k, value)
-        self._model_ok[:] = self._clear_ok[:] = False
+        self._model_ok[:] = self._clear_ok[:] = self._com0_due[:] = False
         self._cache = self._end = self._clear = self._touched = None
 
     def _refresh_compiled(self, clearances: bool) -> None:
@@ -242,6 +252,10 @@ class MomentumBackend:
             for dst, src in zip((self._i0, self._h0, self._com, self._ee_pos, self._ee_rot), out):
                 dst[bad] = src
             self._model_ok[bad] = True
+        due = np.flatnonzero(self._com0_due)
+        if len(due):  # envs reset since the last refresh: still at their reset configuration
+            self.com0[due] = self._com[due]
+            self._com0_due[due] = False
         bad = np.flatnonzero(~self._clear_ok) if clearances else []
         if len(bad):
             out = np.empty((len(bad), self._clear_c.shape[1]))
