@@ -268,6 +268,19 @@ class DualPPO(OnPolicyAlgorithm):
                 "or turn relabelling off with relabeller=None or her_updates=0")
         return rel
 
+    def _check_scalar_reward(self, env_rewards, infos) -> None:
+        """Once per model: the env's scalar reward should be the sum of the agents' rewards (as
+        ``SpaceManipulator-v0`` returns it). If it is not, something — typically a reward wrapper —
+        changed it, and that change has no effect here: DualPPO trains on ``info["rewards"]``."""
+        self._reward_checked = True
+        try:
+            total = np.array([sum(info["rewards"].values()) for info in infos], dtype=np.float64)
+        except (KeyError, AttributeError, TypeError):
+            raise ValueError("DualPPO needs each agent's reward in info['rewards'] = {agent: float}; the env's infos lack it") from None
+        if not np.allclose(np.asarray(env_rewards, np.float64), total, rtol=1e-4, atol=1e-4):
+            warnings.warn("the env's scalar reward differs from the sum of info['rewards'] (a reward wrapper?): DualPPO "
+                          "trains each agent on its own info['rewards'][agent], so a change to the scalar reward has no effect")
+
     def _check_env(self, env) -> None:
         """Refuse wrappers whose effect DualPPO would silently bypass."""
         vn = unwrap_vec_normalize(env) if env is not None else None
@@ -349,7 +362,7 @@ class DualPPO(OnPolicyAlgorithm):
     def _excluded_save_params(self) -> List[str]:
         # Saved besides SB3's: _guidance_rng (its draws continue after load), _relabeller_arg
         # (None stays None, a custom relabeller is pickled), _resume_state (``save``).
-        return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "timings",
+        return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "timings", "_reward_checked",
                                                       "relabeller", "_her_data", "_lenient_expert", "rollout_stats"]
 
     def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
@@ -424,8 +437,10 @@ class DualPPO(OnPolicyAlgorithm):
             for i in range(self.n_envs):
                 env_actions.append({a: np.clip(executed[a][i], self.action_space[a].low, self.action_space[a].high) for a in self.agents})
             t2 = time.perf_counter()
-            new_obs, _, dones, infos = env.step(env_actions)
+            new_obs, env_rewards, dones, infos = env.step(env_actions)
             timer["env"] += time.perf_counter() - t2
+            if not getattr(self, "_reward_checked", False):
+                self._check_scalar_reward(env_rewards, infos)
             if record is not None:
                 record.record(n_steps, raw, self._last_episode_starts, infos, dones)
             self.num_timesteps += self.n_envs

@@ -79,7 +79,10 @@ def test_single_observation_gives_one_action_dict():
     obs = model.env.reset()
     action, _ = model.predict({k: v[0] for k, v in obs.items()})
     assert set(action) == {"manipulator", "base"} and action["manipulator"].shape == (6,)
-    assert np.all(np.abs(action["manipulator"]) <= 1)
+    # the single observation's action is the batch's first row (values: tests/test_training_math.py)
+    batch, _ = model.predict(obs, deterministic=True)
+    single, _ = model.predict({k: v[0] for k, v in obs.items()}, deterministic=True)
+    np.testing.assert_allclose(single["manipulator"], batch[0]["manipulator"], rtol=0, atol=1e-6)
 
 
 def test_tesg_schedule_values_and_measured_expert_fraction():
@@ -243,9 +246,9 @@ def test_hindsight_relabelling_adds_recomputed_episodes_for_the_first_updates():
         ref_rewards.append(rewards)
     got = first["observations"]
     assert got.shape == (20, 41)
-    # the rewards went into the returns: rewards = returns[t] - gamma * V(next) with V taken from old_values
+    # the relabelled rewards went into the advantages through the GAE recursion (checked below;
+    # returns = advantages + values holds by construction, so it is not a check)
     returns, values = first["returns"].numpy(), first["old_values"].numpy()
-    np.testing.assert_allclose(returns - values, first["advantages"].numpy(), atol=1e-5)
     for i in range(2):
         r = ref_rewards[i]
         ret = returns[10 * i : 10 * i + 10]

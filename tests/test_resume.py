@@ -128,3 +128,29 @@ def test_set_env_adds_vec_monitor():
     assert is_vecenv_wrapped(m.get_env(), VecMonitor)
     m.learn(120)  # 6 updates of 10 steps per env: the 50-step episodes finish and reach ep_info_buffer
     assert len(m.ep_info_buffer) > 0
+
+
+def test_sb3_save_load_surface(tmp_path):
+    """sb3-contrib's save/load checks: set_parameters (exact match), exclude, policy-only save/load."""
+    from sb3_dacmp import DualAgentPolicy
+
+    a = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=10, batch_size=10, n_epochs=2, guidance="none",
+                policy_kwargs=dict(net_arch=[8]), seed=0)
+    a.learn(20)
+    b = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=10, batch_size=10, n_epochs=2, guidance="none",
+                policy_kwargs=dict(net_arch=[8]), seed=1)
+    obs = a.env.reset()
+    assert not np.allclose(a.predict(obs, deterministic=True)[0][0]["manipulator"], b.predict(obs, deterministic=True)[0][0]["manipulator"])
+    b.set_parameters(a.get_parameters(), exact_match=True)
+    for x, y in zip(a.predict(obs, deterministic=True)[0], b.predict(obs, deterministic=True)[0]):
+        np.testing.assert_array_equal(x["manipulator"], y["manipulator"])
+    params = a.get_parameters()
+    params["policy"] = {k: v for k, v in params["policy"].items() if "base" not in k}
+    with pytest.raises(Exception):
+        b.set_parameters(params, exact_match=True)
+    a.save(tmp_path / "m", exclude=["n_epochs"])
+    assert DualPPO.load(tmp_path / "m").n_epochs == 9  # excluded: the constructor's default
+    a.policy.save(tmp_path / "policy.pth")
+    policy = DualAgentPolicy.load(tmp_path / "policy.pth")
+    for x, y in zip(a.predict(obs, deterministic=True)[0], [policy.predict(obs, deterministic=True)[0]][0]):
+        np.testing.assert_array_equal(x["base"], y["base"])

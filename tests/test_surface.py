@@ -72,3 +72,24 @@ def test_linear_blending_executes_the_blend_and_trains_on_the_agents_own_action(
     flat = lambda x: x.transpose(1, 0, 2).reshape(stored.shape)  # noqa: E731
     np.testing.assert_allclose(stored, flat(own), rtol=0, atol=1e-6)  # a_theta, not the blend
     assert np.abs(stored - flat(executed)).max() > 0.1
+
+
+def test_a_reward_wrapper_is_reported_not_silently_ignored():
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class Scale(VecEnvWrapper):
+        def reset(self):
+            return self.venv.reset()
+
+        def step_wait(self):
+            obs, r, d, i = self.venv.step_wait()
+            return obs, 10 * r, d, i
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the plain env: no warning
+        DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), guidance="none", **SMALL).learn(20)
+    m = DualPPO("DualAgentPolicy", Scale(SpaceManipulatorVecEnv(2)), guidance="none", **SMALL)
+    with pytest.warns(UserWarning, match="differs from the sum of info"):
+        m.learn(20)
