@@ -19,6 +19,25 @@ def test_committed_urdf_is_generated_from_model():
     assert model.URDF_PATH.read_text() == model.build_urdf()
 
 
+def test_urdf_names_its_end_effector_tool0(sim):
+    """A massless fixed link ``tool0`` at the flange (DH frame 6), as ur_description names it."""
+    import xml.etree.ElementTree as ET
+
+    from envs.space_manipulator.robot import TOOL0_LINK
+
+    root = ET.fromstring(model.URDF_PATH.read_text())
+    joint = next(j for j in root.iter("joint") if j.find("child").get("link") == "tool0")
+    assert joint.get("type") == "fixed" and joint.find("parent").get("link") == "wrist_3_link"
+    assert float(root.find("link[@name='tool0']/inertial/mass").get("value")) == 0.0
+    assert sim.client.getJointInfo(sim.body, TOOL0_LINK)[12] == b"tool0"
+    q = np.array([0.3, -1.2, 1.1, -0.7, 0.4, 0.9])
+    sim.set_pose([0, 0, 0], [0, 0, 0, 1], q)
+    pos, rot = sim.flange_pose()  # read from tool0
+    p_k, r_k = K.forward_kinematics(q)
+    np.testing.assert_allclose(pos, p_k + np.array(model.MOUNT_POS), atol=1e-6)
+    np.testing.assert_allclose(rot, r_k, atol=1e-6)
+
+
 def test_every_link_mass_and_inertia_read_back_from_pybullet(sim):
     # PyBullet stores the principal inertia and the inertial frame; compare full tensors in the
     # link frame so that an axis permutation PyBullet may choose does not matter.

@@ -68,4 +68,6 @@
     <collision><origin xyz="0 0 0.0523" rpy="0 -0 -1.57079633"/><geometry><capsule radius="0.04" length="0"/></geometry></collision>
   </link>
   <joint name="wrist_3_joint" type="revolute"><parent link="wrist_2_link"/><child link="wrist_3_link"/><origin xyz="0 0 0.09465" rpy="-1.57079633 -0 0"/><axis xyz="0 0 1"/><limit lower="-3.14159265" upper="3.14159265" effort="28" velocity="2"/><dynamics damping="0" friction="0"/></joint>
+  <link name="tool0"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="0"/><inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link>
+  <joint name="flange_joint" type="fixed"><parent link="wrist_3_link"/><child link="tool0"/><origin xyz="0 0 0.0823" rpy="0 -0 0"/></joint>
 </robot>

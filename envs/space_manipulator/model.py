@@ -342,6 +342,14 @@ def build_urdf() -> str:
             '<dynamics damping="0" friction="0"/></joint>'
         )
         parent, parent_offset = LINK_NAMES[i], d
+    # The flange frame (DH frame 6) as its own massless link, under ur_description's name, for
+    # URDF consumers (SPART, Pinocchio, planners); it carries no shape and no mass.
+    lines += [
+        '  <link name="tool0"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="0"/>'
+        '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link>',
+        f'  <joint name="flange_joint" type="fixed"><parent link="{LINK_NAMES[5]}"/><child link="tool0"/>'
+        f"{_origin(parent_offset[:3, 3], parent_offset[:3, :3])}</joint>",
+    ]
     lines.append("</robot>")
     return "\n".join(lines) + "\n"
 

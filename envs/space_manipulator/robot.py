@@ -70,6 +70,7 @@ KINEMATIC_FORCE_FACTOR = 100.0
 BUS_LINK = -1
 UR5_BASE_LINK = 0
 ARM_LINKS = tuple(range(1, 7))
+TOOL0_LINK = 7  # the massless flange link (DH frame 6), fixed to wrist_3_link
 LINK_LABELS = {-1: "bus", 0: "ur5_base", **{i + 1: n for i, n in enumerate(model.LINK_NAMES)}}
 
 
@@ -203,10 +204,8 @@ class SpaceRobotSim:
 
     def flange_pose(self) -> Tuple[np.ndarray, np.ndarray]:
         """End-effector (tool0) position and rotation matrix in the inertial frame."""
-        s = self.client.getLinkState(self.body, ARM_LINKS[-1], computeForwardKinematics=1)
-        rot = quat_to_matrix(np.array(s[5]))
-        pos = np.array(s[4]) + rot @ model.dh_offset(5)[:3, 3]
-        return pos, rot @ model.dh_offset(5)[:3, :3]
+        s = self.client.getLinkState(self.body, TOOL0_LINK, computeForwardKinematics=1)
+        return np.array(s[4]), quat_to_matrix(np.array(s[5]))
 
     def link_states(self) -> Dict[str, np.ndarray]:
         """Centre-of-mass position, inertial-frame rotation and velocities of every body.
