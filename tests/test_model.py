@@ -98,3 +98,24 @@ def test_bad_physics_step_is_rejected(dt):
 def test_bad_actuation_is_rejected():
     with pytest.raises(ValueError, match="actuation"):
         SpaceRobotSim(actuation="torque")
+
+
+def test_momentum_model_matches_pybullets_floating_base_mass_matrix(sim):
+    """The momentum backend's I(q), H(q) against the simulator's own generalized inertia
+    (``calculateMassMatrix`` of the floating base, 12 x 12): the zero-momentum bus rate
+    -I^-1 H qdot agrees to 1e-8, so the two models hold the same masses, inertias and frames."""
+    from envs.space_manipulator.momentum import momentum_matrices
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = model.HOME_JOINT_ANGLES + rng.normal(0, 1.0, 6)
+        qd = rng.normal(0, 1.0, 6)
+        sim.set_pose([0, 0, 0], [0, 0, 0, 1], q)
+        m = np.array(sim.client.calculateMassMatrix(sim.body, [float(x) for x in q]))
+        assert m.shape == (12, 12)
+        assert m[3, 3] == pytest.approx(model.SYSTEM_MASS, rel=1e-12)
+        base_twist = -np.linalg.solve(m[:6, :6], m[:6, 6:] @ qd)  # (angular, linear) of the bus at zero momentum
+        i_sys, h, _ = momentum_matrices(q[None], np.ones(1))
+        w = -np.linalg.solve(i_sys[0], h[0] @ qd)
+        # 1e-8 of the rate's size: the URDF writes inertias with 9 significant digits
+        assert np.abs(w - base_twist[:3]).max() <= 1e-8 * np.abs(w).max()
