@@ -37,6 +37,22 @@ def test_target_spin_rotates_the_target_at_the_given_rate(backend):
     np.testing.assert_allclose(info["target_pos"], info0["target_pos"])
 
 
+def test_default_disturbance_is_one_control_step_and_turns_a_free_bus_by_the_impulse(backend):
+    """10 N m for one 0.1 s step: 1 N m s. With the arm at rest the free bus then turns at
+    about L / I (the system inertia about the axis), so after 4.9 s by about 4.9 L / I."""
+    from envs.space_manipulator.momentum import momentum_matrices
+
+    env, _, info0 = make(backend, disturbance_torque=10.0)
+    for _ in range(50):
+        _, _, _, _, info = env.step(HOLD)
+    assert angular_momentum(env) == pytest.approx(1.0, rel=0.01)
+    i_sys = momentum_matrices(np.asarray(info0["joint_angles"])[None], np.ones(1))[0][0]
+    axis = env.core.sc.disturbance_dir[0]
+    expected = 1.0 / (axis @ i_sys @ axis) * 4.95  # the pulse's midpoint to the end of the episode
+    angle = rotation_angle(quat_to_matrix(info["base_quat"]))
+    assert angle == pytest.approx(expected, rel=0.1)
+
+
 def test_disturbance_is_an_impulse_of_magnitude_times_duration(backend):
     env, _, _ = make(backend, disturbance_torque=10.0, disturbance_duration=0.0155, disturbance_step=2)
     for t in range(4):
@@ -47,20 +63,26 @@ def test_disturbance_is_an_impulse_of_magnitude_times_duration(backend):
     assert l == pytest.approx(10.0 * 0.0155, rel=0.01)
 
 
-def test_observation_delay_repeats_the_previous_observation(backend):
+def test_observation_delay_gives_the_preceding_steps_observation_not_a_chain(backend):
+    move = {"manipulator": np.full(6, 0.3), "base": np.zeros(3)}
+    ref, _, _ = make(backend)
+    fresh = [ref.step(move)[0]["manipulator"] for _ in range(4)]
     env, _, _ = make(backend, obs_delay=1.0)
-    move = {"manipulator": np.full(6, 0.5), "base": np.zeros(3)}
-    first, *_ = env.step(move)
-    for _ in range(3):
-        obs, *_ = env.step(move)
-        np.testing.assert_array_equal(obs["manipulator"], first["manipulator"])
+    delayed = [env.step(move)[0]["manipulator"] for _ in range(4)]
+    np.testing.assert_array_equal(delayed[0], fresh[0])  # delays start at the second step
+    for t in range(1, 4):  # each step one step stale: the observation moves on, it is not frozen
+        np.testing.assert_allclose(delayed[t], fresh[t - 1], rtol=0, atol=1e-6)
+    assert np.abs(delayed[3] - delayed[1]).max() > 0.01
 
 
-def test_action_delay_repeats_the_previous_action(backend):
+def test_action_delay_executes_the_action_sent_at_the_preceding_step(backend):
     env, _, _ = make(backend, action_delay=1.0)
-    _, _, _, _, info = env.step({"manipulator": np.full(6, 0.5), "base": np.zeros(3)})
-    _, _, _, _, info2 = env.step({"manipulator": np.full(6, -0.5), "base": np.zeros(3)})
-    np.testing.assert_allclose(info2["joint_velocity_command"], np.full(6, 1.0))
+    sent = [0.5, -0.5, 0.25, -0.25]
+    commands = []
+    for a in sent:
+        _, _, _, _, info = env.step({"manipulator": np.full(6, a), "base": np.zeros(3)})
+        commands.append(info["joint_velocity_command"][0] / model.JOINT_VELOCITY_LIMIT)
+    np.testing.assert_allclose(commands, [0.5, 0.5, -0.5, 0.25])  # one step stale, never a chain
 
 
 def test_efficiency_losses_scale_joint_velocities_and_bus_torque(backend):
@@ -81,6 +103,29 @@ def test_saturated_reaction_wheels_cannot_push_further(backend):
     _, _, _, _, info = env.step({"manipulator": np.zeros(6), "base": np.sign(h)})
     np.testing.assert_allclose(info["bus_torque"], 0.1 * np.sign(h))
     np.testing.assert_allclose(np.abs(info["wheel_momentum"]), 3.0 - 0.01)
+
+
+def test_budget_wheels_allow_the_remaining_capacity_in_either_direction(backend):
+    """The paper's reading of saturation: at 85 % of 3 N m s, 0.45 N m s remain, either way."""
+    for sign in (1.0, -1.0):
+        env, _, _ = make(backend, wheel_capacity=3.0, wheel_saturation=0.85, wheel_model="budget")
+        delivered = 0.0
+        for _ in range(50):  # full torque one way: 0.1 N m x 5 s = 0.5 N m s asked for
+            _, _, _, _, info = env.step({"manipulator": np.zeros(6), "base": np.full(3, sign)})
+            delivered += info["bus_torque"][0] * 0.1
+        assert delivered == pytest.approx(sign * 0.45, rel=1e-9)
+    env, _, _ = make(backend, wheel_capacity=3.0, wheel_saturation=1.0, wheel_model="budget")
+    _, _, _, _, info = env.step({"manipulator": np.zeros(6), "base": np.ones(3)})
+    np.testing.assert_allclose(info["bus_torque"], 0.0)  # fully saturated: no authority at all
+    with pytest.raises(ValueError, match="wheel_model must be"):
+        SpaceManipulatorEnv(wheel_capacity=3.0, wheel_model="ideal")
+
+
+def test_base_observation_holds_the_commanded_torque_under_faults(backend):
+    env, _, _ = make(backend, base_efficiency_loss=0.5)
+    obs, _, _, _, info = env.step({"manipulator": np.zeros(6), "base": np.ones(3)})
+    np.testing.assert_allclose(info["bus_torque"], 0.05)  # delivered
+    np.testing.assert_allclose(obs["base"][-3:], 0.1, rtol=1e-6)  # commanded: the agent's own history
 
 
 def test_bus_mass_variation_scales_mass_and_inertia():

@@ -116,7 +116,11 @@ class SpaceManipulatorCore:
         self.target_rot0 = np.tile(np.eye(3), (n, 1, 1))
         self.goal = np.full((n, 6), np.nan)
         self.qdot_cmd = np.zeros((n, 6))
-        self.action = np.zeros((n, 9))
+        self.action = np.zeros((n, 9))  # executed (after an action delay)
+        self.prev_sent_action = np.zeros((n, 9))
+        self.sent_action = np.zeros((n, 9))
+        self.bus_torque_cmd = np.zeros((n, 3))  # commanded bus torque (N m), the base agent's history input
+        self.fresh_obs = {k: np.zeros((n, OBS_DIMS[k]), np.float32) for k in AGENTS}  # undelayed, this step
         self.bus_torque = np.zeros((n, 3))
         self.success_run = np.zeros(n, int)
         self.joint_limited = np.zeros((n, 6), bool)
@@ -205,8 +209,8 @@ class SpaceManipulatorCore:
             self.goal[i] = np.nan if goals[i] is None else goals[i]
             self.t[i] = 0
             self.qdot_cmd[i] = 0.0
-            self.action[i] = 0.0
-            self.bus_torque[i] = 0.0
+            self.action[i] = self.prev_sent_action[i] = self.sent_action[i] = 0.0
+            self.bus_torque[i] = self.bus_torque_cmd[i] = 0.0
             self.success_run[i] = 0
             self.joint_limited[i] = False
             self.joint_torques[i] = 0.0
@@ -257,6 +261,7 @@ class SpaceManipulatorCore:
         obs = self._observe(state)
         for k in AGENTS:
             self.obs[k][idx] = obs[k][idx]
+            self.fresh_obs[k][idx] = obs[k][idx]
 
     # =========================================================================================
     # step
@@ -274,7 +279,9 @@ class SpaceManipulatorCore:
         sc, t = self.sc, self.t.copy()
         a = np.concatenate([actions["manipulator"], actions["base"]], axis=1)
         repeat = sc.repeat_action(t, self.rngs)
-        a = np.where(repeat[:, None], self.action, a)
+        sent, self.sent_action = a, a  # what the agents sent at this step
+        a = np.where(repeat[:, None], self.prev_sent_action, sent)  # one step stale, not a chain
+        self.prev_sent_action = sent
         self.action = a
 
         # Physical scaling (section 3.2.2), faults, joint stops.
@@ -286,7 +293,8 @@ class SpaceManipulatorCore:
         qdot = np.clip(qdot, lo, hi)
         bus_rot = self.prev["bus_rot"]
         omega_body = np.einsum("nji,nj->ni", bus_rot, self.prev["bus_ang_vel"])
-        torques, delivered = sc.bus_torques(t, model.BUS_TORQUE_LIMIT * a[:, 6:], omega_body)
+        self.bus_torque_cmd = model.BUS_TORQUE_LIMIT * a[:, 6:]
+        torques, delivered = sc.bus_torques(t, self.bus_torque_cmd, omega_body)
         self.joint_torques = self.backend.step(qdot, torques)
 
         self.t += 1
@@ -312,8 +320,9 @@ class SpaceManipulatorCore:
 
         obs = self._observe(state)
         keep = sc.repeat_observation(t, self.rngs)
-        for k in AGENTS:
-            self.obs[k] = np.where(keep[:, None], self.obs[k], obs[k])
+        for k in AGENTS:  # a delayed observation is the preceding step's own (undelayed) one
+            self.obs[k] = np.where(keep[:, None], self.fresh_obs[k], obs[k])
+            self.fresh_obs[k] = obs[k]
         truncated = self.t >= self.episode_steps
         infos = self.infos()
         # Python floats per env from one tolist() per array (cheaper than float(v[i]) each).
@@ -360,7 +369,9 @@ class SpaceManipulatorCore:
             ],
             axis=1,
         )
-        base = np.concatenate([rot6(s["bus_rot"]), s["q"][:, :3], s["qdot"][:, :3], self.bus_torque], axis=1)
+        # tau_{b,t-1} of the paper's base state: the torque the agent commanded (not what faulty
+        # actuators delivered, which would show the fault to the agent; identical when nominal)
+        base = np.concatenate([rot6(s["bus_rot"]), s["q"][:, :3], s["qdot"][:, :3], self.bus_torque_cmd], axis=1)
         return {"manipulator": manip.astype(np.float32), "base": base.astype(np.float32)}
 
     def make_relabeller(self):

@@ -9,20 +9,36 @@ Timing and modelling choices (the paper leaves them open):
 * ``target_spin`` (rad/s): the target orientation rotates at this rate about a random axis
   through the target position, fixed in the inertial frame; the position stays.
 * ``disturbance_torque`` (N m): an external torque of this magnitude in a random bus-frame
-  direction, applied as a short impulse from the start of control step ``disturbance_step``
-  for ``disturbance_duration`` seconds (default 0.01 s, i.e. an angular impulse of
-  0.01 x magnitude N m s). The paper's magnitudes (up to 10 N m) only make sense as an impulse:
-  held for a whole 0.1 s step, 10 N m would deliver twice the momentum the 0.1 N m bus torque can
-  remove in an entire episode. Partial substeps get a proportional torque so the impulse is exact.
+  direction, applied as a pulse from the start of control step ``disturbance_step`` for
+  ``disturbance_duration`` seconds (default 0.1 s, one control step: an angular impulse of
+  0.1 x magnitude N m s). Why one control step: the paper gives the disturbance as a torque, and
+  its simulation applies inputs per control step; and its description ("the base struggles to
+  counteract such high-magnitude impulses", decline above 3 N m, ASR about 0.66 at 10 N m) needs
+  impulses comparable to the 0.5 N m s that the 0.1 N m bus torque can deliver in a 5 s episode:
+  one step of 3 N m is 0.3 N m s, of 10 N m 1 N m s. A 0.01 s pulse (the earlier default) makes
+  10 N m a 0.1 N m s impulse, which the bus torque absorbs in one second, so no magnitude in the
+  paper's range could degrade anything. Partial substeps get a proportional torque so the impulse
+  is exact.
 * ``obs_delay`` / ``action_delay`` (probabilities): from the second step on, with this
-  probability the agents receive the previous observation again / the previous executed action
-  is applied again instead of the new one.
+  probability the agents receive the observation of the preceding step instead of the new one /
+  the action the agents sent at the preceding step is executed instead of the new one (the
+  paper: values "replaced by their values from the preceding step"). One step stale, never a
+  chain: a delayed step gets the preceding step's own value, not a value that was itself
+  delayed.
 * ``arm_efficiency_loss`` / ``base_efficiency_loss`` (fractions): the realised joint velocities
   / bus torques are (1 - loss) times the commanded ones.
 * ``wheel_capacity`` (N m s, paper: 3) and ``wheel_saturation`` (fraction): three reaction wheels
-  along the bus axes store momentum h; a bus torque tau changes it by -tau dt and is cut where
-  |h| would exceed the capacity. Each wheel starts at saturation x capacity with a random sign.
-  The wheels' gyroscopic torque -omega x h on the bus is included.
+  along the bus axes store momentum h; a bus torque tau changes it by -tau dt. ``wheel_model``
+  says how the capacity limits it:
+
+  - ``"physical"`` (default): |h| <= capacity; each wheel starts at saturation x capacity with a
+    random sign, so it can still take (1 + saturation) x capacity in the unloading direction and
+    (1 - saturation) x capacity in the other; the wheels' gyroscopic torque -omega x h on the bus
+    is included (physically right, not in the paper: 0.34 N m median at full saturation);
+  - ``"budget"`` (the paper's reading, "the remaining momentum capacity of 0.45 N m s" at 85 %):
+    each axis may exchange at most (1 - saturation) x capacity of momentum with the bus in total,
+    in either direction, and there is no gyroscopic term. The robustness figures state which
+    model they use.
 * ``base_mass_variation`` (fraction, > -1): bus mass and inertia scaled by (1 + variation).
 * ``target_pos_obs_error`` (m) / ``target_ori_obs_error`` (rad): the target the agents observe is
   offset by this much (random direction / random axis) at reset; the offset decays linearly to
@@ -44,7 +60,7 @@ from .kinematics import axis_angle_to_matrix, random_unit_vector
 class Scenario:
     target_spin: float = 0.0
     disturbance_torque: float = 0.0
-    disturbance_duration: float = 0.01
+    disturbance_duration: float = 0.1
     disturbance_step: int = 0
     obs_delay: float = 0.0
     action_delay: float = 0.0
@@ -52,6 +68,7 @@ class Scenario:
     base_efficiency_loss: float = 0.0
     wheel_capacity: Optional[float] = None
     wheel_saturation: float = 0.0
+    wheel_model: str = "physical"
     base_mass_variation: float = 0.0
     target_pos_obs_error: float = 0.0
     target_ori_obs_error: float = 0.0
@@ -77,6 +94,8 @@ class Scenario:
             number("wheel_capacity", 0.0, math.inf, lo_open=True, hi_open=True)
         elif self.wheel_saturation:
             raise ValueError("wheel_saturation needs wheel_capacity (N m s, > 0; the paper uses 3.0)")
+        if self.wheel_model not in ("physical", "budget"):
+            raise ValueError(f"wheel_model must be 'physical' or 'budget', got {self.wheel_model!r}")
         number("base_mass_variation", -1.0, math.inf, lo_open=True, hi_open=True)
         number("target_pos_obs_error", 0.0, math.inf, hi_open=True)
         number("target_ori_obs_error", 0.0, math.pi)
@@ -106,6 +125,7 @@ class ScenarioState:
         zeros = lambda: np.zeros((num_envs, 3))  # noqa: E731
         self.spin_axis, self.disturbance_dir = zeros(), zeros()
         self.pos_error, self.ori_error, self.wheel_momentum = zeros(), zeros(), zeros()
+        self.wheel_exchanged = zeros()  # "budget" wheels: momentum given to the bus so far
 
     def draw(self, i: int, rng: np.random.Generator) -> None:
         s = self.cfg
@@ -115,6 +135,7 @@ class ScenarioState:
         self.pos_error[i] = random_unit_vector(rng) * s.target_pos_obs_error
         self.ori_error[i] = random_unit_vector(rng) * s.target_ori_obs_error
         self.wheel_momentum[i] = signs * s.wheel_saturation * (s.wheel_capacity or 0.0)
+        self.wheel_exchanged[i] = 0.0
 
     # --- target --------------------------------------------------------------------------
     def target_rotation(self, step: np.ndarray, rot0: np.ndarray) -> np.ndarray:
@@ -158,13 +179,21 @@ class ScenarioState:
         """
         tau = (1.0 - self.cfg.base_efficiency_loss) * np.asarray(commanded, dtype=float)
         total = tau
-        if self.cfg.wheel_capacity is not None:
+        if self.cfg.wheel_capacity is not None and self.cfg.wheel_model == "physical":
             cap = self.cfg.wheel_capacity
             h = self.wheel_momentum
             h_new = np.clip(h - tau * self.control_dt, -cap, cap)
             tau = (h - h_new) / self.control_dt
             total = tau - np.cross(bus_ang_vel_body, h)  # gyroscopic torque of the wheels
             self.wheel_momentum = h_new
+        elif self.cfg.wheel_capacity is not None:  # "budget": |total exchange| <= (1 - s) cap per axis
+            room = (1.0 - self.cfg.wheel_saturation) * self.cfg.wheel_capacity
+            used = self.wheel_exchanged
+            new = np.clip(used + tau * self.control_dt, -room, room)
+            tau = (new - used) / self.control_dt
+            total = tau
+            self.wheel_exchanged = new
+            self.wheel_momentum = self.wheel_momentum - tau * self.control_dt
         if self.cfg.disturbance_torque:
             dt = self.control_dt / self.n_substeps
             t0 = np.asarray(step, float)[:, None] * self.control_dt + dt * np.arange(self.n_substeps)
