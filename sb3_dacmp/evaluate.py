@@ -255,8 +255,12 @@ def format_table(result: Dict[str, Any], title: str) -> str:
 def _scenario_flags(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("robustness scenarios (see envs/space_manipulator/scenario.py)")
     for f in fields(Scenario):
+        flag = f"--{f.name.replace('_', '-')}"
+        if f.name == "wheel_model":
+            group.add_argument(flag, choices=("physical", "budget"), default=None, dest=f.name, help=f"default {f.default}")
+            continue
         kind = int if f.name in ("disturbance_step", "obs_error_steps") else float
-        group.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=None, dest=f.name, help=f"default {f.default}")
+        group.add_argument(flag, type=kind, default=None, dest=f.name, help=f"default {f.default}")
 
 
 def main(argv=None) -> int:
