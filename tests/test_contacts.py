@@ -157,6 +157,9 @@ def test_reach_bounds_the_clearance_rate():
     bound = np.abs(v) @ collision.PAIR_REACH.T
     assert (rate <= bound + 1e-12).all()
     assert (rate / np.maximum(bound, 1e-12)).max() > 0.3  # and is not vacuous
+    # per joint too: a joint that turns both bodies of a pair together cannot change its clearance
+    assert (np.abs(grad) <= collision.PAIR_REACH[None] + 1e-12).all()
+    assert (collision.PAIR_REACH == 0).any(1).mean() > 0.5  # most pairs have such joints
 
 
 def test_repair_gives_the_blocked_motion_to_the_weakest_joint():

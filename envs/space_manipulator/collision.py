@@ -227,10 +227,25 @@ def _capsule_reach() -> np.ndarray:
 
 
 _CAP_REACH = _capsule_reach()
-# Speed bound of a pair: |d clearance / dt| <= sum_j |qdot_j| PAIR_REACH[p, j].
-PAIR_REACH = np.concatenate(
-    [_CAP_REACH[_CAP_PAIRS[:, 0]] + _CAP_REACH[_CAP_PAIRS[:, 1]], _CAP_REACH[_BOX_PAIRS[:, 0]]]
-)
+
+
+def _pair_reach() -> np.ndarray:
+    """Speed bound of each pair: |d clearance / dt| <= sum_j |qdot_j| PAIR_REACH[p, j].
+
+    A clearance depends only on the two bodies' relative pose. A joint that moves both bodies
+    (one up the chain from both) turns them together, rigidly, so it does not change their
+    clearance: it contributes nothing. A joint that moves one of them contributes that body's
+    reach about the joint (a point of it moves at most at reach x |qdot_j|)."""
+    bodies = np.concatenate([_CAP_PAIRS, np.stack([_BOX_PAIRS[:, 0], np.full(len(_BOX_PAIRS), -1)], 1)])
+    out = np.zeros((len(bodies), 6))
+    for p, (a, b) in enumerate(bodies):
+        move_a = _moves(_CAP_BODY[a])
+        move_b = _moves(_CAP_BODY[b]) if b >= 0 else np.zeros(6, bool)  # -1: a bus box (fixed)
+        out[p] = np.where(move_a & ~move_b, _CAP_REACH[a], 0.0) + (np.where(move_b & ~move_a, _CAP_REACH[b], 0.0) if b >= 0 else 0.0)
+    return out
+
+
+PAIR_REACH = _pair_reach()
 
 
 def clearance_jacobians(q: np.ndarray, pairs: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:

@@ -14,7 +14,9 @@ Method (a velocity-level time-stepping scheme, as rigid-body engines use, on the
    clearances ``c0`` and ``c1`` is free of contact if ``c0 + c1 > rho T`` for every pair. Most
    steps of most envs are certified with the two clearance evaluations that the step needs
    anyway (start: cached from the previous step; end).
-2. The other envs advance in ``n_sub`` substeps of ``h = dt / n_sub``. In each, every pair that
+2. The other envs advance in ``n_sub`` substeps of ``h = dt / n_sub`` (while an env's path is still
+   straight, its pairs far enough for the whole step, ``c0 + c1 > rho (dt + 2h) + 2 margin``,
+   are not re-evaluated: they can be neither in reach nor in contact). In each, every pair that
    the substep could reach (``c <= rho h + margin``) becomes a linearised constraint
    ``grad_c . v' >= -c / h`` (the clearance may fall to zero by the substep's end, never below,
    and a pair that is slightly inside is pushed out), and ``v'`` is the *command* repaired to satisfy
@@ -138,6 +140,10 @@ def sweep(q0: np.ndarray, v: np.ndarray, dt: float, clear0: Optional[np.ndarray]
     rho = np.abs(v) @ collision.PAIR_REACH.T  # (B, P) speed bound of each pair under v
     touched = (c_start <= TOUCH) | (c_end <= TOUCH)
     certified = ((c_start + c_end) > rho * dt).all(1) & ~(c_start <= TOUCH).any(1)
+    # Pairs far for the whole straight step: along it their clearance stays above
+    # (c_start + c_end - rho dt) / 2 > rho h + MARGIN, so while the path is straight they can be
+    # neither in reach nor touched, and they are not re-evaluated (+inf) at the substeps.
+    far = (c_start + c_end) > rho * (dt + 2 * h) + 2 * MARGIN
     velocities = np.broadcast_to(v[:, None], (n, n_sub, 6)).copy()
     q_out, c_out = q_straight.copy(), c_end.copy()
     constrained = np.zeros(n, bool)
@@ -173,6 +179,8 @@ def sweep(q0: np.ndarray, v: np.ndarray, dt: float, clear0: Optional[np.ndarray]
             velocities[idx[li], s] = vel
             if s + 1 < n_sub:
                 c[li] = all_clearances(q[li])
+                straight = li[free[li]]
+                c[straight] = np.where(far[idx[straight]], np.inf, c[straight])
         # Envs never constrained end exactly on the straight segment; the others where the
         # substeps took them.
         fin = ~free

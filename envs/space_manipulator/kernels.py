@@ -318,6 +318,16 @@ def segment_box_closest(a, b, center, half, p, qb):
 def clearances(q, out):
     """``contact.all_clearances`` (= ``collision.clearances``, capsule pairs then box pairs)
     for one configuration: exact below ``EXACT_BELOW``, the bounding-sphere lower bound above."""
+    clearances_skip(q, _NO_SKIP, out)
+
+
+_NO_SKIP = np.zeros(N_PAIRS, np.bool_)
+
+
+@njit(**_JIT)
+def clearances_skip(q, skip, out):
+    """``clearances`` with the pairs marked in ``skip`` not computed: set to +inf (pairs the
+    sweep has certified far for the rest of a straight step, ``contact.sweep``)."""
     f = np.empty((7, 4, 4))
     dh_frames(q, f)
     a = np.empty((N_CAPS, 3))
@@ -328,6 +338,9 @@ def clearances(q, out):
     for c in range(N_CAPS):
         half[c] = np.sqrt((b[c, 0] - a[c, 0]) ** 2 + (b[c, 1] - a[c, 1]) ** 2 + (b[c, 2] - a[c, 2]) ** 2) / 2
     for k in range(N_CAP_PAIRS):
+        if skip[k]:
+            out[k] = np.inf
+            continue
         i, j = CAP_PAIRS[k, 0], CAP_PAIRS[k, 1]
         sq = 0.0
         for m in range(3):
@@ -338,6 +351,9 @@ def clearances(q, out):
             val = _cap_pair_distance(a, b, i, j) - (CAP_R[i] + CAP_R[j])
         out[k] = val
     for k in range(len(BOX_PAIRS)):
+        if skip[N_CAP_PAIRS + k]:
+            out[N_CAP_PAIRS + k] = np.inf
+            continue
         ci, bx = BOX_PAIRS[k, 0], BOX_PAIRS[k, 1]
         sq = ln = 0.0
         for i in range(3):
@@ -471,11 +487,13 @@ def sweep(q0, v, dt, c_start, n_sub, q_out, vel, touched, c_out):
     _speed_bound(v, rho)
     certified = True
     any_touch = False
+    far = np.empty(N_PAIRS, np.bool_)  # far for the whole straight step: not re-evaluated while straight
     for p in range(N_PAIRS):
         touched[p] = c_start[p] <= TOUCH or c_end[p] <= TOUCH
         any_touch |= c_start[p] <= TOUCH
         if not (c_start[p] + c_end[p] > rho[p] * dt):
             certified = False
+        far[p] = c_start[p] + c_end[p] > rho[p] * (dt + 2 * h) + 2 * MARGIN
     for s in range(n_sub):
         vel[s] = v
     if certified and not any_touch:
@@ -514,7 +532,10 @@ def sweep(q0, v, dt, c_start, n_sub, q_out, vel, touched, c_out):
             q[j] += vs[j] * h
         vel[s] = vs
         if s + 1 < n_sub:
-            clearances(q, c)
+            if free:
+                clearances_skip(q, far, c)
+            else:
+                clearances(q, c)
     if free:
         q_out[:] = q0 + v * dt
         c_out[:] = c_end
