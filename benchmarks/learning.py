@@ -93,7 +93,7 @@ def main(argv=None) -> int:
     parser.add_argument("--eval-every", type=int, default=5, help="deterministic evaluation every N updates (0: never)")
     parser.add_argument("--curve-episodes", type=int, default=256, help="episodes of each periodic evaluation (momentum backend)")
     parser.add_argument("--log-std-init", type=float, default=0.0, help="initial log sigma of both agents' actions (SB3 default 0)")
-    parser.add_argument("--her-minibatches", choices=("extra", "fixed"), default="extra", help="DualPPO her_minibatches")
+    parser.add_argument("--her-minibatches", choices=("extra", "fixed"), default="fixed", help="DualPPO her_minibatches (default fixed: K = 90)")
     parser.add_argument("--grad-clip", choices=("joint", "separate"), default="joint", help="DualPPO grad_clip")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)

@@ -69,10 +69,13 @@ class DualPPO(OnPolicyAlgorithm):
     :param relabeller: ``"auto"`` (the env's ``relabeller`` attribute, if it has one), None, or an
         object with ``agent``, ``info_keys`` and ``relabel(obs, infos) -> (obs', rewards') | None``
         (see :class:`envs.space_manipulator.relabel.HindsightRelabeller`)
-    :param her_minibatches: how relabelled samples enter the epochs: ``"extra"`` (default so far:
-        minibatches of ``batch_size`` over C plus the relabelled samples, so the relabelled agent
-        takes more gradient steps) or ``"fixed"`` (the same number of minibatches per epoch as
-        without them, C / batch_size, each proportionally larger: K stays the paper's 90)
+    :param her_minibatches: how relabelled samples enter the epochs: ``"fixed"`` (default: the
+        same number of minibatches per epoch as without them, C / batch_size, each proportionally
+        larger, so K stays the paper's 90, as the predecessor counted relabelled transitions into
+        C) or ``"extra"`` (minibatches of ``batch_size`` over C plus the relabelled samples: up to
+        171 gradient steps per update; the default before the A/B in
+        ``benchmarks/results/ab_her_fixed.txt`` found no difference in learning and a quarter less
+        gradient time with "fixed")
     :param grad_clip: ``"joint"`` (SB3: one norm clip of ``max_grad_norm`` over actor and critic
         together) or ``"separate"`` (the actor's and the critic's gradients clipped each on its own,
         so the critic's larger gradient does not shrink the actor's step)
@@ -106,7 +109,7 @@ class DualPPO(OnPolicyAlgorithm):
         guidance_agents: Optional[Sequence[str]] = None,
         her_updates: int = 70,
         relabeller: Any = "auto",
-        her_minibatches: str = "extra",
+        her_minibatches: str = "fixed",
         grad_clip: str = "joint",
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,

@@ -79,7 +79,7 @@ def test_each_agent_trains_on_its_own_reward_with_the_timeout_bootstrap_and_gae(
 
 def test_gradient_steps_and_relabelled_samples_reach_train():
     wide = HindsightRelabeller(workspace=(0.0, 5.0))  # every final pose accepted
-    m = small(n_steps=10, her_updates=1, relabeller=wide, batch_size=8, n_epochs=3)
+    m = small(n_steps=10, her_updates=1, relabeller=wide, batch_size=8, n_epochs=3, her_minibatches="extra")
     steps = {a: 0 for a in m.agents}
     samples = {a: 0 for a in m.agents}
     for a in m.agents:
@@ -129,7 +129,7 @@ def test_predict_returns_the_clipped_mean_of_the_normalised_observation():
 
 def test_fixed_her_minibatches_keep_the_gradient_steps_and_separate_clipping_clips_each_group(monkeypatch):
     wide = HindsightRelabeller(workspace=(0.0, 5.0))
-    m = small(n_steps=10, her_updates=1, relabeller=wide, batch_size=8, n_epochs=3, her_minibatches="fixed", grad_clip="separate")
+    m = small(n_steps=10, her_updates=1, relabeller=wide, batch_size=8, n_epochs=3, grad_clip="separate")  # "fixed": the default
     steps = {a: 0 for a in m.agents}
     for a in m.agents:
         opt = m.policy.policies[a].optimizer
