@@ -47,7 +47,7 @@ class CurveCallback(BaseCallback):
                             **{key: stats[key] for key in ("ASR", "ABAE", "APE", "AOE", "expert_fraction", "her_episodes")},
                             **{key: stats[key] for key in ("SSR", "collision_rate") if key in stats},
                             # exploration: each agent's mean action sigma during this rollout
-                            **{f"std_{a}": float(self.model.policy.policies[a].log_std.exp().mean()) for a in self.model.agents}}
+                            **{f"std_{a}": float(self.model.policy.policies[a].log_std.detach().exp().mean()) for a in self.model.agents}}
 
     def _on_rollout_start(self) -> None:
         self._finish_update()
