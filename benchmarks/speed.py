@@ -91,21 +91,35 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small counts (smoke test)")
     parser.add_argument("--iterations", type=int, default=2, help="DualPPO iterations to profile")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of the env-speed table (medians)")
     args = parser.parse_args(argv)
     q = args.quick
     steps = 300 if q else 3000
     pb = pybullet_rate(steps // 3 if q else 1500)
     batched_rate(1, 50)  # loads (or, on the first run after install, compiles) the kernels
-    print("env steps/s (random actions, resets included); momentum backend with contacts unless marked")
+    rounds = 1 if q else args.rounds
+    print(f"env steps/s (random actions, resets included; median of {rounds} interleaved rounds, PyBullet measured "
+          "in every round); momentum backend with contacts unless marked")
     print(f"{'env':<34}{'steps/s':>10}{'x PyBullet':>12}")
-    print(f"{'PyBullet, 1 ms physics':<34}{pb:>10.0f}{1.0:>12.1f}")
+    pbs = [pb]
+    rows = []
     for b in (1, 16, 64, 256):
-        r = batched_rate(b, steps * 4)
-        r_np = batched_rate(b, steps * 4, engine="numpy")
-        r_off = batched_rate(b, steps * 4, contacts=False)
-        print(f"{'momentum compiled, batch ' + str(b):<34}{r:>10.0f}{r / pb:>12.1f}")
-        print(f"{'momentum NumPy, batch ' + str(b):<34}{r_np:>10.0f}{r_np / pb:>12.1f}   (compiled / NumPy {r / r_np:.1f}x)")
-        print(f"{'compiled, no contacts, batch ' + str(b):<34}{r_off:>10.0f}{r_off / pb:>12.1f}   (contacts cost {1 - r / r_off:.0%})")
+        runs = {"compiled": [], "numpy": [], "off": []}
+        for k in range(rounds):  # interleaved, so that a slow spell of the machine hits all three
+            runs["compiled"].append(batched_rate(b, steps * 4))
+            runs["off"].append(batched_rate(b, steps * 4, contacts=False))
+            if k == 0:  # the reference engine once: its ratio is not a floor, and it is slow
+                runs["numpy"].append(batched_rate(b, steps, engine="numpy"))
+        pbs.append(pybullet_rate(steps // 6))
+        rows.append((b, {k: float(np.median(v)) for k, v in runs.items()}))
+    pb = float(np.median(pbs))
+    print(f"{'PyBullet, 1 ms physics':<34}{pb:>10.0f}{1.0:>12.1f}   (median of {len(pbs)} runs: {min(pbs):.0f}-{max(pbs):.0f})")
+    for b, r in rows:
+        print(f"{'momentum compiled, batch ' + str(b):<34}{r['compiled']:>10.0f}{r['compiled'] / pb:>12.1f}")
+        print(f"{'momentum NumPy, batch ' + str(b):<34}{r['numpy']:>10.0f}{r['numpy'] / pb:>12.1f}   "
+              f"(compiled / NumPy {r['compiled'] / r['numpy']:.1f}x)")
+        print(f"{'compiled, no contacts, batch ' + str(b):<34}{r['off']:>10.0f}{r['off'] / pb:>12.1f}   "
+              f"(contacts cost {1 - r['compiled'] / r['off']:.0%})")
     print()
     for checker in ("pybullet", "geometry"):
         med, p95 = planning_time(checker, 20 if q else 200)

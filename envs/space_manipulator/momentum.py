@@ -436,6 +436,13 @@ class MomentumBackend:
 
         if self.contacts_enabled and self._touched is not None:
             return [pair_names(t) if t.any() else [] for t in self._touched]
+        if self.engine == "numba":  # the end-of-step pairs from the compiled clearances
+            from . import kernels
+            from .collision import N_PAIRS
+
+            clear = np.empty((self.num_envs, N_PAIRS))
+            kernels.batch_clearances(np.ascontiguousarray(self.q, dtype=float), clear)
+            return [pair_names(c <= 0) if (c <= 0).any() else [] for c in clear]
         return contact_pairs(self.q)
 
     def close(self) -> None:
