@@ -74,8 +74,8 @@ class DualPPO(OnPolicyAlgorithm):
         larger, so K stays the paper's 90, as the predecessor counted relabelled transitions into
         C) or ``"extra"`` (minibatches of ``batch_size`` over C plus the relabelled samples: up to
         171 gradient steps per update; the default before the A/B in
-        ``benchmarks/results/ab_her_fixed.txt`` found no difference in learning and a quarter less
-        gradient time with "fixed")
+        ``benchmarks/results/ab_her_fixed.txt`` found no difference in learning with "fixed",
+        whose compute is about the same: the same samples in fewer, larger minibatches)
     :param grad_clip: ``"joint"`` (SB3: one norm clip of ``max_grad_norm`` over actor and critic
         together) or ``"separate"`` (the actor's and the critic's gradients clipped each on its own,
         so the critic's larger gradient does not shrink the actor's step)
