@@ -302,6 +302,13 @@ class DualPPO(OnPolicyAlgorithm):
     # ==========================================================================================
     # Exact resume
     # ==========================================================================================
+    def _vec_monitor(self) -> Optional[VecMonitor]:
+        """The VecMonitor layer of the env (``__init__`` and ``set_env`` add one), or None."""
+        layer = self.env
+        while layer is not None and not isinstance(layer, VecMonitor):
+            layer = getattr(layer, "venv", None)
+        return layer
+
     def _in_flight_state(self) -> Dict[str, Any]:
         """What a run holds between updates besides its parameters: the random streams (torch,
         NumPy, guidance), the episodes in flight (last observations, the expert's plans and
@@ -309,10 +316,8 @@ class DualPPO(OnPolicyAlgorithm):
         base = self._base_env() if self.env is not None else None
         env_state = base.get_state() if base is not None and hasattr(base, "get_state") else None
         mon = None
-        if self.env is not None and is_vecenv_wrapped(self.env, VecMonitor):
-            layer = self.env
-            while not isinstance(layer, VecMonitor):
-                layer = layer.venv
+        layer = self._vec_monitor()
+        if layer is not None:
             mon = {k: np.copy(getattr(layer, k)) for k in ("episode_returns", "episode_lengths")}
             mon["episode_count"] = layer.episode_count
         return {
@@ -348,10 +353,8 @@ class DualPPO(OnPolicyAlgorithm):
         if not hasattr(base, "set_state"):
             raise ValueError(f"{type(base).__name__} has no set_state(); resume needs the env type the run was saved on")
         base.set_state(state["env"])
-        if state["monitor"] is not None:
-            layer = self.env
-            while not isinstance(layer, VecMonitor):
-                layer = layer.venv
+        layer = self._vec_monitor()
+        if state["monitor"] is not None and layer is not None:
             layer.episode_returns, layer.episode_lengths = state["monitor"]["episode_returns"], state["monitor"]["episode_lengths"]
             layer.episode_count = state["monitor"]["episode_count"]
         self._last_obs = state["last_obs"]

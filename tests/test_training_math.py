@@ -20,6 +20,20 @@ def small(n_envs=2, n_steps=15, **kw):
     return DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(n_envs, episode_steps=10), **args)
 
 
+def count_optimizer_steps(m):
+    """{agent: number of optimizer steps}, counted from now on (each agent's Adam step wrapped)."""
+    steps = {a: 0 for a in m.agents}
+    for a in m.agents:
+        opt = m.policy.policies[a].optimizer
+        orig = opt.step
+
+        def counted(*args, _a=a, _orig=orig, **kw):
+            steps[_a] += 1
+            return _orig(*args, **kw)
+        opt.step = counted
+    return steps
+
+
 class Record(BaseCallback):
     """Per step, from the rollout's locals: each agent's info reward, the dones, and the value
     of the terminal observation under the policy of that moment (computed here, independently)."""
@@ -80,16 +94,8 @@ def test_each_agent_trains_on_its_own_reward_with_the_timeout_bootstrap_and_gae(
 def test_gradient_steps_and_relabelled_samples_reach_train():
     wide = HindsightRelabeller(workspace=(0.0, 5.0))  # every final pose accepted
     m = small(n_steps=10, her_updates=1, relabeller=wide, batch_size=8, n_epochs=3, her_minibatches="extra")
-    steps = {a: 0 for a in m.agents}
+    steps = count_optimizer_steps(m)
     samples = {a: 0 for a in m.agents}
-    for a in m.agents:
-        opt = m.policy.policies[a].optimizer
-        orig = opt.step
-
-        def counted(*args, _a=a, _orig=orig, **kw):
-            steps[_a] += 1
-            return _orig(*args, **kw)
-        opt.step = counted
     orig_eval = m.policy.evaluate_actions
 
     def seen(agent, obs, actions):
@@ -130,15 +136,7 @@ def test_predict_returns_the_clipped_mean_of_the_normalised_observation():
 def test_fixed_her_minibatches_keep_the_gradient_steps_and_separate_clipping_clips_each_group(monkeypatch):
     wide = HindsightRelabeller(workspace=(0.0, 5.0))
     m = small(n_steps=10, her_updates=1, relabeller=wide, batch_size=8, n_epochs=3, grad_clip="separate")  # "fixed": the default
-    steps = {a: 0 for a in m.agents}
-    for a in m.agents:
-        opt = m.policy.policies[a].optimizer
-        orig = opt.step
-
-        def counted(*args, _a=a, _orig=orig, **kw):
-            steps[_a] += 1
-            return _orig(*args, **kw)
-        opt.step = counted
+    steps = count_optimizer_steps(m)
     clipped = []
     real_clip = th.nn.utils.clip_grad_norm_
 

@@ -117,8 +117,7 @@ class SpaceManipulatorCore:
         self.goal = np.full((n, 6), np.nan)
         self.qdot_cmd = np.zeros((n, 6))
         self.action = np.zeros((n, 9))  # executed (after an action delay)
-        self.prev_sent_action = np.zeros((n, 9))
-        self.sent_action = np.zeros((n, 9))
+        self.prev_sent_action = np.zeros((n, 9))  # the action the agents sent at the preceding step
         self.bus_torque_cmd = np.zeros((n, 3))  # commanded bus torque (N m), the base agent's history input
         self.fresh_obs = {k: np.zeros((n, OBS_DIMS[k]), np.float32) for k in AGENTS}  # undelayed, this step
         self.bus_torque = np.zeros((n, 3))
@@ -209,7 +208,7 @@ class SpaceManipulatorCore:
             self.goal[i] = np.nan if goals[i] is None else goals[i]
             self.t[i] = 0
             self.qdot_cmd[i] = 0.0
-            self.action[i] = self.prev_sent_action[i] = self.sent_action[i] = 0.0
+            self.action[i] = self.prev_sent_action[i] = 0.0
             self.bus_torque[i] = self.bus_torque_cmd[i] = 0.0
             self.success_run[i] = 0
             self.joint_limited[i] = False
@@ -279,7 +278,7 @@ class SpaceManipulatorCore:
         sc, t = self.sc, self.t.copy()
         a = np.concatenate([actions["manipulator"], actions["base"]], axis=1)
         repeat = sc.repeat_action(t, self.rngs)
-        sent, self.sent_action = a, a  # what the agents sent at this step
+        sent = a  # what the agents sent at this step
         a = np.where(repeat[:, None], self.prev_sent_action, sent)  # one step stale, not a chain
         self.prev_sent_action = sent
         self.action = a

@@ -193,21 +193,14 @@ def _clip01(x):
 
 
 @njit(**_JIT)
-def segment_closest(p1, q1, p2, q2, c1, c2):
-    """``collision._segment_closest`` for one pair: distance, closest points into c1, c2."""
+def _closest_params(a, e, f, c, b):
+    """The segment parameters (s, t) of the closest points of two segments from the dot products
+    a = d1.d1, e = d2.d2, f = d2.r, c = d1.r, b = d1.d2 (Ericson 5.1.9, as ``collision._segment_closest``)."""
     eps = 1e-12
-    a = e = f = c = b = 0.0
-    for i in range(3):
-        d1, d2, r = q1[i] - p1[i], q2[i] - p2[i], p1[i] - p2[i]
-        a += d1 * d1
-        e += d2 * d2
-        f += d2 * r
-        c += d1 * r
-        b += d1 * d2
     denom = a * e - b * b
     sa = a if a > eps else 1.0
     se = e if e > eps else 1.0
-    s = _clip01((b * f - c * e) / (denom if denom > eps else 1.0)) if denom > eps else 0.0
+    s = _clip01((b * f - c * e) / denom) if denom > eps else 0.0
     t = (b * s + f) / se
     tc = _clip01(t)
     if t != tc:
@@ -219,6 +212,21 @@ def segment_closest(p1, q1, p2, q2, c1, c2):
     if a <= eps:
         t = _clip01(f / se)
         s = 0.0
+    return s, t
+
+
+@njit(**_JIT)
+def segment_closest(p1, q1, p2, q2, c1, c2):
+    """``collision._segment_closest`` for one pair: distance, closest points into c1, c2."""
+    a = e = f = c = b = 0.0
+    for i in range(3):
+        d1, d2, r = q1[i] - p1[i], q2[i] - p2[i], p1[i] - p2[i]
+        a += d1 * d1
+        e += d2 * d2
+        f += d2 * r
+        c += d1 * r
+        b += d1 * d2
+    s, t = _closest_params(a, e, f, c, b)
     dist = 0.0
     for i in range(3):
         c1[i] = p1[i] + (q1[i] - p1[i]) * s
@@ -231,7 +239,6 @@ def segment_closest(p1, q1, p2, q2, c1, c2):
 def _cap_pair_distance(a, b, i, j):
     """``segment_closest`` for capsules i, j of the (n_caps, 3) end-point arrays, distance only
     (indices instead of row views: no per-pair array objects in the hot loop)."""
-    eps = 1e-12
     aa = e = f = c = bb = 0.0
     for k in range(3):
         d1, d2, r = b[i, k] - a[i, k], b[j, k] - a[j, k], a[i, k] - a[j, k]
@@ -240,21 +247,7 @@ def _cap_pair_distance(a, b, i, j):
         f += d2 * r
         c += d1 * r
         bb += d1 * d2
-    denom = aa * e - bb * bb
-    sa = aa if aa > eps else 1.0
-    se = e if e > eps else 1.0
-    s = _clip01((bb * f - c * e) / denom) if denom > eps else 0.0
-    t = (bb * s + f) / se
-    tc = _clip01(t)
-    if t != tc:
-        s = _clip01((bb * tc - c) / sa)
-    t = tc
-    if e <= eps:
-        s = _clip01(-c / sa)
-        t = 0.0
-    if aa <= eps:
-        t = _clip01(f / se)
-        s = 0.0
+    s, t = _closest_params(aa, e, f, c, bb)
     dist = 0.0
     for k in range(3):
         x = (a[i, k] + (b[i, k] - a[i, k]) * s) - (a[j, k] + (b[j, k] - a[j, k]) * t)

@@ -72,6 +72,7 @@ class GeneralizedJacobianArmExpert(ExpertPolicy):
     """
 
     agents = ("manipulator",)
+    state_attrs = ("counts",)
 
     def __init__(self, n_envs: int = 1, gain: float = 4.0, max_linear: float = 0.5, max_angular: float = 2.0,
                  sigma_min: float = 0.05, damping: float = 0.05, stop_distance: float = 0.01, watch_distance: float = 0.08):
@@ -86,7 +87,6 @@ class GeneralizedJacobianArmExpert(ExpertPolicy):
         self.gain, self.max_linear, self.max_angular = float(gain), float(max_linear), float(max_angular)
         self.sigma_min, self.damping = float(sigma_min), float(damping)
         self.stop_distance, self.watch_distance = float(stop_distance), float(watch_distance)
-        self.state_attrs = ("counts",)
         self.counts = [self._zero_counts() for _ in range(self.n_envs)]
 
     @staticmethod

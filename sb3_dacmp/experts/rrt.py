@@ -142,6 +142,7 @@ class RRTStarArmExpert(ExpertPolicy):
     """
 
     agents = ("manipulator",)
+    state_attrs = ("refs", "goals", "steps")
 
     def __init__(
         self,
@@ -170,7 +171,6 @@ class RRTStarArmExpert(ExpertPolicy):
         self.resolution = float(resolution)
         self.horizon = int(horizon)
         self.checker = JointSpaceChecker() if checker == "pybullet" else GeometryChecker()
-        self.state_attrs = ("refs", "goals", "steps")
         self.refs: list = [None] * self.n_envs
         self.goals: list = [None] * self.n_envs
         self.steps = [0] * self.n_envs
