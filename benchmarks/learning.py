@@ -95,6 +95,8 @@ def main(argv=None) -> int:
     parser.add_argument("--log-std-init", type=float, default=0.0, help="initial log sigma of both agents' actions (SB3 default 0)")
     parser.add_argument("--her-minibatches", choices=("extra", "fixed"), default="fixed", help="DualPPO her_minibatches (default fixed: K = 90)")
     parser.add_argument("--grad-clip", choices=("joint", "separate"), default="joint", help="DualPPO grad_clip")
+    parser.add_argument("--expert", choices=("rrt", "gjm"), default="rrt",
+                        help="the prior TESG executes: RRT*+PID (the paper's) or the generalized-Jacobian servo + PID")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -119,7 +121,11 @@ def main(argv=None) -> int:
         if curve_path.exists():
             rows = list(csv.DictReader(curve_path.open()))
     else:
-        expert = {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}} if args.guidance != "none" else None
+        priors = {"rrt": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}},
+                  "gjm": {"class": "sb3_dacmp.experts.gjm_prior"}}
+        if args.guidance == "none" and args.expert != "rrt":
+            parser.error("--expert needs guidance (tesg or linear); --guidance none executes no prior")
+        expert = priors[args.expert] if args.guidance != "none" else None
         model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance,
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
@@ -133,7 +139,7 @@ def main(argv=None) -> int:
         res = evaluate_model(model, args.eval_episodes, seed=0, n_envs=2, env_kwargs={"backend": "pybullet"})
         res.pop("per_episode")
         res["config"].update(name=args.name, guidance=args.guidance, updates=model.n_updates_done,
-                             timesteps=int(model.num_timesteps), log_std_init=args.log_std_init,
+                             timesteps=int(model.num_timesteps), expert=args.expert, log_std_init=args.log_std_init,
                              her_minibatches=args.her_minibatches, grad_clip=args.grad_clip)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))

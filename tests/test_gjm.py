@@ -67,7 +67,7 @@ def test_collision_avoidance_keeps_pairs_apart():
             continue
         clear0, grad0 = (x[0] for x in collision.clearance_jacobians(q[None]))
         qdot = rng.uniform(-2, 2, 6)
-        out, acted = arm._avoid_collisions(q, qdot)
+        out, acted = arm._avoid_collisions(clear0, grad0, qdot)
         clear1 = collision.clearance_jacobians((q + 1e-3 * out)[None])[0][0]  # a short step along the result
         rate = (clear1 - clear0) / 1e-3
         # pairs no joint can move apart (a shoulder capsule turning about its own axis) are exempt
@@ -90,3 +90,30 @@ def test_evaluate_command_reports_failure_causes(capsys):
     with pytest.raises(ValueError, match="kind must be one of"):
         evaluate_expert(1, kind="jacobian")
     assert gjm_prior(2).agents == ("manipulator", "base")
+
+
+def test_batched_compiled_servo_equals_the_numpy_reference():
+    """The expert's path (compiled momentum and clearance kernels, far pairs filtered by lower
+    bounds, all envs at once) gives the joint rates and limit flags of the NumPy reference (every
+    pair exact), over random episodes in which every limit acts."""
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    venv = SpaceManipulatorVecEnv(12)
+    venv.seed(5)
+    venv.reset()
+    arm = GeneralizedJacobianArmExpert(12)
+    infos = venv.reset_infos
+    rng = np.random.default_rng(0)
+    flags = {"singular": 0, "joint_limit": 0, "collision_avoid": 0}
+    for _ in range(15):
+        fast, fast_acted = arm.joint_rates_batch(infos)
+        ref, ref_acted = arm.joint_rates_batch(infos, engine="numpy")
+        np.testing.assert_allclose(fast, ref, atol=1e-7)
+        for k in flags:
+            np.testing.assert_array_equal(fast_acted[k], ref_acted[k])
+            flags[k] += int(ref_acted[k].sum())
+        one, one_acted = arm.joint_rates(infos[3])  # the one-env call is the batch of one
+        np.testing.assert_allclose(one, fast[3], atol=1e-12)
+        step = fast / model.JOINT_VELOCITY_LIMIT + rng.normal(0, 0.3, fast.shape)
+        _, _, _, infos = venv.step([{"manipulator": np.clip(step[i], -1, 1), "base": np.zeros(3)} for i in range(12)])
+    assert all(v > 0 for v in flags.values()), flags  # every limit acted somewhere, so each path was compared

@@ -31,33 +31,52 @@ import numpy as np
 
 from envs.space_manipulator import collision, model
 from envs.space_manipulator.kinematics import jacobian, quat_to_matrix, rotation_log
+from envs.space_manipulator import kernels
 from envs.space_manipulator.momentum import momentum_matrices
 
 from .base import ExpertPolicy
 
 CONTROL_DT = 0.1
 VMAX = model.JOINT_VELOCITY_LIMIT
+ENGINES = ("numba", "numpy")
 
 
 def _skew(r: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
 
 
-def generalized_jacobian(q: np.ndarray, bus_rot: np.ndarray, fd_step: float = 1e-6) -> np.ndarray:
-    """J* (6, 6) of the flange twist [v; w] (inertial frame) with respect to qdot, at zero
-    momentum, from the momentum model (module docstring). The centre-of-mass Jacobian is taken
-    by central differences of the model's centre of mass."""
+def generalized_jacobian(q: np.ndarray, bus_rot: np.ndarray, fd_step: float = 1e-6, engine: str = "numba") -> np.ndarray:
+    """J* (..., 6, 6) of the flange twist [v; w] (inertial frame) with respect to qdot, at zero
+    momentum, from the momentum model (module docstring), for one configuration ``q`` (6,) and
+    bus attitude (3, 3) or a batch (n, 6), (n, 3, 3). The centre-of-mass Jacobian is taken by
+    central differences of the model's centre of mass. ``engine``: ``"numba"`` (the compiled
+    momentum kernel) or ``"numpy"`` (the reference ``momentum.momentum_matrices``)."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     q = np.asarray(q, float)
-    probes = np.concatenate([q[None], q + fd_step * np.eye(6), q - fd_step * np.eye(6)])
-    i_sys, h, extra = momentum_matrices(probes, np.ones(len(probes)))
-    com = extra["com"]
-    j_c = (com[1:7] - com[7:13]).T / (2 * fd_step)  # (3, 6)
-    w = -np.linalg.solve(i_sys[0], h[0])  # bus angular velocity per unit joint rate (bus frame)
+    bus_rot = np.asarray(bus_rot, float)
+    single = q.ndim == 1
+    q, bus_rot = np.atleast_2d(q), bus_rot.reshape(-1, 3, 3)
+    n = len(q)
+    steps = fd_step * np.concatenate([np.zeros((1, 6)), np.eye(6), -np.eye(6)])  # (13, 6)
+    probes = (q[:, None, :] + steps[None]).reshape(-1, 6)
+    m = len(probes)
+    if engine == "numba":
+        i_sys, h, com, ee_pos, ee_rot = np.empty((m, 3, 3)), np.empty((m, 3, 6)), np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3, 3))
+        kernels.batch_momentum(probes, np.ones(m), i_sys, h, com, ee_pos, ee_rot)
+    else:
+        i_sys, h, extra = momentum_matrices(probes, np.ones(m))
+        com, ee_pos = extra["com"], extra["ee_pos"]
+    extra = {"ee_pos": ee_pos}
+    com = com.reshape(n, 13, 3)
+    j_c = np.swapaxes(com[:, 1:7] - com[:, 7:13], -1, -2) / (2 * fd_step)  # (n, 3, 6)
+    w = -np.linalg.solve(i_sys.reshape(n, 13, 3, 3)[:, 0], h.reshape(n, 13, 3, 6)[:, 0])  # bus rate per joint rate
     j = jacobian(q)  # fixed-base flange Jacobian (arm base frame = bus axes)
-    r = extra["ee_pos"][0] - com[0]
-    lin = j[:3] - j_c - _skew(r) @ w
-    ang = j[3:] + w
-    return np.concatenate([bus_rot @ lin, bus_rot @ ang])
+    r = extra["ee_pos"].reshape(n, 13, 3)[:, 0] - com[:, 0]
+    lin = j[:, :3] - j_c - np.cross(r[:, :, None], w, axisa=1, axisb=1, axisc=1)
+    ang = j[:, 3:] + w
+    out = np.concatenate([bus_rot @ lin, bus_rot @ ang], axis=1)
+    return out[0] if single else out
 
 
 class GeneralizedJacobianArmExpert(ExpertPolicy):
@@ -100,40 +119,57 @@ class GeneralizedJacobianArmExpert(ExpertPolicy):
     # ---------------------------------------------------------------------------------------
     def joint_rates(self, info: Mapping[str, Any]) -> tuple:
         """Joint velocities (6,) for one env and the limits that acted ({name: bool})."""
-        q = np.asarray(info["joint_angles"], float)
-        bus_rot = quat_to_matrix(np.asarray(info["base_quat"], float))
-        ee_rot = quat_to_matrix(np.asarray(info["ee_quat"], float))
-        target_rot = quat_to_matrix(np.asarray(info["target_quat"], float))
-        e_pos = np.asarray(info["target_pos"], float) - np.asarray(info["ee_pos"], float)
-        e_rot = rotation_log(target_rot @ ee_rot.T)  # inertial-frame rotation vector to the target
-        v = self.gain * e_pos
-        w = self.gain * e_rot
-        v *= min(1.0, self.max_linear / max(np.linalg.norm(v), 1e-12))
-        w *= min(1.0, self.max_angular / max(np.linalg.norm(w), 1e-12))
-        j = generalized_jacobian(q, bus_rot)
-        u, s, vt = np.linalg.svd(j)
-        acted = {"singular": bool(s[-1] < self.sigma_min), "joint_limit": False, "collision_avoid": False}
-        lam2 = self.damping**2 * (1.0 - (s[-1] / self.sigma_min) ** 2) if acted["singular"] else 0.0
-        qdot = vt.T @ ((s / (s**2 + lam2)) * (u.T @ np.concatenate([v, w])))  # damped least squares
-        if not np.all(np.isfinite(qdot)):
-            return np.zeros(6), acted
-        peak = np.abs(qdot).max()
-        if peak > VMAX:
-            qdot *= VMAX / peak  # the same direction, at the speed limit
+        qdot, acted = self.joint_rates_batch([info])
+        return qdot[0], {k: bool(v[0]) for k, v in acted.items()}
+
+    def joint_rates_batch(self, infos: Sequence[Mapping[str, Any]], engine: str = "numba") -> tuple:
+        """Joint velocities (n, 6) for a batch of envs and the limits that acted ({name: (n,) bool}).
+        ``engine``: ``"numba"`` (compiled momentum and clearance kernels; the expert's) or
+        ``"numpy"`` (the reference geometry and momentum model, every pair exact)."""
+        get = lambda key: np.array([np.asarray(i[key], float) for i in infos])  # noqa: E731
+        q = get("joint_angles")
+        n = len(q)
+        bus_rot, ee_rot, target_rot = (quat_to_matrix(get(k)) for k in ("base_quat", "ee_quat", "target_quat"))
+        e_pos = get("target_pos") - get("ee_pos")
+        e_rot = rotation_log(target_rot @ np.swapaxes(ee_rot, -1, -2))  # inertial-frame rotation vectors to the target
+        v, w = self.gain * e_pos, self.gain * e_rot
+        v *= np.minimum(1.0, self.max_linear / np.maximum(np.linalg.norm(v, axis=1), 1e-12))[:, None]
+        w *= np.minimum(1.0, self.max_angular / np.maximum(np.linalg.norm(w, axis=1), 1e-12))[:, None]
+        u, s, vt = np.linalg.svd(generalized_jacobian(q, bus_rot, engine=engine))
+        singular = s[:, -1] < self.sigma_min
+        lam2 = np.where(singular, self.damping**2 * (1.0 - (s[:, -1] / self.sigma_min) ** 2), 0.0)
+        twist = np.concatenate([v, w], axis=1)
+        coef = (s / (s**2 + lam2[:, None])) * np.einsum("nji,nj->ni", u, twist)
+        qdot = np.einsum("nji,nj->ni", vt, coef)  # damped least squares, vt^T @ coef
+        finite = np.isfinite(qdot).all(1)
+        qdot[~finite] = 0.0
+        peak = np.abs(qdot).max(1)
+        fast = peak > VMAX
+        qdot[fast] *= (VMAX / peak[fast])[:, None]  # the same direction, at the speed limit
         # joint ranges: a joint that would pass its stop within the step stops at it
         q_next = q + qdot * CONTROL_DT
-        over = np.abs(q_next) > model.JOINT_LIMITS
-        if over.any():
-            acted["joint_limit"] = True
-            qdot[over] = (np.sign(q_next[over]) * model.JOINT_LIMITS[over] - q[over]) / CONTROL_DT
-        qdot, acted["collision_avoid"] = self._avoid_collisions(q, qdot)
+        over = (np.abs(q_next) > model.JOINT_LIMITS) & finite[:, None]
+        qdot = np.where(over, (np.sign(q_next) * model.JOINT_LIMITS - q) / CONTROL_DT, qdot)
+        avoid = np.zeros(n, bool)
+        if engine == "numpy":
+            clear_all, grad_all = collision.clearance_jacobians(q)
+            for i in np.flatnonzero(finite & (clear_all < self.watch_distance).any(1)):
+                qdot[i], avoid[i] = self._avoid_collisions(clear_all[i], grad_all[i], qdot[i])
+            return np.clip(qdot, -VMAX, VMAX), {"singular": singular & finite, "joint_limit": over.any(1), "collision_avoid": avoid}
+        bound = np.empty((n, collision.N_PAIRS))
+        kernels.batch_clearances(np.ascontiguousarray(q), bound)  # exact near contact, lower bounds far from it
+        for i in np.flatnonzero(finite & (bound < self.watch_distance).any(1)):
+            pairs = np.flatnonzero(bound[i] < self.watch_distance)
+            clear, grad = np.empty(len(pairs)), np.empty((len(pairs), 6))
+            kernels.clearance_jacobians(q[i], pairs, len(pairs), clear, grad)  # exact, as collision.clearance_jacobians
+            qdot[i], avoid[i] = self._avoid_collisions(clear, grad, qdot[i])
+        acted = {"singular": singular & finite, "joint_limit": over.any(1), "collision_avoid": avoid}
         return np.clip(qdot, -VMAX, VMAX), acted
 
-    def _avoid_collisions(self, q: np.ndarray, qdot: np.ndarray) -> tuple:
+    def _avoid_collisions(self, clear: np.ndarray, grad: np.ndarray, qdot: np.ndarray) -> tuple:
         """Project qdot so that no watched pair's linearised clearance falls below stop_distance
-        within the step (Gauss-Seidel over the pairs, Euclidean projection per pair)."""
-        clear, grad = collision.clearance_jacobians(q[None])
-        clear, grad = clear[0], grad[0]
+        within the step (Gauss-Seidel over the pairs, Euclidean projection per pair); ``clear``,
+        ``grad``: one env's clearances (P,) and their joint gradients (P, 6)."""
         near = np.flatnonzero(clear < self.watch_distance)
         if not len(near):
             return qdot, False
@@ -156,16 +192,14 @@ class GeneralizedJacobianArmExpert(ExpertPolicy):
         return qdot, acted
 
     def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
-        out = np.zeros((self.n_envs, 6))
-        for i, info in enumerate(infos):
-            qdot, acted = self.joint_rates(info)
-            out[i] = qdot / VMAX
+        qdot, acted = self.joint_rates_batch(infos)
+        for i in range(self.n_envs):
             c = self.counts[i]
             c["steps"] += 1
             for k, v in acted.items():
-                c[k] += int(v)
+                c[k] += int(v[i])
             self.status[i] = {"status": "servo", "planning_time": 0.0, **c}
-        return {"manipulator": out}
+        return {"manipulator": qdot / VMAX}
 
 
 def gjm_prior(n_envs: int = 1, **gjm_kwargs: Any):
