@@ -29,7 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.type_aliases import GymEnv, RolloutBufferSamples, Schedule
 from stable_baselines3.common.utils import FloatSchedule, explained_variance, safe_mean
-from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped, unwrap_vec_normalize
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, is_vecenv_wrapped, unwrap_vec_normalize
 from torch.nn import functional as F
 
 from .buffers import HindsightRecorder, hindsight_samples
@@ -37,6 +37,16 @@ from .experts.base import ExpertPolicy, make_expert
 from .guidance import MODES as GUIDANCE_MODES
 from .guidance import Guidance, GuidanceSchedule
 from .policies import DualAgentPolicy
+
+def view_spec_of(env) -> Optional[Dict[str, Any]]:
+    """The spec of the ``envs.wrappers.AgentView`` inside ``env`` (None: the env's own two agents)."""
+    layer = env
+    while layer is not None:
+        if hasattr(layer, "view_spec") and type(layer).__name__ == "AgentView":
+            return layer.view_spec()
+        layer = getattr(layer, "venv", None)
+    return None
+
 
 METRIC_KEYS = (("ASR", "success"), ("APE", "ape"), ("AOE", "aoe"), ("ABAE", "abae"))
 
@@ -53,7 +63,8 @@ class DualPPO(OnPolicyAlgorithm):
     :param buffer_size: the rollout buffer C used when ``n_steps`` is not given (paper 80 000)
     :param batch_size: minibatch size N; default C / 10 (the paper's 10 minibatches per epoch:
         N = 8 000 for C = 80 000)
-    :param n_epochs: passes over the buffer per update (gradient steps = n_epochs * C / N)
+    :param n_epochs: passes over the buffer per update (gradient steps = n_epochs * C / N); default
+        9 (the paper's 9 x 10 = 90), unless ``gradient_steps`` is given
     :param gamma: discount; :param gae_lambda: GAE lambda; :param clip_range: PPO clip epsilon
     :param guidance: ``"tesg"``, ``"linear"`` or ``"none"``; default (None): ``"tesg"`` when an
         expert is given or registered for the env's id (``sb3_dacmp.experts.registry``), else
@@ -93,7 +104,7 @@ class DualPPO(OnPolicyAlgorithm):
         n_steps: Optional[int] = None,
         batch_size: Optional[int] = None,
         buffer_size: int = 80_000,
-        n_epochs: int = 9,
+        n_epochs: Optional[int] = None,
         gamma: float = 0.96,
         gae_lambda: float = 0.95,
         clip_range: Union[float, Schedule] = 0.1,
@@ -111,6 +122,7 @@ class DualPPO(OnPolicyAlgorithm):
         relabeller: Any = "auto",
         her_minibatches: str = "fixed",
         grad_clip: str = "joint",
+        gradient_steps: Optional[int] = None,
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -155,7 +167,10 @@ class DualPPO(OnPolicyAlgorithm):
         if batch_size is None and self.env is not None:
             batch_size = max(1, (self.n_steps * self.n_envs) // 10)  # 10 minibatches per epoch
         self.batch_size = batch_size
-        self.n_epochs = n_epochs
+        if gradient_steps is not None and n_epochs is not None:
+            raise ValueError(f"give n_epochs ({n_epochs!r}) or gradient_steps ({gradient_steps!r}), not both: "
+                             "gradient_steps replaces the whole passes of n_epochs")
+        self.n_epochs = 9 if n_epochs is None and gradient_steps is None else n_epochs
         self.clip_range = clip_range
         self.normalize_advantage = normalize_advantage
         self.guidance_mode = guidance
@@ -172,6 +187,10 @@ class DualPPO(OnPolicyAlgorithm):
         if grad_clip not in ("joint", "separate"):
             raise ValueError(f"grad_clip must be 'joint' or 'separate', got {grad_clip!r}")
         self.her_minibatches, self.grad_clip = her_minibatches, grad_clip
+        if gradient_steps is not None and (isinstance(gradient_steps, bool) or not isinstance(gradient_steps, (int, np.integer))
+                                           or gradient_steps < 1):
+            raise ValueError(f"gradient_steps must be an integer >= 1 or None (n_epochs passes), got {gradient_steps!r}")
+        self.gradient_steps = None if gradient_steps is None else int(gradient_steps)
         if expert is None and guidance != "none" and self.env is not None:
             from .experts.registry import default_expert, env_id_of
 
@@ -191,12 +210,15 @@ class DualPPO(OnPolicyAlgorithm):
             self.expert_config = expert
             self._expert_instance = None
         self.n_updates_done = 0  # k of Eq. (24): completed updates
+        self.view_spec = view_spec_of(self.env)  # a single-agent view (baselines): evaluation rebuilds it
         if _init_setup_model:
             self._setup_model()
 
     # ==========================================================================================
     def _setup_model(self) -> None:
-        for name, v in (("n_steps", self.n_steps), ("batch_size", self.batch_size), ("n_epochs", self.n_epochs)):
+        sizes = (("n_steps", self.n_steps), ("batch_size", self.batch_size))
+        sizes += (("n_epochs", self.n_epochs),) if getattr(self, "gradient_steps", None) is None else ()
+        for name, v in sizes:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         if self.env is not None and self.batch_size > self.n_steps * self.n_envs:
@@ -296,6 +318,9 @@ class DualPPO(OnPolicyAlgorithm):
         self._check_env(env)
         if isinstance(env, VecEnv) and not is_vecenv_wrapped(env, VecMonitor):
             env = VecMonitor(env)  # as __init__ does: rollout/ep_* need episode infos
+        spec = view_spec_of(env)
+        if spec != getattr(self, "view_spec", None):
+            raise ValueError(f"the env's view {spec} differs from the one this model was trained on ({getattr(self, 'view_spec', None)})")
         super().set_env(env, force_reset)
         self.relabeller = self._make_relabeller()
 
@@ -384,7 +409,13 @@ class DualPPO(OnPolicyAlgorithm):
 
     # ==========================================================================================
     def _base_env(self) -> VecEnv:
-        return self.env.unwrapped if hasattr(self.env, "unwrapped") else self.env
+        """The task's own vector env: the outermost layer below SB3's generic wrappers (VecMonitor,
+        VecNormalize ...), i.e. ``SpaceManipulatorVecEnv`` or a view over it such as
+        ``envs.wrappers.AgentView``, whose ``reset_infos`` and ``get_state`` are the task's."""
+        layer = self.env
+        while isinstance(layer, VecEnvWrapper) and type(layer).__module__.startswith("stable_baselines3."):
+            layer = layer.venv
+        return layer
 
     def _reset_expert(self, indices, infos) -> None:
         if self.expert is None:
@@ -538,7 +569,7 @@ class DualPPO(OnPolicyAlgorithm):
         for agent in self.agents:
             self._train_agent(agent, clip_range)
         self.n_updates_done += 1
-        self._n_updates += self.n_epochs
+        self._n_updates += getattr(self, "gradient_steps", None) or self.n_epochs
         self.logger.record("train/n_updates", self.n_updates_done, exclude="tensorboard")
         self.logger.record("train/clip_range", clip_range)
         self.timings = dict(getattr(self, "timings", {}), update_s=time.perf_counter() - t0)
@@ -560,9 +591,13 @@ class DualPPO(OnPolicyAlgorithm):
         if extra is not None and getattr(self, "her_minibatches", "extra") == "fixed":
             n_mini = -(-buf.buffer_size * buf.n_envs // self.batch_size)  # minibatches per epoch without HER
             batch = -(-n // n_mini)
-        for _ in range(self.n_epochs):
+        steps_left = getattr(self, "gradient_steps", None) or self.n_epochs * -(-n // batch)
+        while steps_left > 0:
             perm = th.as_tensor(np.random.permutation(n), device=self.device)
             for start in range(0, n, batch):
+                if steps_left == 0:
+                    break
+                steps_left -= 1
                 data = RolloutBufferSamples(**{key: v[perm[start : start + batch]] for key, v in data_all.items()})
                 values, log_prob, entropy = self.policy.evaluate_actions(agent, data.observations, data.actions)
                 values = values.flatten()
@@ -622,6 +657,9 @@ class DualPPO(OnPolicyAlgorithm):
             kwargs["_expert_instance"] = expert
         model = super().load(path, env=env, device=device, custom_objects=custom_objects,
                              print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        if env is not None and view_spec_of(model.env) != getattr(model, "view_spec", None):
+            raise ValueError(f"the env's view {view_spec_of(model.env)} differs from the one this model was trained on "
+                             f"({getattr(model, 'view_spec', None)}); wrap the env in envs.wrappers.AgentView(venv, **model.view_spec)")
         if resume:
             model._resume()
         else:

@@ -173,16 +173,21 @@ def evaluate_expert(
 
 
 def load_model(path: Path):
-    """A saved model of an algorithm this package provides (DualPPO), with a clear error."""
+    """A saved model of an algorithm this package provides (DualPPO and the baselines on it, or
+    SplitTD3), with a clear error."""
     from sb3_dacmp import DualPPO
+    from sb3_dacmp.baselines import SplitTD3
 
     path = Path(path)
     if not path.exists():
         raise ValueError(f"--model {path}: no such file")
-    try:
-        return DualPPO.load(path, device="cpu")
-    except Exception as e:  # SB3 raises many kinds for a foreign or damaged zip
-        raise ValueError(f"--model {path}: not a DualPPO model saved by this package ({type(e).__name__}: {e})") from None
+    errors = []
+    for cls in (DualPPO, SplitTD3):
+        try:
+            return cls.load(path, device="cpu")
+        except Exception as e:  # SB3 raises many kinds for a foreign or damaged zip
+            errors.append(f"{cls.__name__}: {type(e).__name__}: {e}")
+    raise ValueError(f"--model {path}: not a model saved by this package ({'; '.join(errors)})")
 
 
 def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] = None) -> Path:
@@ -221,6 +226,11 @@ def evaluate_model(
         raise ValueError(f"threads must be an integer >= 0 (0: leave torch's setting), got {threads!r}")
     before = th.get_num_threads()
     venv = make_vec_env(n_envs, env_kwargs)
+    spec = getattr(model, "view_spec", None)  # a baseline trained on a single-agent view: the same view here
+    if spec is not None:
+        from envs.wrappers import AgentView
+
+        venv = AgentView(venv, **spec)
     try:
         if threads:
             th.set_num_threads(threads)
@@ -234,7 +244,7 @@ def evaluate_model(
         venv.close()
     result = aggregate_metrics(records)
     result["config"] = {"policy": type(model).__name__, "episodes": episodes, "seed": seed, "n_envs": n_envs,
-                        "env_kwargs": env_kwargs, "deterministic": deterministic}
+                        "env_kwargs": env_kwargs, "deterministic": deterministic, "view": spec}
     result["per_episode"] = records
     return result
 

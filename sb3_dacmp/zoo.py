@@ -16,6 +16,10 @@ from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 from .dual_ppo import DualPPO
 
 ALGO_NAME = "dualppo"
+# The paper's learning baselines (Table 2), each with its YAML in zoo_configs/: RTPC, RTPC-9D and
+# the single-agent PPO are DualPPO with one agent on a single-agent view of the env; TD3 is SB3's
+# with the paper's separate critic learning rate.
+BASELINE_ALGOS = {"rtpc": "DualPPO", "rtpc9d": "DualPPO", "sappo": "DualPPO", "td3split": "SplitTD3"}
 
 
 def register() -> None:
@@ -23,7 +27,11 @@ def register() -> None:
     import rl_zoo3
     from rl_zoo3.exp_manager import ExperimentManager
 
+    from .baselines import SplitTD3
+
     rl_zoo3.ALGOS[ALGO_NAME] = DualPPO  # the same dict as rl_zoo3.utils.ALGOS, read by train/enjoy
+    for name, cls in BASELINE_ALGOS.items():
+        rl_zoo3.ALGOS[name] = {"DualPPO": DualPPO, "SplitTD3": SplitTD3}[cls]
     # The zoo builds envs with make_vec_env(..., vec_env_cls=...); this class keeps DummyVecEnv
     # for every other env id.
     ExperimentManager.default_vec_env_cls = SpaceManipulatorVecEnv.from_env_fns

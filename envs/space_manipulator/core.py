@@ -17,6 +17,8 @@ observations, rewards and infos. The Gymnasium env is a core of one env; the SB3
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
@@ -94,14 +96,26 @@ class SpaceManipulatorCore:
         self.control_dt = backend.control_dt
         self.episode_steps = int(episode_steps)
         self.workspace = (float(workspace[0]), float(workspace[1]))
-        if isinstance(reward_config, Mapping):  # e.g. from a YAML file
-            names = set(task.RewardConfig.__dataclass_fields__)
-            unknown = sorted(set(reward_config) - names)
+        if isinstance(reward_config, str):  # a named preset
+            if reward_config not in task.REWARD_PRESETS:
+                raise ValueError(f"reward_config {reward_config!r} is not a preset; presets are {sorted(task.REWARD_PRESETS)}")
+            reward_config = task.REWARD_PRESETS[reward_config]
+        if isinstance(reward_config, Mapping):  # e.g. from a YAML file; "preset" names the base values
+            fields_ = task.RewardConfig.__dataclass_fields__
+            unknown = sorted(set(reward_config) - set(fields_) - {"preset"})
             if unknown:
-                raise ValueError(f"reward_config has unknown key(s) {unknown}; accepted keys are {sorted(names)}")
-            reward_config = task.RewardConfig(**{k: float(v) for k, v in reward_config.items()})
-        if reward_config is not None and not isinstance(reward_config, task.RewardConfig):
-            raise ValueError(f"reward_config must be a RewardConfig or a dict of its fields, got {type(reward_config).__name__}")
+                raise ValueError(f"reward_config has unknown key(s) {unknown}; accepted keys are {sorted(fields_)} and 'preset'")
+            values = dict(reward_config)
+            preset = values.pop("preset", "paper")
+            if preset not in task.REWARD_PRESETS:
+                raise ValueError(f"reward_config['preset'] must be one of {sorted(task.REWARD_PRESETS)}, got {preset!r}")
+            for k, v in values.items():
+                if fields_[k].type in (bool, "bool"):
+                    if not isinstance(v, bool):
+                        raise ValueError(f"reward_config[{k!r}] must be true or false, got {v!r}")
+                else:
+                    values[k] = float(v)
+            reward_config = dataclasses.replace(task.REWARD_PRESETS[preset], **values)
         self.reward_config = reward_config or task.DEFAULT_REWARD
         self.max_target_tries = int(max_target_tries)
         q0 = model.HOME_JOINT_ANGLES if initial_joint_angles is None else initial_joint_angles

@@ -36,12 +36,22 @@ class RewardConfig:
     # itself, the bus or a panel. The momentum backend has no contact forces, so without it a
     # policy trained there may learn to pass through the bus; 0 keeps the paper's reward.
     k_collision: float = 0.0
+    # The predecessor's (RTPC's) alignment term is the *signed* decrease k_aln * (e[t-1] - e[t]),
+    # which also penalises a growing error (shared/notes/rtpc-reference.md); False: the paper's
+    # Eq. (14) as implemented here, the decrease only.
+    align_signed: bool = False
 
     def as_dict(self) -> Dict[str, float]:
         return asdict(self)
 
 
 DEFAULT_REWARD = RewardConfig()
+# The predecessor's reward (RTPC, shared/notes/rtpc-reference.md): -0.5 e_pos - 0.125 e_ori, a signed
+# 0.1 alignment term, the smoothness penalty and the 0.1 completion bonus. Its smoothness dead band
+# and coefficient are not in the note: DACMP's (0.1, 2 rad/s) are kept. Its bus terms are unused
+# (the PID holds the bus under RTPC) and stay DACMP's.
+RTPC_REWARD = RewardConfig(k_aln=0.1, align_signed=True)
+REWARD_PRESETS = {"paper": DEFAULT_REWARD, "rtpc": RTPC_REWARD}  # reward_config="rtpc" in env kwargs
 SUCCESS_HOLD_STEPS = 10  # thresholds held for 10 consecutive steps (section 4.1)
 METRIC_WINDOW = 10  # metrics average the final 10 steps (section 4.1)
 
@@ -84,7 +94,8 @@ def manipulator_reward_terms(
     terms = {
         "pose": -(cfg.k_pos * e_pos + cfg.k_ori * e_ori),  # Eq. (12)
         "smooth": -cfg.k_smth * np.maximum(dq - cfg.delta_qdot, 0.0).sum(-1),  # Eq. (13)
-        "align": cfg.k_aln * np.maximum(np.asarray(prev_e_ori) - e_ori, 0.0),  # Eq. (14), decrease
+        "align": cfg.k_aln * (np.asarray(prev_e_ori) - e_ori if cfg.align_signed  # RTPC: signed
+                              else np.maximum(np.asarray(prev_e_ori) - e_ori, 0.0)),  # Eq. (14), decrease
         "done": cfg.k_done_m  # Eq. (15)
         * (np.maximum((cfg.eps_pos - e_pos) / cfg.eps_pos, 0.0) + np.maximum((cfg.eps_ori - e_ori) / cfg.eps_ori, 0.0)),
     }

@@ -1,0 +1,130 @@
+"""Run a declared grid of methods x seeds on Ray (``python -m sb3_dacmp.experiments run GRID``).
+
+A grid file (``experiments/*.yml``)::
+
+    name: table2
+    results: benchmarks/results/table2       # one folder per trial: <method>/seed<k>/
+    seeds: [0, 1, 2]
+    eval_episodes: 1000                      # the same PyBullet episodes (seed 0) for every trial
+    curve_every: 5                           # periodic momentum-backend evaluation for the curves
+    curve_episodes: 256
+    cpus_per_trial: 1
+    methods:
+      DACMP:    {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 150}
+      RTPC:     {algo: rtpc, config: zoo_configs/rtpc.yml, updates: 250, seeds: [0]}
+      RRT*+PID: {expert: rrt}                 # evaluated once (seed 0)
+
+Each trial is one Ray task (``num_cpus = cpus_per_trial``), so Ray runs as many at once as
+the cluster has CPUs: ``ray.init()`` on this machine by default, or an existing cluster with
+``--address`` (``ray start --head`` on one node, ``ray start --address=HEAD:6379`` on the others).
+Trials already finished (``done``) are skipped and interrupted ones resume from their
+checkpoint, so re-running the same command after an interruption continues the grid. The
+results folder must be reachable from every node (a shared file system) for a cluster run.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional
+
+import yaml
+
+GRID_KEYS = {"name", "results", "seeds", "eval_episodes", "eval_env_kwargs", "curve_every", "curve_episodes",
+             "cpus_per_trial", "methods", "eval_n_envs"}
+METHOD_KEYS = {"algo", "config", "updates", "hyperparams", "seeds", "chunk_timesteps", "expert"}
+
+
+def load_grid(path) -> Dict[str, Any]:
+    """A grid file, checked (unknown keys refused: a misspelt key must not be ignored)."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"grid {path}: no such file")
+    grid = yaml.safe_load(path.read_text())
+    if not isinstance(grid, dict):
+        raise ValueError(f"grid {path} must be a mapping")
+    unknown = sorted(set(grid) - GRID_KEYS)
+    if unknown:
+        raise ValueError(f"grid {path}: unknown key(s) {unknown}; accepted: {sorted(GRID_KEYS)}")
+    if not isinstance(grid.get("methods"), dict) or not grid["methods"]:
+        raise ValueError(f"grid {path}: 'methods' must map method names to their settings")
+    for name, m in grid["methods"].items():
+        if not isinstance(m, dict):
+            raise ValueError(f"grid {path}: method {name!r} must be a mapping")
+        bad = sorted(set(m) - METHOD_KEYS)
+        if bad:
+            raise ValueError(f"grid {path}: method {name!r} has unknown key(s) {bad}; accepted: {sorted(METHOD_KEYS)}")
+        if ("expert" in m) == ("algo" in m):
+            raise ValueError(f"grid {path}: method {name!r} needs exactly one of 'algo' (a learner) or 'expert' (rrt, gjm)")
+    grid.setdefault("name", path.stem)
+    grid.setdefault("seeds", [0])
+    grid.setdefault("results", str(Path("benchmarks/results") / grid["name"]))
+    return grid
+
+
+def trial_dir(results, method: str, seed: int) -> Path:
+    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in method)
+    return Path(results) / safe / f"seed{seed}"
+
+
+def trials(grid: Mapping[str, Any], results: Optional[str] = None) -> List[Dict[str, Any]]:
+    """The grid's trials: one per method and seed (model-based baselines: seed 0 only)."""
+    out = []
+    results = results or grid["results"]
+    for name, m in grid["methods"].items():
+        seeds = [0] if "expert" in m else m.get("seeds", grid["seeds"])
+        method = {k: copy.deepcopy(v) for k, v in m.items() if k != "seeds"}
+        for seed in seeds:
+            out.append({
+                "name": name, "seed": int(seed), "out_dir": str(trial_dir(results, name, seed)), "method": method,
+                "eval_episodes": int(grid.get("eval_episodes", 1000)), "eval_env_kwargs": grid.get("eval_env_kwargs"),
+                "curve_every": int(grid.get("curve_every", 5)), "curve_episodes": int(grid.get("curve_episodes", 256)),
+                "threads": int(grid.get("cpus_per_trial", 1)), "eval_n_envs": int(grid.get("eval_n_envs", 2)),
+            })
+    return out
+
+
+def _run(spec: Dict[str, Any]) -> Dict[str, Any]:
+    from .trial import run_trial
+
+    kw = {k: v for k, v in spec.items() if k != "name"}
+    res = run_trial(**kw)
+    return {"name": spec["name"], "seed": spec["seed"], "ASR": res.get("ASR")}
+
+
+def run_grid(grid_path, results: Optional[str] = None, address: Optional[str] = None, num_cpus: Optional[int] = None,
+             only: Optional[List[str]] = None) -> List[Dict[str, Any]]:
+    """Run (or continue) every trial of a grid on Ray; return one summary per trial."""
+    import ray
+
+    grid = load_grid(grid_path)
+    specs = trials(grid, results)
+    if only:
+        unknown = sorted(set(only) - set(grid["methods"]))
+        if unknown:
+            raise ValueError(f"--only names unknown methods {unknown}; the grid has {sorted(grid['methods'])}")
+        specs = [s for s in specs if s["name"] in only]
+    root = Path.cwd()
+    res_root = Path(results or grid["results"])
+    res_root.mkdir(parents=True, exist_ok=True)
+    index = {name: trial_dir(res_root, name, 0).parent.name for name in grid["methods"]}
+    (res_root / "index.json").write_text(json.dumps({"grid": str(grid_path), "methods": index}, indent=2))
+    for s in specs:  # paths as seen from here: workers may start elsewhere
+        s["out_dir"] = str((root / s["out_dir"]).resolve())
+        if "config" in s["method"]:
+            s["method"]["config"] = str((root / s["method"]["config"]).resolve())
+    started = False
+    if not ray.is_initialized():
+        kwargs = {"address": address} if address else {"num_cpus": num_cpus or os.cpu_count()}
+        ray.init(**kwargs, runtime_env={"env_vars": {"PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}},
+                 include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        task = ray.remote(_run)
+        refs = [task.options(num_cpus=s["threads"], max_retries=0).remote(s) for s in specs]
+        return ray.get(refs)
+    finally:
+        if started:
+            ray.shutdown()
