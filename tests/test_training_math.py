@@ -154,3 +154,25 @@ def test_fixed_her_minibatches_keep_the_gradient_steps_and_separate_clipping_cli
         small(grad_clip="both")
     with pytest.raises(ValueError, match="her_minibatches must be"):
         small(her_minibatches="more")
+
+
+def test_gradient_steps_option_runs_exactly_k_minibatches_over_fresh_shuffles():
+    """gradient_steps = K: K minibatch updates per agent (a partial last pass), every sample of the
+    buffer seen in each whole pass; refused together with n_epochs."""
+    m = small(n_steps=10, batch_size=8, n_epochs=None, gradient_steps=7)  # C = 20: 3 minibatches per pass
+    steps = count_optimizer_steps(m)
+    seen = {a: [] for a in m.agents}
+    orig_eval = m.policy.evaluate_actions
+
+    def record(agent, obs, actions):
+        if m.policy.training:
+            seen[agent].append(len(actions))
+        return orig_eval(agent, obs, actions)
+    m.policy.evaluate_actions = record
+    m.learn(20)
+    assert steps == {"manipulator": 7, "base": 7}
+    assert seen["manipulator"] == [8, 8, 4, 8, 8, 4, 8]  # two whole passes over 20 samples, then one minibatch
+    with pytest.raises(ValueError, match="not both"):
+        small(n_epochs=3, gradient_steps=5)
+    with pytest.raises(ValueError, match="gradient_steps must be an integer"):
+        small(n_epochs=None, gradient_steps=0)

@@ -1,0 +1,64 @@
+"""The paper's learning baselines: single-agent DualPPO on a view, SplitTD3, their zoo configs."""
+
+import numpy as np
+import pytest
+
+from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+from envs.wrappers import AgentView
+from sb3_dacmp import DualPPO
+from sb3_dacmp.baselines import SplitTD3
+from sb3_dacmp.evaluate import evaluate_model
+
+PID = "sb3_dacmp.experts.PIDExpert"
+
+
+def test_split_td3_keeps_separate_learning_rates_and_evaluates_on_its_view(tmp_path):
+    view = AgentView(SpaceManipulatorVecEnv(2), "arm", bus=PID, flat=True)
+    m = SplitTD3("MlpPolicy", view, learning_rate=3e-4, critic_learning_rate=1e-5, batch_size=16, learning_starts=20,
+                 buffer_size=500, policy_kwargs={"net_arch": [16]}, seed=0)
+    m.learn(60)
+    assert [g["lr"] for g in m.actor.optimizer.param_groups] == [3e-4]
+    assert [g["lr"] for g in m.critic.optimizer.param_groups] == [1e-5]
+    assert m.view_spec == {"layout": "arm", "bus": PID, "flat": True}
+    m.save(tmp_path / "td3.zip")
+    loaded = SplitTD3.load(tmp_path / "td3.zip")
+    assert loaded.view_spec == m.view_spec and loaded.critic_lr_schedule(1.0) == pytest.approx(1e-5)
+    res = evaluate_model(loaded, 2, n_envs=2, env_kwargs={"backend": "momentum"})  # the view is rebuilt around the eval env
+    assert res["config"]["view"] == m.view_spec and res["episodes"] == 2
+
+
+def test_single_agent_dualppo_on_a_view_saves_the_view_and_refuses_another(tmp_path):
+    view = AgentView(SpaceManipulatorVecEnv(2, reward_config="rtpc"), "arm", bus=PID)
+    m = DualPPO("DualAgentPolicy", view, n_steps=50, batch_size=50, gradient_steps=2, guidance="none", her_updates=1,
+                policy_kwargs={"net_arch": [16]}, seed=0)
+    assert m.agents == ("manipulator",) and m.relabeller is not None
+    m.learn(100)
+    assert m.rollout_stats["her_episodes"] >= 0 and m.rollout_stats["episodes"] == 2
+    m.save(tmp_path / "rtpc.zip")
+    loaded = DualPPO.load(tmp_path / "rtpc.zip", env=AgentView(SpaceManipulatorVecEnv(2), "arm", bus=PID), resume=True)
+    assert loaded.view_spec == {"layout": "arm", "bus": PID, "flat": False}
+    with pytest.raises(ValueError, match="view"):
+        DualPPO.load(tmp_path / "rtpc.zip", env=AgentView(SpaceManipulatorVecEnv(2), "arm"))  # zero torque, not the PID
+    with pytest.raises(ValueError, match="spaces do not match"):  # SB3's own check: both agents, not one
+        DualPPO.load(tmp_path / "rtpc.zip", env=SpaceManipulatorVecEnv(2))
+
+
+def test_zoo_knows_every_baseline_and_their_configs_build():
+    from sb3_dacmp.experiments.config import algo_kwargs, algorithms, load_hyperparams, make_env
+
+    algos = algorithms()
+    assert {"dualppo", "rtpc", "rtpc9d", "sappo", "td3split"} <= set(algos)
+    expect = {"rtpc": ("manipulator", 0.94, 45), "rtpc9d": ("joint", 0.94, 45), "sappo": ("joint", 0.96, 45)}
+    for name, (agent, gamma, k) in expect.items():
+        hp = load_hyperparams(f"zoo_configs/{name}.yml", {"n_envs": 2})
+        env = make_env(hp)
+        policy, kwargs, dropped = algo_kwargs(hp, env)
+        assert set(env.observation_space.spaces) == {agent}
+        assert kwargs["gamma"] == gamma and kwargs["gradient_steps"] == k and "callback" in dropped
+    hp = load_hyperparams("zoo_configs/td3split.yml", {"n_envs": 2})
+    env = make_env(hp)
+    policy, kwargs, _ = algo_kwargs(hp, env)
+    assert env.action_space.shape == (6,) and kwargs["batch_size"] == 64 and kwargs["buffer_size"] == 1_000_000
+    assert np.allclose(kwargs["action_noise"]._sigma, 0.1)
+    with pytest.raises(ValueError, match="does not implement"):
+        load_hyperparams("zoo_configs/rtpc.yml", {"normalize": True})

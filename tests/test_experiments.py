@@ -1,0 +1,129 @@
+"""The experiment runner: a tiny grid through Ray, its report, and a trial killed and resumed."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_DACMP = {"n_envs": 4, "n_steps": 25, "batch_size": 50, "n_epochs": 1, "her_updates": 1, "policy_kwargs": "dict(net_arch=[16])",
+              "env_kwargs": {"episode_steps": 25}}
+TINY_RTPC = {"n_envs": 4, "n_steps": 25, "batch_size": 50, "gradient_steps": 2, "policy_kwargs": "dict(net_arch=[16])",
+             "env_kwargs": {"episode_steps": 25}}
+
+
+def _grid(tmp_path, updates=2):
+    grid = {
+        "name": "tiny", "results": str(tmp_path / "results"), "seeds": [0, 1], "eval_episodes": 4,
+        "eval_env_kwargs": {"backend": "momentum", "episode_steps": 25}, "curve_every": 1, "curve_episodes": 4,
+        "methods": {
+            "DACMP": {"algo": "dualppo", "config": str(ROOT / "zoo_configs/dualppo.yml"), "updates": updates, "hyperparams": TINY_DACMP},
+            "RTPC": {"algo": "rtpc", "config": str(ROOT / "zoo_configs/rtpc.yml"), "updates": updates, "hyperparams": TINY_RTPC},
+        },
+    }
+    import yaml
+
+    path = tmp_path / "tiny.yml"
+    path.write_text(yaml.safe_dump(grid))
+    return path
+
+
+def test_a_tiny_grid_runs_on_ray_and_reports_mean_and_std(tmp_path):
+    from sb3_dacmp.experiments import run_grid, write_report
+
+    summaries = run_grid(_grid(tmp_path), num_cpus=2)
+    assert sorted((s["name"], s["seed"]) for s in summaries) == [("DACMP", 0), ("DACMP", 1), ("RTPC", 0), ("RTPC", 1)]
+    results = tmp_path / "results"
+    asr = {}
+    for name in ("DACMP", "RTPC"):
+        for seed in (0, 1):
+            trial = results / name / f"seed{seed}"
+            assert (trial / "done").exists()
+            rows = list(csv.DictReader((trial / "curve.csv").open()))
+            assert [int(r["update"]) for r in rows] == [1, 2] and all(r["eval_ASR"] != "" for r in rows)
+            res = json.loads((trial / "result.json").read_text())
+            assert res["episodes"] == 4 and res["config"]["seed"] == seed
+            asr[(name, seed)] = (res["ASR"], res["APE"])
+    paths = write_report(results)
+    table = list(csv.DictReader(paths["table_csv"].open()))
+    by = {r["method"]: r for r in table}
+    for name in ("DACMP", "RTPC"):
+        apes = [asr[(name, s)][1] for s in (0, 1)]
+        assert float(by[name]["APE"]) == pytest.approx(np.mean(apes))
+        assert float(by[name]["APE_std"]) == pytest.approx(np.std(apes, ddof=1))
+        assert by[name]["seeds"] == "2"
+    assert float(by["DACMP"]["paper_ASR"]) == pytest.approx(0.908)
+    assert paths["figure"].stat().st_size > 10_000 and "± " in paths["table_md"].read_text()
+    # the second seed is a different run
+    assert asr[("DACMP", 0)][1] != asr[("DACMP", 1)][1]
+    # a finished grid run again does nothing new
+    before = (results / "DACMP" / "seed0" / "result.json").stat().st_mtime
+    run_grid(_grid(tmp_path), num_cpus=2, only=["DACMP"])
+    assert (results / "DACMP" / "seed0" / "result.json").stat().st_mtime == before
+
+
+def test_a_killed_trial_resumes_and_ends_as_an_uninterrupted_one(tmp_path):
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.experiments.runner import load_grid, trials
+    from sb3_dacmp.experiments.trial import run_trial
+
+    grid = _grid(tmp_path, updates=3)
+    spec = [s for s in trials(load_grid(grid)) if s["name"] == "DACMP" and s["seed"] == 0][0]
+    spec.pop("name")
+    straight = dict(spec, out_dir=str(tmp_path / "straight"))
+    run_trial(**straight)
+    # the same trial in a process of its own, killed once its first update is checkpointed
+    script = textwrap.dedent(f"""
+        import json, time
+        from sb3_dacmp.experiments.trial import run_trial
+        spec = json.loads({json.dumps(json.dumps(spec))})
+        run_trial(**spec)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    state = Path(spec["out_dir"]) / "state.json"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if state.exists() and json.loads(state.read_text())["updates"] >= 1:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the trial ended before it could be interrupted"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = json.loads(state.read_text())["updates"]
+    assert 1 <= done < 3 and not (Path(spec["out_dir"]) / "done").exists()
+    run_trial(**spec)  # resumes from the checkpoint
+    a = DualPPO.load(Path(straight["out_dir"]) / "model.zip").policy.state_dict()
+    b = DualPPO.load(Path(spec["out_dir"]) / "model.zip").policy.state_dict()
+    for k in a:
+        assert th.equal(a[k], b[k]), k
+    curve_a = list(csv.DictReader((Path(straight["out_dir"]) / "curve.csv").open()))
+    curve_b = list(csv.DictReader((Path(spec["out_dir"]) / "curve.csv").open()))
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
+    assert drop(curve_a) == drop(curve_b)
+    ra = json.loads((Path(straight["out_dir"]) / "result.json").read_text())
+    rb = json.loads((Path(spec["out_dir"]) / "result.json").read_text())
+    assert ra["APE"] == rb["APE"] and ra["ASR"] == rb["ASR"]
+
+
+def test_grid_files_with_unknown_keys_are_refused(tmp_path):
+    from sb3_dacmp.experiments import load_grid
+
+    bad = tmp_path / "bad.yml"
+    bad.write_text("methods: {A: {algo: dualppo, config: x.yml, updates: 1, sedes: [0]}}\n")
+    with pytest.raises(ValueError, match="unknown key"):
+        load_grid(bad)
+    bad.write_text("methods: {A: {algo: dualppo, expert: rrt}}\n")
+    with pytest.raises(ValueError, match="exactly one"):
+        load_grid(bad)
+    bad.write_text("metods: {}\n")
+    with pytest.raises(ValueError, match="unknown key"):
+        load_grid(bad)
