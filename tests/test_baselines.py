@@ -62,3 +62,27 @@ def test_zoo_knows_every_baseline_and_their_configs_build():
     assert np.allclose(kwargs["action_noise"]._sigma, 0.1)
     with pytest.raises(ValueError, match="does not implement"):
         load_hyperparams("zoo_configs/rtpc.yml", {"normalize": True})
+
+
+def test_without_dual_agent_ablation_is_guided_through_the_joint_expert():
+    """The joint agent executes the paper's prior (joined into 9-D) under TESG: on expert steps
+    its executed action is the RRT* joint rates followed by the PID torques."""
+    from sb3_dacmp.experts import JointExpert, paper_prior
+
+    view = AgentView(SpaceManipulatorVecEnv(2), "joint")
+    expert = JointExpert(2, expert={"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry", "seed": 0}})
+    assert expert.agents == ("joint",)
+    view.seed(0)
+    view.reset()
+    twin = paper_prior(2, checker="geometry", seed=0)
+    for i in range(2):
+        expert.reset(i, view.reset_infos[i])
+        twin.reset(i, view.reset_infos[i])
+    joined, parts = expert.act(view.reset_infos)["joint"], twin.act(view.reset_infos)
+    np.testing.assert_allclose(joined, np.concatenate([parts["manipulator"], parts["base"]], axis=1))
+    m = DualPPO("DualAgentPolicy", view, n_steps=50, batch_size=50, n_epochs=1, expert=expert, her_updates=0,
+                policy_kwargs={"net_arch": [16]}, seed=0)
+    m.learn(100)
+    assert m.guidance_mode == "tesg" and 0.2 < m.rollout_stats["expert_fraction"] < 0.9  # 1 - p(0) = 0.7 of the steps
+    with pytest.raises(ValueError, match="both"):
+        JointExpert(2, expert={"class": "sb3_dacmp.experts.PIDExpert"})

@@ -2,12 +2,12 @@
 attitude PID, their composite."""
 
 from .base import ExpertPolicy, make_expert
-from .composite import CompositeExpert, paper_prior
+from .composite import CompositeExpert, JointExpert, paper_prior
 from .gjm import GeneralizedJacobianArmExpert, gjm_prior, generalized_jacobian
 from .pid import AttitudePID, PIDExpert
 from .registry import default_expert, env_id_of, register_default_expert
 from .rrt import RRTStarArmExpert
 
-__all__ = ["ExpertPolicy", "make_expert", "CompositeExpert", "paper_prior", "AttitudePID", "PIDExpert", "RRTStarArmExpert",
+__all__ = ["ExpertPolicy", "make_expert", "CompositeExpert", "JointExpert", "paper_prior", "AttitudePID", "PIDExpert", "RRTStarArmExpert",
            "GeneralizedJacobianArmExpert", "gjm_prior", "generalized_jacobian",
            "default_expert", "env_id_of", "register_default_expert"]

@@ -68,3 +68,41 @@ def paper_prior(n_envs: int = 1, arm: bool = True, base: bool = True, **rrt_kwar
             "base": PIDExpert(n_envs) if base else None,
         },
     )
+
+
+class JointExpert(ExpertPolicy):
+    """A two-agent expert seen by the one ``joint`` agent of ``envs.wrappers.AgentView(layout="joint")``:
+    its proposal is the manipulator's 6 joint velocities followed by the base's 3 torques (the
+    "w/o dual-agent" ablation keeps the paper's guidance this way).
+
+    :param expert: the two-agent expert (spec as for ``make_expert``; default the paper's prior)
+    """
+
+    agents = ("joint",)
+
+    def __init__(self, n_envs: int = 1, expert: ExpertSpec = None):
+        spec = expert if expert is not None else {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}}
+        super().__init__(n_envs, expert=spec if not isinstance(spec, ExpertPolicy) else spec.to_config())
+        self.inner = make_expert(spec, n_envs)
+        if set(self.inner.agents) != {"manipulator", "base"}:
+            raise ValueError(f"expert must act for both 'manipulator' and 'base', got {self.inner.agents}")
+
+    def _reset(self, env_index: int, info: Mapping[str, Any]) -> None:
+        self.inner.reset(env_index, info)
+        self.status[env_index] = dict(self.inner.status[env_index])
+
+    def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
+        p = self.inner.act(infos)
+        return {"joint": np.concatenate([p["manipulator"], p["base"]], axis=1)}
+
+    def get_state(self) -> Dict[str, Any]:
+        return {"status": [dict(x) for x in self.status], "inner": self.inner.get_state()}
+
+    def set_state(self, state) -> None:
+        if set(state) != {"status", "inner"}:
+            raise ValueError(f"expert state must hold 'status' and 'inner', got {sorted(state)}")
+        self.inner.set_state(state["inner"])
+        self.status = [dict(x) for x in state["status"]]
+
+    def close(self) -> None:
+        self.inner.close()
