@@ -32,6 +32,32 @@ def register() -> None:
     rl_zoo3.ALGOS[ALGO_NAME] = DualPPO  # the same dict as rl_zoo3.utils.ALGOS, read by train/enjoy
     for name, cls in BASELINE_ALGOS.items():
         rl_zoo3.ALGOS[name] = {"DualPPO": DualPPO, "SplitTD3": SplitTD3}[cls]
+    # Tuning (`-optimize`): a sampler per algorithm name, as the zoo has for its own
+    from rl_zoo3 import hyperparams_opt
+
+    hyperparams_opt.HYPERPARAMS_SAMPLER[ALGO_NAME] = sample_dualppo_params
+    for name, cls in BASELINE_ALGOS.items():
+        hyperparams_opt.HYPERPARAMS_SAMPLER[name] = sample_dualppo_params if cls == "DualPPO" else hyperparams_opt.sample_td3_params
     # The zoo builds envs with make_vec_env(..., vec_env_cls=...); this class keeps DummyVecEnv
     # for every other env id.
     ExperimentManager.default_vec_env_cls = SpaceManipulatorVecEnv.from_env_fns
+
+
+def sample_dualppo_params(trial, n_actions: int, n_envs: int, additional_args: dict) -> dict:
+    """rl-zoo3 ``-optimize`` sampler for DualPPO (and the baselines built on it): the learner's
+    own knobs around the paper's values — actor and critic learning rates, PPO clip, epochs,
+    gamma, lambda, the initial exploration sigma and, where guided, the guidance span k_g. The
+    buffer (n_steps x n_envs) and minibatch size stay the config's, so C and N remain the paper's."""
+    lr = trial.suggest_float("learning_rate", 3e-5, 1e-3, log=True)
+    critic_lr = trial.suggest_float("critic_learning_rate", 3e-5, 1e-3, log=True)
+    one_minus_gamma = trial.suggest_float("one_minus_gamma", 0.01, 0.1, log=True)
+    one_minus_lambda = trial.suggest_float("one_minus_gae_lambda", 0.01, 0.2, log=True)
+    clip_range = trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3])
+    n_epochs = trial.suggest_categorical("n_epochs", [3, 5, 9, 15])
+    log_std_init = trial.suggest_float("log_std_init", -2.0, 0.0)
+    k_g = trial.suggest_categorical("k_g", [5, 10, 15, 30])
+    trial.set_user_attr("gamma", 1 - one_minus_gamma)
+    trial.set_user_attr("gae_lambda", 1 - one_minus_lambda)
+    return {"learning_rate": lr, "critic_learning_rate": critic_lr, "gamma": 1 - one_minus_gamma,
+            "gae_lambda": 1 - one_minus_lambda, "clip_range": clip_range, "n_epochs": n_epochs, "k_g": k_g,
+            "policy_kwargs": {"log_std_init": log_std_init}}

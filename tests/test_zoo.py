@@ -51,3 +51,24 @@ def test_find_zoo_model_explains_what_is_missing(tmp_path):
         find_zoo_model(tmp_path, "dualppo", "SpaceManipulator-v0")
     with pytest.raises(ValueError, match="no experiment 5"):
         find_zoo_model(tmp_path, "dualppo", "SpaceManipulator-v0", exp_id=5)
+
+
+def test_zoo_trains_a_baseline_and_tunes_dualppo_with_optuna(tmp_path):
+    """`--algo rtpc` trains through the zoo on its view (and evaluates), and `-optimize` runs two
+    tiny Optuna trials of DualPPO into a shared storage with the package's sampler."""
+    import optuna
+
+    base = [sys.executable, "-m", "sb3_dacmp.train", "--env", "SpaceManipulator-v0", "-f", str(tmp_path / "logs"),
+            "--eval-freq", "-1", "-n", "400"]
+    small = ["n_envs:4", "n_steps:50", "batch_size:100", "callback:None"]
+    subprocess.run(base + ["--algo", "rtpc", "-conf", str(ROOT / "zoo_configs/rtpc.yml"), "-params", *small, "gradient_steps:2"],
+                   check=True, cwd=ROOT, capture_output=True)
+    model = DualPPO.load(find_zoo_model(tmp_path / "logs", "rtpc", "SpaceManipulator-v0"))
+    assert model.agents == ("manipulator",) and model.view_spec["layout"] == "arm" and model.gradient_steps == 2
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    subprocess.run(base + ["--algo", "dualppo", "-conf", str(ROOT / "zoo_configs/dualppo.yml"), "-optimize", "--n-trials", "2",
+                           "--n-evaluations", "1", "--eval-episodes", "2", "--storage", storage, "--study-name", "t",
+                           "--n-jobs", "1", "-params", *small],
+                   check=True, cwd=ROOT, capture_output=True)
+    study = optuna.load_study(study_name="t", storage=storage)
+    assert len(study.trials) == 2 and {"learning_rate", "critic_learning_rate", "log_std_init", "k_g"} <= set(study.trials[0].params)
