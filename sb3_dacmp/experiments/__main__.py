@@ -1,5 +1,6 @@
-"""``python -m sb3_dacmp.experiments run GRID [--results DIR] [--address ADDR] [--num-cpus N] [--only M ...]``
-and ``python -m sb3_dacmp.experiments report DIR [--out DIR]``."""
+"""``python -m sb3_dacmp.experiments run GRID [--results DIR] [--address ADDR] [--num-cpus N] [--only M ...]``,
+``python -m sb3_dacmp.experiments report DIR [--out DIR]`` and
+``python -m sb3_dacmp.experiments sweep (--model M | --expert rrt) --scenario NAME --values 0,1,3``."""
 
 from __future__ import annotations
 
@@ -19,6 +20,19 @@ def main(argv=None) -> int:
     rep = sub.add_parser("report", help="table (markdown + CSV) and curve figure of a results folder")
     rep.add_argument("results")
     rep.add_argument("--out", default=None, help="where to write (default: the results folder)")
+    sw = sub.add_parser("sweep", help="evaluate a model (or a model-based baseline) across the values of one scenario")
+    what = sw.add_mutually_exclusive_group(required=True)
+    what.add_argument("--model", help="a saved model (.zip)")
+    what.add_argument("--expert", choices=("rrt", "gjm"), help="a model-based baseline")
+    sw.add_argument("--scenario", required=True, help="a scenario keyword of the env, e.g. disturbance_torque")
+    sw.add_argument("--values", required=True, help="comma-separated values, e.g. 0,1,3,5,10")
+    sw.add_argument("--episodes", type=int, default=1000)
+    sw.add_argument("--seed", type=int, default=0)
+    sw.add_argument("--extra", nargs="*", default=[], help="fixed scenario keywords KEY=VALUE (e.g. wheel_model=budget)")
+    sw.add_argument("--out", default="benchmarks/results/sweeps")
+    sw.add_argument("--label", default=None)
+    sw.add_argument("--address", default=None)
+    sw.add_argument("--num-cpus", type=int, default=None)
     args = parser.parse_args(argv)
     try:
         if args.command == "run":
@@ -26,6 +40,26 @@ def main(argv=None) -> int:
 
             for s in run_grid(args.grid, args.results, args.address, args.num_cpus, args.only):
                 print(f"{s['name']} seed {s['seed']}: ASR {s['ASR']}")
+        elif args.command == "sweep":
+            from .sweep import run_sweep
+
+            try:
+                values = [float(v) for v in args.values.split(",") if v.strip()]
+            except ValueError:
+                raise ValueError(f"--values must be comma-separated numbers, got {args.values!r}") from None
+            extra = {}
+            for item in args.extra:
+                key, sep, val = item.partition("=")
+                if not sep:
+                    raise ValueError(f"--extra takes KEY=VALUE, got {item!r}")
+                try:
+                    extra[key] = float(val)
+                except ValueError:
+                    extra[key] = val
+            rep = run_sweep(args.scenario, values, args.model, args.expert, args.episodes, args.seed, extra, args.out,
+                            args.label, args.address, args.num_cpus)
+            for p in rep["points"]:
+                print(f"{args.scenario} = {p['value']:g}: ASR {p['ASR']:.3f} APE {p['APE']:.4f} AOE {p['AOE']:.4f} ABAE {p['ABAE']:.4f}")
         else:
             from .report import write_report
 
