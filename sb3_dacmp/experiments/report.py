@@ -20,6 +20,15 @@ PAPER_TABLE2 = {
     "PPO": (0.0093, 0.0690, 0.2532, 0.1636),
     "RRT*+PID": (0.3367, 0.0632, 0.0929, 0.0814),
 }
+# Tables 3-4 (ablations), same columns; keys as the method names of experiments/table3.yml.
+PAPER_ABLATIONS = {
+    "w/o dual-agent": (0.0000, 0.0062, 0.4498, 1.6027),
+    "w/o TESG": (0.5645, 0.0451, 0.0306, 0.0718),
+    "w/o RRT*": (0.7467, 0.0382, 0.0296, 0.0687),
+    "w/o PID": (0.6447, 0.0553, 0.0192, 0.0535),
+    "linear blending": (0.4813, 0.0500, 0.0360, 0.0797),
+}
+PAPER = {**PAPER_TABLE2, **PAPER_ABLATIONS}
 METRICS = ("ASR", "SSR", "ABAE", "APE", "AOE", "collision_rate")
 CURVE_PANELS = (("ASR", ""), ("ABAE", "rad"), ("APE", "m"), ("AOE", "rad"))
 
@@ -63,7 +72,7 @@ def table(data: Dict[str, Dict[str, Any]]) -> List[Dict[str, Any]]:
                "updates": "/".join(str(u) for u in sorted(x for x in e["updates"] if x is not None)) or "-"}
         for k in METRICS:
             row[k], row[f"{k}_std"] = _mean_std([r[k] for r in e["results"]])
-        paper = PAPER_TABLE2.get(name)
+        paper = PAPER.get(name)
         row["paper_ASR"] = paper[0] if paper else None
         rows.append(row)
     return rows
