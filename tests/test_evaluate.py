@@ -56,4 +56,4 @@ def test_evaluate_a_saved_model_and_reject_bad_model_files(tmp_path, capsys):
     (tmp_path / "junk.zip").write_text("not a model")
     with pytest.raises(SystemExit):
         evaluate.main(["--model", str(tmp_path / "junk.zip"), "--episodes", "1"])
-    assert "not a DualPPO model" in capsys.readouterr().err
+    assert "not a model saved by this package" in capsys.readouterr().err
