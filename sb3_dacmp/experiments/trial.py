@@ -4,7 +4,8 @@ evaluated over the same PyBullet episodes as every other trial.
 Files in the trial's folder: ``config.json`` (what ran), ``curve.csv`` (one row per update: the
 training episodes' ASR, SSR, APE, AOE, ABAE, collision rate, and every ``curve_every`` updates a
 deterministic evaluation on the momentum backend, ``eval_*``), ``checkpoint.zip`` (+
-``replay_buffer.pkl`` for TD3) after every update, ``result.json`` (the final evaluation,
+``replay_buffer.pkl`` for TD3) after every update, ``tb/`` (TensorBoard, the algorithm's own
+tags), ``result.json`` (the final evaluation,
 per-episode rows left out) and ``done`` when finished. Started again, a trial resumes from its
 checkpoint: DualPPO methods exactly (``DualPPO.load(..., resume=True)``: the same result as
 an uninterrupted run), TD3 with fresh episodes and its saved replay buffer.
@@ -128,6 +129,7 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
         rows = list(csv.DictReader(curve_path.open())) if curve_path.exists() else []
         rows = rows[:done_updates]
     else:
+        kwargs.setdefault("tensorboard_log", str(out / "tb"))
         model = cls(policy, venv, seed=seed, device="cpu", **kwargs)
         _atomic_write(out / "config.json", json.dumps(
             {"method": dict(method), "seed": seed, "hyperparams": hp, "dropped": {k: str(v) for k, v in dropped.items()},
@@ -138,7 +140,7 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
         if stop_after is not None and done_updates >= stop_after:
             return {"stopped_after": done_updates}
         metrics.episodes.clear()
-        model.learn(chunk, callback=metrics, reset_num_timesteps=False, log_interval=None)
+        model.learn(chunk, callback=metrics, reset_num_timesteps=False, tb_log_name="trial")
         done_updates += 1
         row: Dict[str, Any] = {"update": done_updates, "timesteps": int(model.num_timesteps), "wall_s": round(time.time() - t0, 1)}
         if metrics.episodes:
