@@ -42,6 +42,11 @@ class PaperMetricsCallback(BaseCallback):
         self.history: List[Dict[str, float]] = []
         self._last = 0
 
+    def _init_callback(self) -> None:
+        if not hasattr(self.model, "n_updates_done"):  # it counts updates; others would never evaluate
+            raise ValueError(f"PaperMetricsCallback evaluates every eval_every DualPPO updates; {type(self.model).__name__} "
+                             "has no updates to count: evaluate it with sb3_dacmp.evaluate or the experiment runner's curve")
+
     def _on_step(self) -> bool:
         return True
 

@@ -86,3 +86,12 @@ def test_without_dual_agent_ablation_is_guided_through_the_joint_expert():
     assert m.guidance_mode == "tesg" and 0.2 < m.rollout_stats["expert_fraction"] < 0.9  # 1 - p(0) = 0.7 of the steps
     with pytest.raises(ValueError, match="both"):
         JointExpert(2, expert={"class": "sb3_dacmp.experts.PIDExpert"})
+
+
+def test_paper_metrics_callback_refuses_a_model_without_updates():
+    from sb3_dacmp.callbacks import PaperMetricsCallback
+
+    m = SplitTD3("MlpPolicy", AgentView(SpaceManipulatorVecEnv(2), "arm", flat=True), learning_starts=10,
+                 policy_kwargs={"net_arch": [8]}, seed=0)
+    with pytest.raises(ValueError, match="no updates to count"):
+        m.learn(20, callback=PaperMetricsCallback())
