@@ -19,6 +19,37 @@ from .demo import print_episode
 from .evaluate import find_zoo_model, load_model
 
 
+def _with_view(env, model, deterministic: bool):
+    """The env and a ``policy(obs, info)`` for the model; a baseline trained on a single-agent view
+    (``model.view_spec``) is replayed through the per-env wrapper of the same view (the tests hold
+    the two equal step by step)."""
+    from envs.wrappers import JointAgentWrapper, ManipulatorOnlyWrapper
+
+    spec = getattr(model, "view_spec", None)
+    if spec is None:
+        return env, lambda obs, info: model.predict(obs, deterministic=deterministic)[0]
+    if spec["layout"] == "joint":
+        env = JointAgentWrapper(env)
+        agent = "joint"
+    else:
+        bus = spec["bus"]
+        if isinstance(bus, str):
+            bus = {"class": bus, "kwargs": {}}
+        if bus is None or bus == "zero" or bus == {"class": "zero", "kwargs": {}}:
+            controller = None
+        elif bus["class"] in ("sb3_dacmp.experts.PIDExpert", "sb3_dacmp.experts.pid.PIDExpert"):
+            from .experts.pid import AttitudePID
+
+            controller = AttitudePID(**dict(bus.get("kwargs") or {}))
+        else:
+            raise ValueError(f"the model's bus controller {bus['class']!r} has no per-env form to replay with")
+        env = ManipulatorOnlyWrapper(env, base_controller=controller)
+        agent = "manipulator"
+    if spec["flat"]:
+        return env, lambda obs, info: model.predict(obs, deterministic=deterministic)[0]
+    return env, lambda obs, info: model.predict({agent: obs}, deterministic=deterministic)[0][agent]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.enjoy", description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, help="a saved DualPPO model (.zip)")
@@ -42,7 +73,10 @@ def main(argv=None) -> int:
         env = SpaceManipulatorEnv(render_mode="rgb_array", episode_steps=args.steps)
     except ValueError as e:
         parser.error(str(e))
-    policy = lambda obs, info: model.predict(obs, deterministic=not args.stochastic)[0]  # noqa: E731
+    try:
+        env, policy = _with_view(env, model, deterministic=not args.stochastic)
+    except ValueError as e:
+        parser.error(str(e))
     for n in range(args.episodes):
         gif = args.gif if n == 0 else args.gif.with_name(f"{args.gif.stem}_{n}{args.gif.suffix}")
         infos = record_episode(env, policy, gif, seed=args.seed + n)

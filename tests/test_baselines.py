@@ -95,3 +95,30 @@ def test_paper_metrics_callback_refuses_a_model_without_updates():
                  policy_kwargs={"net_arch": [8]}, seed=0)
     with pytest.raises(ValueError, match="no updates to count"):
         m.learn(20, callback=PaperMetricsCallback())
+
+
+def test_enjoy_replays_a_baseline_through_the_per_env_form_of_its_view(tmp_path):
+    """The replay command wraps the PyBullet env in the per-env wrapper of the model's view; its
+    episode equals the batched view's on the same env and seed."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from envs.space_manipulator import SpaceManipulatorEnv
+    from sb3_dacmp.enjoy import _with_view
+
+    m = DualPPO("DualAgentPolicy", AgentView(SpaceManipulatorVecEnv(2), "arm", bus=PID), n_steps=20, batch_size=20,
+                guidance="none", her_updates=0, policy_kwargs={"net_arch": [8]}, seed=0)
+    env, policy = _with_view(SpaceManipulatorEnv(episode_steps=6), m, deterministic=True)
+    obs, info = env.reset(seed=3)
+    single = []
+    for _ in range(6):
+        obs, _, _, _, info = env.step(policy(obs, info))
+        single.append((info["e_pos"], info["e_att"]))
+    view = AgentView(DummyVecEnv([lambda: SpaceManipulatorEnv(episode_steps=6)]), "arm", bus=PID)
+    view.seed(3)
+    vobs = view.reset()
+    batched = []
+    for _ in range(6):
+        vobs, _, _, infos = view.step(m.predict(vobs, deterministic=True)[0])
+        batched.append((infos[0]["e_pos"], infos[0]["e_att"]))
+    np.testing.assert_allclose(single, batched, atol=1e-9)
+    assert max(e for _, e in single) > 0  # the bus moved, so the PID had something to hold
