@@ -132,7 +132,7 @@ def test_grid_files_with_unknown_keys_are_refused(tmp_path):
 def test_a_sweep_evaluates_every_value_in_parallel_and_draws_the_figure(tmp_path):
     from sb3_dacmp.experiments.sweep import run_sweep
 
-    rep = run_sweep("disturbance_torque", [0.0, 10.0], expert="gjm", episodes=4, out=str(tmp_path), num_cpus=2,
+    rep = run_sweep("disturbance_torque", [0.0, 10.0], expert="gjm", episodes=4, out=str(tmp_path), num_cpus=2, label="gjm.pid",
                     backend="momentum", extra={"episode_steps": 20})
     assert [p["value"] for p in rep["points"]] == [0.0, 10.0]
     # the points are real evaluations: each equals the same evaluation run directly
@@ -141,8 +141,8 @@ def test_a_sweep_evaluates_every_value_in_parallel_and_draws_the_figure(tmp_path
     direct = evaluate_expert(4, 0, 1, {"backend": "momentum", "episode_steps": 20, "disturbance_torque": 10.0}, {}, kind="gjm")
     assert rep["points"][1]["ABAE"] == pytest.approx(direct["ABAE"])
     assert rep["points"][1]["ABAE"] > rep["points"][0]["ABAE"]  # a 1 N m s kick tips the bus more than none
-    assert (tmp_path / "gjm_pid_disturbance_torque.png").stat().st_size > 10_000
-    saved = json.loads((tmp_path / "gjm_pid_disturbance_torque.json").read_text())
+    assert (tmp_path / "gjm.pid_disturbance_torque.png").stat().st_size > 10_000
+    saved = json.loads((tmp_path / "gjm.pid_disturbance_torque.json").read_text())
     assert saved["points"] == rep["points"]
     with pytest.raises(ValueError, match="scenario must be one of"):
         run_sweep("gravity", [0.0], expert="gjm", out=str(tmp_path))

@@ -91,9 +91,9 @@ def run_sweep(scenario: str, values: Sequence[float], model: Optional[str] = Non
               "model": model, "expert": expert, "points": rows}
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    stem = out_dir / f"{label}_{scenario}"
-    stem.with_suffix(".json").write_text(json.dumps(report, indent=2))
-    plot_sweep(report, stem.with_suffix(".png"))
+    stem = f"{label}_{scenario}"  # not Path.with_suffix: a label such as "pulse0.1s" holds a dot
+    (out_dir / f"{stem}.json").write_text(json.dumps(report, indent=2))
+    plot_sweep(report, out_dir / f"{stem}.png")
     return report
 
 
