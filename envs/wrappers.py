@@ -14,11 +14,14 @@ env's normalised units ([-1, 1] = +-0.1 N m); :class:`ZeroTorque` is the free-fl
 
 from __future__ import annotations
 
+import copy
+import importlib
 from typing import Any, Dict, Optional
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvWrapper
 
 _BASE_EXTRA = np.r_[0:6, 12:15]  # base-observation entries not already in the manipulator's
 
@@ -93,7 +96,6 @@ class ManipulatorOnlyWrapper(gym.Wrapper):
 # --------------------------------------------------------------------------------------------
 # Batched views: the same two layouts over a whole vector env, without a Python env per copy
 # --------------------------------------------------------------------------------------------
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvWrapper  # noqa: E402
 
 LAYOUTS = {"arm": ("manipulator", 41, 6), "joint": ("joint", 50, 9)}
 
@@ -125,8 +127,6 @@ def _bus_controller(spec, n_envs: int):
     ``spec``: ``"zero"``, an object with those methods, or ``{"class": path, "kwargs": {...}}`` /
     a class path built with ``n_envs=`` (e.g. ``"sb3_dacmp.experts.PIDExpert"``, the paper's PID:
     resolved by name, so this module does not import the algorithm package)."""
-    import importlib
-
     if spec is None or spec == "zero":
         return ZeroTorqueBatch(n_envs)
     if hasattr(spec, "act") and hasattr(spec, "reset"):
@@ -303,16 +303,12 @@ class AgentView(VecEnvWrapper):
 
     def get_state(self) -> Dict[str, Any]:
         """The wrapped env's state (``SpaceManipulatorVecEnv.get_state``) and the bus controller's."""
-        import copy
-
         if not hasattr(self.venv, "get_state"):
             raise NotImplementedError(f"{type(self.venv).__name__} cannot save its state")
         bus = self.bus.get_state() if self.bus is not None and hasattr(self.bus, "get_state") else None
         return {"venv": self.venv.get_state(), "bus": bus, "infos": copy.deepcopy(self._infos)}
 
     def set_state(self, state) -> None:
-        import copy
-
         if not isinstance(state, dict) or set(state) != {"venv", "bus", "infos"}:
             raise ValueError("state must be a dict returned by AgentView.get_state()")
         self.venv.set_state(state["venv"])

@@ -24,6 +24,7 @@ results folder must be reachable from every node (a shared file system) for a cl
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import os
@@ -86,6 +87,25 @@ def trials(grid: Mapping[str, Any], results: Optional[str] = None) -> List[Dict[
     return out
 
 
+@contextlib.contextmanager
+def ray_session(address: Optional[str] = None, num_cpus: Optional[int] = None):
+    """Ray for the duration of a command: the cluster at ``address``, else a local instance with
+    ``num_cpus`` (default: all); workers get this folder on their path and one OpenMP thread
+    (torch's threads are set per task). An already initialised Ray is used as it is."""
+    import ray
+
+    if ray.is_initialized():
+        yield
+        return
+    init = {"address": address} if address else {"num_cpus": num_cpus or os.cpu_count()}
+    ray.init(**init, runtime_env={"env_vars": {"PYTHONPATH": str(Path.cwd()), "OMP_NUM_THREADS": "1"}},
+             include_dashboard=False, log_to_driver=False)
+    try:
+        yield
+    finally:
+        ray.shutdown()
+
+
 def _run(spec: Dict[str, Any]) -> Dict[str, Any]:
     from .trial import run_trial
 
@@ -115,16 +135,7 @@ def run_grid(grid_path, results: Optional[str] = None, address: Optional[str] = 
         s["out_dir"] = str((root / s["out_dir"]).resolve())
         if "config" in s["method"]:
             s["method"]["config"] = str((root / s["method"]["config"]).resolve())
-    started = False
-    if not ray.is_initialized():
-        kwargs = {"address": address} if address else {"num_cpus": num_cpus or os.cpu_count()}
-        ray.init(**kwargs, runtime_env={"env_vars": {"PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}},
-                 include_dashboard=False, log_to_driver=False)
-        started = True
-    try:
+    with ray_session(address, num_cpus):
         task = ray.remote(_run)
         refs = [task.options(num_cpus=s["threads"], max_retries=0).remote(s) for s in specs]
         return ray.get(refs)
-    finally:
-        if started:
-            ray.shutdown()

@@ -12,12 +12,13 @@ the scenario's default) as a marker.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
+
+from .runner import ray_session
 
 
 def scenario_names() -> List[str]:
@@ -72,20 +73,11 @@ def run_sweep(scenario: str, values: Sequence[float], model: Optional[str] = Non
         SpaceManipulatorEnv(**kw).close()  # refuse a bad value here, not in a worker
         points.append(kw)
     label = label or (Path(model).stem if model else f"{expert}_pid")
-    started = False
-    if not ray.is_initialized():
-        init = {"address": address} if address else {"num_cpus": num_cpus or os.cpu_count()}
-        ray.init(**init, runtime_env={"env_vars": {"PYTHONPATH": str(Path.cwd()), "OMP_NUM_THREADS": "1"}},
-                 include_dashboard=False, log_to_driver=False)
-        started = True
-    try:
+    with ray_session(address, num_cpus):
         task = ray.remote(_point)
         path = str(Path(model).resolve()) if model else None
         refs = [task.options(num_cpus=n_envs_per_point).remote(path, expert, kw, episodes, seed, n_envs_per_point) for kw in points]
         results = ray.get(refs)
-    finally:
-        if started:
-            ray.shutdown()
     rows = [{"value": v, **{k: r[k] for k in ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate")}} for v, r in zip(values, results)]
     report = {"label": label, "scenario": scenario, "extra": extra, "episodes": episodes, "seed": seed, "backend": backend,
               "model": model, "expert": expert, "points": rows}
