@@ -1,56 +1,52 @@
 """Evaluation speed: ``python -m benchmarks.eval_speed --model runs/dacmp/model.zip [--episodes 100]``.
 
-Times ``evaluate_model`` over PyBullet episodes with ``--n-envs`` worker processes, split into
-the time the main process waits for the envs (``venv.step``) and the time it spends in the
-policy (``predict``), for the torch thread settings given (``--threads``, e.g. ``0 1``: 0 keeps
-torch's default). Prints episodes per second and the projected time of 1000 episodes.
+Times ``evaluate_model`` over the same PyBullet episodes, side by side in one run:
+
+* ``workers`` (the default since this release): one forked process per env, each with its own
+  copy of the policy on one torch thread, so no env waits for inference meant for another;
+* ``vecenv`` (before): SB3's ``SubprocVecEnv`` with the policy in the main process, which steps
+  the envs, waits for both, then runs inference while the envs wait;
+* the bare physics: the same number of env steps with zero actions in ``n_envs`` processes at
+  once (no policy) — the floor an evaluation on these cores can approach.
+
+Prints episodes per second and the projected time of 1000 episodes for each, and the ratios.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import time
 
-import torch as th
+import numpy as np
 
-from sb3_dacmp import DualPPO
 from sb3_dacmp import evaluate as ev
 
 
-def timed_evaluation(model, episodes: int, n_envs: int, threads: int) -> dict:
-    before = th.get_num_threads()
-    split = {"step": 0.0, "predict": 0.0}
-    real_make = ev.make_vec_env
+def _bare(steps: int, seed: int, episode_steps: int) -> None:
+    from envs.space_manipulator import SpaceManipulatorEnv
 
-    def make(n, kwargs):
-        venv = real_make(n, kwargs)
-        step = venv.step
+    env = SpaceManipulatorEnv(episode_steps=episode_steps)
+    env.reset(seed=seed)
+    zero = {k: np.zeros(s.shape, dtype=s.dtype) for k, s in env.action_space.spaces.items()}
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(zero)
+        if term or trunc:
+            env.reset()
+    env.close()
 
-        def timed_step(actions):
-            t0 = time.perf_counter()
-            out = step(actions)
-            split["step"] += time.perf_counter() - t0
-            return out
-        venv.step = timed_step
-        return venv
 
-    predict = model.predict
-
-    def timed_predict(*a, **k):
-        t0 = time.perf_counter()
-        out = predict(*a, **k)
-        split["predict"] += time.perf_counter() - t0
-        return out
-
-    ev.make_vec_env, model.predict = make, timed_predict
-    try:
-        t0 = time.perf_counter()
-        res = ev.evaluate_model(model, episodes, seed=0, n_envs=n_envs, env_kwargs={"backend": "pybullet"}, threads=threads)
-        total = time.perf_counter() - t0
-    finally:
-        ev.make_vec_env, model.predict = real_make, predict
-        th.set_num_threads(before)
-    return {"total_s": total, **{f"{k}_s": v for k, v in split.items()}, "ASR": res["ASR"]}
+def bare_physics_s(episodes: int, n_envs: int, episode_steps: int = 50) -> float:
+    """Wall clock of ``episodes`` x ``episode_steps`` zero-action PyBullet steps split over ``n_envs`` processes."""
+    ctx = mp.get_context("fork")
+    share = [episodes // n_envs + (i < episodes % n_envs) for i in range(n_envs)]
+    t0 = time.perf_counter()
+    procs = [ctx.Process(target=_bare, args=(k * episode_steps, i, episode_steps)) for i, k in enumerate(share)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    return time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
@@ -58,16 +54,22 @@ def main(argv=None) -> int:
     parser.add_argument("--model", required=True)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--n-envs", type=int, default=2)
-    parser.add_argument("--threads", type=int, nargs="+", default=[0, 1], help="torch threads in the main process (0: torch's default)")
     args = parser.parse_args(argv)
-    model = DualPPO.load(args.model, device="cpu")
-    print(f"{args.episodes} PyBullet episodes, {args.n_envs} env processes (torch default threads: {th.get_num_threads()})")
-    for threads in args.threads:
-        r = timed_evaluation(model, args.episodes, args.n_envs, threads)
-        other = r["total_s"] - r["step_s"] - r["predict_s"]
-        print(f"  torch threads {threads or 'default'}: {r['total_s']:.1f} s ({args.episodes / r['total_s']:.2f} episodes/s; "
-              f"envs {r['step_s']:.1f} s, policy {r['predict_s']:.1f} s, other {other:.1f} s) -> 1000 episodes in "
-              f"{1000 * r['total_s'] / args.episodes:.0f} s; ASR {r['ASR']:.3f}")
+    model = ev.load_model(args.model)
+    print(f"{args.episodes} PyBullet episodes, {args.n_envs} envs, the same seed for every mode:")
+    times = {}
+    for mode, workers in (("workers", True), ("vecenv", False)):
+        t0 = time.perf_counter()
+        res = ev.evaluate_model(model, args.episodes, seed=0, n_envs=args.n_envs, env_kwargs={"backend": "pybullet"},
+                                workers=workers)
+        times[mode] = time.perf_counter() - t0
+        print(f"  {mode:<8} {times[mode]:7.1f} s ({args.episodes / times[mode]:.2f} episodes/s) -> 1000 episodes in "
+              f"{1000 * times[mode] / args.episodes:.0f} s; ASR {res['ASR']:.3f}")
+    times["bare"] = bare_physics_s(args.episodes, args.n_envs)
+    print(f"  {'physics':<8} {times['bare']:7.1f} s (zero actions, no policy: the floor) -> 1000 episodes in "
+          f"{1000 * times['bare'] / args.episodes:.0f} s")
+    print(f"ratios: vecenv / workers {times['vecenv'] / times['workers']:.2f}x; workers / physics "
+          f"{times['workers'] / times['bare']:.2f}x; vecenv / physics {times['vecenv'] / times['bare']:.2f}x")
     return 0
 
 

@@ -50,9 +50,123 @@ def make_vec_env(n_envs: int, env_kwargs: Dict[str, Any]):
     return DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns, start_method="fork")
 
 
+def _use_workers(workers: Optional[bool], n_envs: int, env_kwargs: Dict[str, Any]) -> bool:
+    pybullet = env_kwargs.get("backend", "pybullet") != "momentum"
+    if workers is None:
+        return pybullet and n_envs > 1
+    if not isinstance(workers, bool):
+        raise ValueError(f"workers must be True, False or None (auto), got {workers!r}")
+    if workers and not pybullet:
+        raise ValueError("workers=True needs the PyBullet backend; the momentum backend batches its envs in one process")
+    return workers
+
+
+def _episodes(setup, episodes: int, seed: int, n_envs: int, env_kwargs: Dict[str, Any], progress: bool,
+              workers: Optional[bool]) -> List[Dict[str, Any]]:
+    """Per-episode records of ``episodes`` episodes over ``n_envs`` envs; env i is seeded with
+    ``seed + i`` and runs a fixed share of the episodes (records ordered by env, then episode).
+
+    ``setup(venv, n)`` builds the policy for a vector env of ``n`` envs and returns
+    ``(venv, act, on_reset, on_done, close)`` (``venv`` possibly wrapped). With ``workers``
+    (default for PyBullet with several envs) each env runs in its own forked process with its own
+    copy of the policy (torch on one thread there), so that no env waits for the policy's
+    inference or planning for another env; else one vector env in this process.
+    """
+    if episodes < 1 or n_envs < 1:
+        raise ValueError(f"episodes and n_envs must be >= 1, got {episodes}, {n_envs}")
+    if _use_workers(workers, n_envs, env_kwargs):
+        return _episodes_in_workers(setup, episodes, seed, n_envs, env_kwargs, progress)
+    venv, act, on_reset, on_done, close = setup(make_vec_env(n_envs, env_kwargs), n_envs)
+    try:
+        venv.seed(seed)
+        return _run_episodes(venv, episodes, n_envs, act, on_reset, on_done, progress)
+    finally:
+        venv.close()
+        close()
+
+
+def _quota(episodes: int, n_envs: int) -> List[int]:
+    return [episodes // n_envs + (i < episodes % n_envs) for i in range(n_envs)]
+
+
+def _worker(setup, i: int, quota: int, seed: int, env_kwargs: Dict[str, Any], conn, done_counter) -> None:
+    import torch as th
+
+    try:
+        th.set_num_threads(1)
+        venv, act, on_reset, on_done, close = setup(make_vec_env(1, env_kwargs), 1)
+
+        def counted(j, info):
+            record = on_done(j, info)
+            with done_counter.get_lock():
+                done_counter.value += 1
+            return record
+
+        try:
+            venv.seed(seed + i)
+            records = _run_episodes(venv, quota, 1, act, on_reset, counted, False)
+        finally:
+            venv.close()
+            close()
+        conn.send(("ok", records))
+    except BaseException:  # report to the parent, which raises it
+        import traceback
+
+        conn.send(("error", traceback.format_exc()))
+    finally:
+        conn.close()
+
+
+def _episodes_in_workers(setup, episodes: int, seed: int, n_envs: int, env_kwargs: Dict[str, Any],
+                         progress: bool) -> List[Dict[str, Any]]:
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")  # the children inherit the policy: nothing to pickle or reload
+    counter = ctx.Value("i", 0)
+    quota = _quota(episodes, n_envs)
+    jobs = []
+    for i in range(n_envs):
+        recv, send = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=_worker, args=(setup, i, quota[i], seed, env_kwargs, send, counter), daemon=True)
+        proc.start()
+        send.close()
+        jobs.append((proc, recv))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, unit="ep", file=sys.stderr)
+    results: Dict[int, Any] = {}
+    try:
+        while len(results) < n_envs:
+            for i, (proc, recv) in enumerate(jobs):
+                if i not in results and recv.poll(0.2 / n_envs):
+                    try:
+                        results[i] = recv.recv()
+                    except EOFError:
+                        results[i] = ("error", f"evaluation worker {i} died (exit code {proc.exitcode})")
+                elif i not in results and not proc.is_alive() and not recv.poll():
+                    results[i] = ("error", f"evaluation worker {i} died (exit code {proc.exitcode})")
+            if bar is not None:
+                bar.n = counter.value
+                bar.refresh()
+    finally:
+        if bar is not None:
+            bar.close()
+        for proc, recv in jobs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+            recv.close()
+    errors = [msg for kind, msg in results.values() if kind == "error"]
+    if errors:
+        raise RuntimeError("evaluation worker failed:\n" + errors[0])
+    return [r for i in range(n_envs) for r in results[i][1]]
+
+
 def _run_episodes(venv, episodes: int, n_envs: int, act, on_reset, on_done, progress: bool) -> List[Dict[str, Any]]:
     """Step ``venv`` until each env has finished its share of ``episodes``; per-episode metrics."""
-    quota = [episodes // n_envs + (i < episodes % n_envs) for i in range(n_envs)]
+    quota = _quota(episodes, n_envs)
     per_env: List[List[Dict[str, Any]]] = [[] for _ in range(n_envs)]
     bar = None
     if progress:
@@ -114,47 +228,46 @@ def evaluate_expert(
     expert_kwargs: Optional[Dict[str, Any]] = None,
     progress: bool = False,
     kind: str = "rrt",
+    workers: Optional[bool] = None,
 ) -> Dict[str, Any]:
     """Run a model-based baseline for ``episodes`` episodes; return aggregate and per-episode
     metrics. ``kind``: ``"rrt"`` — the paper's RRT*+PID prior; ``"gjm"`` — the generalized-
     Jacobian servo with the PID (``sb3_dacmp/experts/gjm.py``), each episode with its failure
-    cause (``failure_causes`` counts them)."""
+    cause (``failure_causes`` counts them). ``workers``: see :func:`_episodes` (default: one
+    process per env on PyBullet with several envs, each planning its own episodes)."""
     from sb3_dacmp.experts import paper_prior
     from sb3_dacmp.experts.gjm import gjm_prior
 
     if kind not in EXPERT_KINDS:
         raise ValueError(f"kind must be one of {tuple(EXPERT_KINDS)}, got {kind!r}")
-    if episodes < 1 or n_envs < 1:
-        raise ValueError(f"episodes and n_envs must be >= 1, got {episodes}, {n_envs}")
     env_kwargs = dict(env_kwargs or {})
-    venv = make_vec_env(n_envs, env_kwargs)
-    expert = (paper_prior if kind == "rrt" else gjm_prior)(n_envs, **dict(expert_kwargs or {}))
-    status: List[Dict[str, Any]] = [{} for _ in range(n_envs)]
+    make_expert = paper_prior if kind == "rrt" else gjm_prior
 
-    def on_reset(i, info):
-        expert.reset(i, info)
-        status[i] = dict(expert.status[i]["manipulator"])
+    def setup(venv, n):
+        expert = make_expert(n, **dict(expert_kwargs or {}))
+        status: List[Dict[str, Any]] = [{} for _ in range(n)]
 
-    def act(obs, infos):
-        proposal = expert.act(infos)
-        return [{k: v[i] for k, v in proposal.items()} for i in range(n_envs)]
+        def on_reset(i, info):
+            expert.reset(i, info)
+            status[i] = dict(expert.status[i]["manipulator"])
 
-    def with_plan(i, info):
-        record = _metrics(i, info)
-        record["planning_status"] = status[i]["status"]
-        record["planning_time"] = status[i]["planning_time"]
-        if kind == "gjm":
-            counts = dict(expert.parts["manipulator"].counts[i])
-            record.update({f"{k}_steps": v for k, v in counts.items() if k != "steps"})
-            record["failure_cause"] = gjm_failure_cause(record, info, counts)
-        return record
+        def act(obs, infos):
+            proposal = expert.act(infos)
+            return [{k: v[i] for k, v in proposal.items()} for i in range(n)]
 
-    try:
-        venv.seed(seed)
-        records = _run_episodes(venv, episodes, n_envs, act, on_reset, with_plan, progress)
-    finally:
-        venv.close()
-        expert.close()
+        def with_plan(i, info):
+            record = _metrics(i, info)
+            record["planning_status"] = status[i]["status"]
+            record["planning_time"] = status[i]["planning_time"]
+            if kind == "gjm":
+                counts = dict(expert.parts["manipulator"].counts[i])
+                record.update({f"{k}_steps": v for k, v in counts.items() if k != "steps"})
+                record["failure_cause"] = gjm_failure_cause(record, info, counts)
+            return record
+
+        return venv, act, on_reset, with_plan, expert.close
+
+    records = _episodes(setup, episodes, seed, n_envs, env_kwargs, progress, workers)
     result = aggregate_metrics(records)
     times = np.array([r["planning_time"] for r in records])
     statuses = [r["planning_status"] for r in records]
@@ -167,7 +280,7 @@ def evaluate_expert(
         causes = [r["failure_cause"] for r in records]
         result["failure_causes"] = {c: causes.count(c) for c in sorted(set(causes))}
     result["config"] = {"policy": EXPERT_KINDS[kind], "episodes": episodes, "seed": seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
-                        "expert_kwargs": dict(expert_kwargs or {})}
+                        "expert_kwargs": dict(expert_kwargs or {}), "workers": _use_workers(workers, n_envs, env_kwargs)}
     result["per_episode"] = records
     return result
 
@@ -210,12 +323,17 @@ def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] =
 def evaluate_model(
     model, episodes: int = 1000, seed: int = 0, n_envs: int = 1, env_kwargs: Optional[Dict[str, Any]] = None,
     deterministic: bool = True, progress: bool = False, threads: Optional[int] = None,
+    workers: Optional[bool] = None,
 ) -> Dict[str, Any]:
     """Evaluate a trained dual-agent model (its ``predict``) with the paper's metrics.
 
     :param threads: torch threads of this process while it evaluates (restored after); None:
-        1 when the envs run in worker processes (PyBullet, ``n_envs`` > 1), whose cores torch's
+        1 when the envs run in subprocesses (PyBullet, ``n_envs`` > 1), whose cores torch's
         own threads would otherwise compete for, else unchanged; 0: unchanged
+    :param workers: None (default): on PyBullet with ``n_envs`` > 1 each env runs in a forked
+        worker with its own copy of the policy (one torch thread each), so the envs never wait
+        for inference; False: one vector env in this process (subprocess envs, inference here);
+        True is refused with the momentum backend, which batches its envs in one process
     """
     import torch as th
 
@@ -225,26 +343,26 @@ def evaluate_model(
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
         raise ValueError(f"threads must be an integer >= 0 (0: leave torch's setting), got {threads!r}")
     before = th.get_num_threads()
-    venv = make_vec_env(n_envs, env_kwargs)
     spec = getattr(model, "view_spec", None)  # a baseline trained on a single-agent view: the same view here
-    if spec is not None:
-        from envs.wrappers import AgentView
 
-        venv = AgentView(venv, **spec)
+    def setup(venv, n):
+        if spec is not None:
+            from envs.wrappers import AgentView
+
+            venv = AgentView(venv, **spec)
+        return (venv, lambda obs, infos: model.predict(obs, deterministic=deterministic)[0],
+                lambda i, info: None, _metrics, lambda: None)
+
     try:
         if threads:
             th.set_num_threads(threads)
-        venv.seed(seed)
-        records = _run_episodes(
-            venv, episodes, n_envs, lambda obs, infos: model.predict(obs, deterministic=deterministic)[0],
-            lambda i, info: None, _metrics, progress,
-        )
+        records = _episodes(setup, episodes, seed, n_envs, env_kwargs, progress, workers)
     finally:
         th.set_num_threads(before)
-        venv.close()
     result = aggregate_metrics(records)
     result["config"] = {"policy": type(model).__name__, "episodes": episodes, "seed": seed, "n_envs": n_envs,
-                        "env_kwargs": env_kwargs, "deterministic": deterministic, "view": spec}
+                        "env_kwargs": env_kwargs, "deterministic": deterministic, "view": spec,
+                        "workers": _use_workers(workers, n_envs, env_kwargs)}
     result["per_episode"] = records
     return result
 

@@ -57,3 +57,45 @@ def test_evaluate_a_saved_model_and_reject_bad_model_files(tmp_path, capsys):
     with pytest.raises(SystemExit):
         evaluate.main(["--model", str(tmp_path / "junk.zip"), "--episodes", "1"])
     assert "not a model saved by this package" in capsys.readouterr().err
+
+
+def _same_records(a, b):
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # NaN-aware, exact
+
+
+def test_worker_processes_give_each_env_its_own_run():
+    """With workers, env i (seed + i) runs its share in its own process: the records equal those
+    of each env run alone in this process, in env order."""
+    kw = {"episode_steps": 15}
+    par = evaluate.evaluate_expert(5, seed=3, n_envs=2, env_kwargs=kw, kind="gjm")
+    assert par["config"]["workers"] is True
+    alone = [evaluate.evaluate_expert(k, seed=s, n_envs=1, env_kwargs=kw, kind="gjm")["per_episode"]
+             for k, s in ((3, 3), (2, 4))]
+    _same_records(par["per_episode"], alone[0] + alone[1])
+    inproc = evaluate.evaluate_expert(5, seed=3, n_envs=2, env_kwargs=kw, kind="gjm", workers=False)
+    assert inproc["config"]["workers"] is False
+    _same_records(par["per_episode"], inproc["per_episode"])
+
+
+def test_worker_evaluation_of_a_model_and_its_errors():
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2, episode_steps=10), n_steps=10, batch_size=20,
+                    guidance="none", policy_kwargs=dict(net_arch=[8]), seed=0)
+    kw = {"episode_steps": 10}
+    par = evaluate.evaluate_model(model, 3, seed=1, n_envs=2, env_kwargs=kw)
+    first = evaluate.evaluate_model(model, 2, seed=1, n_envs=1, env_kwargs=kw)
+    second = evaluate.evaluate_model(model, 1, seed=2, n_envs=1, env_kwargs=kw)
+    _same_records(par["per_episode"], first["per_episode"] + second["per_episode"])
+    with pytest.raises(ValueError, match="workers=True needs the PyBullet backend"):
+        evaluate.evaluate_model(model, 2, n_envs=2, env_kwargs={"backend": "momentum", **kw}, workers=True)
+    with pytest.raises(ValueError, match="workers must be True, False or None"):
+        evaluate.evaluate_model(model, 2, n_envs=2, env_kwargs=kw, workers="yes")
+
+    class Broken:
+        def predict(self, obs, deterministic=True):
+            raise KeyError("no policy here")
+
+    with pytest.raises(RuntimeError, match="evaluation worker failed(.|\n)*no policy here"):
+        evaluate.evaluate_model(Broken(), 2, n_envs=2, env_kwargs=kw)
