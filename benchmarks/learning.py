@@ -6,7 +6,7 @@ TESG with k_g = 15 and the RRT*+PID expert) for a given number of updates, write
 curve (ASR, ABAE, APE, AOE of the rollout episodes per update) to
 ``benchmarks/results/<name>_curve.csv``, checkpoints to ``runs/<name>/`` every update (``--resume``
 continues from there exactly: ``DualPPO.load(..., resume=True)``), and finally evaluates the deterministic policy over ``--eval-episodes``
-episodes on the PyBullet env (``<name>_eval.json``). ``--from-model M --k-collision 0.5`` fine-tunes a
+episodes on the PyBullet env (``<name>_eval.json``, with the per-episode records). ``--from-model M --k-collision 0.5`` fine-tunes a
 saved model with the opt-in collision penalty of the manipulator reward.
 """
 
@@ -136,9 +136,9 @@ def main(argv=None) -> int:
     if remaining > 0:  # one learn() call: SB3's logger and progress bookkeeping stay whole
         model.learn(remaining, callback=cb, reset_num_timesteps=not args.resume, tb_log_name="dualppo")
     if args.eval_episodes:
+        t_eval = time.time()
         res = evaluate_model(model, args.eval_episodes, seed=0, n_envs=2, env_kwargs={"backend": "pybullet"})
-        res.pop("per_episode")
-        res["config"].update(name=args.name, guidance=args.guidance, updates=model.n_updates_done,
+        res["config"].update(eval_wall_s=round(time.time() - t_eval, 1), name=args.name, guidance=args.guidance, updates=model.n_updates_done,
                              timesteps=int(model.num_timesteps), expert=args.expert, log_std_init=args.log_std_init,
                              her_minibatches=args.her_minibatches, grad_clip=args.grad_clip)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
