@@ -52,7 +52,7 @@ def _with_view(env, model, deterministic: bool):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.enjoy", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", type=Path, help="a saved DualPPO model (.zip)")
+    parser.add_argument("--model", type=Path, help="a saved model (.zip), or 'reference': the shipped reference policy")
     parser.add_argument("--folder", type=Path, help="an rl-zoo3 log folder (with --algo, --env)")
     parser.add_argument("--algo", default="dualppo")
     parser.add_argument("--env", default="SpaceManipulator-v0")

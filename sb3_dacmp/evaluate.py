@@ -1,6 +1,6 @@
 """Evaluate a policy on ``SpaceManipulator-v0`` with the paper's metrics (section 4.1).
 
-``python -m sb3_dacmp.evaluate --expert | --model run.zip | --folder logs [--episodes 1000] [--seed 0]
+``python -m sb3_dacmp.evaluate --expert | --model run.zip|reference | --folder logs [--episodes 1000] [--seed 0]
 [--n-envs 2] [--backend pybullet] [--json out.json] [scenario flags]`` evaluates the non-learning
 RRT*+PID baseline (the paper's prior policy), a saved DualPPO model, or the latest model of an
 rl-zoo3 log folder, and prints ASR, APE, AOE, ABAE, collision rate and mean time to first success as a table. Every
@@ -287,11 +287,16 @@ def evaluate_expert(
 
 def load_model(path: Path):
     """A saved model of an algorithm this package provides (DualPPO and the baselines on it, or
-    SplitTD3), with a clear error."""
+    SplitTD3), with a clear error; ``"reference"`` is the shipped reference model
+    (:mod:`sb3_dacmp.reference`)."""
     from sb3_dacmp import DualPPO
     from sb3_dacmp.baselines import SplitTD3
+    from sb3_dacmp.reference import resolve_model_argument
 
-    path = Path(path)
+    try:
+        path = resolve_model_argument(path)
+    except FileNotFoundError as e:
+        raise ValueError(f"--model reference: {e}") from None
     if not path.exists():
         raise ValueError(f"--model {path}: no such file")
     errors = []
@@ -397,7 +402,7 @@ def main(argv=None) -> int:
     what.add_argument("--expert", nargs="?", const="rrt", choices=tuple(EXPERT_KINDS),
                       help="evaluate a model-based baseline: rrt (default; RRT*+PID, the paper's prior) or gjm "
                            "(generalized-Jacobian servo + PID)")
-    what.add_argument("--model", type=Path, help="evaluate a saved model (DualPPO .zip)")
+    what.add_argument("--model", type=Path, help="evaluate a saved model (.zip), or 'reference': the shipped reference policy")
     what.add_argument("--folder", type=Path, help="evaluate the model of an rl-zoo3 log folder (with --algo, --env, --exp-id)")
     parser.add_argument("--algo", default="dualppo")
     parser.add_argument("--env", default="SpaceManipulator-v0")
