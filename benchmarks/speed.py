@@ -66,7 +66,8 @@ def planning_time(checker: str, episodes: int) -> tuple:
     return float(np.median(times)), float(np.percentile(times, 95))
 
 
-def training_profile(iterations: int, n_envs: int, n_steps: int, batch_size: int) -> dict:
+def training_profile(iterations: int, n_envs: int, n_steps: int, batch_size: int):
+    """Mean timings of ``iterations`` DualPPO iterations, and the model (for :func:`gemm_floor`)."""
     from sb3_dacmp import DualPPO
 
     venv = SpaceManipulatorVecEnv(n_envs)
@@ -82,10 +83,9 @@ def training_profile(iterations: int, n_envs: int, n_steps: int, batch_size: int
         total = time.perf_counter() - t0
         rows.append(dict(model.timings, total_s=total))
     elapsed = time.perf_counter() - t_start
-    mean: dict = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
     mean["elapsed_s"] = elapsed
-    mean["model"] = model
-    return mean
+    return mean, model
 
 
 def gemm_floor(model, minibatch: int, steps: int, repeats: int = 3) -> dict:
@@ -151,10 +151,10 @@ def main(argv=None) -> int:
         print(f"expert planning per episode ({checker} checker): median {med * 1000:.1f} ms, p95 {p95 * 1000:.1f} ms")
     print()
     n_envs, n_steps, batch = (8, 50, 200) if q else (64, 1250, 8000)
-    prof = training_profile(1 if q else args.iterations, n_envs, n_steps, batch)
+    prof, model = training_profile(1 if q else args.iterations, n_envs, n_steps, batch)
     c = n_envs * n_steps
     k = 9 * c // batch  # gradient steps per agent and update (K = 90 at the paper's size)
-    floor = gemm_floor(prof.pop("model"), batch, k, repeats=1 if q else 3)
+    floor = gemm_floor(model, batch, k, repeats=1 if q else 3)
     print(f"DualPPO iteration, C = {c} transitions ({n_envs} envs x {n_steps} steps), minibatch {batch}, 9 epochs:")
     relabel = prof.get("rollout_relabel_s", 0.0)
     other = prof["total_s"] - prof["rollout_env_s"] - prof["rollout_inference_s"] - prof["rollout_expert_s"] - prof["update_s"] - relabel
