@@ -88,28 +88,36 @@ def training_profile(iterations: int, n_envs: int, n_steps: int, batch_size: int
     return mean, model
 
 
-def gemm_floor(model, minibatch: int, steps: int, repeats: int = 3) -> dict:
-    """The matrix products alone of ``steps`` gradient steps per agent at ``minibatch``: for every
-    Linear layer of every agent's actor and critic, the forward product and the two of its
-    backward pass (input and weight gradients), timed with the same torch and threads (no
-    activations, loss or optimizer). Returns the FLOPs per update and the seconds (best of
-    ``repeats``): what no CPU implementation of these networks can go below on this machine."""
+def gemm_floor(model, minibatch: dict, steps: dict, repeats: int = 3) -> dict:
+    """The matrix products alone of ``steps[agent]`` gradient steps per agent at ``minibatch[agent]``
+    (what the update really ran: with relabelled episodes in the data, minibatches are larger
+    than ``batch_size``, or more of them, depending on ``her_minibatches``): for every
+    Linear layer of the agent's actor and critic, the forward product and the two of its backward
+    pass (input and weight gradients), timed with the same torch and threads (no activations,
+    loss or optimizer). Returns the FLOPs per update and the seconds (best of ``repeats``): what
+    no CPU implementation of these networks can go below on this machine."""
     import torch as th
     from torch import nn
 
-    shapes = [(m.in_features, m.out_features) for a in model.policy.agents
-              for m in model.policy.policies[a].modules() if isinstance(m, nn.Linear)]
-    flops = 3 * 2 * minibatch * sum(i * o for i, o in shapes) * steps
-    data = [(th.randn(minibatch, i), th.randn(i, o), th.randn(minibatch, o)) for i, o in shapes]
-    best = float("inf")
-    with th.no_grad():
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            for x, w, g in data:
-                for _ in range(max(1, steps // 10)):  # a tenth of the steps, scaled below
-                    x @ w, g @ w.T, x.T @ g
-            best = min(best, (time.perf_counter() - t0) * steps / max(1, steps // 10))
-    return {"flops": float(flops), "seconds": best, "layers": shapes}
+    flops, best = 0.0, 0.0
+    layers = {}
+    for agent in model.policy.agents:
+        shapes = [(m.in_features, m.out_features) for m in model.policy.policies[agent].modules() if isinstance(m, nn.Linear)]
+        layers[agent] = shapes
+        k = int(steps[agent])
+        mb = int(minibatch[agent])
+        flops += 3 * 2 * mb * sum(i * o for i, o in shapes) * k
+        data = [(th.randn(mb, i), th.randn(i, o), th.randn(mb, o)) for i, o in shapes]
+        t_agent = float("inf")
+        with th.no_grad():
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                for x, w, g in data:
+                    for _ in range(max(1, k // 10)):  # a tenth of the steps, scaled below
+                        x @ w, g @ w.T, x.T @ g
+                t_agent = min(t_agent, (time.perf_counter() - t0) * k / max(1, k // 10))
+        best += t_agent
+    return {"flops": flops, "seconds": best, "layers": layers, "steps": dict(steps), "minibatch": dict(minibatch)}
 
 
 def main(argv=None) -> int:
@@ -153,8 +161,12 @@ def main(argv=None) -> int:
     n_envs, n_steps, batch = (8, 50, 200) if q else (64, 1250, 8000)
     prof, model = training_profile(1 if q else args.iterations, n_envs, n_steps, batch)
     c = n_envs * n_steps
-    k = 9 * c // batch  # gradient steps per agent and update (K = 90 at the paper's size)
-    floor = gemm_floor(model, batch, k, repeats=1 if q else 3)
+    # gradient steps per agent, as run (K = 9 C / N = 90 at the paper's size, more for the agent
+    # whose relabelled episodes join its data)
+    k = {a: prof[f"gradient_steps_{a}"] for a in model.policy.agents}
+    mb = {a: prof[f"minibatch_{a}"] for a in model.policy.agents}
+    floor = gemm_floor(model, mb, k, repeats=1 if q else 3)
+    steps_text = ", ".join(f"{a} {v:.0f} x {mb[a]:.0f}" for a, v in k.items())
     print(f"DualPPO iteration, C = {c} transitions ({n_envs} envs x {n_steps} steps), minibatch {batch}, 9 epochs:")
     relabel = prof.get("rollout_relabel_s", 0.0)
     other = prof["total_s"] - prof["rollout_env_s"] - prof["rollout_inference_s"] - prof["rollout_expert_s"] - prof["update_s"] - relabel
@@ -169,7 +181,7 @@ def main(argv=None) -> int:
           f"{paper_iters * prof['total_s'] / 60:.0f} min")
     sim_rate = rows[2][1]["compiled"]  # batch 64 with contacts, measured above
     print(f"floor on this CPU: the gradient steps' matrix products alone ({floor['flops'] / 1e12:.2f} TFLOP per "
-          f"iteration, {k} steps x 2 agents) take {floor['seconds']:.1f} s ({floor['flops'] / floor['seconds'] / 1e9:.0f} "
+          f"iteration, gradient steps x minibatch {steps_text}) take {floor['seconds']:.1f} s ({floor['flops'] / floor['seconds'] / 1e9:.0f} "
           f"GFLOP/s; the gradient steps above run at {floor['seconds'] / prof['update_s']:.0%} of that rate); with the "
           f"simulation at the compiled batch-64 rate ({c / sim_rate:.1f} s per iteration) a paper-scale run cannot "
           f"take less than {paper_iters * (floor['seconds'] + c / sim_rate) / 60:.0f} min here, before inference, "

@@ -563,6 +563,7 @@ class DualPPO(OnPolicyAlgorithm):
     # ==========================================================================================
     def train(self) -> None:
         t0 = time.perf_counter()
+        self.timings = dict(getattr(self, "timings", {}))
         self.policy.set_training_mode(True)
         self._update_learning_rate(list(self.policy.optimizers().values()))
         clip_range = self.clip_range_schedule(self._current_progress_remaining)
@@ -592,6 +593,8 @@ class DualPPO(OnPolicyAlgorithm):
             n_mini = -(-buf.buffer_size * buf.n_envs // self.batch_size)  # minibatches per epoch without HER
             batch = -(-n // n_mini)
         steps_left = getattr(self, "gradient_steps", None) or self.n_epochs * -(-n // batch)
+        self.timings[f"gradient_steps_{agent}"] = steps_left  # with relabelled data: more than K
+        self.timings[f"minibatch_{agent}"] = batch  # with relabelled data and "fixed": above batch_size
         while steps_left > 0:
             perm = th.as_tensor(np.random.permutation(n), device=self.device)
             for start in range(0, n, batch):
@@ -629,6 +632,8 @@ class DualPPO(OnPolicyAlgorithm):
         self.logger.record(f"{p}/approx_kl", float(np.mean(kls)))
         self.logger.record(f"{p}/clip_frac", float(np.mean(clip_fractions)))
         self.logger.record(f"{p}/explained_var", float(ev))
+        self.logger.record(f"{p}/gradient_steps", self.timings[f"gradient_steps_{agent}"])
+        self.logger.record(f"{p}/minibatch", self.timings[f"minibatch_{agent}"])
         self.logger.record(f"{p}/std", float(th.exp(self.policy.policies[agent].log_std).mean().item()))
 
     # ==========================================================================================

@@ -108,6 +108,9 @@ def test_gradient_steps_and_relabelled_samples_reach_train():
     assert her["episodes"] == 2 and len(her["actions"]) == 20
     assert samples == {"manipulator": 3 * 40, "base": 3 * 20}
     assert steps == {"manipulator": 3 * 5, "base": 3 * 3}  # ceil(40 / 8) and ceil(20 / 8) per epoch
+    # what the update reports (the speed benchmark's floor is computed from these)
+    assert {k: m.timings[k] for k in ("gradient_steps_manipulator", "gradient_steps_base", "minibatch_manipulator")} == \
+        {"gradient_steps_manipulator": 15, "gradient_steps_base": 9, "minibatch_manipulator": 8}
 
 
 def test_parameter_groups_hold_the_actor_and_the_critic():
@@ -148,6 +151,7 @@ def test_fixed_her_minibatches_keep_the_gradient_steps_and_separate_clipping_cli
     m.learn(20)
     assert len(m._her_data["actions"]) == 20  # 40 manipulator samples, as above
     assert steps == {"manipulator": 3 * 3, "base": 3 * 3}  # ceil(20 / 8) minibatches per epoch, also with HER
+    assert (m.timings["gradient_steps_manipulator"], m.timings["minibatch_manipulator"], m.timings["minibatch_base"]) == (9, 14, 8)
     groups = [{id(p) for p in g["params"]} for a in m.agents for g in m.policy.policies[a].optimizer.param_groups]
     assert all(c in groups for c in clipped) and len(clipped) == 2 * (9 + 9)
     with pytest.raises(ValueError, match="grad_clip must be"):
