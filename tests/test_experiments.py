@@ -148,3 +148,53 @@ def test_a_sweep_evaluates_every_value_in_parallel_and_draws_the_figure(tmp_path
         run_sweep("gravity", [0.0], expert="gjm", out=str(tmp_path))
     with pytest.raises(ValueError, match="exactly one"):
         run_sweep("disturbance_torque", [0.0], out=str(tmp_path))
+
+
+def test_a_suite_runs_every_sweep_skips_finished_ones_and_puts_the_paper_beside(tmp_path, monkeypatch):
+    from sb3_dacmp.experiments import sweep as sw
+
+    suite = tmp_path / "suite.yml"
+    suite.write_text(
+        "episodes: 3\nsweeps:\n"
+        "  disturbance_torque: {values: [0, 10], extra: {episode_steps: 20}, paper: {10: 0.66}}\n"
+        "  wheels_budget: {scenario: wheel_saturation, values: [0, 1], extra: {episode_steps: 20, wheel_capacity: 3.0, wheel_model: budget}}\n")
+    out = tmp_path / "out"
+    summary = sw.run_suite(suite, expert="gjm", out=str(out), num_cpus=2, backend="momentum")
+    assert list(summary["sweeps"]) == ["disturbance_torque", "wheels_budget"]
+    # each point is the evaluation a single sweep gives
+    single = sw.run_sweep("wheel_saturation", [1.0], expert="gjm", episodes=3, out=str(tmp_path / "single"), num_cpus=1,
+                          backend="momentum", extra={"episode_steps": 20, "wheel_capacity": 3.0, "wheel_model": "budget"})
+    assert summary["sweeps"]["wheels_budget"]["points"][1] == single["points"][0]
+    md = (out / "gjm_pid_summary.md").read_text()
+    kick = summary["sweeps"]["disturbance_torque"]["points"][1]["ASR"]
+    nominal = summary["sweeps"]["disturbance_torque"]["points"][0]["ASR"]
+    assert f"| disturbance_torque | 10 | 0.66 | {kick:.3f} | {nominal:.3f} |" in md
+    assert (out / "gjm_pid_wheels_budget.png").exists() and (out / "gjm_pid_wheels_budget.json").exists()
+
+    def no_ray(*a, **k):
+        raise AssertionError("a finished sweep was evaluated again")
+    monkeypatch.setattr(sw, "ray_session", no_ray)
+    again = sw.run_suite(suite, expert="gjm", out=str(out), backend="momentum")  # everything on file: nothing runs
+    assert again["sweeps"] == summary["sweeps"]
+    with pytest.raises(ValueError, match="unknown sweeps"):
+        sw.run_suite(suite, expert="gjm", out=str(out), only=["spin"], backend="momentum")
+    suite.write_text("sweeps:\n  target_spin: {values: [0], colour: red}\n")
+    with pytest.raises(ValueError, match="unknown key"):
+        sw.load_suite(suite)
+
+
+def test_the_committed_robustness_suite_names_real_scenarios_with_a_nominal_point():
+    from sb3_dacmp.experiments.sweep import load_suite, scenario_names
+
+    suite = load_suite("experiments/robustness.yml")
+    assert len(suite["sweeps"]) == 11
+    for name, s in suite["sweeps"].items():
+        assert s["scenario"] in scenario_names(), name
+        assert 0.0 in s["values"], name  # the nominal point the figure marks
+    # "--model reference" names the shipped model in sweeps too
+    from sb3_dacmp.experiments.sweep import _check_subject
+    from sb3_dacmp.reference import reference_model_path
+
+    assert _check_subject("reference", None) == str(reference_model_path().resolve())
+    with pytest.raises(ValueError, match="no such file"):
+        _check_subject("nowhere.zip", None)

@@ -1,6 +1,7 @@
 """``python -m sb3_dacmp.experiments run GRID [--results DIR] [--address ADDR] [--num-cpus N] [--only M ...]``,
 ``python -m sb3_dacmp.experiments report DIR [--out DIR]`` and
-``python -m sb3_dacmp.experiments sweep (--model M | --expert rrt) --scenario NAME --values 0,1,3``."""
+``python -m sb3_dacmp.experiments sweep (--model M | --expert rrt) --scenario NAME --values 0,1,3`` and
+``python -m sb3_dacmp.experiments sweeps experiments/robustness.yml (--model reference | --expert rrt)``."""
 
 from __future__ import annotations
 
@@ -33,6 +34,17 @@ def main(argv=None) -> int:
     sw.add_argument("--label", default=None)
     sw.add_argument("--address", default=None)
     sw.add_argument("--num-cpus", type=int, default=None)
+    su = sub.add_parser("sweeps", help="every sweep of a suite file (e.g. experiments/robustness.yml) for one model or baseline")
+    su.add_argument("suite", help="suite file, e.g. experiments/robustness.yml")
+    what = su.add_mutually_exclusive_group(required=True)
+    what.add_argument("--model", help="a saved model (.zip), or 'reference' (the shipped one)")
+    what.add_argument("--expert", choices=("rrt", "gjm"), help="a model-based baseline")
+    su.add_argument("--episodes", type=int, default=None, help="episodes per point (default: the suite's)")
+    su.add_argument("--only", nargs="+", default=None, help="run only these sweeps of the suite")
+    su.add_argument("--label", default=None, help="file prefix (default: the model's file name, or rrt_pid / gjm_pid)")
+    su.add_argument("--out", default=None, help="folder (default: the suite's 'out')")
+    su.add_argument("--address", default=None)
+    su.add_argument("--num-cpus", type=int, default=None)
     args = parser.parse_args(argv)
     try:
         if args.command == "run":
@@ -60,6 +72,15 @@ def main(argv=None) -> int:
                             args.label, args.address, args.num_cpus)
             for p in rep["points"]:
                 print(f"{args.scenario} = {p['value']:g}: ASR {p['ASR']:.3f} APE {p['APE']:.4f} AOE {p['AOE']:.4f} ABAE {p['ABAE']:.4f}")
+        elif args.command == "sweeps":
+            from .sweep import run_suite
+
+            if args.episodes is not None and args.episodes < 1:
+                raise ValueError(f"--episodes must be a positive integer, got {args.episodes}")
+            summary = run_suite(args.suite, args.model, args.expert, args.episodes, args.only, args.label, args.out,
+                                args.address, args.num_cpus)
+            for name, rep in summary["sweeps"].items():
+                print(f"{name}: " + ", ".join(f"{p['value']:g} -> ASR {p['ASR']:.3f}" for p in rep["points"]))
         else:
             from .report import write_report
 

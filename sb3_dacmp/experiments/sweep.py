@@ -43,6 +43,57 @@ def _point(model_path: Optional[str], expert: Optional[str], env_kwargs: Dict[st
     return res
 
 
+def _check_subject(model: Optional[str], expert: Optional[str]) -> Optional[str]:
+    """The model's path (``"reference"`` resolved to the shipped model), after checking that
+    exactly one of model and expert is given."""
+    if (model is None) == (expert is None):
+        raise ValueError("give exactly one of model (a saved model) or expert ('rrt' or 'gjm')")
+    if expert is not None and expert not in ("rrt", "gjm"):
+        raise ValueError(f"expert must be 'rrt' or 'gjm', got {expert!r}")
+    if model is None:
+        return None
+    from ..reference import resolve_model_argument
+
+    path = resolve_model_argument(model)
+    if not path.exists():
+        raise ValueError(f"model {model}: no such file")
+    return str(path.resolve())
+
+
+def _points(scenario: str, values: Sequence[float], extra: Dict[str, Any], backend: str) -> List[Dict[str, Any]]:
+    """The env keywords of every point, each checked by building the env here (a bad value is
+    refused before any worker starts)."""
+    from envs.space_manipulator import SpaceManipulatorEnv
+
+    names = scenario_names()
+    if scenario not in names:
+        raise ValueError(f"scenario must be one of {names}, got {scenario!r}")
+    if not values:
+        raise ValueError("values must hold at least one value")
+    bad = sorted(set(extra) - set(names) - {"episode_steps"})
+    if bad:
+        raise ValueError(f"extra keywords {bad} are not scenario keywords ({names})")
+    points = []
+    for v in values:
+        kw = {"backend": backend, **extra, scenario: v}
+        SpaceManipulatorEnv(**kw).close()
+        points.append(kw)
+    return points
+
+
+def _write(report: Dict[str, Any], out: str, stem: str) -> None:
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / f"{stem}.json").write_text(json.dumps(report, indent=2))  # stem, not with_suffix: labels hold dots
+    plot_sweep(report, out_dir / f"{stem}.png")
+
+
+def _report(label, scenario, values, extra, episodes, seed, backend, model, expert, results) -> Dict[str, Any]:
+    rows = [{"value": v, **{k: r[k] for k in ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate")}} for v, r in zip(values, results)]
+    return {"label": label, "scenario": scenario, "extra": extra, "episodes": episodes, "seed": seed, "backend": backend,
+            "model": model, "expert": expert, "points": rows}
+
+
 def run_sweep(scenario: str, values: Sequence[float], model: Optional[str] = None, expert: Optional[str] = None,
               episodes: int = 1000, seed: int = 0, extra: Optional[Dict[str, Any]] = None, out: str = "benchmarks/results/sweeps",
               label: Optional[str] = None, address: Optional[str] = None, num_cpus: Optional[int] = None,
@@ -50,43 +101,123 @@ def run_sweep(scenario: str, values: Sequence[float], model: Optional[str] = Non
     """Evaluate at each value of ``scenario`` (plus ``extra`` keywords fixed), write JSON + figure."""
     import ray
 
-    if (model is None) == (expert is None):
-        raise ValueError("give exactly one of model (a saved model) or expert ('rrt' or 'gjm')")
-    if expert is not None and expert not in ("rrt", "gjm"):
-        raise ValueError(f"expert must be 'rrt' or 'gjm', got {expert!r}")
-    if model is not None and not Path(model).exists():
-        raise ValueError(f"model {model}: no such file")
-    names = scenario_names()
-    if scenario not in names:
-        raise ValueError(f"scenario must be one of {names}, got {scenario!r}")
-    if not values:
-        raise ValueError("values must hold at least one value")
+    path = _check_subject(model, expert)
     extra = dict(extra or {})
-    bad = sorted(set(extra) - set(names) - {"episode_steps"})
-    if bad:
-        raise ValueError(f"extra keywords {bad} are not scenario keywords ({names})")
-    from envs.space_manipulator import SpaceManipulatorEnv
-
-    points = []
-    for v in values:
-        kw = {"backend": backend, **extra, scenario: v}
-        SpaceManipulatorEnv(**kw).close()  # refuse a bad value here, not in a worker
-        points.append(kw)
-    label = label or (Path(model).stem if model else f"{expert}_pid")
+    points = _points(scenario, values, extra, backend)
+    label = label or (Path(path).stem if model else f"{expert}_pid")
     with ray_session(address, num_cpus):
         task = ray.remote(_point)
-        path = str(Path(model).resolve()) if model else None
         refs = [task.options(num_cpus=n_envs_per_point).remote(path, expert, kw, episodes, seed, n_envs_per_point) for kw in points]
         results = ray.get(refs)
-    rows = [{"value": v, **{k: r[k] for k in ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate")}} for v, r in zip(values, results)]
-    report = {"label": label, "scenario": scenario, "extra": extra, "episodes": episodes, "seed": seed, "backend": backend,
-              "model": model, "expert": expert, "points": rows}
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stem = f"{label}_{scenario}"  # not Path.with_suffix: a label such as "pulse0.1s" holds a dot
-    (out_dir / f"{stem}.json").write_text(json.dumps(report, indent=2))
-    plot_sweep(report, out_dir / f"{stem}.png")
+    report = _report(label, scenario, list(values), extra, episodes, seed, backend, model, expert, results)
+    _write(report, out, f"{label}_{scenario}")
     return report
+
+
+# --- a suite of sweeps (experiments/robustness.yml) --------------------------------------------
+_SUITE_KEYS = {"name", "episodes", "seed", "out", "sweeps"}
+_SWEEP_KEYS = {"scenario", "values", "extra", "paper"}
+
+
+def load_suite(path) -> Dict[str, Any]:
+    """A suite file: ``episodes``, ``seed``, ``out`` and ``sweeps: {name: {scenario (default: the
+    name), values, extra, paper: {value: read-off ASR or text}}}``; unknown keys refused."""
+    import yaml
+
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"suite file {path}: no such file")
+    data = yaml.safe_load(path.read_text()) or {}
+    bad = sorted(set(data) - _SUITE_KEYS)
+    if bad:
+        raise ValueError(f"suite {path}: unknown key(s) {bad}; accepted: {sorted(_SUITE_KEYS)}")
+    sweeps = data.get("sweeps")
+    if not isinstance(sweeps, dict) or not sweeps:
+        raise ValueError(f"suite {path}: 'sweeps' must map sweep names to {{values: [...], ...}}")
+    for name, sw in sweeps.items():
+        if not isinstance(sw, dict) or "values" not in sw:
+            raise ValueError(f"suite {path}: sweep {name!r} needs 'values'")
+        bad = sorted(set(sw) - _SWEEP_KEYS)
+        if bad:
+            raise ValueError(f"suite {path}: sweep {name!r} has unknown key(s) {bad}; accepted: {sorted(_SWEEP_KEYS)}")
+        sw.setdefault("scenario", name)
+        sw["values"] = [float(v) for v in sw["values"]]
+        sw.setdefault("extra", {})
+        sw.setdefault("paper", {})
+        sw["paper"] = {float(k): v for k, v in sw["paper"].items()}
+    return {"name": data.get("name", path.stem), "episodes": int(data.get("episodes", 1000)), "seed": int(data.get("seed", 0)),
+            "out": data.get("out", "benchmarks/results/sweeps"), "sweeps": sweeps}
+
+
+def run_suite(suite_path, model: Optional[str] = None, expert: Optional[str] = None, episodes: Optional[int] = None,
+              only: Optional[Sequence[str]] = None, label: Optional[str] = None, out: Optional[str] = None,
+              address: Optional[str] = None, num_cpus: Optional[int] = None, backend: str = "pybullet") -> Dict[str, Any]:
+    """Every sweep of a suite for one model or baseline, all points queued on Ray at once (so the
+    cores stay busy across sweeps); each sweep's JSON and figure written as soon as its points are
+    in, a sweep whose file already holds the same evaluation skipped (an interrupted suite
+    continues); then ``<label>_summary.md`` / ``.json``: every point, and the paper's read-off
+    points beside ours."""
+    import ray
+
+    suite = load_suite(suite_path)
+    path = _check_subject(model, expert)
+    episodes = int(episodes or suite["episodes"])
+    seed, out = suite["seed"], out or suite["out"]
+    label = label or (Path(path).stem if model else f"{expert}_pid")
+    names = list(suite["sweeps"])
+    if only:
+        unknown = sorted(set(only) - set(names))
+        if unknown:
+            raise ValueError(f"--only names unknown sweeps {unknown}; the suite has {names}")
+        names = [n for n in names if n in only]
+    plan = {}
+    for name in names:
+        sw = suite["sweeps"][name]
+        plan[name] = (sw, _points(sw["scenario"], sw["values"], dict(sw["extra"]), backend))
+    reports, todo = {}, []
+    for name, (sw, pts) in plan.items():
+        f = Path(out) / f"{label}_{name}.json"
+        if f.exists():
+            old = json.loads(f.read_text())
+            same = (old.get("episodes"), old.get("seed"), old.get("backend"), old.get("extra"), [p["value"] for p in old["points"]]) \
+                == (episodes, seed, backend, sw["extra"], sw["values"]) and old.get("model") == model and old.get("expert") == expert
+            if same:
+                reports[name] = old
+                continue
+        todo.append(name)
+    if todo:
+        with ray_session(address, num_cpus):
+            task = ray.remote(_point)
+            refs = {name: [task.options(num_cpus=1).remote(path, expert, kw, episodes, seed, 1) for kw in plan[name][1]] for name in todo}
+            for name in todo:  # in suite order; the later sweeps' points run meanwhile
+                sw = plan[name][0]
+                rep = _report(label, sw["scenario"], sw["values"], sw["extra"], episodes, seed, backend, model, expert, ray.get(refs[name]))
+                rep["sweep"] = name
+                _write(rep, out, f"{label}_{name}")
+                reports[name] = rep
+    summary = {"label": label, "suite": str(suite_path), "episodes": episodes, "seed": seed, "backend": backend,
+               "model": model, "expert": expert, "sweeps": {n: reports[n] for n in names}}
+    Path(out, f"{label}_summary.json").write_text(json.dumps(summary, indent=2))
+    Path(out, f"{label}_summary.md").write_text(summary_markdown(summary, {n: suite["sweeps"][n]["paper"] for n in names}))
+    return summary
+
+
+def summary_markdown(summary: Dict[str, Any], paper: Dict[str, Dict[float, Any]]) -> str:
+    """The paper's read-off points beside ours, then every point of every sweep."""
+    lines = [f"# Robustness sweeps: {summary['label']} ({summary['episodes']} {summary['backend']} episodes per point, seed {summary['seed']})", ""]
+    lines += ["| sweep | value | paper ASR (read off) | ASR here | nominal ASR here |", "|---|---|---|---|---|"]
+    for name, rep in summary["sweeps"].items():
+        pts = {p["value"]: p for p in rep["points"]}
+        nominal = pts.get(0.0)
+        for v, ref in paper.get(name, {}).items():
+            ours = f"{pts[v]['ASR']:.3f}" if v in pts else "not run"
+            lines.append(f"| {name} | {v:g} | {ref} | {ours} | {nominal['ASR']:.3f} |" if nominal else f"| {name} | {v:g} | {ref} | {ours} | — |")
+    lines += ["", "| sweep | value | ASR | SSR | collision rate | APE [m] | AOE [rad] | ABAE [rad] |", "|---|---|---|---|---|---|---|---|"]
+    for name, rep in summary["sweeps"].items():
+        for p in rep["points"]:
+            lines.append(f"| {name} | {p['value']:g} | {p['ASR']:.3f} | {p['SSR']:.3f} | {p['collision_rate']:.3f} | "
+                         f"{p['APE']:.4f} | {p['AOE']:.4f} | {p['ABAE']:.4f} |")
+    return "\n".join(lines) + "\n"
 
 
 def plot_sweep(report: Dict[str, Any], path: Path) -> None:
@@ -107,7 +238,7 @@ def plot_sweep(report: Dict[str, Any], path: Path) -> None:
     ax.set_ylabel("error")
     ax2 = ax.twinx()
     ax2.plot(x, [p["ASR"] for p in pts], "k-o", label="ASR")
-    nominal = [p for p in pts if p["value"] == 0]
+    nominal = [p for p in pts if p["value"] == 0]  # every suite sweep holds its nominal value 0
     if nominal:
         ax2.axhline(nominal[0]["ASR"], color="k", ls=":", lw=1)
         ax2.plot([x[pts.index(nominal[0])]], [nominal[0]["ASR"]], "r*", ms=12, label="nominal ASR")
@@ -116,7 +247,9 @@ def plot_sweep(report: Dict[str, Any], path: Path) -> None:
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="upper left")
-    ax.set_title(f"{report['label']}: {report['scenario']} ({report['episodes']} episodes per point)")
+    extra = ", ".join(f"{k}={v}" for k, v in report.get("extra", {}).items())
+    ax.set_title(f"{report['label']}: {report['scenario']}{f' ({extra})' if extra else ''}, {report['episodes']} episodes per point",
+                 fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
