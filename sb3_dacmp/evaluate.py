@@ -328,9 +328,14 @@ def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] =
 def evaluate_model(
     model, episodes: int = 1000, seed: int = 0, n_envs: int = 1, env_kwargs: Optional[Dict[str, Any]] = None,
     deterministic: bool = True, progress: bool = False, threads: Optional[int] = None,
-    workers: Optional[bool] = None,
+    workers: Optional[bool] = None, shield=None,
 ) -> Dict[str, Any]:
     """Evaluate a trained dual-agent model (its ``predict``) with the paper's metrics.
+
+    :param shield: a :class:`sb3_dacmp.shield.ClearanceShield` between the policy and the
+        joints (``True``: one with its default distances); each record then holds
+        ``shield_steps`` and the result ``shield`` (its distances, the share of episodes and of
+        steps on which it acted)
 
     :param threads: torch threads of this process while it evaluates (restored after); None:
         1 when the envs run in subprocesses (PyBullet, ``n_envs`` > 1), whose cores torch's
@@ -349,14 +354,30 @@ def evaluate_model(
         raise ValueError(f"threads must be an integer >= 0 (0: leave torch's setting), got {threads!r}")
     before = th.get_num_threads()
     spec = getattr(model, "view_spec", None)  # a baseline trained on a single-agent view: the same view here
+    if shield is not None and shield is not False:
+        from sb3_dacmp.shield import ClearanceShield, ShieldVecEnv
+
+        shield = ClearanceShield() if shield is True else shield
+        if not isinstance(shield, ClearanceShield):
+            raise ValueError(f"shield must be None, True or a ClearanceShield, got {shield!r}")
+    else:
+        shield = None
+
+    def on_done(i, info):
+        record = _metrics(i, info)
+        if shield is not None:
+            record["shield_steps"] = info["shield_steps"]
+        return record
 
     def setup(venv, n):
+        if shield is not None:
+            venv = ShieldVecEnv(venv, shield)
         if spec is not None:
             from envs.wrappers import AgentView
 
             venv = AgentView(venv, **spec)
         return (venv, lambda obs, infos: model.predict(obs, deterministic=deterministic)[0],
-                lambda i, info: None, _metrics, lambda: None)
+                lambda i, info: None, on_done, lambda: None)
 
     try:
         if threads:
@@ -367,7 +388,12 @@ def evaluate_model(
     result = aggregate_metrics(records)
     result["config"] = {"policy": type(model).__name__, "episodes": episodes, "seed": seed, "n_envs": n_envs,
                         "env_kwargs": env_kwargs, "deterministic": deterministic, "view": spec,
-                        "workers": _use_workers(workers, n_envs, env_kwargs)}
+                        "workers": _use_workers(workers, n_envs, env_kwargs),
+                        "shield": shield.config() if shield is not None else None}
+    if shield is not None:
+        steps = np.array([r["shield_steps"] for r in records], float)
+        result["shield"] = {**shield.config(), "episodes_acted": float(np.mean(steps > 0)),
+                            "steps_acted": float(steps.sum() / (len(steps) * env_kwargs.get("episode_steps", 50)))}
     result["per_episode"] = records
     return result
 
@@ -382,6 +408,9 @@ def format_table(result: Dict[str, Any], title: str) -> str:
         lines.append(f"{'planning outcomes':<26}{json.dumps(p['status_counts'])}")
     if "failure_causes" in result:
         lines.append(f"{'episodes by outcome':<26}{json.dumps(result['failure_causes'])}")
+    if "shield" in result:
+        sh = result["shield"]
+        lines.append(f"{'shield acted':<26}{sh['episodes_acted']:>12.4f}  of episodes ({sh['steps_acted']:.4f} of steps)")
     return "\n".join(lines)
 
 
@@ -414,6 +443,10 @@ def main(argv=None) -> int:
     parser.add_argument("--planning-time", type=float, default=0.5, help="RRT* time budget per episode (s)")
     parser.add_argument("--backend", choices=("pybullet", "momentum"), default="pybullet", help="physics of the evaluation env")
     parser.add_argument("--stochastic", action="store_true", help="sample model actions instead of the mean")
+    parser.add_argument("--shield", action="store_true",
+                        help="pass the model's joint-velocity commands through the clearance shield (sb3_dacmp/shield.py)")
+    parser.add_argument("--shield-stop-distance", type=float, default=0.01, help="the shield's stop distance (m)")
+    parser.add_argument("--shield-watch-distance", type=float, default=0.3, help="the shield's watch distance (m)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results (with per-episode rows) as JSON")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _scenario_flags(parser)
@@ -422,6 +455,15 @@ def main(argv=None) -> int:
     env_kwargs.update({f.name: getattr(args, f.name) for f in fields(Scenario) if getattr(args, f.name) is not None})
     try:
         SpaceManipulatorEnv(**env_kwargs).close()  # validate flags before starting workers
+        shield = None
+        if args.shield:
+            from sb3_dacmp.shield import ClearanceShield
+
+            shield = ClearanceShield(args.shield_stop_distance, args.shield_watch_distance)
+        elif (args.shield_stop_distance, args.shield_watch_distance) != (0.01, 0.3):
+            raise ValueError("--shield-stop-distance / --shield-watch-distance need --shield")
+        if args.expert and shield is not None:
+            raise ValueError("--shield filters a model's commands; the experts avoid collisions themselves (--expert refuses it)")
         if args.expert:
             kwargs = {"planning_time": args.planning_time, "seed": args.seed} if args.expert == "rrt" else {}
             result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs, kwargs,
@@ -432,8 +474,8 @@ def main(argv=None) -> int:
                 args.model = find_zoo_model(args.folder, args.algo, args.env, args.exp_id)
             model = load_model(args.model)
             result = evaluate_model(model, args.episodes, args.seed, args.n_envs, env_kwargs,
-                                    deterministic=not args.stochastic, progress=not args.no_progress)
-            title = f"{args.model}"
+                                    deterministic=not args.stochastic, progress=not args.no_progress, shield=shield)
+            title = f"{args.model}" + (" + clearance shield" if shield is not None else "")
     except ValueError as e:
         parser.error(str(e))
     print(format_table(result, f"{title} over {args.episodes} episodes (seed {args.seed}, {args.backend} physics)"))

@@ -57,6 +57,7 @@ def test_singular_configuration_gives_finite_bounded_rates():
 
 def test_collision_avoidance_keeps_pairs_apart():
     from envs.space_manipulator import collision
+    from sb3_dacmp.shield import project_clearance
 
     arm = GeneralizedJacobianArmExpert(1, stop_distance=0.01)
     rng = np.random.default_rng(1)
@@ -67,7 +68,7 @@ def test_collision_avoidance_keeps_pairs_apart():
             continue
         clear0, grad0 = (x[0] for x in collision.clearance_jacobians(q[None]))
         qdot = rng.uniform(-2, 2, 6)
-        out, acted = arm._avoid_collisions(clear0, grad0, qdot)
+        out, acted = project_clearance(clear0, grad0, qdot, arm.stop_distance, arm.watch_distance)
         clear1 = collision.clearance_jacobians((q + 1e-3 * out)[None])[0][0]  # a short step along the result
         rate = (clear1 - clear0) / 1e-3
         # pairs no joint can move apart (a shoulder capsule turning about its own axis) are exempt

@@ -29,11 +29,12 @@ from typing import Any, Dict, Mapping, Sequence
 
 import numpy as np
 
-from envs.space_manipulator import collision, model
+from envs.space_manipulator import model
 from envs.space_manipulator.kinematics import jacobian, quat_to_matrix, rotation_log
 from envs.space_manipulator import kernels
 from envs.space_manipulator.momentum import momentum_matrices
 
+from ..shield import clearance_filter
 from .base import ExpertPolicy
 
 CONTROL_DT = 0.1
@@ -150,46 +151,10 @@ class GeneralizedJacobianArmExpert(ExpertPolicy):
         q_next = q + qdot * CONTROL_DT
         over = (np.abs(q_next) > model.JOINT_LIMITS) & finite[:, None]
         qdot = np.where(over, (np.sign(q_next) * model.JOINT_LIMITS - q) / CONTROL_DT, qdot)
-        avoid = np.zeros(n, bool)
-        if engine == "numpy":
-            clear_all, grad_all = collision.clearance_jacobians(q)
-            for i in np.flatnonzero(finite & (clear_all < self.watch_distance).any(1)):
-                qdot[i], avoid[i] = self._avoid_collisions(clear_all[i], grad_all[i], qdot[i])
-            return np.clip(qdot, -VMAX, VMAX), {"singular": singular & finite, "joint_limit": over.any(1), "collision_avoid": avoid}
-        bound = np.empty((n, collision.N_PAIRS))
-        kernels.batch_clearances(np.ascontiguousarray(q), bound)  # exact near contact, lower bounds far from it
-        for i in np.flatnonzero(finite & (bound < self.watch_distance).any(1)):
-            pairs = np.flatnonzero(bound[i] < self.watch_distance)
-            clear, grad = np.empty(len(pairs)), np.empty((len(pairs), 6))
-            kernels.clearance_jacobians(q[i], pairs, len(pairs), clear, grad)  # exact, as collision.clearance_jacobians
-            qdot[i], avoid[i] = self._avoid_collisions(clear, grad, qdot[i])
-        acted = {"singular": singular & finite, "joint_limit": over.any(1), "collision_avoid": avoid}
-        return np.clip(qdot, -VMAX, VMAX), acted
-
-    def _avoid_collisions(self, clear: np.ndarray, grad: np.ndarray, qdot: np.ndarray) -> tuple:
-        """Project qdot so that no watched pair's linearised clearance falls below stop_distance
-        within the step (Gauss-Seidel over the pairs, Euclidean projection per pair); ``clear``,
-        ``grad``: one env's clearances (P,) and their joint gradients (P, 6)."""
-        near = np.flatnonzero(clear < self.watch_distance)
-        if not len(near):
-            return qdot, False
-        acted = False
-        for _ in range(10):
-            worst = 0.0
-            for p in near[np.argsort(clear[near])]:
-                g = grad[p]
-                gg = g @ g
-                if gg < 1e-12:
-                    continue
-                bound = (self.stop_distance - clear[p]) / CONTROL_DT  # d clearance / dt must be >= this
-                deficit = bound - g @ qdot
-                if deficit > 0:
-                    qdot = qdot + deficit * g / gg
-                    worst = max(worst, deficit)
-                    acted = True
-            if worst < 1e-9:
-                break
-        return qdot, acted
+        filtered, avoid = clearance_filter(q, qdot, self.stop_distance, self.watch_distance, engine=engine)
+        qdot = np.where(finite[:, None], filtered, qdot)
+        avoid &= finite
+        return qdot, {"singular": singular & finite, "joint_limit": over.any(1), "collision_avoid": avoid}
 
     def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
         qdot, acted = self.joint_rates_batch(infos)

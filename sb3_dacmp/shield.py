@@ -1,0 +1,193 @@
+"""A clearance shield: a safety filter between the arm agent and the joints.
+
+The manipulator's learned policy has no notion of contact (the paper's reward ignores it), and
+about a quarter of its PyBullet episodes touch the spacecraft. The shield projects each joint
+velocity command so that, to first order, no pair of the collision model (arm links against the
+bus and against each other, the same capsule model the experts and the momentum backend use)
+closes below ``stop_distance`` within the control step; commands that keep every watched pair
+clear pass unchanged. It is the generalized-Jacobian expert's collision constraint, applied to
+any command: each pair closer than ``watch_distance`` gives a one-sided linear constraint
+``grad_p . qdot >= (stop_distance - clearance_p) / dt`` on the joint rates, enforced by cyclic
+Euclidean projections (Gauss-Seidel over the pairs, closest first), so the motion slides along an
+obstacle instead of stopping. Clearance depends on the joint angles alone (the bus moves with the
+arm's base), so the filter needs only ``q``.
+
+Used at execution: ``python -m sb3_dacmp.evaluate --model M --shield`` (the records count the
+steps on which it acted), or :func:`shield_actions` around any policy's joint-velocity actions.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import numpy as np
+from stable_baselines3.common.vec_env import VecEnvWrapper
+
+from envs.space_manipulator import collision, kernels, model
+
+CONTROL_DT = 0.1
+VMAX = model.JOINT_VELOCITY_LIMIT
+
+
+def project_clearance(clear: np.ndarray, grad: np.ndarray, qdot: np.ndarray, stop_distance: float,
+                      watch_distance: float, dt: float = CONTROL_DT, sweeps: int = 10,
+                      box: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> Tuple[np.ndarray, bool]:
+    """``qdot`` (6,) projected so that no pair closer than ``watch_distance`` has its linearised
+    clearance fall below ``stop_distance`` within ``dt``; ``clear`` (P,), ``grad`` (P, 6): one
+    configuration's clearances and their joint gradients. With ``box = (lo, hi)`` the rates also
+    stay within those bounds (the joint stops and the speed limit): each sweep projects onto the
+    pairs' half-spaces, then onto the box (alternating projections onto convex sets), so that a
+    joint held at its stop is not asked for the escape motion the joint cannot make. Returns the
+    rates and whether any constraint acted."""
+    near = np.flatnonzero(clear < watch_distance)
+    if not len(near):
+        return qdot, False
+    acted = False
+    order = near[np.argsort(clear[near])]
+    for _ in range(sweeps):
+        worst = 0.0
+        for p in order:
+            g = grad[p]
+            gg = g @ g
+            if gg < 1e-12:
+                continue
+            deficit = (stop_distance - clear[p]) / dt - g @ qdot  # d clearance / dt must reach the bound
+            if deficit > 1e-12:
+                qdot = qdot + deficit * g / gg
+                worst = max(worst, deficit)
+                acted = True
+        if box is not None:
+            qdot = np.clip(qdot, box[0], box[1])
+        if worst < 1e-9:
+            break
+    return qdot, acted
+
+
+def rate_box(q: np.ndarray, dt: float = CONTROL_DT) -> Tuple[np.ndarray, np.ndarray]:
+    """The joint rates (lo, hi) that keep ``q`` within the joint ranges over ``dt`` and within the
+    speed limit (the env stops a joint at its range; a rate beyond it is not executed)."""
+    lim = model.JOINT_LIMITS
+    lo = np.clip((-lim - q) / dt, -VMAX, VMAX)
+    hi = np.clip((lim - q) / dt, -VMAX, VMAX)
+    return np.minimum(lo, hi), np.maximum(lo, hi)
+
+
+def clearance_filter(q: np.ndarray, qdot: np.ndarray, stop_distance: float = 0.01, watch_distance: float = 0.08,
+                     engine: str = "numba", respect_limits: bool = False) -> Tuple[np.ndarray, np.ndarray]:
+    """Joint rates ``qdot`` (n, 6) at joint angles ``q`` (n, 6) projected by
+    :func:`project_clearance` for every env with a pair closer than ``watch_distance``; returns
+    the rates (clipped to the joint speed limit) and which envs the constraint changed (n,).
+    ``engine``: ``"numba"`` (compiled kernels: lower bounds far from contact, exact near it) or
+    ``"numpy"`` (the reference geometry, every pair exact). ``respect_limits``: keep the rates
+    within :func:`rate_box` during the projection (the shield; the GJM expert clamps its joints
+    before projecting and keeps its original behaviour with False)."""
+    if not (np.isfinite(stop_distance) and np.isfinite(watch_distance) and 0 < stop_distance < watch_distance):
+        raise ValueError(f"need 0 < stop_distance < watch_distance (m), got {stop_distance!r}, {watch_distance!r}")
+    if engine not in ("numba", "numpy"):
+        raise ValueError(f"engine must be 'numba' or 'numpy', got {engine!r}")
+    q = np.ascontiguousarray(q, dtype=float)
+    qdot = np.array(qdot, dtype=float)
+    if q.ndim != 2 or q.shape[1] != 6 or qdot.shape != q.shape:
+        raise ValueError(f"q and qdot must both be (n, 6), got {q.shape} and {qdot.shape}")
+    acted = np.zeros(len(q), bool)
+    if engine == "numpy":
+        clear_all, grad_all = collision.clearance_jacobians(q)
+        for i in np.flatnonzero((clear_all < watch_distance).any(1)):
+            box = rate_box(q[i]) if respect_limits else None
+            qdot[i], acted[i] = project_clearance(clear_all[i], grad_all[i], qdot[i], stop_distance, watch_distance, box=box)
+    else:
+        bound = np.empty((len(q), collision.N_PAIRS))
+        kernels.batch_clearances(q, bound)
+        for i in np.flatnonzero((bound < watch_distance).any(1)):
+            pairs = np.flatnonzero(bound[i] < watch_distance)
+            clear, grad = np.empty(len(pairs)), np.empty((len(pairs), 6))
+            kernels.clearance_jacobians(q[i], pairs, len(pairs), clear, grad)
+            box = rate_box(q[i]) if respect_limits else None
+            qdot[i], acted[i] = project_clearance(clear, grad, qdot[i], stop_distance, watch_distance, box=box)
+    return np.clip(qdot, -VMAX, VMAX), acted
+
+
+class ClearanceShield:
+    """The filter with its distances, for normalised arm actions (``qdot / VMAX``, as the env's
+    ``manipulator`` action) of a batch of envs.
+
+    :param stop_distance: clearance (m) that no checked pair may close below within a step
+    :param watch_distance: pairs closer than this (m) are checked each step; the default 0.3 m
+        covers what a point of the wrist can travel in one 0.1 s step at the joint speed limit
+        (with 0.08 m, the GJM expert's, fast commands reached the bus between two checks: 3 of 16
+        envs driven at constant random full-speed rates touched it, none with 0.3 m)
+    """
+
+    def __init__(self, stop_distance: float = 0.01, watch_distance: float = 0.3):
+        clearance_filter(np.zeros((0, 6)), np.zeros((0, 6)), stop_distance, watch_distance)  # validates
+        self.stop_distance, self.watch_distance = float(stop_distance), float(watch_distance)
+
+    def __call__(self, joint_angles: np.ndarray, arm_actions: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Normalised arm actions (n, 6) at ``joint_angles`` (n, 6): the filtered actions and
+        which envs it changed."""
+        qdot, acted = clearance_filter(joint_angles, np.clip(arm_actions, -1.0, 1.0) * VMAX, self.stop_distance, self.watch_distance,
+                                       respect_limits=True)
+        return qdot / VMAX, acted
+
+    def config(self) -> dict:
+        return {"stop_distance": self.stop_distance, "watch_distance": self.watch_distance}
+
+
+class ShieldVecEnv(VecEnvWrapper):
+    """A vector-env wrapper that passes every ``manipulator`` action through a
+    :class:`ClearanceShield` before the envs execute it (the joint angles come from the envs'
+    infos, so it wraps any SpaceManipulator vector env, PyBullet or momentum, below any agent
+    view). Each step's info gets ``shield_acted`` (bool); the info of a finished episode gets
+    ``shield_steps``, the number of its steps on which the shield changed the command.
+
+    It works on the true joint angles, also under an observation-delay scenario: it is part of
+    the robot, not of the agent's observation.
+    """
+
+    def __init__(self, venv, shield: ClearanceShield):
+        if not isinstance(shield, ClearanceShield):
+            raise ValueError(f"shield must be a ClearanceShield, got {type(shield).__name__}")
+        space = getattr(venv.action_space, "spaces", None)
+        if space is None or "manipulator" not in space:
+            raise ValueError("ShieldVecEnv wraps a SpaceManipulator vector env (Dict action space with 'manipulator')")
+        super().__init__(venv)
+        self.shield = shield
+        self._q = np.zeros((self.num_envs, 6))
+        self._counts = np.zeros(self.num_envs, int)
+        self._acted = np.zeros(self.num_envs, bool)
+
+    def _q_from_reset(self, indices) -> None:
+        self.reset_infos = self.venv.reset_infos
+        for i in indices:
+            self._q[i] = self.reset_infos[i]["joint_angles"]
+
+    def reset(self):
+        obs = self.venv.reset()
+        self._q_from_reset(range(self.num_envs))
+        self._counts[:] = 0
+        return obs
+
+    def step_async(self, actions) -> None:
+        if isinstance(actions, dict):
+            arm = np.asarray(actions["manipulator"], float).reshape(self.num_envs, 6)
+            safe, acted = self.shield(self._q, arm)
+            actions = {**actions, "manipulator": safe}
+        else:  # a list of per-env dicts, as DualPPO.predict gives
+            arm = np.stack([np.asarray(a["manipulator"], float) for a in actions])
+            safe, acted = self.shield(self._q, arm)
+            actions = [{**a, "manipulator": safe[i]} for i, a in enumerate(actions)]
+        self._acted = acted
+        self._counts += acted
+        self.venv.step_async(actions)
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for i, info in enumerate(infos):
+            info["shield_acted"] = bool(self._acted[i])
+            self._q[i] = info["joint_angles"]
+        done = np.flatnonzero(dones)
+        for i in done:
+            infos[i]["shield_steps"] = int(self._counts[i])
+            self._counts[i] = 0
+        self._q_from_reset(done)  # an auto-reset env starts its next episode from its reset state
+        return obs, rewards, dones, infos

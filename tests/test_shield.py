@@ -1,0 +1,121 @@
+"""The clearance shield (sb3_dacmp/shield.py): a safety filter on the arm's joint-velocity command."""
+
+import numpy as np
+import pytest
+
+from envs.space_manipulator import collision, model
+from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+from sb3_dacmp.shield import VMAX, ClearanceShield, ShieldVecEnv, clearance_filter, rate_box
+
+
+def _free_configs(n, seed=0):
+    """Collision-free configurations with some pair within 0.05 m (where the shield matters)."""
+    rng = np.random.default_rng(seed)
+    q = model.HOME_JOINT_ANGLES + rng.normal(0, 1.2, (40 * n, 6))
+    q = np.clip(q, -model.JOINT_LIMITS + 0.05, model.JOINT_LIMITS - 0.05)
+    clear, grad = collision.clearance_jacobians(q)
+    movable = np.abs(grad).max(2) > 1e-6  # some pairs no joint can move apart (a capsule turning about its axis)
+    closest = np.where(movable, clear, np.inf).min(1)
+    q = q[(closest > 0.005) & (closest < 0.05) & ~collision.in_collision(q)][:n]
+    assert len(q) == n
+    return q
+
+
+def _approach(q):
+    """Full-speed rates straight toward each configuration's closest movable pair."""
+    clear, grad = collision.clearance_jacobians(q)
+    clear = np.where(np.abs(grad).max(2) > 1e-6, clear, np.inf)
+    g = grad[np.arange(len(q)), clear.argmin(1)]
+    return -VMAX * g / np.abs(g).max(1, keepdims=True)
+
+
+def test_compiled_and_reference_filters_agree():
+    q = _free_configs(40)
+    qdot = np.random.default_rng(1).uniform(-VMAX, VMAX, q.shape)
+    qdot[::2] = _approach(q[::2])
+    a, acted_a = clearance_filter(q, qdot, 0.01, 0.3, engine="numba", respect_limits=True)
+    b, acted_b = clearance_filter(q, qdot, 0.01, 0.3, engine="numpy", respect_limits=True)
+    assert acted_a.sum() >= 5  # the comparison covers real projections
+    np.testing.assert_array_equal(acted_a, acted_b)
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
+def test_commands_that_keep_every_pair_clear_pass_unchanged_and_others_are_made_safe():
+    q = _free_configs(120, seed=2)
+    qdot = np.random.default_rng(3).uniform(-VMAX, VMAX, q.shape) * 0.3
+    qdot[::3] = _approach(q[::3])
+    out, acted = clearance_filter(q, qdot, 0.01, 0.3, engine="numpy", respect_limits=True)
+    clear, grad = collision.clearance_jacobians(q)
+    watched = (clear < 0.3) & (np.einsum("npj,npj->np", grad, grad) >= 1e-12)  # the pairs a joint can move
+    lo, hi = zip(*(rate_box(x) for x in q))
+    inside_box = np.all((qdot >= np.array(lo)) & (qdot <= np.array(hi)), axis=1)
+    safe_before = np.all(~watched | (clear + 0.1 * np.einsum("npj,nj->np", grad, qdot) >= 0.01), axis=1)
+    keep = safe_before & inside_box
+    assert keep.sum() >= 10 and (~keep).sum() >= 5
+    np.testing.assert_array_equal(out[keep], qdot[keep])
+    assert not acted[keep].any()
+    # every changed command meets every watched pair's linearised bound (the projection converged)
+    after = clear + 0.1 * np.einsum("npj,nj->np", grad, out)
+    assert np.all(~watched | (after >= 0.01 - 1e-6))
+
+
+def test_the_shield_keeps_full_speed_commands_off_the_bus():
+    """16 envs driven at constant random full-speed joint rates: without the shield every one
+    touches the bus or itself within 50 steps; with it none does (momentum backend with contacts)."""
+    rates = np.random.default_rng(0).uniform(-1, 1, (16, 6))
+    touched = {}
+    for shielded in (False, True):
+        venv = SpaceManipulatorVecEnv(16)
+        if shielded:
+            venv = ShieldVecEnv(venv, ClearanceShield())
+        venv.seed(0)
+        venv.reset()
+        hit = np.zeros(16, bool)
+        for _ in range(50):
+            infos = venv.step({"manipulator": rates, "base": np.zeros((16, 3))})[3]
+            hit |= np.array([bool(i["collision"]) for i in infos])
+        touched[shielded] = int(hit.sum())
+        venv.close()
+    assert touched == {False: 16, True: 0}
+
+
+def test_shield_steps_count_the_steps_it_changed_in_each_episode():
+    venv = ShieldVecEnv(SpaceManipulatorVecEnv(4, episode_steps=20), ClearanceShield())
+    venv.seed(0)
+    venv.reset()
+    rates = np.random.default_rng(5).uniform(-1, 1, (4, 6))
+    acted = np.zeros(4, int)
+    finished = []
+    for _ in range(45):
+        _, _, dones, infos = venv.step([{"manipulator": r, "base": np.zeros(3)} for r in rates])
+        acted += [i["shield_acted"] for i in infos]
+        for i in np.flatnonzero(dones):
+            finished.append((infos[i]["shield_steps"], acted[i]))
+            acted[i] = 0
+    assert len(finished) == 8 and all(a == b for a, b in finished) and sum(a for a, _ in finished) > 0
+
+
+def test_bad_shield_arguments_are_refused():
+    with pytest.raises(ValueError, match="stop_distance < watch_distance"):
+        ClearanceShield(0.1, 0.05)
+    with pytest.raises(ValueError, match="ClearanceShield"):
+        ShieldVecEnv(SpaceManipulatorVecEnv(1), shield=0.3)
+    with pytest.raises(ValueError, match=r"\(n, 6\)"):
+        clearance_filter(np.zeros(6), np.zeros(6))
+
+
+def test_evaluation_with_the_shield(capsys):
+    from sb3_dacmp.evaluate import evaluate_model, main
+    from sb3_dacmp.reference import load_reference
+
+    m = load_reference()
+    res = evaluate_model(m, 4, 0, 4, {"backend": "momentum"}, shield=True)
+    assert res["config"]["shield"] == {"stop_distance": 0.01, "watch_distance": 0.3}
+    steps = [r["shield_steps"] for r in res["per_episode"]]
+    assert res["shield"]["episodes_acted"] == pytest.approx(np.mean(np.array(steps) > 0))
+    with pytest.raises(ValueError, match="shield must be"):
+        evaluate_model(m, 1, 0, 1, {"backend": "momentum"}, shield="yes")
+    for argv in (["--expert", "gjm", "--shield"], ["--model", "reference", "--shield-stop-distance", "0.02"]):
+        with pytest.raises(SystemExit):
+            main(argv + ["--episodes", "1", "--backend", "momentum", "--no-progress"])
+        assert "shield" in capsys.readouterr().err
