@@ -7,7 +7,8 @@ curve (ASR, ABAE, APE, AOE of the rollout episodes per update) to
 ``benchmarks/results/<name>_curve.csv``, checkpoints to ``runs/<name>/`` every update (``--resume``
 continues from there exactly: ``DualPPO.load(..., resume=True)``), and finally evaluates the deterministic policy over ``--eval-episodes``
 episodes on the PyBullet env (``<name>_eval.json``, with the per-episode records). ``--from-model M --k-collision 0.5`` fine-tunes a
-saved model with the opt-in collision penalty of the manipulator reward.
+saved model with the opt-in collision penalty of the manipulator reward; ``--shield`` trains with the
+clearance shield on the arm's executed actions (and every evaluation of the model applies it).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ class CurveCallback(BaseCallback):
         if stats["episodes"]:
             self.pending = {"update": self.model.n_updates_done, "timesteps": self.model.num_timesteps,
                             **{key: stats[key] for key in ("ASR", "ABAE", "APE", "AOE", "expert_fraction", "her_episodes")},
-                            **{key: stats[key] for key in ("SSR", "collision_rate") if key in stats},
+                            **{key: stats[key] for key in ("SSR", "collision_rate", "shield_fraction") if key in stats},
                             # exploration: each agent's mean action sigma during this rollout
                             **{f"std_{a}": float(self.model.policy.policies[a].log_std.detach().exp().mean()) for a in self.model.agents}}
 
@@ -97,6 +98,8 @@ def main(argv=None) -> int:
     parser.add_argument("--grad-clip", choices=("joint", "separate"), default="joint", help="DualPPO grad_clip")
     parser.add_argument("--expert", choices=("rrt", "gjm"), default="rrt",
                         help="the prior TESG executes: RRT*+PID (the paper's) or the generalized-Jacobian servo + PID")
+    parser.add_argument("--shield", action="store_true",
+                        help="train (and evaluate) with the clearance shield on the arm's executed actions (DualPPO shield=True)")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -129,7 +132,7 @@ def main(argv=None) -> int:
         model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance,
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
-                        policy_kwargs={"log_std_init": args.log_std_init})
+                        policy_kwargs={"log_std_init": args.log_std_init}, shield=True if args.shield else None)
     t0 = time.time()
     cb = CurveCallback(rows, args, ckpt, curve_path, t0)
     remaining = (args.iterations - model.n_updates_done) * n_steps * args.n_envs
@@ -140,7 +143,8 @@ def main(argv=None) -> int:
         res = evaluate_model(model, args.eval_episodes, seed=0, n_envs=2, env_kwargs={"backend": "pybullet"})
         res["config"].update(eval_wall_s=round(time.time() - t_eval, 1), name=args.name, guidance=args.guidance, updates=model.n_updates_done,
                              timesteps=int(model.num_timesteps), expert=args.expert, log_std_init=args.log_std_init,
-                             her_minibatches=args.her_minibatches, grad_clip=args.grad_clip)
+                             her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
+                             trained_with_shield=model.shield is not None)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))
     return 0

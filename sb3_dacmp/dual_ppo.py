@@ -51,6 +51,21 @@ def view_spec_of(env) -> Optional[Dict[str, Any]]:
 METRIC_KEYS = (("ASR", "success"), ("APE", "ape"), ("AOE", "aoe"), ("ABAE", "abae"))
 
 
+def _make_shield(shield):
+    """None, or the ClearanceShield that ``shield`` (True, a dict of its keywords, or one) names."""
+    if shield is None or shield is False:
+        return None
+    from .shield import ClearanceShield
+
+    if shield is True:
+        return ClearanceShield()
+    if isinstance(shield, dict):
+        return ClearanceShield(**shield)
+    if isinstance(shield, ClearanceShield):
+        return shield
+    raise ValueError(f"shield must be None, True, a dict of ClearanceShield keywords or a ClearanceShield, got {shield!r}")
+
+
 class DualPPO(OnPolicyAlgorithm):
     """Dual-agent PPO with TESG prior guidance (see module docstring).
 
@@ -90,6 +105,12 @@ class DualPPO(OnPolicyAlgorithm):
     :param grad_clip: ``"joint"`` (SB3: one norm clip of ``max_grad_norm`` over actor and critic
         together) or ``"separate"`` (the actor's and the critic's gradients clipped each on its own,
         so the critic's larger gradient does not shrink the actor's step)
+    :param shield: None (default, the paper), True, ``{"stop_distance": ..., "watch_distance": ...}``
+        or a :class:`sb3_dacmp.shield.ClearanceShield`: every executed ``manipulator`` action (the
+        agent's or the expert's) passes through the clearance shield, and the filtered action is
+        what is stored and trained on (its log-probability recomputed, as for TESG's expert
+        actions; linear blending keeps training on the agent's own output). Saved with the model;
+        evaluation applies it too unless told not to.
     """
 
     policy_aliases = {"DualAgentPolicy": DualAgentPolicy}
@@ -123,6 +144,7 @@ class DualPPO(OnPolicyAlgorithm):
         her_minibatches: str = "fixed",
         grad_clip: str = "joint",
         gradient_steps: Optional[int] = None,
+        shield: Any = None,
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -209,6 +231,9 @@ class DualPPO(OnPolicyAlgorithm):
         else:
             self.expert_config = expert
             self._expert_instance = None
+        self.shield = _make_shield(shield)
+        if self.shield is not None and self.env is not None and "manipulator" not in self.action_space.spaces:
+            raise ValueError(f"shield filters the 'manipulator' agent's joint rates; this env's agents are {list(self.action_space.spaces)}")
         self.n_updates_done = 0  # k of Eq. (24): completed updates
         self.view_spec = view_spec_of(self.env)  # a single-agent view (baselines): evaluation rebuilds it
         if _init_setup_model:
@@ -445,6 +470,7 @@ class DualPPO(OnPolicyAlgorithm):
             record = HindsightRecorder(self.relabeller, n_rollout_steps, self.n_envs, self.observation_space[agent].shape[0])
         self._her_data = None
         expert_share, episodes, terms = [], [], {}
+        shield_acted = 0
         timer = {"inference": 0.0, "expert": 0.0, "env": 0.0}
         n_steps = 0
         while n_steps < n_rollout_steps:
@@ -462,13 +488,20 @@ class DualPPO(OnPolicyAlgorithm):
                 proposal = self.expert.act(self._expert_infos)
                 timer["expert"] += time.perf_counter() - t1
                 executed, share = self.guidance.mix(k, actions, proposal, self._guidance_rng)
-                if self.guidance_mode == "tesg":
-                    with th.no_grad():  # the executed action's log-probability under the current policy
-                        for a in executed:
-                            if executed[a] is not actions[a]:
-                                act_t = th.as_tensor(executed[a], device=self.device).float()
-                                _, lp, _ = self.policy.evaluate_actions(a, obs_t[a], act_t)
-                                log_probs[a] = lp
+            if self.shield is not None:
+                space = self.action_space["manipulator"]
+                q = np.stack([np.asarray(info["joint_angles"], float) for info in self._expert_infos])
+                safe, acted = self.shield(q, np.clip(executed["manipulator"], space.low, space.high))
+                shield_acted += int(acted.sum())
+                if acted.any():
+                    executed = {**executed, "manipulator": np.where(acted[:, None], safe, executed["manipulator"]).astype(np.float32)}
+            if self.guidance_mode != "linear":  # TESG and the shield train on the executed action
+                with th.no_grad():  # its log-probability under the current policy
+                    for a in executed:
+                        if executed[a] is not actions[a]:
+                            act_t = th.as_tensor(executed[a], device=self.device).float()
+                            _, lp, _ = self.policy.evaluate_actions(a, obs_t[a], act_t)
+                            log_probs[a] = lp
             expert_share.append(share.mean())
             env_actions = []
             for i in range(self.n_envs):
@@ -546,6 +579,9 @@ class DualPPO(OnPolicyAlgorithm):
         if record is not None:
             self.logger.record("her/episodes", her["episodes"])
             self.logger.record("her/transitions", len(her["actions"]))
+        if self.shield is not None:
+            self.rollout_stats["shield_fraction"] = shield_acted / (n_steps * self.n_envs)
+            self.logger.record("rollout/shield_fraction", self.rollout_stats["shield_fraction"])
         self.logger.record("guidance/p", self.rollout_stats["p"])
         self.logger.record("guidance/expert_fraction", self.rollout_stats["expert_fraction"])
         self.timings = {f"rollout_{k}_s": v for k, v in timer.items()}

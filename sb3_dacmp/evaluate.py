@@ -333,9 +333,10 @@ def evaluate_model(
     """Evaluate a trained dual-agent model (its ``predict``) with the paper's metrics.
 
     :param shield: a :class:`sb3_dacmp.shield.ClearanceShield` between the policy and the
-        joints (``True``: one with its default distances); each record then holds
-        ``shield_steps`` and the result ``shield`` (its distances, the share of episodes and of
-        steps on which it acted)
+        joints (``True``: one with its default distances); None (default): the model's own
+        (``DualPPO(shield=...)``), if it was trained with one; False: none. Each record then
+        holds ``shield_steps`` and the result ``shield`` (its distances, the share of episodes
+        and of steps on which it acted)
 
     :param threads: torch threads of this process while it evaluates (restored after); None:
         1 when the envs run in subprocesses (PyBullet, ``n_envs`` > 1), whose cores torch's
@@ -354,6 +355,8 @@ def evaluate_model(
         raise ValueError(f"threads must be an integer >= 0 (0: leave torch's setting), got {threads!r}")
     before = th.get_num_threads()
     spec = getattr(model, "view_spec", None)  # a baseline trained on a single-agent view: the same view here
+    if shield is None:
+        shield = getattr(model, "shield", None)
     if shield is not None and shield is not False:
         from sb3_dacmp.shield import ClearanceShield, ShieldVecEnv
 
@@ -443,8 +446,10 @@ def main(argv=None) -> int:
     parser.add_argument("--planning-time", type=float, default=0.5, help="RRT* time budget per episode (s)")
     parser.add_argument("--backend", choices=("pybullet", "momentum"), default="pybullet", help="physics of the evaluation env")
     parser.add_argument("--stochastic", action="store_true", help="sample model actions instead of the mean")
-    parser.add_argument("--shield", action="store_true",
+    on_off = parser.add_mutually_exclusive_group()
+    on_off.add_argument("--shield", action="store_true",
                         help="pass the model's joint-velocity commands through the clearance shield (sb3_dacmp/shield.py)")
+    on_off.add_argument("--no-shield", action="store_true", help="evaluate a model trained with the shield without it")
     parser.add_argument("--shield-stop-distance", type=float, default=0.01, help="the shield's stop distance (m)")
     parser.add_argument("--shield-watch-distance", type=float, default=0.3, help="the shield's watch distance (m)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results (with per-episode rows) as JSON")
@@ -455,14 +460,14 @@ def main(argv=None) -> int:
     env_kwargs.update({f.name: getattr(args, f.name) for f in fields(Scenario) if getattr(args, f.name) is not None})
     try:
         SpaceManipulatorEnv(**env_kwargs).close()  # validate flags before starting workers
-        shield = None
+        shield = False if args.no_shield else None
         if args.shield:
             from sb3_dacmp.shield import ClearanceShield
 
             shield = ClearanceShield(args.shield_stop_distance, args.shield_watch_distance)
         elif (args.shield_stop_distance, args.shield_watch_distance) != (0.01, 0.3):
             raise ValueError("--shield-stop-distance / --shield-watch-distance need --shield")
-        if args.expert and shield is not None:
+        if args.expert and (args.shield or args.no_shield):
             raise ValueError("--shield filters a model's commands; the experts avoid collisions themselves (--expert refuses it)")
         if args.expert:
             kwargs = {"planning_time": args.planning_time, "seed": args.seed} if args.expert == "rrt" else {}
@@ -475,7 +480,7 @@ def main(argv=None) -> int:
             model = load_model(args.model)
             result = evaluate_model(model, args.episodes, args.seed, args.n_envs, env_kwargs,
                                     deterministic=not args.stochastic, progress=not args.no_progress, shield=shield)
-            title = f"{args.model}" + (" + clearance shield" if shield is not None else "")
+            title = f"{args.model}" + (" + clearance shield" if result["config"]["shield"] else "")
     except ValueError as e:
         parser.error(str(e))
     print(format_table(result, f"{title} over {args.episodes} episodes (seed {args.seed}, {args.backend} physics)"))

@@ -119,3 +119,63 @@ def test_evaluation_with_the_shield(capsys):
         with pytest.raises(SystemExit):
             main(argv + ["--episodes", "1", "--backend", "momentum", "--no-progress"])
         assert "shield" in capsys.readouterr().err
+
+
+class _Recording(ClearanceShield):
+    """The default shield, recording what it changed: [(q, actions in, actions out, acted)]."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = []
+
+    def __call__(self, joint_angles, arm_actions):
+        out, acted = super().__call__(joint_angles, arm_actions)
+        self.calls.append((np.array(joint_angles), np.array(arm_actions), out.copy(), acted.copy()))
+        return out, acted
+
+
+def test_dualppo_with_the_shield_executes_stores_and_trains_on_the_filtered_action(tmp_path):
+    import torch as th
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.evaluate import evaluate_model
+
+    shield = _Recording()
+    m = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(8, episode_steps=20), n_steps=40, batch_size=80, n_epochs=1,
+                guidance="none", her_updates=0, seed=0, shield=shield,
+                policy_kwargs={"net_arch": [16], "log_std_init": 1.0})  # wide exploration: full-speed commands
+
+    class Check(BaseCallback):
+        def _on_step(self):
+            return True
+
+        def _on_rollout_end(self):
+            buf = self.model.rollout_buffer["manipulator"]
+            self.actions, self.log_probs = buf.actions.copy(), buf.log_probs.copy()
+            with th.no_grad():
+                obs = th.as_tensor(buf.observations.reshape(-1, buf.observations.shape[-1]))
+                _, lp, _ = self.model.policy.evaluate_actions("manipulator", obs, th.as_tensor(buf.actions.reshape(-1, 6)))
+            self.policy_lp = lp.numpy().reshape(buf.log_probs.shape)
+
+    cb = Check()
+    m.learn(320, callback=cb)
+    assert len(shield.calls) == 40
+    acted = np.stack([c[3] for c in shield.calls])  # (steps, envs)
+    assert acted.sum() > 0
+    outs = np.stack([c[2] for c in shield.calls])
+    np.testing.assert_allclose(cb.actions[acted], outs[acted], rtol=0, atol=1e-6)  # stored = executed
+    np.testing.assert_allclose(cb.log_probs, cb.policy_lp, rtol=0, atol=1e-4)  # its log-probability, recomputed
+    assert m.rollout_stats["shield_fraction"] == pytest.approx(acted.mean())
+    # saved with the model; evaluation applies it unless told not to
+    m.save(tmp_path / "m.zip")
+    loaded = DualPPO.load(tmp_path / "m.zip", device="cpu")
+    assert loaded.shield.config() == {"stop_distance": 0.01, "watch_distance": 0.3}
+    assert evaluate_model(loaded, 2, 0, 2, {"backend": "momentum", "episode_steps": 10})["config"]["shield"] is not None
+    assert evaluate_model(loaded, 2, 0, 2, {"backend": "momentum", "episode_steps": 10}, shield=False)["config"]["shield"] is None
+    with pytest.raises(ValueError, match="shield must be"):
+        DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(1), guidance="none", shield="on")
+    from envs.wrappers import AgentView
+
+    with pytest.raises(ValueError, match="'manipulator' agent"):
+        DualPPO("DualAgentPolicy", AgentView(SpaceManipulatorVecEnv(1), layout="joint"), guidance="none", shield=True)
