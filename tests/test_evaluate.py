@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import numpy as np
 
 from sb3_dacmp import evaluate
 
@@ -99,3 +100,20 @@ def test_worker_evaluation_of_a_model_and_its_errors():
 
     with pytest.raises(RuntimeError, match="evaluation worker failed(.|\n)*no policy here"):
         evaluate.evaluate_model(Broken(), 2, n_envs=2, env_kwargs=kw)
+
+
+def test_paired_comparison_matches_episodes_by_env_and_index():
+    from benchmarks.paired import compare, sign_test
+    from sb3_dacmp.evaluate import evaluate_expert
+
+    kw = {"backend": "momentum", "episode_steps": 15}
+    long = evaluate_expert(6, 0, 2, kw, {}, kind="gjm")
+    short = evaluate_expert(4, 0, 2, kw, {}, kind="gjm")  # episodes 0-1 of each env: the same tasks
+    res = compare(long, short)
+    assert res["episodes"] == 4 and res["won"] == res["lost"] == 0
+    shared = long["per_episode"][:2] + long["per_episode"][3:5]
+    assert res["metrics"]["ape"][0] == pytest.approx(np.mean([r["ape"] for r in shared]))
+    assert res["metrics"]["ape"][1] == pytest.approx(res["metrics"]["ape"][0], rel=1e-9)  # same episodes, same expert
+    assert sign_test(7, 0) == pytest.approx(2 / 128) and sign_test(3, 3) == 1.0
+    with pytest.raises(ValueError, match="env keywords"):
+        compare(long, evaluate_expert(2, 0, 2, {**kw, "disturbance_torque": 1.0}, {}, kind="gjm"))

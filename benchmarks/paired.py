@@ -1,0 +1,81 @@
+"""Two evaluations compared on the episodes they share: ``python -m benchmarks.paired BASE.json VARIANT.json``.
+
+Evaluation JSONs (``python -m sb3_dacmp.evaluate ... --json``) hold per-episode records ordered by
+env, then episode; env i is seeded with ``seed + i``, so episode j of env i is the same task in
+any evaluation with the same seed, env count and scenario, whatever the number of episodes. This
+matches them by (env, episode) and prints each metric on the shared episodes, the successes won
+and lost, and the exact two-sided sign-test p-value of that split (McNemar's test without the
+normal approximation): a paired comparison is far more sensitive than two independent rates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Dict, List, Tuple
+
+
+def _indexed(result: dict) -> Dict[Tuple[int, int], dict]:
+    cfg = result["config"]
+    n, episodes = int(cfg["n_envs"]), int(cfg["episodes"])
+    quota = [episodes // n + (i < episodes % n) for i in range(n)]
+    records, out, k = result["per_episode"], {}, 0
+    if len(records) != episodes:
+        raise ValueError(f"{len(records)} per-episode records for {episodes} episodes")
+    for i, q in enumerate(quota):
+        for j in range(q):
+            out[(i, j)] = records[k]
+            k += 1
+    return out
+
+
+def sign_test(won: int, lost: int) -> float:
+    """Exact two-sided binomial p-value of ``won`` against ``lost`` under p = 1/2."""
+    n = won + lost
+    if n == 0:
+        return 1.0
+    k = min(won, lost)
+    return min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n)
+
+
+def _env(result: dict) -> dict:
+    """The env keywords with the env's defaults filled in (the learning benchmark omits them)."""
+    return {"backend": "pybullet", "episode_steps": 50, **(result["config"].get("env_kwargs") or {})}
+
+
+def compare(base: dict, variant: dict) -> dict:
+    for key in ("seed", "n_envs"):
+        if base["config"][key] != variant["config"][key]:
+            raise ValueError(f"the evaluations differ in {key} ({base['config'][key]} vs {variant['config'][key]}): no shared episodes")
+    if _env(base) != _env(variant):
+        raise ValueError("the evaluations ran different env keywords (scenario or backend): no shared episodes")
+    a, b = _indexed(base), _indexed(variant)
+    keys = sorted(set(a) & set(b))
+    rows: Dict[str, List[float]] = {}
+    for field in ("success", "safe_success", "collision", "ape", "aoe", "abae"):
+        rows[field] = [sum(float(d[k][field]) for k in keys) / len(keys) for d in (a, b)]
+    won = sum(1 for k in keys if b[k]["success"] and not a[k]["success"])
+    lost = sum(1 for k in keys if a[k]["success"] and not b[k]["success"])
+    return {"episodes": len(keys), "metrics": rows, "won": won, "lost": lost, "p_sign": sign_test(won, lost)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("base", type=Path)
+    parser.add_argument("variant", type=Path)
+    args = parser.parse_args(argv)
+    try:
+        res = compare(json.loads(args.base.read_text()), json.loads(args.variant.read_text()))
+    except (ValueError, KeyError) as e:
+        parser.error(f"cannot pair these evaluations: {e}")
+    print(f"{res['episodes']} shared episodes: {args.base.name} -> {args.variant.name}")
+    for field, (x, y) in res["metrics"].items():
+        print(f"  {field:<14}{x:>10.4f}{y:>10.4f}")
+    print(f"  successes won {res['won']}, lost {res['lost']} (two-sided sign test p = {res['p_sign']:.3g})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
