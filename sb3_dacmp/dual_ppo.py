@@ -101,7 +101,10 @@ class DualPPO(OnPolicyAlgorithm):
         C) or ``"extra"`` (minibatches of ``batch_size`` over C plus the relabelled samples: up to
         171 gradient steps per update; the default before the A/B in
         ``benchmarks/results/ab_her_fixed.txt`` found no difference in learning with "fixed",
-        whose compute is about the same: the same samples in fewer, larger minibatches)
+        whose compute is about the same: the same samples in fewer, larger minibatches). Not
+        offered: counting relabelled transitions into C (the predecessor's buffer, which then
+        fills, and updates, sooner): the paper's own budget, M T = 2.4e5 x 50 = 12 M steps for 150
+        updates of C = 80 000, holds only if they do not count
     :param grad_clip: ``"joint"`` (SB3: one norm clip of ``max_grad_norm`` over actor and critic
         together) or ``"separate"`` (the actor's and the critic's gradients clipped each on its own,
         so the critic's larger gradient does not shrink the actor's step)
