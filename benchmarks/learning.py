@@ -16,9 +16,11 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import time
 from pathlib import Path
 
+import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
@@ -78,6 +80,20 @@ class CurveCallback(BaseCallback):
               f"AOE {row['AOE']:.4f}{ev} ({time.time() - self.t0:.0f} s)", flush=True)
 
 
+def reset_sigma(model: DualPPO, sigma: float) -> None:
+    """Set every agent's action σ of ``model`` to ``sigma`` (it stays a learned parameter).
+
+    Adam's moment estimates of log σ belong to the old value, so they are dropped for that
+    parameter alone; every other parameter keeps its optimiser state.
+    """
+    if not (sigma > 0 and math.isfinite(sigma)):
+        raise ValueError(f"sigma must be a finite value > 0, got {sigma!r}")
+    for policy in model.policy.policies.values():
+        with th.no_grad():
+            policy.log_std.fill_(math.log(sigma))
+        policy.optimizer.state.pop(policy.log_std, None)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--name", required=True)
@@ -100,8 +116,16 @@ def main(argv=None) -> int:
                         help="the prior TESG executes: RRT*+PID (the paper's) or the generalized-Jacobian servo + PID")
     parser.add_argument("--shield", action="store_true",
                         help="train (and evaluate) with the clearance shield on the arm's executed actions (DualPPO shield=True)")
+    parser.add_argument("--reset-sigma", type=float, default=None,
+                        help="with --from-model: set every agent's action σ to this value (> 0) before fine-tuning "
+                             "(it stays learned from there); default: keep the model's own σ")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
+    if args.reset_sigma is not None:
+        if args.from_model is None:
+            parser.error("--reset-sigma applies to a fine-tuning run: give --from-model too")
+        if not (args.reset_sigma > 0 and math.isfinite(args.reset_sigma)):
+            parser.error(f"--reset-sigma must be a finite value > 0, got {args.reset_sigma}")
     RESULTS.mkdir(parents=True, exist_ok=True)
     run_dir = Path("runs") / args.name
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -120,6 +144,8 @@ def main(argv=None) -> int:
             rows = list(csv.DictReader(curve_path.open()))
     elif args.from_model is not None:
         model = DualPPO.load(args.from_model, env=venv, device="cpu")
+        if args.reset_sigma is not None:
+            reset_sigma(model, args.reset_sigma)
         args.resume = True
         if curve_path.exists():
             rows = list(csv.DictReader(curve_path.open()))
@@ -144,7 +170,8 @@ def main(argv=None) -> int:
         res["config"].update(eval_wall_s=round(time.time() - t_eval, 1), name=args.name, guidance=args.guidance, updates=model.n_updates_done,
                              timesteps=int(model.num_timesteps), expert=args.expert, log_std_init=args.log_std_init,
                              her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
-                             trained_with_shield=model.shield is not None)
+                             trained_with_shield=model.shield is not None,
+                             from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))
     return 0
