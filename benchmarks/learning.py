@@ -167,9 +167,12 @@ def main(argv=None) -> int:
     if args.eval_episodes:
         t_eval = time.time()
         res = evaluate_model(model, args.eval_episodes, seed=0, n_envs=2, env_kwargs={"backend": "pybullet"})
-        res["config"].update(eval_wall_s=round(time.time() - t_eval, 1), name=args.name, guidance=args.guidance, updates=model.n_updates_done,
-                             timesteps=int(model.num_timesteps), expert=args.expert, log_std_init=args.log_std_init,
-                             her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
+        fine_tuned = args.from_model is not None  # then the settings are the loaded model's, not this command's defaults
+        expert = model.expert_config.get("class") if fine_tuned and isinstance(model.expert_config, dict) else args.expert
+        res["config"].update(eval_wall_s=round(time.time() - t_eval, 1), name=args.name, guidance=model.guidance_mode,
+                             updates=model.n_updates_done, timesteps=int(model.num_timesteps), expert=expert,
+                             log_std_init=None if fine_tuned else args.log_std_init,
+                             her_minibatches=model.her_minibatches, grad_clip=model.grad_clip,
                              trained_with_shield=model.shield is not None,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
