@@ -109,7 +109,7 @@ def main(argv=None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=1000)
     parser.add_argument("--eval-every", type=int, default=5, help="deterministic evaluation every N updates (0: never)")
     parser.add_argument("--curve-episodes", type=int, default=256, help="episodes of each periodic evaluation (momentum backend)")
-    parser.add_argument("--log-std-init", type=float, default=0.0, help="initial log sigma of both agents' actions (SB3 default 0)")
+    parser.add_argument("--log-std-init", type=float, default=None, help="initial log sigma of both agents' actions (default: SB3's 0)")
     parser.add_argument("--her-minibatches", choices=("extra", "fixed"), default="fixed", help="DualPPO her_minibatches (default fixed: K = 90)")
     parser.add_argument("--grad-clip", choices=("joint", "separate"), default="joint", help="DualPPO grad_clip")
     parser.add_argument("--expert", choices=("rrt", "gjm"), default="rrt",
@@ -119,8 +119,22 @@ def main(argv=None) -> int:
     parser.add_argument("--reset-sigma", type=float, default=None,
                         help="with --from-model: set every agent's action σ to this value (> 0) before fine-tuning "
                              "(it stays learned from there); default: keep the model's own σ")
+    parser.add_argument("--sigma-schedule", default=None, metavar="START,END,UPDATES",
+                        help="DualPPO sigma_schedule: σ not learned but set log-linearly from START to END over UPDATES "
+                             "updates (then constant); default: learned σ")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
+    sigma_schedule = None
+    if args.sigma_schedule is not None:
+        try:
+            start, end, updates = args.sigma_schedule.split(",")
+            sigma_schedule = {"start": float(start), "end": float(end), "updates": int(updates)}
+        except ValueError:
+            parser.error(f"--sigma-schedule must be START,END,UPDATES (two numbers and an integer), got {args.sigma_schedule!r}")
+        if args.log_std_init is not None:
+            parser.error("--sigma-schedule sets σ from the first update on; drop --log-std-init")
+        if args.from_model is not None:
+            parser.error("--sigma-schedule applies to a run from scratch; a fine-tuning run keeps its model's σ (see --reset-sigma)")
     if args.reset_sigma is not None:
         if args.from_model is None:
             parser.error("--reset-sigma applies to a fine-tuning run: give --from-model too")
@@ -158,7 +172,8 @@ def main(argv=None) -> int:
         model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance,
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
-                        policy_kwargs={"log_std_init": args.log_std_init}, shield=True if args.shield else None)
+                        policy_kwargs={} if sigma_schedule else {"log_std_init": args.log_std_init or 0.0}, shield=True if args.shield else None,
+                        sigma_schedule=sigma_schedule)
     t0 = time.time()
     cb = CurveCallback(rows, args, ckpt, curve_path, t0)
     remaining = (args.iterations - model.n_updates_done) * n_steps * args.n_envs
@@ -171,8 +186,9 @@ def main(argv=None) -> int:
         expert = model.expert_config.get("class") if fine_tuned and isinstance(model.expert_config, dict) else args.expert
         res["config"].update(eval_wall_s=round(time.time() - t_eval, 1), name=args.name, guidance=model.guidance_mode,
                              updates=model.n_updates_done, timesteps=int(model.num_timesteps), expert=expert,
-                             log_std_init=None if fine_tuned else args.log_std_init,
+                             log_std_init=None if fine_tuned or sigma_schedule else (args.log_std_init or 0.0),
                              her_minibatches=model.her_minibatches, grad_clip=model.grad_clip,
+                             sigma_schedule=getattr(model, "sigma_schedule", None),
                              trained_with_shield=model.shield is not None,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))

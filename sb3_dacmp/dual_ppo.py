@@ -66,6 +66,21 @@ def _make_shield(shield):
     raise ValueError(f"shield must be None, True, a dict of ClearanceShield keywords or a ClearanceShield, got {shield!r}")
 
 
+def _check_sigma_schedule(schedule) -> Optional[Dict[str, Any]]:
+    """None, or ``schedule`` as ``{"start": float, "end": float, "updates": int}`` after checking it."""
+    if schedule is None:
+        return None
+    if not isinstance(schedule, dict) or set(schedule) != {"start", "end", "updates"}:
+        raise ValueError(f"sigma_schedule must be None or a dict with exactly the keys start, end, updates, got {schedule!r}")
+    start, end, updates = schedule["start"], schedule["end"], schedule["updates"]
+    for name, v in (("start", start), ("end", end)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (np.isfinite(v) and v > 0):
+            raise ValueError(f"sigma_schedule[{name!r}] must be a finite number > 0, got {v!r}")
+    if isinstance(updates, bool) or not isinstance(updates, (int, np.integer)) or updates < 1:
+        raise ValueError(f"sigma_schedule['updates'] must be an integer >= 1, got {updates!r}")
+    return {"start": float(start), "end": float(end), "updates": int(updates)}
+
+
 class DualPPO(OnPolicyAlgorithm):
     """Dual-agent PPO with TESG prior guidance (see module docstring).
 
@@ -114,6 +129,12 @@ class DualPPO(OnPolicyAlgorithm):
         what is stored and trained on (its log-probability recomputed, as for TESG's expert
         actions; linear blending keeps training on the agent's own output). Saved with the model;
         evaluation applies it too unless told not to.
+    :param sigma_schedule: None (default, SB3 and the paper): each agent's action σ (SB3's
+        state-independent log-std) is a learned parameter. ``{"start": s0, "end": s1, "updates":
+        N}``: σ is not learned; before update k (0-based) every agent's σ is set to
+        s0 (s1/s0)^(min(k, N)/N) — log-linear from s0 to s1 over N updates, then constant. Beyond
+        the paper: a learned σ falls about 0.01 per update, while a trained policy's episodes
+        meet the success thresholds only below σ ≈ 0.05 (``benchmarks/noise_success.py``)
     """
 
     policy_aliases = {"DualAgentPolicy": DualAgentPolicy}
@@ -148,6 +169,7 @@ class DualPPO(OnPolicyAlgorithm):
         grad_clip: str = "joint",
         gradient_steps: Optional[int] = None,
         shield: Any = None,
+        sigma_schedule: Optional[Dict[str, Any]] = None,
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -235,6 +257,10 @@ class DualPPO(OnPolicyAlgorithm):
             self.expert_config = expert
             self._expert_instance = None
         self.shield = _make_shield(shield)
+        self.sigma_schedule = _check_sigma_schedule(sigma_schedule)
+        if self.sigma_schedule is not None and "log_std_init" in (policy_kwargs or {}):
+            raise ValueError("sigma_schedule sets every agent's σ from the first update on, so policy_kwargs['log_std_init'] "
+                             "would have no effect: give one of them")
         if self.shield is not None and self.env is not None and "manipulator" not in self.action_space.spaces:
             raise ValueError(f"shield filters the 'manipulator' agent's joint rates; this env's agents are {list(self.action_space.spaces)}")
         self.n_updates_done = 0  # k of Eq. (24): completed updates
@@ -265,6 +291,12 @@ class DualPPO(OnPolicyAlgorithm):
             **self.policy_kwargs,
         ).to(self.device)
         self.agents = self.policy.agents
+        if getattr(self, "sigma_schedule", None) is not None:
+            for policy in self.policy.policies.values():
+                if not hasattr(policy, "log_std"):
+                    raise ValueError("sigma_schedule needs agents with a state-independent Gaussian log-std (SB3's DiagGaussian)")
+                policy.log_std.requires_grad_(False)  # set by the schedule, not learned (Adam skips it)
+            self._apply_sigma_schedule(self.n_updates_done)
         self.rollout_buffer = {
             a: RolloutBuffer(
                 self.n_steps, self.observation_space[a], self.action_space[a], device=self.device,
@@ -451,8 +483,24 @@ class DualPPO(OnPolicyAlgorithm):
         for i in indices:
             self.expert.reset(int(i), infos[i])
 
+    def sigma_at(self, k: int) -> Optional[float]:
+        """The scheduled σ before update ``k`` (None without a ``sigma_schedule``)."""
+        sched = getattr(self, "sigma_schedule", None)
+        if sched is None:
+            return None
+        frac = min(k, sched["updates"]) / sched["updates"]
+        return float(sched["start"] * (sched["end"] / sched["start"]) ** frac)
+
+    def _apply_sigma_schedule(self, k: int) -> None:
+        sigma = self.sigma_at(k)
+        if sigma is not None:
+            with th.no_grad():
+                for policy in self.policy.policies.values():
+                    policy.log_std.fill_(float(np.log(sigma)))
+
     def collect_rollouts(self, env: VecEnv, callback: BaseCallback, rollout_buffer, n_rollout_steps: int) -> bool:
         assert self._last_obs is not None, "No previous observation was provided"
+        self._apply_sigma_schedule(self.n_updates_done)  # the rollout and its update use one σ
         self.policy.set_training_mode(False)
         for buf in rollout_buffer.values():
             buf.reset()

@@ -54,3 +54,15 @@ def test_noise_diagnostic_refuses_bad_sigmas(sigmas, capsys):
     with pytest.raises(SystemExit):
         noise_success.main(["--sigmas", sigmas])
     assert "--sigmas" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--sigma-schedule", "1,0.05"], "START,END,UPDATES"),
+    (["--sigma-schedule", "1,0.05,x"], "START,END,UPDATES"),
+    (["--sigma-schedule", "1,0.05,150", "--log-std-init", "-1"], "drop --log-std-init"),
+    (["--sigma-schedule", "1,0.05,150", "--from-model", "m.zip"], "run from scratch"),
+])
+def test_learning_cli_refuses_bad_sigma_schedules(argv, match, capsys):
+    with pytest.raises(SystemExit):
+        learning.main(["--name", "x", *argv])
+    assert match in capsys.readouterr().err

@@ -399,3 +399,63 @@ def test_unknown_env_runs_unguided_with_one_warning_and_bad_guidance_is_named_fi
     assert model.guidance_mode == "none" and model.expert is None
     with pytest.raises(ValueError, match="guidance must be one of"):
         DualPPO("DualAgentPolicy", venv, guidance="foo", batch_size=10**9)
+
+
+class _SigmaLog(BaseCallback):
+    """Each rollout's σ per agent, read while the rollout is collected."""
+
+    def __init__(self):
+        super().__init__()
+        self.sigmas = []
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.model.n_steps == 1:
+            self.sigmas.append({a: p.log_std.exp().detach().clone() for a, p in self.model.policy.policies.items()})
+        return True
+
+
+def test_sigma_schedule_sets_sigma_log_linearly_per_update_and_does_not_learn_it(tmp_path):
+    sched = {"start": 0.5, "end": 0.02, "updates": 2}
+    venv = SpaceManipulatorVecEnv(2)
+    model = DualPPO("DualAgentPolicy", venv, n_steps=8, batch_size=8, n_epochs=2, guidance="none", her_updates=0, seed=0,
+                    sigma_schedule=sched)
+    assert model.sigma_at(0) == pytest.approx(0.5)
+    assert model.sigma_at(1) == pytest.approx(0.1)  # the geometric midpoint of 0.5 and 0.02
+    assert model.sigma_at(2) == pytest.approx(0.02) and model.sigma_at(7) == pytest.approx(0.02)
+    weights = {a: [q.detach().clone() for q in p.mlp_extractor.parameters()] for a, p in model.policy.policies.items()}
+    log = _SigmaLog()
+    model.learn(3 * 16, callback=log)
+    assert len(log.sigmas) == 3
+    for k, sig in enumerate(log.sigmas):
+        for agent, s in sig.items():
+            assert th.allclose(s, th.full_like(s, model.sigma_at(k)), rtol=1e-6), (k, agent)
+    for agent, policy in model.policy.policies.items():
+        assert not policy.log_std.requires_grad
+        assert any(not th.equal(a, b) for a, b in zip(weights[agent], policy.mlp_extractor.parameters()))  # the rest learns
+    model.save(tmp_path / "m.zip")
+    loaded = DualPPO.load(tmp_path / "m.zip", env=SpaceManipulatorVecEnv(2), device="cpu")
+    assert loaded.sigma_schedule == sched and loaded.n_updates_done == 3
+    assert all(not p.log_std.requires_grad for p in loaded.policy.policies.values())
+    log2 = _SigmaLog()
+    loaded.learn(16, callback=log2, reset_num_timesteps=False)
+    assert all(th.allclose(s, th.full_like(s, 0.02), rtol=1e-6) for s in log2.sigmas[0].values())
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"start": 0.5, "end": 0.02}, "exactly the keys"),
+    ({"start": 0.5, "end": 0.02, "updates": 10, "agents": ["base"]}, "exactly the keys"),
+    ([0.5, 0.02, 10], "exactly the keys"),
+    ({"start": 0.0, "end": 0.02, "updates": 10}, r"\['start'\] must be a finite number > 0"),
+    ({"start": 0.5, "end": float("nan"), "updates": 10}, r"\['end'\] must be a finite number > 0"),
+    ({"start": 0.5, "end": 0.02, "updates": 0}, r"\['updates'\] must be an integer >= 1"),
+    ({"start": 0.5, "end": 0.02, "updates": 2.5}, r"\['updates'\] must be an integer >= 1"),
+])
+def test_sigma_schedule_refuses_bad_values(bad, match):
+    with pytest.raises(ValueError, match=match):
+        DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, guidance="none", sigma_schedule=bad)
+
+
+def test_sigma_schedule_refuses_log_std_init_it_would_override():
+    with pytest.raises(ValueError, match="log_std_init"):
+        DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, guidance="none",
+                sigma_schedule={"start": 0.5, "end": 0.02, "updates": 2}, policy_kwargs={"log_std_init": -1.0})
