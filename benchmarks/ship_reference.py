@@ -21,7 +21,7 @@ from sb3_dacmp.reference import MODELS_DIR, REFERENCE_NAME
 
 SUMMARY = ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate", "episodes")
 HYPER = ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range", "guidance_mode", "k_g", "her_updates",
-         "her_minibatches", "grad_clip", "seed", "policy_kwargs")
+         "her_minibatches", "grad_clip", "sigma_schedule", "seed", "policy_kwargs")
 
 
 def main(argv=None) -> int:
