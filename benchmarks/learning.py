@@ -20,7 +20,6 @@ import math
 import time
 from pathlib import Path
 
-import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
@@ -86,11 +85,8 @@ def reset_sigma(model: DualPPO, sigma: float) -> None:
     Adam's moment estimates of log σ belong to the old value, so they are dropped for that
     parameter alone; every other parameter keeps its optimiser state.
     """
-    if not (sigma > 0 and math.isfinite(sigma)):
-        raise ValueError(f"sigma must be a finite value > 0, got {sigma!r}")
+    model.set_sigma(sigma)
     for policy in model.policy.policies.values():
-        with th.no_grad():
-            policy.log_std.fill_(math.log(sigma))
         policy.optimizer.state.pop(policy.log_std, None)
 
 

@@ -56,9 +56,7 @@ def main(argv=None) -> int:
     record("deterministic", evaluate_model(model, args.episodes, deterministic=True, **kw))
     record("trained σ", evaluate_model(model, args.episodes, deterministic=False, **kw))
     for s in sigmas:
-        with th.no_grad():
-            for a in names:
-                model.policy.policies[a].log_std.fill_(math.log(s))
+        model.set_sigma(s, names)
         record(f"σ = {s:g}", evaluate_model(model, args.episodes, deterministic=False, **kw))
         with th.no_grad():
             for a, v in trained.items():

@@ -491,12 +491,18 @@ class DualPPO(OnPolicyAlgorithm):
         frac = min(k, sched["updates"]) / sched["updates"]
         return float(sched["start"] * (sched["end"] / sched["start"]) ** frac)
 
+    def set_sigma(self, sigma: float, agents: Optional[Sequence[str]] = None) -> None:
+        """Set the action σ (all joints) of ``agents`` (default: every agent) to ``sigma``."""
+        if not (sigma > 0 and np.isfinite(sigma)):
+            raise ValueError(f"sigma must be a finite value > 0, got {sigma!r}")
+        with th.no_grad():
+            for agent in (self.agents if agents is None else agents):
+                self.policy.policies[agent].log_std.fill_(float(np.log(sigma)))
+
     def _apply_sigma_schedule(self, k: int) -> None:
         sigma = self.sigma_at(k)
         if sigma is not None:
-            with th.no_grad():
-                for policy in self.policy.policies.values():
-                    policy.log_std.fill_(float(np.log(sigma)))
+            self.set_sigma(sigma)
 
     def collect_rollouts(self, env: VecEnv, callback: BaseCallback, rollout_buffer, n_rollout_steps: int) -> bool:
         assert self._last_obs is not None, "No previous observation was provided"
