@@ -118,8 +118,12 @@ def main(argv=None) -> int:
     parser.add_argument("--sigma-schedule", default=None, metavar="START,END,UPDATES",
                         help="DualPPO sigma_schedule: σ not learned but set log-linearly from START to END over UPDATES "
                              "updates (then constant); default: learned σ")
+    parser.add_argument("--reward-scaling", action="store_true",
+                        help="DualPPO reward_scaling=True: each agent's rewards divided by its running return std")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
+    if args.reward_scaling and args.from_model is not None:
+        parser.error("--reward-scaling applies to a run from scratch; a fine-tuning run keeps its model's setting")
     sigma_schedule = None
     if args.sigma_schedule is not None:
         try:
@@ -169,7 +173,7 @@ def main(argv=None) -> int:
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
                         policy_kwargs={} if sigma_schedule else {"log_std_init": args.log_std_init or 0.0}, shield=True if args.shield else None,
-                        sigma_schedule=sigma_schedule)
+                        sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling)
     t0 = time.time()
     cb = CurveCallback(rows, args, ckpt, curve_path, t0)
     remaining = (args.iterations - model.n_updates_done) * n_steps * args.n_envs
@@ -185,6 +189,7 @@ def main(argv=None) -> int:
                              log_std_init=None if fine_tuned or sigma_schedule else (args.log_std_init or 0.0),
                              her_minibatches=model.her_minibatches, grad_clip=model.grad_clip,
                              sigma_schedule=getattr(model, "sigma_schedule", None),
+                             reward_scaling=getattr(model, "reward_scaling", False),
                              trained_with_shield=model.shield is not None,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))

@@ -68,10 +68,12 @@ class HindsightRecorder:
         return out
 
 
-def hindsight_samples(episodes, policy, agent: str, gamma: float, gae_lambda: float, device) -> Optional[Dict[str, Any]]:
+def hindsight_samples(episodes, policy, agent: str, gamma: float, gae_lambda: float, device,
+                      reward_scale: float = 1.0) -> Optional[Dict[str, Any]]:
     """PPO samples of relabelled episodes: normalised observations, actions, values and
     log-probabilities under the current policy, GAE advantages and returns (a timeout
-    bootstraps from the agent's critic), with the keys of SB3's ``RolloutBufferSamples``."""
+    bootstraps from the agent's critic), with the keys of SB3's ``RolloutBufferSamples``.
+    Rewards are divided by ``reward_scale`` (DualPPO's ``reward_scaling``: the real rollout's)."""
     if not episodes:
         return None
     lengths = [len(e[1]) for e in episodes]
@@ -86,7 +88,7 @@ def hindsight_samples(episodes, policy, agent: str, gamma: float, gae_lambda: fl
         v = values_all[offset : offset + n + 1]
         offset += n + 1
         next_v = np.r_[v[1:n], v[n] if truncated else 0.0]
-        delta = rewards.astype(np.float64) + gamma * next_v - v[:n]
+        delta = rewards.astype(np.float64) / reward_scale + gamma * next_v - v[:n]
         adv, acc = np.zeros(n), 0.0
         for t in range(n - 1, -1, -1):
             acc = delta[t] + gamma * gae_lambda * acc

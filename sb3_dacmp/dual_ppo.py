@@ -27,6 +27,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.type_aliases import GymEnv, RolloutBufferSamples, Schedule
 from stable_baselines3.common.utils import FloatSchedule, explained_variance, safe_mean
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, is_vecenv_wrapped, unwrap_vec_normalize
@@ -135,6 +136,13 @@ class DualPPO(OnPolicyAlgorithm):
         s0 (s1/s0)^(min(k, N)/N) — log-linear from s0 to s1 over N updates, then constant. Beyond
         the paper: a learned σ falls about 0.01 per update, while a trained policy's episodes
         meet the success thresholds only below σ ≈ 0.05 (``benchmarks/noise_success.py``)
+    :param reward_scaling: False (default, the paper's text) or True: each agent's rewards are
+        divided by the running standard deviation of its discounted return (the predecessor's
+        "reward scaling", the same statistic as SB3's ``VecNormalize(norm_reward=True)`` keeps;
+        no mean is subtracted, nothing is clipped), so that every critic fits targets of about
+        unit scale whatever its reward's magnitude. The statistic is updated with the raw
+        rewards of each rollout, then that rollout's rewards — real and relabelled alike — are
+        divided by the one scale it gives, before GAE; saved and resumed with the model
     """
 
     policy_aliases = {"DualAgentPolicy": DualAgentPolicy}
@@ -170,6 +178,7 @@ class DualPPO(OnPolicyAlgorithm):
         gradient_steps: Optional[int] = None,
         shield: Any = None,
         sigma_schedule: Optional[Dict[str, Any]] = None,
+        reward_scaling: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -257,6 +266,11 @@ class DualPPO(OnPolicyAlgorithm):
             self.expert_config = expert
             self._expert_instance = None
         self.shield = _make_shield(shield)
+        if not isinstance(reward_scaling, (bool, np.bool_)):
+            raise ValueError(f"reward_scaling must be True or False, got {reward_scaling!r}")
+        self.reward_scaling = bool(reward_scaling)
+        self.reward_rms: Optional[Dict[str, RunningMeanStd]] = None  # per agent, built in _setup_model
+        self._running_returns: Optional[Dict[str, np.ndarray]] = None
         self.sigma_schedule = _check_sigma_schedule(sigma_schedule)
         if self.sigma_schedule is not None and "log_std_init" in (policy_kwargs or {}):
             raise ValueError("sigma_schedule sets every agent's σ from the first update on, so policy_kwargs['log_std_init'] "
@@ -331,6 +345,26 @@ class DualPPO(OnPolicyAlgorithm):
         self._expert_infos: Optional[List[Dict[str, Any]]] = None
         self.relabeller = self._make_relabeller()
         self._her_data: Optional[Dict[str, th.Tensor]] = None
+        if getattr(self, "reward_scaling", False) and getattr(self, "reward_rms", None) is None:  # load() brings the saved ones
+            self.reward_rms = {a: RunningMeanStd(shape=()) for a in self.agents}
+
+    def reward_scale(self, agent: str) -> float:
+        """The divisor of ``agent``'s rewards (1.0 without ``reward_scaling``): the running std of
+        its discounted return."""
+        if not getattr(self, "reward_scaling", False):
+            return 1.0
+        return float(np.sqrt(self.reward_rms[agent].var + 1e-8))
+
+    def _track_returns(self, rewards: Dict[str, np.ndarray], dones: np.ndarray) -> None:
+        """Update each agent's running return statistic with one step of raw rewards (as
+        VecNormalize does: R <- gamma R + r, the statistic updated, R zeroed at episode ends)."""
+        if self._running_returns is None or len(next(iter(self._running_returns.values()))) != self.n_envs:
+            self._running_returns = {a: np.zeros(self.n_envs) for a in self.agents}
+        for a in self.agents:
+            ret = self._running_returns[a] * self.gamma + rewards[a]
+            self.reward_rms[a].update(ret)
+            ret[dones] = 0.0
+            self._running_returns[a] = ret
 
     def _make_relabeller(self):
         arg = self._relabeller_arg
@@ -528,6 +562,8 @@ class DualPPO(OnPolicyAlgorithm):
         self._her_data = None
         expert_share, episodes, terms = [], [], {}
         shield_acted = 0
+        scaling = getattr(self, "reward_scaling", False)
+        boot = {a: np.zeros((n_rollout_steps, self.n_envs), np.float32) for a in self.agents} if scaling else None
         timer = {"inference": 0.0, "expert": 0.0, "env": 0.0}
         n_steps = 0
         while n_steps < n_rollout_steps:
@@ -578,6 +614,8 @@ class DualPPO(OnPolicyAlgorithm):
             n_steps += 1
 
             rewards = {a: np.array([info["rewards"][a] for info in infos], dtype=np.float32) for a in self.agents}
+            if scaling:
+                self._track_returns(rewards, dones)
             for info in infos:
                 for a, tt in info.get("reward_terms", {}).items():
                     for name, v in tt.items():
@@ -591,7 +629,11 @@ class DualPPO(OnPolicyAlgorithm):
                     term = self.policy.agent_obs({a: np.asarray(info["terminal_observation"][a])[None] for a in self.agents})
                     with th.no_grad():
                         for a in self.agents:
-                            rewards[a][i] += self.gamma * float(self.policy.predict_values(a, term[a])[0, 0])
+                            v_term = self.gamma * float(self.policy.predict_values(a, term[a])[0, 0])
+                            if scaling:  # the critic's units: added after the raw reward is scaled
+                                boot[a][n_steps - 1, i] += v_term
+                            else:
+                                rewards[a][i] += v_term
             # TESG trains on the executed action (the agent's or the expert's, Eq. 23); linear
             # blending (Eq. 22) executes the blend but trains the agent on its own output a_theta.
             stored = actions if self.guidance_mode == "linear" else executed
@@ -610,6 +652,12 @@ class DualPPO(OnPolicyAlgorithm):
                     self._reset_expert(done_idx, self._expert_infos)
                     timer["expert"] += time.perf_counter() - t3
 
+        scales = {a: self.reward_scale(a) for a in self.agents}
+        if scaling:  # one scale per rollout, from the statistic that now includes it
+            for a in self.agents:
+                buf = rollout_buffer[a]
+                buf.rewards[:] = (buf.rewards / scales[a] + boot[a]).astype(np.float32)
+                self.logger.record(f"train/{a}/reward_scale", scales[a])
         with th.no_grad():
             last = self.policy.agent_obs(new_obs)
             for a in self.agents:
@@ -618,7 +666,8 @@ class DualPPO(OnPolicyAlgorithm):
             t4 = time.perf_counter()
             agent = self.relabeller.agent
             replays = record.relabelled_episodes(rollout_buffer[agent].actions)
-            self._her_data = hindsight_samples(replays, self.policy, agent, self.gamma, self.gae_lambda, self.device)
+            self._her_data = hindsight_samples(replays, self.policy, agent, self.gamma, self.gae_lambda, self.device,
+                                               reward_scale=scales[agent])
             timer["relabel"] = time.perf_counter() - t4
         her = self._her_data or {"episodes": 0, "actions": ()}
         # the latest rollout's guidance and episode statistics, also after the logger has dumped them

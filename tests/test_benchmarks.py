@@ -61,8 +61,9 @@ def test_noise_diagnostic_refuses_bad_sigmas(sigmas, capsys):
     (["--sigma-schedule", "1,0.05,x"], "START,END,UPDATES"),
     (["--sigma-schedule", "1,0.05,150", "--log-std-init", "-1"], "drop --log-std-init"),
     (["--sigma-schedule", "1,0.05,150", "--from-model", "m.zip"], "run from scratch"),
+    (["--reward-scaling", "--from-model", "m.zip"], "--reward-scaling applies to a run from scratch"),
 ])
-def test_learning_cli_refuses_bad_sigma_schedules(argv, match, capsys):
+def test_learning_cli_refuses_bad_sigma_schedules_and_fine_tuning_options(argv, match, capsys):
     with pytest.raises(SystemExit):
         learning.main(["--name", "x", *argv])
     assert match in capsys.readouterr().err

@@ -459,3 +459,71 @@ def test_sigma_schedule_refuses_log_std_init_it_would_override():
     with pytest.raises(ValueError, match="log_std_init"):
         DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, guidance="none",
                 sigma_schedule={"start": 0.5, "end": 0.02, "updates": 2}, policy_kwargs={"log_std_init": -1.0})
+
+
+class _StepLog(BaseCallback):
+    """Each rollout step's raw per-agent rewards, done flags and, at episode ends, the critics'
+    values of the terminal observation (taken here, under the observation normaliser of that step)."""
+
+    def __init__(self):
+        super().__init__()
+        self.steps = []
+
+    def _on_step(self):
+        infos, dones = self.locals["infos"], self.locals["dones"]
+        agents = ("manipulator", "base")
+        term_values = {}
+        for i in np.flatnonzero(dones):
+            obs = self.model.policy.agent_obs({b: np.asarray(infos[i]["terminal_observation"][b])[None] for b in agents})
+            with th.no_grad():
+                term_values[i] = {a: float(self.model.policy.predict_values(a, obs[a])[0, 0]) for a in agents}
+        self.steps.append(({a: np.array([i["rewards"][a] for i in infos]) for a in agents}, np.array(dones), term_values))
+        return True
+
+
+def test_reward_scaling_divides_each_agents_rewards_by_its_running_return_std():
+    """The buffer holds raw reward / std(discounted return) + the timeout bootstrap in critic
+    units, the std recomputed here from the logged raw rewards, each agent its own."""
+    model = make_model(n_envs=2, n_steps=25, guidance="none", her_updates=0, reward_scaling=True)
+    log = _StepLog()
+    _, callback = model._setup_learn(50, callback=log)
+    assert model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=25)
+    assert len(log.steps) == 25 and sum(d.sum() for _, d, _ in log.steps) == 4  # 10-step episodes: two timeouts per env
+    scales = {}
+    for a in ("manipulator", "base"):
+        ret, seen = np.zeros(2), []
+        for r, d, _ in log.steps:
+            ret = model.gamma * ret + r[a]
+            seen.append(ret.copy())
+            ret[d] = 0.0
+        scales[a] = np.std(np.concatenate(seen))
+        assert model.reward_scale(a) == pytest.approx(scales[a], rel=1e-4)  # (SB3's statistic has a 1e-4 prior count)
+        expected = np.stack([r[a] for r, _, _ in log.steps]) / model.reward_scale(a)
+        for t, (_, _, term_values) in enumerate(log.steps):
+            for i, v in term_values.items():
+                expected[t, i] += model.gamma * v[a]
+        np.testing.assert_allclose(model.rollout_buffer[a].rewards, expected, rtol=1e-5, atol=1e-6)
+    assert abs(np.log(scales["manipulator"] / scales["base"])) > 0.1  # two statistics, not one shared
+
+
+def test_reward_scaling_applies_the_rollouts_scale_to_relabelled_episodes():
+    from sb3_dacmp.buffers import hindsight_samples
+
+    model = make_model(n_envs=2, guidance="none")
+    rng = np.random.default_rng(0)
+    episodes = [(rng.normal(size=(n + 1, 41)).astype(np.float32), rng.normal(size=n), rng.uniform(-1, 1, (n, 6)), trunc)
+                for n, trunc in ((5, True), (3, False))]
+    scaled = hindsight_samples(episodes, model.policy, "manipulator", 0.96, 0.95, "cpu", reward_scale=4.0)
+    by_hand = [(o, r / 4.0, act, tr) for o, r, act, tr in episodes]
+    plain = hindsight_samples(by_hand, model.policy, "manipulator", 0.96, 0.95, "cpu")
+    th.testing.assert_close(scaled["advantages"], plain["advantages"])
+    th.testing.assert_close(scaled["returns"], plain["returns"])
+    unscaled = hindsight_samples(episodes, model.policy, "manipulator", 0.96, 0.95, "cpu")
+    assert not th.allclose(unscaled["returns"], scaled["returns"])
+
+
+def test_reward_scaling_is_validated_and_off_by_default():
+    model = make_model(n_envs=2, guidance="none")
+    assert model.reward_scaling is False and model.reward_scale("manipulator") == 1.0
+    with pytest.raises(ValueError, match="reward_scaling must be True or False"):
+        make_model(n_envs=2, guidance="none", reward_scaling="return_std")

@@ -42,11 +42,11 @@ def expert(n):
 N_ENVS, N_STEPS = 4, 30  # 30 steps per rollout, 50-step episodes: every save falls mid-episode
 
 
-def make(seed=3):
+def make(seed=3, **kw):
     venv = SpaceManipulatorVecEnv(N_ENVS)
     venv.seed(seed)
     return DualPPO("DualAgentPolicy", venv, n_steps=N_STEPS, batch_size=40, n_epochs=2, expert=expert(N_ENVS), k_g=4,
-                   her_updates=4, policy_kwargs=dict(net_arch=[16, 16]), seed=seed)
+                   her_updates=4, policy_kwargs=dict(net_arch=[16, 16]), seed=seed, **kw)
 
 
 def _assert_same(a, b):
@@ -61,11 +61,12 @@ def _assert_same(a, b):
                 th.testing.assert_close(s1[key][name], s2[key][name], rtol=0, atol=0)
 
 
-def test_resumed_run_continues_exactly(tmp_path):
+@pytest.mark.parametrize("reward_scaling", [False, True])
+def test_resumed_run_continues_exactly(tmp_path, reward_scaling):
     c = N_ENVS * N_STEPS
-    straight = make()
+    straight = make(reward_scaling=reward_scaling)
     straight.learn(4 * c)  # the 4th rollout (steps 90-120) finishes the second episodes
-    first = make()
+    first = make(reward_scaling=reward_scaling)
     first.learn(c)
     assert first.guidance.active(first.n_updates_done) and first.relabeller is not None
     first.save(tmp_path / "ckpt")
@@ -74,6 +75,10 @@ def test_resumed_run_continues_exactly(tmp_path):
     assert resumed.n_updates_done == straight.n_updates_done == 4
     assert resumed.num_timesteps == straight.num_timesteps
     _assert_same(straight, resumed)
+    if reward_scaling:  # the return statistics and the returns in flight continued too
+        for a in straight.agents:
+            assert resumed.reward_rms[a].var == straight.reward_rms[a].var and resumed.reward_rms[a].count == straight.reward_rms[a].count
+            np.testing.assert_array_equal(resumed._running_returns[a], straight._running_returns[a])
     # the guidance draws continued (the generator's state matches the uninterrupted run's)
     assert resumed._guidance_rng.bit_generator.state == straight._guidance_rng.bit_generator.state
     # the rollout statistics of the last update match too (same episodes, same expert share)
