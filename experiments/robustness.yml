@@ -10,6 +10,7 @@
 # are chosen here. "paper" holds the ASR the paper states at a value (text of section 4.4).
 # Every sweep starts at its nominal value 0 (for the wheels: capacity 3 N m s, wheels empty).
 name: robustness
+paper_nominal: 0.908  # DACMP's ASR in Table 2, taken as the nominal of the paper's robustness curves (their triangle)
 episodes: 200
 seed: 0
 out: benchmarks/results/sweeps

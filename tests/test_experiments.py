@@ -198,3 +198,35 @@ def test_the_committed_robustness_suite_names_real_scenarios_with_a_nominal_poin
     assert _check_subject("reference", None) == str(reference_model_path().resolve())
     with pytest.raises(ValueError, match="no such file"):
         _check_subject("nowhere.zip", None)
+
+
+def test_compare_puts_subjects_side_by_side_relative_to_their_own_nominal(tmp_path):
+    import json
+
+    from sb3_dacmp.experiments.sweep import compare_sweeps
+
+    suite = tmp_path / "suite.yml"
+    suite.write_text("paper_nominal: 0.8\nsweeps:\n"
+                     "  target_spin: {values: [0, 0.2], paper: {0.2: 0.6}}\n"
+                     "  base_mass_variation: {values: [-0.5, 0], paper: {-0.5: about 0.7}}\n")
+
+    def rep(asrs, values):
+        pts = [{"value": v, "ASR": a, "SSR": a, "APE": 0.01, "AOE": 0.05, "ABAE": 0.03, "collision_rate": 0.0} for v, a in zip(values, asrs)]
+        return json.dumps({"label": "x", "scenario": "s", "episodes": 10, "points": pts})
+    (tmp_path / "dacmp_target_spin.json").write_text(rep([0.5, 0.25], [0.0, 0.2]))
+    (tmp_path / "rrt_pid_target_spin.json").write_text(rep([0.4, 0.36], [0.0, 0.2]))
+    (tmp_path / "dacmp_base_mass_variation.json").write_text(rep([0.3, 0.6], [-0.5, 0.0]))
+    res = compare_sweeps(suite, ["dacmp", "rrt_pid"], str(tmp_path))
+    md = (tmp_path / "compare.md").read_text()
+    assert "| target_spin | 0.2 | 0.6 | 0.75 | 0.250 | 0.50 | 0.360 | 0.90 |" in md  # 0.6/0.8, 0.25/0.5, 0.36/0.4
+    assert "| base_mass_variation | -0.5 | about 0.7 |  | 0.300 | 0.50 | not run |  |" in md  # a text read-off has no ratio
+    assert res["missing"] == ["rrt_pid_base_mass_variation"] and "Not on file: rrt_pid_base_mass_variation" in md
+    assert (tmp_path / "compare.png").stat().st_size > 0
+    (tmp_path / "rrt_pid_target_spin.json").write_text(rep([0.4, 0.36], [0.0, 0.1]))
+    with pytest.raises(ValueError, match="not the suite's"):
+        compare_sweeps(suite, ["rrt_pid"], str(tmp_path))
+    with pytest.raises(ValueError, match="no sweep of"):
+        compare_sweeps(suite, ["gjm_pid"], str(tmp_path))
+    suite.write_text("paper_nominal: 90.8\nsweeps:\n  target_spin: {values: [0]}\n")
+    with pytest.raises(ValueError, match="paper_nominal must be an ASR"):
+        compare_sweeps(suite, ["dacmp"], str(tmp_path))

@@ -1,7 +1,8 @@
 """``python -m sb3_dacmp.experiments run GRID [--results DIR] [--address ADDR] [--num-cpus N] [--only M ...]``,
 ``python -m sb3_dacmp.experiments report DIR [--out DIR]`` and
 ``python -m sb3_dacmp.experiments sweep (--model M | --expert rrt) --scenario NAME --values 0,1,3`` and
-``python -m sb3_dacmp.experiments sweeps experiments/robustness.yml (--model reference | --expert rrt)``."""
+``python -m sb3_dacmp.experiments sweeps experiments/robustness.yml (--model reference | --expert rrt)`` and
+``python -m sb3_dacmp.experiments compare experiments/robustness.yml --labels LABEL [LABEL ...]``."""
 
 from __future__ import annotations
 
@@ -45,6 +46,11 @@ def main(argv=None) -> int:
     su.add_argument("--out", default=None, help="folder (default: the suite's 'out')")
     su.add_argument("--address", default=None)
     su.add_argument("--num-cpus", type=int, default=None)
+    co = sub.add_parser("compare", help="the sweeps of several models or baselines side by side (table and figure)")
+    co.add_argument("suite", help="suite file, e.g. experiments/robustness.yml")
+    co.add_argument("--labels", nargs="+", required=True, help="the subjects' file prefixes, e.g. ft_ref_control rrt_pid")
+    co.add_argument("--dir", default=None, help="folder of the sweep files (default: the suite's 'out')")
+    co.add_argument("--stem", default="compare", help="output file name without extension (default: compare)")
     args = parser.parse_args(argv)
     try:
         if args.command == "run":
@@ -81,6 +87,12 @@ def main(argv=None) -> int:
                                 args.address, args.num_cpus)
             for name, rep in summary["sweeps"].items():
                 print(f"{name}: " + ", ".join(f"{p['value']:g} -> ASR {p['ASR']:.3f}" for p in rep["points"]))
+        elif args.command == "compare":
+            from .sweep import compare_sweeps
+
+            res = compare_sweeps(args.suite, args.labels, args.dir, args.stem)
+            print(f"wrote {args.stem}.md and {args.stem}.png: {len(res['sweeps'])} sweeps"
+                  + (f"; not on file: {', '.join(res['missing'])}" if res["missing"] else ""))
         else:
             from .report import write_report
 

@@ -115,13 +115,15 @@ def run_sweep(scenario: str, values: Sequence[float], model: Optional[str] = Non
 
 
 # --- a suite of sweeps (experiments/robustness.yml) --------------------------------------------
-_SUITE_KEYS = {"name", "episodes", "seed", "out", "sweeps"}
+_SUITE_KEYS = {"name", "episodes", "seed", "out", "sweeps", "paper_nominal"}
 _SWEEP_KEYS = {"scenario", "values", "extra", "paper"}
 
 
 def load_suite(path) -> Dict[str, Any]:
-    """A suite file: ``episodes``, ``seed``, ``out`` and ``sweeps: {name: {scenario (default: the
-    name), values, extra, paper: {value: read-off ASR or text}}}``; unknown keys refused."""
+    """A suite file: ``episodes``, ``seed``, ``out``, ``paper_nominal`` (the paper's ASR without any
+    scenario, for the comparison's relative ASR; optional) and ``sweeps: {name: {scenario
+    (default: the name), values, extra, paper: {value: read-off ASR or text}}}``; unknown keys
+    refused."""
     import yaml
 
     path = Path(path)
@@ -145,8 +147,12 @@ def load_suite(path) -> Dict[str, Any]:
         sw.setdefault("extra", {})
         sw.setdefault("paper", {})
         sw["paper"] = {float(k): v for k, v in sw["paper"].items()}
+    nominal = data.get("paper_nominal")
+    if nominal is not None and (isinstance(nominal, bool) or not isinstance(nominal, (int, float)) or not 0 < nominal <= 1):
+        raise ValueError(f"suite {path}: paper_nominal must be an ASR in (0, 1], got {nominal!r}")
     return {"name": data.get("name", path.stem), "episodes": int(data.get("episodes", 1000)), "seed": int(data.get("seed", 0)),
-            "out": data.get("out", "benchmarks/results/sweeps"), "sweeps": sweeps}
+            "out": data.get("out", "benchmarks/results/sweeps"), "sweeps": sweeps,
+            "paper_nominal": None if nominal is None else float(nominal)}
 
 
 def run_suite(suite_path, model: Optional[str] = None, expert: Optional[str] = None, episodes: Optional[int] = None,
@@ -252,4 +258,105 @@ def plot_sweep(report: Dict[str, Any], path: Path) -> None:
                  fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --- several subjects side by side --------------------------------------------------------------
+def _nominal_asr(rep: Dict[str, Any]) -> Optional[float]:
+    pts = [p for p in rep["points"] if p["value"] == 0.0]
+    return pts[0]["ASR"] if pts else None
+
+
+def compare_sweeps(suite_path, labels: Sequence[str], folder: Optional[str] = None, stem: str = "compare") -> Dict[str, Any]:
+    """The suite's sweeps of several subjects (``labels``: the file prefixes ``sweeps`` wrote in
+    ``folder``) side by side: ``<stem>.md`` (per point each subject's ASR and its ASR relative to
+    its own nominal one, beside the paper's read-off ASR and, where the suite gives the paper's
+    nominal ASR, the paper's relative one) and ``<stem>.png`` (one panel per sweep: relative ASR
+    against the value, one line per subject, the paper's numeric read-offs as stars). The relative
+    ASR compares the shape of a curve when the nominal ASRs differ (the paper's DACMP starts at
+    0.908). A sweep no subject has on file is left out; a subject missing one sweep is named."""
+    suite = load_suite(suite_path)
+    folder = Path(folder or suite["out"])
+    if not labels:
+        raise ValueError("labels must name at least one subject (the prefix of its sweep files)")
+    reports: Dict[str, Dict[str, Dict[str, Any]]] = {}
+    missing = []
+    for name, sw in suite["sweeps"].items():
+        for label in labels:
+            f = folder / f"{label}_{name}.json"
+            if f.exists():
+                rep = json.loads(f.read_text())
+                if [p["value"] for p in rep["points"]] != sw["values"]:
+                    raise ValueError(f"{f}: its values {[p['value'] for p in rep['points']]} are not the suite's {sw['values']}")
+                reports.setdefault(name, {})[label] = rep
+            else:
+                missing.append(f"{label}_{name}")
+    if not reports:
+        raise ValueError(f"no sweep of {list(labels)} in {folder} (run `python -m sb3_dacmp.experiments sweeps {suite_path} ...` first)")
+    pn = suite["paper_nominal"]
+    rel = lambda asr, nom: f"{asr / nom:.2f}" if nom else "—"  # noqa: E731
+    head = "| sweep | value | paper ASR | paper ÷ nominal |" + "".join(f" {lb} ASR | {lb} ÷ nominal |" for lb in labels)
+    lines = [f"# Robustness sweeps side by side ({', '.join(labels)})", "",
+             "ASR at each point and ASR ÷ the subject's own nominal ASR (value 0)"
+             + (f"; the paper's nominal ASR is {pn:g} (Table 2)." if pn else "."), "",
+             head, "|" + "---|" * (4 + 2 * len(labels))]
+    for name, by_label in reports.items():
+        paper = suite["sweeps"][name]["paper"]
+        for v in suite["sweeps"][name]["values"]:
+            ref = paper.get(v)
+            cells = [name, f"{v:g}", "" if ref is None else str(ref),
+                     rel(ref, pn) if isinstance(ref, (int, float)) and pn else ""]
+            for label in labels:
+                rep = by_label.get(label)
+                if rep is None:
+                    cells += ["not run", ""]
+                    continue
+                asr = next(p["ASR"] for p in rep["points"] if p["value"] == v)
+                cells += [f"{asr:.3f}", rel(asr, _nominal_asr(rep))]
+            lines.append("| " + " | ".join(cells) + " |")
+    if missing:
+        lines += ["", "Not on file: " + ", ".join(missing)]
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    _plot_compare(reports, suite, labels, folder / f"{stem}.png")
+    return {"sweeps": reports, "missing": missing}
+
+
+def _plot_compare(reports, suite, labels, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(reports)
+    cols = min(4, len(names))
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 2.7 * rows), squeeze=False)
+    pn = suite["paper_nominal"]
+    for ax, name in zip(axes.flat, names):
+        for label in labels:
+            rep = reports[name].get(label)
+            nom = _nominal_asr(rep) if rep else None
+            if nom:
+                ax.plot([p["value"] for p in rep["points"]], [p["ASR"] / nom for p in rep["points"]], "-o", ms=3, label=label)
+        if pn:
+            pts = [(v, a / pn) for v, a in suite["sweeps"][name]["paper"].items() if isinstance(a, (int, float))]
+            if pts:
+                ax.plot(*zip(*pts), "k*", ms=9, label="paper (read off)")
+        ax.set_title(name, fontsize=8)
+        ax.set_ylim(0, 1.3)
+        ax.axhline(1.0, color="grey", lw=0.5, ls=":")
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    axes.flat[0].set_ylabel("ASR ÷ nominal ASR", fontsize=8)
+    handles, labs = [], []
+    for ax in axes.flat:
+        for h, lb in zip(*ax.get_legend_handles_labels()):
+            if lb not in labs:
+                handles.append(h)
+                labs.append(lb)
+    fig.legend(handles, labs, loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
     plt.close(fig)
