@@ -290,7 +290,8 @@ def compare_sweeps(suite_path, labels: Sequence[str], folder: Optional[str] = No
                     raise ValueError(f"{f}: its values {[p['value'] for p in rep['points']]} are not the suite's {sw['values']}")
                 reports.setdefault(name, {})[label] = rep
             else:
-                missing.append(f"{label}_{name}")
+                missing.append((label, name))
+    missing = [f"{label}_{name}" for label, name in missing if name in reports]  # a sweep no subject has is simply left out
     if not reports:
         raise ValueError(f"no sweep of {list(labels)} in {folder} (run `python -m sb3_dacmp.experiments sweeps {suite_path} ...` first)")
     pn = suite["paper_nominal"]
@@ -347,7 +348,8 @@ def _plot_compare(reports, suite, labels, path: Path) -> None:
         ax.set_ylim(0, 1.3)
         ax.axhline(1.0, color="grey", lw=0.5, ls=":")
         ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(names):]:
+    spare = list(axes.flat)[len(names):]
+    for ax in spare:
         ax.axis("off")
     axes.flat[0].set_ylabel("ASR ÷ nominal ASR", fontsize=8)
     handles, labs = [], []
@@ -356,7 +358,14 @@ def _plot_compare(reports, suite, labels, path: Path) -> None:
             if lb not in labs:
                 handles.append(h)
                 labs.append(lb)
-    fig.legend(handles, labs, loc="lower right", fontsize=8)
-    fig.tight_layout()
+    if spare:  # the legend in an empty panel, else inside a lone panel, else below the grid
+        spare[0].legend(handles, labs, loc="center", fontsize=8)
+        fig.tight_layout()
+    elif len(names) == 1:
+        axes.flat[0].legend(handles, labs, loc="lower left", fontsize=7)
+        fig.tight_layout()
+    else:
+        fig.tight_layout(rect=(0, 0.08, 1, 1))
+        fig.legend(handles, labs, loc="lower center", ncol=min(len(labs), 3), fontsize=8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
