@@ -725,6 +725,7 @@ class DualPPO(OnPolicyAlgorithm):
         # "separate": each parameter group (actor, critic) clipped on its own
         clip_sets = [g["params"] for g in opt.param_groups] if getattr(self, "grad_clip", "joint") == "separate" else [params]
         pg_losses, value_losses, entropy_losses, clip_fractions, kls = [], [], [], [], []
+        grad_norms = {g.get("name", str(k)): [] for k, g in enumerate(opt.param_groups)}  # before clipping
         data_all = next(buf.get(None))._asdict()  # the whole buffer, flattened
         extra = self._her_data if self.relabeller is not None and agent == self.relabeller.agent else None
         if extra is not None:
@@ -756,6 +757,11 @@ class DualPPO(OnPolicyAlgorithm):
                 loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
                 opt.zero_grad()
                 loss.backward()
+                with th.no_grad():
+                    for k, g in enumerate(opt.param_groups):
+                        norms = [th.linalg.vector_norm(q.grad) for q in g["params"] if q.grad is not None]
+                        if norms:
+                            grad_norms[g.get("name", str(k))].append(th.linalg.vector_norm(th.stack(norms)).item())
                 for group in clip_sets:
                     th.nn.utils.clip_grad_norm_(group, self.max_grad_norm)
                 opt.step()
@@ -777,6 +783,9 @@ class DualPPO(OnPolicyAlgorithm):
         self.logger.record(f"{p}/gradient_steps", self.timings[f"gradient_steps_{agent}"])
         self.logger.record(f"{p}/minibatch", self.timings[f"minibatch_{agent}"])
         self.logger.record(f"{p}/std", float(th.exp(self.policy.policies[agent].log_std).mean().item()))
+        for name, vals in grad_norms.items():  # e.g. train/base/actor_grad_norm: what the max_grad_norm clip acts on
+            if vals:
+                self.logger.record(f"{p}/{name}_grad_norm", float(np.mean(vals)))
 
     # ==========================================================================================
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):

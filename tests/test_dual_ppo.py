@@ -527,3 +527,15 @@ def test_reward_scaling_is_validated_and_off_by_default():
     assert model.reward_scaling is False and model.reward_scale("manipulator") == 1.0
     with pytest.raises(ValueError, match="reward_scaling must be True or False"):
         make_model(n_envs=2, guidance="none", reward_scaling="return_std")
+
+
+def test_gradient_norms_are_logged_per_agent_and_group_before_the_clip():
+    model = make_model(n_envs=2, guidance="none", her_updates=0, grad_clip="separate", max_grad_norm=1e-6)
+    _, callback = model._setup_learn(40, callback=None)
+    assert model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=20)
+    model.train()
+    logged = dict(model.logger.name_to_value)  # this update's values, before the logger dumps them
+    for agent in ("manipulator", "base"):
+        for group in ("actor", "critic"):
+            # after the clip each group's norm would be 1e-6; the logged one is the gradient's own
+            assert logged[f"train/{agent}/{group}_grad_norm"] > 1e-3, (agent, group)
