@@ -1,6 +1,8 @@
-"""The learning benchmark's fine-tuning options and the noise diagnostic's argument checks."""
+"""The learning benchmark's fine-tuning options, the noise diagnostic's argument checks, the failure classes and the probes."""
 
 import math
+
+import numpy as np
 
 import pytest
 import torch as th
@@ -67,3 +69,29 @@ def test_learning_cli_refuses_bad_sigma_schedules_and_fine_tuning_options(argv, 
     with pytest.raises(SystemExit):
         learning.main(["--name", "x", *argv])
     assert match in capsys.readouterr().err
+
+
+def test_failures_are_classed_by_the_final_window_means_over_their_thresholds():
+    from benchmarks.failures import classify
+
+    ok = {"success": 1.0, "ape": 0.01, "aoe": 0.02, "abae": 0.01, "collision": 0.0}
+    recs = [ok,
+            {**ok, "success": 0.0, "abae": 0.055},  # attitude only, within 20 %: near
+            {**ok, "success": 0.0, "aoe": 0.3, "abae": 0.2, "collision": 1.0},  # ori+att, far
+            {**ok, "success": 0.0, "ape": 0.05},  # every mean within (0.05 is not over 0.05): a step of the window failed
+            {**ok, "success": 0.0, "ape": 0.2, "aoe": 0.11, "abae": 0.051}]
+    c = classify(recs)
+    assert (c["episodes"], c["failures"], c["collided"], c["near"]) == (5, 4, 1, 1)
+    assert (c["att"], c["ori+att"], c["window"], c["pos+ori+att"]) == (1, 1, 1, 1)
+
+
+def test_base_rate_probe_r2_tells_a_recoverable_target_from_a_linear_fit_of_a_nonlinear_one():
+    from benchmarks.learner_probes import _r2
+
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-1, 1, (600, 2))
+    lin = np.c_[2 * x[:, 0] - x[:, 1], x[:, 1]]
+    sq = np.c_[x[:, 0] ** 2, x[:, 0] * x[:, 1]]  # no linear part: a linear fit explains ~nothing
+    assert np.all(_r2(x, lin, mlp=False) > 0.999)
+    assert np.all(_r2(x, sq, mlp=False) < 0.1)
+    assert np.all(_r2(x, sq, mlp=True) > 0.9)

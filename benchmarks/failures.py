@@ -1,0 +1,69 @@
+"""Why the episodes of an evaluation failed: ``python -m benchmarks.failures EVAL.json [EVAL.json ...]``.
+
+An episode succeeds when the position, orientation and bus-attitude thresholds (0.05 m, 0.1 rad,
+0.05 rad; section 4.1) hold on each of its final 10 steps. The per-episode APE, AOE and ABAE of an
+evaluation JSON (``python -m sb3_dacmp.evaluate ... --json``) are the means of the errors over
+those same 10 steps, so a failed episode can be told apart by which means lie above their
+thresholds: each failure falls in one class — the set of criteria whose mean is over (``att``,
+``ori``, ``pos`` and their combinations), or ``window`` when every mean is within its threshold
+and the episode failed only because some step of the window was not. ``near`` counts the
+failures whose every exceeded mean is within 20 % of its threshold (a small improvement of that
+criterion would turn them into successes). Collisions are counted among the failures too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+from typing import Dict, List, Sequence
+
+from envs.space_manipulator.task import DEFAULT_REWARD
+
+THRESHOLDS = {"pos": ("ape", DEFAULT_REWARD.eps_pos), "ori": ("aoe", DEFAULT_REWARD.eps_ori), "att": ("abae", DEFAULT_REWARD.eps_att)}
+CLASSES = ["+".join(c) for k in (1, 2, 3) for c in itertools.combinations(("pos", "ori", "att"), k)] + ["window"]
+
+
+def classify(records: Sequence[dict], near: float = 1.2) -> Dict[str, int]:
+    """Counts of the failures of ``records`` (per-episode dicts) by class; also ``episodes``,
+    ``failures``, ``near`` and ``collided`` (failures that touched the bus)."""
+    out = {"episodes": len(records), "failures": 0, "near": 0, "collided": 0, **{c: 0 for c in CLASSES}}
+    for r in records:
+        if r["success"]:
+            continue
+        out["failures"] += 1
+        out["collided"] += int(bool(r.get("collision", 0.0)))
+        over = [name for name, (key, eps) in THRESHOLDS.items() if r[key] > eps]
+        out["+".join(over) if over else "window"] += 1
+        if over and all(r[THRESHOLDS[n][0]] <= near * THRESHOLDS[n][1] for n in over):
+            out["near"] += 1
+    return out
+
+
+def table(results: Dict[str, Dict[str, int]]) -> str:
+    cols = ["episodes", "failures", *CLASSES, "near", "collided"]
+    lines = ["| evaluation | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for name, c in results.items():
+        lines.append(f"| {name} | " + " | ".join(str(c[k]) for k in cols) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: List[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.failures", description=__doc__.splitlines()[0])
+    parser.add_argument("evaluations", nargs="+", type=Path, help="evaluation JSONs with per-episode records")
+    args = parser.parse_args(argv)
+    results = {}
+    for path in args.evaluations:
+        if not path.exists():
+            parser.error(f"{path}: no such file")
+        data = json.loads(path.read_text())
+        if "per_episode" not in data:
+            parser.error(f"{path}: no per-episode records (write them with `python -m sb3_dacmp.evaluate ... --json`)")
+        results[path.stem] = classify(data["per_episode"])
+    print(table(results))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
