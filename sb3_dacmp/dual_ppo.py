@@ -563,7 +563,8 @@ class DualPPO(OnPolicyAlgorithm):
         expert_share, episodes, terms = [], [], {}
         shield_acted = 0
         scaling = getattr(self, "reward_scaling", False)
-        boot = {a: np.zeros((n_rollout_steps, self.n_envs), np.float32) for a in self.agents} if scaling else None
+        # timeout bootstraps, in the critic's units: added to the rewards once they are scaled
+        boot = {a: np.zeros((n_rollout_steps, self.n_envs), np.float32) for a in self.agents}
         timer = {"inference": 0.0, "expert": 0.0, "env": 0.0}
         n_steps = 0
         while n_steps < n_rollout_steps:
@@ -629,11 +630,7 @@ class DualPPO(OnPolicyAlgorithm):
                     term = self.policy.agent_obs({a: np.asarray(info["terminal_observation"][a])[None] for a in self.agents})
                     with th.no_grad():
                         for a in self.agents:
-                            v_term = self.gamma * float(self.policy.predict_values(a, term[a])[0, 0])
-                            if scaling:  # the critic's units: added after the raw reward is scaled
-                                boot[a][n_steps - 1, i] += v_term
-                            else:
-                                rewards[a][i] += v_term
+                            boot[a][n_steps - 1, i] += self.gamma * float(self.policy.predict_values(a, term[a])[0, 0])
             # TESG trains on the executed action (the agent's or the expert's, Eq. 23); linear
             # blending (Eq. 22) executes the blend but trains the agent on its own output a_theta.
             stored = actions if self.guidance_mode == "linear" else executed
@@ -652,11 +649,11 @@ class DualPPO(OnPolicyAlgorithm):
                     self._reset_expert(done_idx, self._expert_infos)
                     timer["expert"] += time.perf_counter() - t3
 
-        scales = {a: self.reward_scale(a) for a in self.agents}
-        if scaling:  # one scale per rollout, from the statistic that now includes it
-            for a in self.agents:
-                buf = rollout_buffer[a]
-                buf.rewards[:] = (buf.rewards / scales[a] + boot[a]).astype(np.float32)
+        scales = {a: self.reward_scale(a) for a in self.agents}  # one per rollout (1.0 without scaling)
+        for a in self.agents:  # in float32, as adding the bootstrap at each step was
+            buf = rollout_buffer[a]
+            buf.rewards[:] = (buf.rewards / np.float32(scales[a]) + boot[a]).astype(np.float32)
+            if scaling:
                 self.logger.record(f"train/{a}/reward_scale", scales[a])
         with th.no_grad():
             last = self.policy.agent_obs(new_obs)
@@ -757,11 +754,10 @@ class DualPPO(OnPolicyAlgorithm):
                 loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
                 opt.zero_grad()
                 loss.backward()
-                with th.no_grad():
-                    for k, g in enumerate(opt.param_groups):
-                        norms = [th.linalg.vector_norm(q.grad) for q in g["params"] if q.grad is not None]
-                        if norms:
-                            grad_norms[g.get("name", str(k))].append(th.linalg.vector_norm(th.stack(norms)).item())
+                for k, g in enumerate(opt.param_groups):
+                    grads = [q.grad for q in g["params"] if q.grad is not None]
+                    if grads:
+                        grad_norms[g.get("name", str(k))].append(th.nn.utils.get_total_norm(grads).item())
                 for group in clip_sets:
                     th.nn.utils.clip_grad_norm_(group, self.max_grad_norm)
                 opt.step()

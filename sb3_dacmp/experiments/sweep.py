@@ -208,16 +208,22 @@ def run_suite(suite_path, model: Optional[str] = None, expert: Optional[str] = N
     return summary
 
 
+def _nominal_asr(rep: Dict[str, Any]) -> Optional[float]:
+    """The ASR at the sweep's nominal value 0, or None if it was not swept."""
+    pts = [p for p in rep["points"] if p["value"] == 0.0]
+    return pts[0]["ASR"] if pts else None
+
+
 def summary_markdown(summary: Dict[str, Any], paper: Dict[str, Dict[float, Any]]) -> str:
     """The paper's read-off points beside ours, then every point of every sweep."""
     lines = [f"# Robustness sweeps: {summary['label']} ({summary['episodes']} {summary['backend']} episodes per point, seed {summary['seed']})", ""]
     lines += ["| sweep | value | paper ASR (read off) | ASR here | nominal ASR here |", "|---|---|---|---|---|"]
     for name, rep in summary["sweeps"].items():
         pts = {p["value"]: p for p in rep["points"]}
-        nominal = pts.get(0.0)
+        nominal = _nominal_asr(rep)
         for v, ref in paper.get(name, {}).items():
             ours = f"{pts[v]['ASR']:.3f}" if v in pts else "not run"
-            lines.append(f"| {name} | {v:g} | {ref} | {ours} | {nominal['ASR']:.3f} |" if nominal else f"| {name} | {v:g} | {ref} | {ours} | — |")
+            lines.append(f"| {name} | {v:g} | {ref} | {ours} | {'—' if nominal is None else f'{nominal:.3f}'} |")
     lines += ["", "| sweep | value | ASR | SSR | collision rate | APE [m] | AOE [rad] | ABAE [rad] |", "|---|---|---|---|---|---|---|---|"]
     for name, rep in summary["sweeps"].items():
         for p in rep["points"]:
@@ -262,11 +268,6 @@ def plot_sweep(report: Dict[str, Any], path: Path) -> None:
 
 
 # --- several subjects side by side --------------------------------------------------------------
-def _nominal_asr(rep: Dict[str, Any]) -> Optional[float]:
-    pts = [p for p in rep["points"] if p["value"] == 0.0]
-    return pts[0]["ASR"] if pts else None
-
-
 def compare_sweeps(suite_path, labels: Sequence[str], folder: Optional[str] = None, stem: str = "compare") -> Dict[str, Any]:
     """The suite's sweeps of several subjects (``labels``: the file prefixes ``sweeps`` wrote in
     ``folder``) side by side: ``<stem>.md`` (per point each subject's ASR and its ASR relative to
