@@ -120,10 +120,15 @@ def main(argv=None) -> int:
                              "updates (then constant); default: learned σ")
     parser.add_argument("--reward-scaling", action="store_true",
                         help="DualPPO reward_scaling=True: each agent's rewards divided by its running return std")
+    parser.add_argument("--squash-mean", action="store_true",
+                        help="DualAgentPolicy squash_mean=True: each agent's action mean through tanh into its bounds "
+                             "(the predecessor's actor); default: SB3's unbounded mean")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     if args.reward_scaling and args.from_model is not None:
         parser.error("--reward-scaling applies to a run from scratch; a fine-tuning run keeps its model's setting")
+    if args.squash_mean and args.from_model is not None:
+        parser.error("--squash-mean applies to a run from scratch; a fine-tuning run keeps its model's policy")
     sigma_schedule = None
     if args.sigma_schedule is not None:
         try:
@@ -172,7 +177,8 @@ def main(argv=None) -> int:
         model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance,
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
-                        policy_kwargs={} if sigma_schedule else {"log_std_init": args.log_std_init or 0.0}, shield=True if args.shield else None,
+                        policy_kwargs=({} if sigma_schedule else {"log_std_init": args.log_std_init or 0.0})
+                        | ({"squash_mean": True} if args.squash_mean else {}), shield=True if args.shield else None,
                         sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling)
     t0 = time.time()
     cb = CurveCallback(rows, args, ckpt, curve_path, t0)
@@ -190,6 +196,7 @@ def main(argv=None) -> int:
                              her_minibatches=model.her_minibatches, grad_clip=model.grad_clip,
                              sigma_schedule=getattr(model, "sigma_schedule", None),
                              reward_scaling=getattr(model, "reward_scaling", False),
+                             squash_mean=getattr(model.policy, "squash_mean", False),
                              trained_with_shield=model.shield is not None,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))

@@ -8,14 +8,15 @@ policy is not hard-wired to two agents). Each agent has
   (256, 256, 128), base (32, 128, 32), Tanh),
 * its own Adam optimiser with two parameter groups, actor and critic, so that they can have
   different learning rates (paper: 2e-4 / 1e-4),
-* its own running observation normalisation (mean/variance buffers saved with the weights).
+* its own running observation normalisation (mean/variance buffers saved with the weights),
+* optionally a tanh-squashed action mean (``squash_mean``), as the predecessor's actor had.
 """
 
 from __future__ import annotations
 
 import copy
 import warnings
-from typing import Any, Dict, List, Optional, Tuple, Type, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Type, Union
 
 import numpy as np
 import torch as th
@@ -53,6 +54,46 @@ class RunningNormalizer(nn.Module):
         return th.clamp(z, -self.clip, self.clip)
 
 
+class SquashedMean(nn.Module):
+    """The Gaussian's mean squashed into an agent's action bounds: ``c + h * tanh(W x + b)``
+    with ``c``, ``h`` the centre and half-width of the Box.
+
+    SB3's own ``squash_output`` squashes the *sampled* action and exists only with gSDE; this
+    squashes the mean, as the predecessor's actor did (its mean through tanh, scaled to the velocity
+    limit, the sample then clipped; shared/notes/rtpc-reference.md). With an unbounded mean PPO can
+    push the mean past the bound, where every sample near it is clipped to the same action; a
+    squashed mean cannot leave the bounds, so the deterministic action always lies within them.
+    """
+
+    def __init__(self, linear: nn.Linear, low: np.ndarray, high: np.ndarray):
+        super().__init__()
+        self.linear = linear
+        self.register_buffer("center", th.as_tensor((np.asarray(high, np.float64) + low) / 2, dtype=th.float32))
+        self.register_buffer("half_width", th.as_tensor((np.asarray(high, np.float64) - low) / 2, dtype=th.float32))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return self.center + self.half_width * th.tanh(self.linear(x))
+
+
+def _squashed_agents(squash_mean: Any, action_space: spaces.Dict) -> Tuple[str, ...]:
+    """The agents whose mean ``squash_mean`` squashes (a bool: all or none; or agent names)."""
+    agents = tuple(action_space.spaces)
+    if isinstance(squash_mean, (bool, np.bool_)):
+        chosen = agents if squash_mean else ()
+    elif isinstance(squash_mean, (list, tuple)) and all(isinstance(a, str) for a in squash_mean):
+        unknown = sorted(set(squash_mean) - set(agents))
+        if unknown:
+            raise ValueError(f"squash_mean names unknown agents {unknown}; agents are {list(agents)}")
+        chosen = tuple(a for a in agents if a in squash_mean)
+    else:
+        raise ValueError(f"squash_mean must be True, False or a list of agent names {list(agents)}, got {squash_mean!r}")
+    for a in chosen:
+        box = action_space[a]
+        if not isinstance(box, spaces.Box) or not (np.all(np.isfinite(box.low)) and np.all(np.isfinite(box.high))):
+            raise ValueError(f"squash_mean needs a bounded Box action space; agent {a!r} has {box}")
+    return chosen
+
+
 class DualAgentPolicy(BasePolicy):
     """One actor-critic per agent.
 
@@ -68,6 +109,8 @@ class DualAgentPolicy(BasePolicy):
         e.g. ``{"base": {"net_arch": [32, 32]}}``
     :param normalize_observations: keep running per-agent observation statistics
     :param optimizer_kwargs: Adam keywords (default ``eps=1e-5``)
+    :param squash_mean: squash the action mean into the action bounds (``SquashedMean``): True for
+        every agent, or a list of agent names; default False (SB3's unbounded mean)
     :param kwargs: further ``ActorCriticPolicy`` keywords for every agent (``log_std_init``, ...)
     """
 
@@ -83,6 +126,7 @@ class DualAgentPolicy(BasePolicy):
         normalize_observations: bool = True,
         optimizer_class: Type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: Optional[Dict[str, Any]] = None,
+        squash_mean: Union[bool, Sequence[str]] = False,
         **kwargs: Any,
     ):
         if not isinstance(action_space, spaces.Dict) or not isinstance(observation_space, spaces.Dict):
@@ -94,6 +138,7 @@ class DualAgentPolicy(BasePolicy):
         if unknown:
             raise ValueError(f"agent_kwargs names unknown agents {unknown}; agents are {list(action_space.spaces)}")
         optimizer_kwargs = {"eps": 1e-5} if optimizer_kwargs is None else dict(optimizer_kwargs)
+        squashed = _squashed_agents(squash_mean, action_space)
         super().__init__(observation_space, action_space, optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs)
         self.agents: Tuple[str, ...] = tuple(action_space.spaces)
         self.net_arch = net_arch
@@ -101,6 +146,7 @@ class DualAgentPolicy(BasePolicy):
         self.agent_kwargs = copy.deepcopy(agent_kwargs or {})
         self.normalize_observations = normalize_observations
         self.extra_kwargs = kwargs
+        self.squash_mean = bool(squash_mean) if isinstance(squash_mean, (bool, np.bool_)) else list(squash_mean)
         self.lr_schedule = lr_schedule
         self.critic_lr_schedule = critic_lr_schedule or lr_schedule
 
@@ -114,6 +160,11 @@ class DualAgentPolicy(BasePolicy):
             kw = dict(net_arch=copy.deepcopy(arch), activation_fn=activation_fn, **kwargs)
             kw.update(self.agent_kwargs.get(agent, {}))
             policies[agent] = ActorCriticPolicy(ob, ac, lr_schedule, **kw)
+            if agent in squashed:
+                if not isinstance(policies[agent].action_net, nn.Linear):
+                    raise ValueError(f"squash_mean needs a Gaussian policy with a linear mean head (no gSDE); agent {agent!r} "
+                                     f"has {type(policies[agent].action_net).__name__}")
+                policies[agent].action_net = SquashedMean(policies[agent].action_net, ac.low, ac.high)
             normalizers[agent] = RunningNormalizer(int(np.prod(ob.shape)))
         self.policies = nn.ModuleDict(policies)
         self.normalizers = nn.ModuleDict(normalizers)
@@ -144,6 +195,7 @@ class DualAgentPolicy(BasePolicy):
             activation_fn=self.activation_fn,
             agent_kwargs=self.agent_kwargs,
             normalize_observations=self.normalize_observations,
+            squash_mean=self.squash_mean,
             **self.extra_kwargs,
         )
         return data

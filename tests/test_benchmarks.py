@@ -64,6 +64,7 @@ def test_noise_diagnostic_refuses_bad_sigmas(sigmas, capsys):
     (["--sigma-schedule", "1,0.05,150", "--log-std-init", "-1"], "drop --log-std-init"),
     (["--sigma-schedule", "1,0.05,150", "--from-model", "m.zip"], "run from scratch"),
     (["--reward-scaling", "--from-model", "m.zip"], "--reward-scaling applies to a run from scratch"),
+    (["--squash-mean", "--from-model", "m.zip"], "--squash-mean applies to a run from scratch"),
 ])
 def test_learning_cli_refuses_bad_sigma_schedules_and_fine_tuning_options(argv, match, capsys):
     with pytest.raises(SystemExit):

@@ -539,3 +539,63 @@ def test_gradient_norms_are_logged_per_agent_and_group_before_the_clip():
         for group in ("actor", "critic"):
             # after the clip each group's norm would be 1e-6; the logged one is the gradient's own
             assert logged[f"train/{agent}/{group}_grad_norm"] > 1e-3, (agent, group)
+
+
+def _squash_spaces():
+    from gymnasium import spaces
+    obs = spaces.Dict({"manipulator": spaces.Box(-np.inf, np.inf, (4,), np.float32), "base": spaces.Box(-np.inf, np.inf, (3,), np.float32)})
+    act = spaces.Dict({"manipulator": spaces.Box(np.array([0.0, -2.0], np.float32), np.array([1.0, 2.0], np.float32)),
+                       "base": spaces.Box(-1.0, 1.0, (3,), np.float32)})
+    return obs, act
+
+
+def test_squash_mean_keeps_the_mean_inside_uneven_bounds_by_the_tanh_formula():
+    obs_space, act_space = _squash_spaces()
+    policy = DualAgentPolicy(obs_space, act_space, lambda _: 1e-3, net_arch=[8], squash_mean=["manipulator"])
+    p = policy.policies["manipulator"]
+    with th.no_grad():  # a mean head large enough that an unsquashed mean would leave the bounds
+        p.action_net.linear.weight.normal_(0.0, 30.0)
+        p.action_net.linear.bias.copy_(th.tensor([5.0, -0.3]))
+    x = th.randn(64, 4)
+    latent = p.mlp_extractor.forward_actor(p.extract_features(x, p.pi_features_extractor))
+    z = (latent @ p.action_net.linear.weight.T + p.action_net.linear.bias).detach().numpy().astype(np.float64)
+    expected = np.array([0.5, 0.0]) + np.array([0.5, 2.0]) * np.tanh(z)
+    mean = p.get_distribution(x).distribution.mean.detach().numpy()
+    np.testing.assert_allclose(mean, expected, atol=1e-6)
+    assert np.abs(z).max() > 3  # the unsquashed mean would lie outside [-2, 2] somewhere
+    # the other agent keeps SB3's linear head
+    assert isinstance(policy.policies["base"].action_net, th.nn.Linear)
+
+
+def test_squash_mean_survives_save_and_load_and_trains(tmp_path):
+    model = make_model(policy_kwargs=dict(net_arch=[16, 16], squash_mean=True))
+    model.learn(80)
+    from sb3_dacmp.policies import SquashedMean
+    assert all(isinstance(p.action_net, SquashedMean) for p in model.policy.policies.values())
+    obs = model.env.reset()
+    before, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "sq.zip")
+    loaded = DualPPO.load(tmp_path / "sq.zip", env=None)
+    assert loaded.policy.squash_mean is True
+    assert all(isinstance(p.action_net, SquashedMean) for p in loaded.policy.policies.values())
+    after, _ = loaded.predict(obs, deterministic=True)
+    for b, a in zip(before, after):
+        for k in b:
+            np.testing.assert_allclose(b[k], a[k], atol=1e-6)
+
+
+@pytest.mark.parametrize("bad, match", [("yes", "squash_mean must be True, False or a list"),
+                                        (["arm"], r"unknown agents \['arm'\]"), ([1], "squash_mean must be")])
+def test_squash_mean_refuses_bad_values(bad, match):
+    obs_space, act_space = _squash_spaces()
+    with pytest.raises(ValueError, match=match):
+        DualAgentPolicy(obs_space, act_space, lambda _: 1e-3, net_arch=[8], squash_mean=bad)
+
+
+def test_squash_mean_refuses_an_unbounded_action_box():
+    from gymnasium import spaces
+    obs_space, act_space = _squash_spaces()
+    act_space = spaces.Dict({"manipulator": spaces.Box(-np.inf, np.inf, (2,), np.float32), "base": act_space["base"]})
+    with pytest.raises(ValueError, match="bounded Box action space; agent 'manipulator'"):
+        DualAgentPolicy(obs_space, act_space, lambda _: 1e-3, net_arch=[8], squash_mean=True)
+    DualAgentPolicy(obs_space, act_space, lambda _: 1e-3, net_arch=[8], squash_mean=["base"])  # only the bounded one: fine
