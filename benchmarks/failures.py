@@ -8,7 +8,9 @@ thresholds: each failure falls in one class — the set of criteria whose mean i
 ``ori``, ``pos`` and their combinations), or ``window`` when every mean is within its threshold
 and the episode failed only because some step of the window was not. ``near`` counts the
 failures whose every exceeded mean is within 20 % of its threshold (a small improvement of that
-criterion would turn them into successes). Collisions are counted among the failures too.
+criterion would turn them into successes). Collisions are counted among the failures too, and,
+where the records hold it (evaluations made since the diagnostic exists), ``at stop``: failures
+whose last step pushed a joint into its stop (``joint_stop_at_end``); ``—`` where they do not.
 """
 
 from __future__ import annotations
@@ -29,11 +31,15 @@ def classify(records: Sequence[dict], near: float = 1.2) -> Dict[str, int]:
     """Counts of the failures of ``records`` (per-episode dicts) by class; also ``episodes``,
     ``failures``, ``near`` and ``collided`` (failures that touched the bus)."""
     out = {"episodes": len(records), "failures": 0, "near": 0, "collided": 0, **{c: 0 for c in CLASSES}}
+    has_stop = bool(records) and all("joint_stop_at_end" in r for r in records)
+    out["at stop"] = 0 if has_stop else None
     for r in records:
         if r["success"]:
             continue
         out["failures"] += 1
         out["collided"] += int(bool(r.get("collision", 0.0)))
+        if has_stop:
+            out["at stop"] += int(bool(r["joint_stop_at_end"]))
         over = [name for name, (key, eps) in THRESHOLDS.items() if r[key] > eps]
         out["+".join(over) if over else "window"] += 1
         if over and all(r[THRESHOLDS[n][0]] <= near * THRESHOLDS[n][1] for n in over):
@@ -42,10 +48,10 @@ def classify(records: Sequence[dict], near: float = 1.2) -> Dict[str, int]:
 
 
 def table(results: Dict[str, Dict[str, int]]) -> str:
-    cols = ["episodes", "failures", *CLASSES, "near", "collided"]
+    cols = ["episodes", "failures", *CLASSES, "near", "collided", "at stop"]
     lines = ["| evaluation | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for name, c in results.items():
-        lines.append(f"| {name} | " + " | ".join(str(c[k]) for k in cols) + " |")
+        lines.append(f"| {name} | " + " | ".join("—" if c.get(k) is None else str(c[k]) for k in cols) + " |")
     return "\n".join(lines)
 
 

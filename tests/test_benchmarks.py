@@ -84,6 +84,9 @@ def test_failures_are_classed_by_the_final_window_means_over_their_thresholds():
     c = classify(recs)
     assert (c["episodes"], c["failures"], c["collided"], c["near"]) == (5, 4, 1, 1)
     assert (c["att"], c["ori+att"], c["window"], c["pos+ori+att"]) == (1, 1, 1, 1)
+    assert c["at stop"] is None  # records without the joint-stop diagnostic
+    flagged = [{**r, "joint_stop_at_end": float(i in (0, 2, 4))} for i, r in enumerate(recs)]
+    assert classify(flagged)["at stop"] == 2  # episodes 2 and 4 failed at a stop; episode 0 succeeded
 
 
 def test_base_rate_probe_r2_tells_a_recoverable_target_from_a_linear_fit_of_a_nonlinear_one():

@@ -178,6 +178,32 @@ def test_joint_stop_limits_the_command_and_reports_it():
     env.close()
 
 
+@pytest.mark.parametrize("backend", ["pybullet", "momentum"])
+def test_episode_metrics_count_the_steps_that_push_a_joint_stop(backend):
+    q0 = model.HOME_JOINT_ANGLES.copy()
+    q0[5] = np.pi - 0.25  # wrist 3: one 0.2 rad step (2 rad/s for 0.1 s) from its +pi stop, then 0.05
+    push = {"manipulator": np.array([0, 0, 0, 0, 0, 1.0]), "base": np.zeros(3)}
+    env = SpaceManipulatorEnv(initial_joint_angles=q0, episode_steps=10, backend=backend)
+    for pushed_steps, at_end in ((7, 0.0), (10, 1.0)):
+        env.reset(seed=0)
+        for t in range(10):
+            _, _, _, _, info = env.step(push if t < pushed_steps else zero_action())
+        m = info["episode_metrics"]
+        # the first push is free; every later push is cut by the stop; the commands of 0 are not
+        assert (m["joint_stop_steps"], m["joint_stop_at_end"]) == (pushed_steps - 1, at_end)
+    env.close()
+
+
+def test_episode_metrics_refuse_joint_stop_flags_of_the_wrong_length():
+    from envs.space_manipulator import task
+    with pytest.raises(ValueError, match=r"joint_stop must hold one flag per step \(3\)"):
+        task.episode_metrics([0.1] * 3, [0.1] * 3, [0.1] * 3, joint_stop=[True, False])
+    m = task.episode_metrics([0.1] * 3, [0.1] * 3, [0.1] * 3, joint_stop=[True, False, True])
+    assert (m["joint_stop_steps"], m["joint_stop_at_end"]) == (2.0, 1.0)
+    agg = task.aggregate_metrics([m, {**m, "joint_stop_at_end": 0.0}])
+    assert agg["joint_stop_end_rate"] == 0.5
+
+
 def test_rgb_rendering_and_gif(tmp_path):
     from envs.space_manipulator.rendering import record_episode
 

@@ -139,7 +139,7 @@ class SpaceManipulatorCore:
         self.joint_limited = np.zeros((n, 6), bool)
         self.joint_torques = np.zeros((n, 6))
         self.collision_pairs: List[list] = [[] for _ in range(n)]
-        self.history = {k: np.zeros((n, self.episode_steps)) for k in ("e_pos", "e_ori", "e_att", "collision")}
+        self.history = {k: np.zeros((n, self.episode_steps)) for k in ("e_pos", "e_ori", "e_att", "collision", "joint_stop")}
         self.prev: Dict[str, np.ndarray] = {}
         self.obs = {k: np.zeros((n, OBS_DIMS[k]), np.float32) for k in AGENTS}
         self.state: Dict[str, np.ndarray] = {}
@@ -328,6 +328,7 @@ class SpaceManipulatorCore:
         for k in ("e_pos", "e_ori", "e_att"):
             self.history[k][rows, col] = state[k]
         self.history["collision"][rows, col] = collision
+        self.history["joint_stop"][rows, col] = self.joint_limited.any(1)
         self.prev = state
         self.state = state
 
@@ -348,7 +349,8 @@ class SpaceManipulatorCore:
             info["reward_terms"] = {"manipulator": {k: v[i] for k, v in tm.items()}, "base": {k: v[i] for k, v in tb.items()}}
             if truncated[i]:
                 h = {k: v[i] for k, v in self.history.items()}
-                info["episode_metrics"] = task.episode_metrics(h["e_pos"], h["e_ori"], h["e_att"], h["collision"] > 0, cfg)
+                info["episode_metrics"] = task.episode_metrics(h["e_pos"], h["e_ori"], h["e_att"], h["collision"] > 0, cfg,
+                                                               joint_stop=h["joint_stop"] > 0)
         return r_m + r_b, truncated, infos
 
     # =========================================================================================

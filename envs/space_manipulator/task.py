@@ -155,6 +155,7 @@ def episode_metrics(
     cfg: RewardConfig = DEFAULT_REWARD,
     window: int = METRIC_WINDOW,
     hold: int = SUCCESS_HOLD_STEPS,
+    joint_stop: Optional[Sequence[bool]] = None,
 ) -> Dict[str, float]:
     """Metrics of one episode from its per-step errors (one entry per env step).
 
@@ -166,6 +167,9 @@ def episode_metrics(
       ``hold`` consecutive steps (NaN if never).
     * ``collision``: whether any step reported a collision (a contact anywhere inside a step).
     * ``safe_success``: success in an episode with no contact at all.
+    * with ``joint_stop`` (per step: a joint stop cut some joint's commanded velocity, i.e. the
+      arm pushed into a stop): ``joint_stop_steps``, how many steps did, and
+      ``joint_stop_at_end``, whether the last one did (beyond the paper: a diagnostic).
     """
     e_pos, e_ori, e_att = (np.asarray(x, dtype=float) for x in (e_pos, e_ori, e_att))
     n = len(e_pos)
@@ -180,6 +184,12 @@ def episode_metrics(
             first = float(t + 1)
     w = slice(max(0, n - window), n)
     collided = bool(np.any(collisions)) if collisions is not None else False
+    extra = {}
+    if joint_stop is not None:
+        stop = np.asarray(joint_stop, dtype=bool)
+        if stop.shape != (n,):
+            raise ValueError(f"joint_stop must hold one flag per step ({n}), got shape {stop.shape}")
+        extra = {"joint_stop_steps": float(stop.sum()), "joint_stop_at_end": float(stop[-1])}
     return {
         "success": float(run >= hold),
         "ape": float(e_pos[w].mean()),
@@ -189,6 +199,7 @@ def episode_metrics(
         "collision": float(collided),
         "safe_success": float(run >= hold and not collided),
         "length": float(n),
+        **extra,
     }
 
 
@@ -200,6 +211,9 @@ def aggregate_metrics(episodes: Sequence[Dict[str, float]]) -> Dict[str, float]:
         raise ValueError("aggregate_metrics needs at least one episode")
     get = lambda k: np.array([e[k] for e in episodes], dtype=float)  # noqa: E731
     first = get("first_success_step")
+    extra = {}
+    if all("joint_stop_at_end" in e for e in episodes):  # episodes that end pushing a joint stop
+        extra["joint_stop_end_rate"] = float(get("joint_stop_at_end").mean())
     return {
         "ASR": float(get("success").mean()),
         "SSR": float(np.mean([e.get("safe_success", e["success"] * (1.0 - e["collision"])) for e in episodes])),
@@ -209,6 +223,7 @@ def aggregate_metrics(episodes: Sequence[Dict[str, float]]) -> Dict[str, float]:
         "collision_rate": float(get("collision").mean()),
         "mean_first_success_step": float(np.nanmean(first)) if np.any(~np.isnan(first)) else float("nan"),
         "episodes": float(len(episodes)),
+        **extra,
     }
 
 

@@ -186,7 +186,11 @@ class SpaceManipulatorVecEnv(VecEnv):
         if state["num_envs"] != self.num_envs or state["backend_name"] != self.backend_name:
             raise ValueError(f"state is of {state['num_envs']} {state['backend_name']!r} envs; "
                              f"this env has {self.num_envs} {self.backend_name!r} envs")
+        history = dict(self.core.history)
         self.core.__dict__.update(copy.deepcopy(dict(state["core"])))
+        for k, v in history.items():  # a checkpoint older than a diagnostic history (joint_stop): fresh zeros
+            if k not in self.core.history:
+                self.core.history[k] = np.zeros_like(v)
         self._backend.set_state(state["backend"])
         for k, v in state["vec"].items():
             setattr(self, k, copy.deepcopy(v))
