@@ -104,3 +104,42 @@ def test_collision_penalty_is_an_opt_in_term_that_relabelling_keeps():
     np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
     with pytest.raises(ValueError, match="unknown key"):
         SpaceManipulatorEnv(backend="momentum", reward_config={"k_colision": 1.0})
+
+
+@pytest.mark.parametrize("backend", ["momentum", "pybullet"])
+def test_joint_stop_penalty_is_the_cut_command_and_relabelling_keeps_it(backend):
+    from envs.space_manipulator import model
+
+    q0 = model.HOME_JOINT_ANGLES.copy()
+    q0[5] = np.pi - 0.25  # wrist 3: 2 rad/s for 0.1 s is free once, then 0.5 of 2 rad/s, then 0
+    push = {"manipulator": np.array([0, 0, 0, 0, 0, 1.0]), "base": np.zeros(3)}
+
+    def drive(env, options=None):
+        obs, _ = env.reset(seed=3, options=options)
+        manip, cmds, cuts, rewards, terms = [obs["manipulator"]], [], [], [], []
+        for t in range(6):
+            obs, _, _, _, info = env.step(push)
+            manip.append(obs["manipulator"])
+            cmds.append(info["joint_velocity_command"])
+            cuts.append(info["joint_stop_cut"])
+            rewards.append(info["rewards"]["manipulator"])
+            terms.append(info["reward_terms"]["manipulator"])
+        return np.array(manip), np.array(cmds), np.array(cuts), np.array(rewards), terms
+
+    kw = dict(backend=backend, episode_steps=6, initial_joint_angles=q0, workspace=(0.0, 5.0))
+    *_, cuts, _, plain_terms = drive(SpaceManipulatorEnv(**kw))
+    # (2 - 0.5) / 2, then 2 / 2 (PyBullet's motor leaves the joint ~1e-6 rad short of where it was sent)
+    np.testing.assert_allclose(cuts, [0.0, 0.75, 1.0, 1.0, 1.0, 1.0], atol=1e-5)
+    assert "joint_stop" not in plain_terms[0]  # the paper's reward by default
+    env = SpaceManipulatorEnv(reward_config={"k_joint_stop": 0.2}, **kw)
+    obs, cmds, cuts, rewards, terms = drive(env)
+    np.testing.assert_allclose([t["joint_stop"] for t in terms], -0.2 * cuts)
+    relabeller = HindsightRelabeller(env.core.reward_config, workspace=(0.0, 5.0))
+    assert relabeller.info_keys == ("joint_velocity_command", "joint_stop_cut")
+    _, new_rewards = relabeller.relabel(obs, {"joint_velocity_command": cmds, "joint_stop_cut": cuts})
+    goal = {"target_pos": env.origin + obs[-1, 0:3].astype(float), "target_quat": matrix_to_quat(rotation_from_rot6(obs[-1, 3:9]))}
+    *_, ref_rewards, _ = drive(env, goal)
+    np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
+    with pytest.raises(ValueError, match="k_joint_stop is set: pass the per-step joint_stop_cut"):
+        relabeller.relabel(obs, {"joint_velocity_command": cmds})
+    env.close()

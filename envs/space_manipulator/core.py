@@ -137,6 +137,7 @@ class SpaceManipulatorCore:
         self.bus_torque = np.zeros((n, 3))
         self.success_run = np.zeros(n, int)
         self.joint_limited = np.zeros((n, 6), bool)
+        self.joint_stop_cut = np.zeros(n)
         self.joint_torques = np.zeros((n, 6))
         self.collision_pairs: List[list] = [[] for _ in range(n)]
         self.history = {k: np.zeros((n, self.episode_steps)) for k in ("e_pos", "e_ori", "e_att", "collision", "joint_stop")}
@@ -226,6 +227,7 @@ class SpaceManipulatorCore:
             self.bus_torque[i] = self.bus_torque_cmd[i] = 0.0
             self.success_run[i] = 0
             self.joint_limited[i] = False
+            self.joint_stop_cut[i] = 0.0
             self.joint_torques[i] = 0.0
             self.collision_pairs[i] = []
             for h in self.history.values():
@@ -303,7 +305,9 @@ class SpaceManipulatorCore:
         lo = (-model.JOINT_LIMITS - q) / self.control_dt
         hi = (model.JOINT_LIMITS - q) / self.control_dt
         self.joint_limited = (qdot < lo) | (qdot > hi)
-        qdot = np.clip(qdot, lo, hi)
+        requested, qdot = qdot, np.clip(qdot, lo, hi)
+        # commanded speed the stops cut off, summed over joints, in units of the velocity limit
+        self.joint_stop_cut = np.abs(requested - qdot).sum(1) / model.JOINT_VELOCITY_LIMIT
         bus_rot = self.prev["bus_rot"]
         omega_body = np.einsum("nji,nj->ni", bus_rot, self.prev["bus_ang_vel"])
         self.bus_torque_cmd = model.BUS_TORQUE_LIMIT * a[:, 6:]
@@ -318,7 +322,8 @@ class SpaceManipulatorCore:
         collision = np.array([bool(c) for c in self.collision_pairs])
 
         cfg, prev = self.reward_config, self.prev
-        terms_m = task.manipulator_reward_terms(state["e_pos"], state["e_ori"], prev["e_ori"], qdot, prev_qdot_cmd, cfg, collision)
+        terms_m = task.manipulator_reward_terms(state["e_pos"], state["e_ori"], prev["e_ori"], qdot, prev_qdot_cmd, cfg, collision,
+                                                self.joint_stop_cut)
         terms_b = task.base_reward_terms(state["e_att"], prev["e_att"], state["euler"], prev["euler"], cfg)
         r_m, r_b = sum(terms_m.values()), sum(terms_b.values())
         ok = task.within_thresholds(state["e_pos"], state["e_ori"], state["e_att"], cfg)
@@ -406,6 +411,7 @@ class SpaceManipulatorCore:
             "joint_velocities": s["qdot"],
             "joint_velocity_command": self.qdot_cmd,
             "joint_limited": self.joint_limited,
+            "joint_stop_cut": self.joint_stop_cut,
             "joint_torques": self.joint_torques,
             "bus_torque": self.bus_torque,
             "base_pos": s["bus_pos"],

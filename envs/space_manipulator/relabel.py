@@ -65,8 +65,10 @@ class HindsightRelabeller:
     def __init__(self, reward_config: task.RewardConfig = task.DEFAULT_REWARD, workspace: Tuple[float, float] = (0.25, 0.65)):
         self.reward_config = reward_config
         self.workspace = (float(workspace[0]), float(workspace[1]))
-        # the collision flags too when the reward has a collision term (they do not depend on the goal)
-        self.info_keys = ("joint_velocity_command",) + (("collision",) if reward_config.k_collision else ())
+        # the collision flags and the stops' cuts too when the reward has those terms (they do not
+        # depend on the goal)
+        self.info_keys = (("joint_velocity_command",) + (("collision",) if reward_config.k_collision else ())
+                          + (("joint_stop_cut",) if reward_config.k_joint_stop else ()))
 
     def in_workspace(self, pos_rel: np.ndarray) -> bool:
         """Whether a position relative to the mount lies in the upper hemisphere shell targets are drawn from."""
@@ -78,7 +80,8 @@ class HindsightRelabeller:
 
         :param obs: raw manipulator observations ``(T + 1, 41)``, the last one terminal
         :param infos: ``{"joint_velocity_command": (T, 6)}``, the executed commands per step (and
-            ``"collision": (T,)`` when the reward penalises collisions)
+            ``"collision": (T,)`` when the reward penalises collisions, ``"joint_stop_cut": (T,)``
+            when it penalises pushing the joint stops)
         :return: relabelled observations ``(T + 1, 41)`` and rewards ``(T,)``, or None when the
             final pose lies outside the workspace (the episode is not replayed)
         """
@@ -103,7 +106,7 @@ class HindsightRelabeller:
         new[:, SLICES["e_pos"]] = e_pos[:, None]
         new[:, SLICES["e_ori"]] = e_ori[:, None]
         prev_cmd = np.vstack([np.zeros((1, 6)), cmd[:-1]])  # the command is zero at reset
-        collision = infos.get("collision")
-        terms = task.manipulator_reward_terms(e_pos[1:], e_ori[1:], e_ori[:-1], cmd, prev_cmd, self.reward_config, collision)
+        collision, cut = infos.get("collision"), infos.get("joint_stop_cut")
+        terms = task.manipulator_reward_terms(e_pos[1:], e_ori[1:], e_ori[:-1], cmd, prev_cmd, self.reward_config, collision, cut)
         rewards = sum(terms.values())
         return new.astype(np.float32), np.asarray(rewards, dtype=np.float32)

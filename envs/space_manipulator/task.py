@@ -36,6 +36,12 @@ class RewardConfig:
     # itself, the bus or a panel. The momentum backend has no contact forces, so without it a
     # policy trained there may learn to pass through the bus; 0 keeps the paper's reward.
     k_collision: float = 0.0
+    # Not in the paper: a penalty per step on the commanded joint speed a joint stop cuts off
+    # (summed over the joints, in units of the 2 rad/s limit: 1 = one joint pushing its stop at
+    # full speed). The shipped reference ends a fifth of its episodes pushing a wrist into its
+    # +-pi stop (README, "Why the reference's episodes fail"); robot-learning rewards commonly
+    # penalise joint-limit violations (e.g. legged_gym's dof_pos_limits term). 0 keeps the paper's reward.
+    k_joint_stop: float = 0.0
     # The predecessor's (RTPC's) alignment term is the *signed* decrease k_aln * (e[t-1] - e[t]),
     # which also penalises a growing error (shared/notes/rtpc-reference.md); False: the paper's
     # Eq. (14) as implemented here, the decrease only.
@@ -81,10 +87,13 @@ def attitude_error(bus_rot) -> Tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------------------------
 def manipulator_reward_terms(
     e_pos, e_ori, prev_e_ori, joint_velocities, prev_joint_velocities, cfg: RewardConfig = DEFAULT_REWARD,
-    collision=None,
+    collision=None, joint_stop_cut=None,
 ) -> Dict[str, np.ndarray]:
     """The four terms of r^m from errors and the executed joint velocities (rad/s), plus a
-    ``collision`` term ``-k_collision * collision`` when ``cfg.k_collision`` is not 0.
+    ``collision`` term ``-k_collision * collision`` when ``cfg.k_collision`` is not 0 and a
+    ``joint_stop`` term ``-k_joint_stop * joint_stop_cut`` when ``cfg.k_joint_stop`` is not 0
+    (``joint_stop_cut``: the commanded speed the stops cut off, summed over joints, in units of
+    the joint velocity limit).
 
     The orientation-alignment term rewards the *decrease* of the orientation error,
     ``k_aln * max(e_ori[t-1] - e_ori[t], 0)``. The paper prints ``max(|e[t-1] - e[t]|, 0)``,
@@ -103,6 +112,10 @@ def manipulator_reward_terms(
         if collision is None:
             raise ValueError("reward_config.k_collision is set: pass the per-step collision flags")
         terms["collision"] = -cfg.k_collision * np.asarray(collision, dtype=float)
+    if cfg.k_joint_stop:
+        if joint_stop_cut is None:
+            raise ValueError("reward_config.k_joint_stop is set: pass the per-step joint_stop_cut")
+        terms["joint_stop"] = -cfg.k_joint_stop * np.asarray(joint_stop_cut, dtype=float)
     return terms
 
 
