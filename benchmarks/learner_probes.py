@@ -11,6 +11,12 @@ reference's episodes fail"):
     One rollout with the model's own σ and one pass over it as a single minibatch: each agent's
     actor and critic gradient norms before the clip (``train/<agent>/<group>_grad_norm``) and
     value losses, against ``max_grad_norm``. The model is not saved.
+
+``python -m benchmarks.learner_probes joint-stops [--model M] [--envs 256]``
+    One 50-step episode per env with the deterministic policy: which joints end their episode
+    pushing into a joint stop (the last step's command cut by it), the success rate of those
+    episodes against the others, and how far the joint's angle in the target's IK solution (the
+    one the env checks reachability with) lies from the stop it pushes.
 """
 
 from __future__ import annotations
@@ -86,19 +92,62 @@ def grad_norms(model_path: str, n_envs: int, steps: int) -> Dict[str, float]:
     return {k.replace("train/", ""): v for k, v in logged.items() if k.endswith("grad_norm") or k.endswith("value_loss")}
 
 
+JOINTS = ("shoulder pan", "shoulder lift", "elbow", "wrist 1", "wrist 2", "wrist 3")
+
+
+def stop_summary(limited_end: np.ndarray, success: np.ndarray) -> Dict[str, object]:
+    """Counts from per-episode flags: ``limited_end`` (episodes, 6), the joints whose command the
+    stop cut on the last step; ``success`` (episodes,)."""
+    limited_end, success = np.asarray(limited_end, bool), np.asarray(success, bool)
+    at = limited_end.any(1)
+    return {"episodes": len(at), "ending at a stop": int(at.sum()),
+            "per joint": {j: int(c) for j, c in zip(JOINTS, limited_end.sum(0)) if c},
+            "success at a stop": float(success[at].mean()) if at.any() else float("nan"),
+            "success elsewhere": float(success[~at].mean()) if (~at).any() else float("nan")}
+
+
+def joint_stops(model_path: str, n_envs: int, seed: int = 1) -> Dict[str, object]:
+    from envs.space_manipulator import model as arm
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+
+    model = DualPPO.load(model_path, device="cpu")
+    venv = SpaceManipulatorVecEnv(n_envs)
+    venv.seed(seed)
+    obs = venv.reset()
+    goal = np.array([np.full(6, np.nan) if i["goal_joint_angles"] is None else i["goal_joint_angles"] for i in venv.reset_infos])
+    for _ in range(venv.core.episode_steps):
+        act, _ = model.predict(obs, deterministic=True)
+        obs, _, done, infos = venv.step(act)
+    assert done.all()  # every env ran exactly one episode
+    limited = np.stack([i["joint_limited"] for i in infos])
+    q = np.stack([i["joint_angles"] for i in infos])
+    out = stop_summary(limited, [i["episode_metrics"]["success"] for i in infos])
+    stop = np.sign(q) * arm.JOINT_LIMITS  # the stop each joint is nearest
+    gap = np.abs(goal - stop)[limited]  # IK goal's distance from the pushed stop, per (episode, joint)
+    gap = gap[np.isfinite(gap)]
+    out["IK goal's angle from the pushed stop [rad], median"] = float(np.median(gap)) if len(gap) else float("nan")
+    out["... of which more than 1 rad away"] = int((gap > 1.0).sum())
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.learner_probes", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="probe", required=True)
-    for name, envs, steps in (("base-rate", 32, 200), ("grad-norms", 16, 100)):
+    for name, envs, steps in (("base-rate", 32, 200), ("grad-norms", 16, 100), ("joint-stops", 256, None)):
         p = sub.add_parser(name)
         p.add_argument("--model", default=DEFAULT_MODEL)
         p.add_argument("--envs", type=int, default=envs)
-        p.add_argument("--steps", type=int, default=steps)
+        if steps is not None:  # joint-stops runs one whole episode per env
+            p.add_argument("--steps", type=int, default=steps)
     args = parser.parse_args(argv)
-    if args.envs < 1 or args.steps < 2:
-        parser.error(f"--envs must be >= 1 and --steps >= 2, got {args.envs} and {args.steps}")
+    if args.envs < 1 or getattr(args, "steps", 2) < 2:
+        parser.error(f"--envs must be >= 1 and --steps >= 2, got {args.envs} and {getattr(args, 'steps', None)}")
     th.set_num_threads(1)
-    if args.probe == "base-rate":
+    if args.probe == "joint-stops":
+        for k, v in joint_stops(args.model, args.envs).items():
+            print(f"{k}: {round(v, 3) if isinstance(v, float) else v}")
+    elif args.probe == "base-rate":
         for k, v in base_rate(args.model, args.envs, args.steps).items():
             print(f"{k}: {np.round(v, 3)}" if np.ndim(v) else f"{k}: {int(v)}")
     else:

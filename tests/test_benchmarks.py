@@ -99,3 +99,14 @@ def test_base_rate_probe_r2_tells_a_recoverable_target_from_a_linear_fit_of_a_no
     assert np.all(_r2(x, lin, mlp=False) > 0.999)
     assert np.all(_r2(x, sq, mlp=False) < 0.1)
     assert np.all(_r2(x, sq, mlp=True) > 0.9)
+
+
+def test_joint_stop_summary_counts_episodes_joints_and_success_on_each_side():
+    from benchmarks.learner_probes import stop_summary
+
+    limited = np.zeros((5, 6), bool)
+    limited[0, 3] = limited[1, 3] = limited[1, 5] = limited[2, 4] = True  # three episodes end at a stop
+    c = stop_summary(limited, [0, 1, 0, 1, 1])
+    assert (c["episodes"], c["ending at a stop"]) == (5, 3)
+    assert c["per joint"] == {"wrist 1": 2, "wrist 2": 1, "wrist 3": 1}
+    assert c["success at a stop"] == pytest.approx(1 / 3) and c["success elsewhere"] == 1.0
