@@ -33,6 +33,7 @@ def classify(records: Sequence[dict], near: float = 1.2) -> Dict[str, int]:
     out = {"episodes": len(records), "failures": 0, "near": 0, "collided": 0, **{c: 0 for c in CLASSES}}
     has_stop = bool(records) and all("joint_stop_at_end" in r for r in records)
     out["at stop"] = 0 if has_stop else None
+    out["ASR"] = round(sum(bool(r["success"]) for r in records) / len(records), 3) if records else None
     for r in records:
         if r["success"]:
             continue
@@ -48,7 +49,7 @@ def classify(records: Sequence[dict], near: float = 1.2) -> Dict[str, int]:
 
 
 def table(results: Dict[str, Dict[str, int]]) -> str:
-    cols = ["episodes", "failures", *CLASSES, "near", "collided", "at stop"]
+    cols = ["episodes", "ASR", "failures", *CLASSES, "near", "collided", "at stop"]
     lines = ["| evaluation | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for name, c in results.items():
         lines.append(f"| {name} | " + " | ".join("—" if c.get(k) is None else str(c[k]) for k in cols) + " |")
@@ -58,6 +59,9 @@ def table(results: Dict[str, Dict[str, int]]) -> str:
 def main(argv: List[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.failures", description=__doc__.splitlines()[0])
     parser.add_argument("evaluations", nargs="+", type=Path, help="evaluation JSONs with per-episode records")
+    parser.add_argument("--by", nargs="+", default=[], metavar="KEY",
+                        help="also split each evaluation's episodes by these per-episode flags (e.g. collision "
+                             "joint_stop_at_end): one row per combination, with its success rate")
     args = parser.parse_args(argv)
     results = {}
     for path in args.evaluations:
@@ -66,9 +70,24 @@ def main(argv: List[str] | None = None) -> int:
         data = json.loads(path.read_text())
         if "per_episode" not in data:
             parser.error(f"{path}: no per-episode records (write them with `python -m sb3_dacmp.evaluate ... --json`)")
-        results[path.stem] = classify(data["per_episode"])
+        records = data["per_episode"]
+        results[path.stem] = classify(records)
+        missing = [k for k in args.by if not all(k in r for r in records)]
+        if missing:
+            parser.error(f"{path}: --by {missing}: not in every per-episode record (keys: {sorted(records[0])})")
+        for flags, group in split(records, args.by).items():
+            results[f"{path.stem}, " + ", ".join(f"{k}={int(v)}" for k, v in zip(args.by, flags))] = classify(group)
     print(table(results))
     return 0
+
+
+def split(records: Sequence[dict], keys: Sequence[str]) -> Dict[tuple, List[dict]]:
+    """``records`` grouped by the truth values of ``keys`` (sorted combinations, empty ones left out)."""
+    groups: Dict[tuple, List[dict]] = {}
+    if keys:
+        for r in records:
+            groups.setdefault(tuple(bool(r[k]) for k in keys), []).append(r)
+    return dict(sorted(groups.items()))
 
 
 if __name__ == "__main__":

@@ -87,6 +87,10 @@ def test_failures_are_classed_by_the_final_window_means_over_their_thresholds():
     assert c["at stop"] is None  # records without the joint-stop diagnostic
     flagged = [{**r, "joint_stop_at_end": float(i in (0, 2, 4))} for i, r in enumerate(recs)]
     assert classify(flagged)["at stop"] == 2  # episodes 2 and 4 failed at a stop; episode 0 succeeded
+    assert c["ASR"] == 0.2
+    from benchmarks.failures import split
+    groups = split(flagged, ["joint_stop_at_end", "collision"])
+    assert {k: len(v) for k, v in groups.items()} == {(False, False): 2, (True, False): 2, (True, True): 1}
 
 
 def test_base_rate_probe_r2_tells_a_recoverable_target_from_a_linear_fit_of_a_nonlinear_one():
