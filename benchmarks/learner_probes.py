@@ -16,7 +16,8 @@ reference's episodes fail"):
     One 50-step episode per env with the deterministic policy: which joints end their episode
     pushing into a joint stop (the last step's command cut by it), the success rate of those
     episodes against the others, and how far the joint's angle in the target's IK solution (the
-    one the env checks reachability with) lies from the stop it pushes.
+    one the env checks reachability with) lies from the stop it pushes. ``--wrist-stops RAD``
+    (diagnostic, not the paper's arm): the same episodes with the wrists' stops at +-RAD.
 """
 
 from __future__ import annotations
@@ -106,7 +107,21 @@ def stop_summary(limited_end: np.ndarray, success: np.ndarray) -> Dict[str, obje
             "success elsewhere": float(success[~at].mean()) if (~at).any() else float("nan")}
 
 
-def joint_stops(model_path: str, n_envs: int, seed: int = 1) -> Dict[str, object]:
+def joint_stops(model_path: str, n_envs: int, seed: int = 1, wrist_stops: float | None = None) -> Dict[str, object]:
+    """See the module docstring. ``wrist_stops``: a diagnostic departure from the paper's joint
+    ranges — after the reset (so the targets, drawn and checked for reachability with the paper's
+    ranges, are the same episodes), the wrists' stops are moved to +-``wrist_stops`` rad for the
+    episode; the momentum backend's stops are the env core's clip, which reads them each step."""
+    from envs.space_manipulator import model as arm
+
+    kept = arm.JOINT_LIMITS.copy()
+    try:
+        return _joint_stops(model_path, n_envs, seed, wrist_stops)
+    finally:
+        arm.JOINT_LIMITS[:] = kept
+
+
+def _joint_stops(model_path: str, n_envs: int, seed: int, wrist_stops: float | None) -> Dict[str, object]:
     from envs.space_manipulator import model as arm
     from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
     from sb3_dacmp import DualPPO
@@ -116,6 +131,8 @@ def joint_stops(model_path: str, n_envs: int, seed: int = 1) -> Dict[str, object
     venv.seed(seed)
     obs = venv.reset()
     goal = np.array([np.full(6, np.nan) if i["goal_joint_angles"] is None else i["goal_joint_angles"] for i in venv.reset_infos])
+    if wrist_stops is not None:
+        arm.JOINT_LIMITS[3:] = wrist_stops
     for _ in range(venv.core.episode_steps):
         act, _ = model.predict(obs, deterministic=True)
         obs, _, done, infos = venv.step(act)
@@ -140,12 +157,17 @@ def main(argv=None) -> int:
         p.add_argument("--envs", type=int, default=envs)
         if steps is not None:  # joint-stops runs one whole episode per env
             p.add_argument("--steps", type=int, default=steps)
+        else:
+            p.add_argument("--wrist-stops", type=float, default=None, metavar="RAD",
+                           help="diagnostic: the wrists' stops at +-RAD instead of the paper's +-pi, after the reset")
     args = parser.parse_args(argv)
     if args.envs < 1 or getattr(args, "steps", 2) < 2:
         parser.error(f"--envs must be >= 1 and --steps >= 2, got {args.envs} and {getattr(args, 'steps', None)}")
     th.set_num_threads(1)
     if args.probe == "joint-stops":
-        for k, v in joint_stops(args.model, args.envs).items():
+        if args.wrist_stops is not None and not (np.pi <= args.wrist_stops <= 4 * np.pi):
+            parser.error(f"--wrist-stops must lie in [pi, 4 pi] rad (the paper's stop or wider), got {args.wrist_stops}")
+        for k, v in joint_stops(args.model, args.envs, wrist_stops=args.wrist_stops).items():
             print(f"{k}: {round(v, 3) if isinstance(v, float) else v}")
     elif args.probe == "base-rate":
         for k, v in base_rate(args.model, args.envs, args.steps).items():

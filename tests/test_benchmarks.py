@@ -114,3 +114,18 @@ def test_joint_stop_summary_counts_episodes_joints_and_success_on_each_side():
     assert (c["episodes"], c["ending at a stop"]) == (5, 3)
     assert c["per joint"] == {"wrist 1": 2, "wrist 2": 1, "wrist 3": 1}
     assert c["success at a stop"] == pytest.approx(1 / 3) and c["success elsewhere"] == 1.0
+
+
+def test_joint_stops_probe_moves_the_wrist_stops_only_for_its_episodes(tmp_path, capsys):
+    from benchmarks.learner_probes import joint_stops, main
+    from envs.space_manipulator import model as arm
+
+    path = tmp_path / "m.zip"
+    _trained_once().save(path)
+    before = arm.JOINT_LIMITS.copy()
+    res = joint_stops(str(path), 2, wrist_stops=2 * np.pi)
+    assert res["episodes"] == 2
+    np.testing.assert_array_equal(arm.JOINT_LIMITS, before)  # restored for everything after the probe
+    with pytest.raises(SystemExit):
+        main(["joint-stops", "--model", str(path), "--wrist-stops", "1.0"])
+    assert "--wrist-stops must lie in [pi, 4 pi]" in capsys.readouterr().err
