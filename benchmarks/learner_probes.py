@@ -16,7 +16,8 @@ reference's episodes fail"):
     One 50-step episode per env with the deterministic policy: which joints end their episode
     pushing into a joint stop (the last step's command cut by it), the success rate of those
     episodes against the others, and how far the joint's angle in the target's IK solution (the
-    one the env checks reachability with) lies from the stop it pushes. ``--wrist-stops RAD``
+    one the env checks reachability with) lies from the stop it pushes; and the success rate by
+    how far that IK solution lies from the start in joint space. ``--wrist-stops RAD``
     (diagnostic, not the paper's arm): the same episodes with the wrists' stops at +-RAD.
 """
 
@@ -131,6 +132,7 @@ def _joint_stops(model_path: str, n_envs: int, seed: int, wrist_stops: float | N
     venv.seed(seed)
     obs = venv.reset()
     goal = np.array([np.full(6, np.nan) if i["goal_joint_angles"] is None else i["goal_joint_angles"] for i in venv.reset_infos])
+    move = np.abs(goal - np.stack([i["joint_angles"] for i in venv.reset_infos])).max(1)  # the IK goal's largest joint move
     if wrist_stops is not None:
         arm.JOINT_LIMITS[3:] = wrist_stops
     for _ in range(venv.core.episode_steps):
@@ -145,6 +147,18 @@ def _joint_stops(model_path: str, n_envs: int, seed: int, wrist_stops: float | N
     gap = gap[np.isfinite(gap)]
     out["IK goal's angle from the pushed stop [rad], median"] = float(np.median(gap)) if len(gap) else float("nan")
     out["... of which more than 1 rad away"] = int((gap > 1.0).sum())
+    success = np.array([i["episode_metrics"]["success"] for i in infos], bool)
+    out["(episodes, ASR) by the IK goal's largest joint move [rad]"] = move_bins(move, success)
+    return out
+
+
+def move_bins(move: np.ndarray, success: np.ndarray, edges=(1.0, 2.0, 3.0)) -> Dict[str, tuple]:
+    """(episodes, success rate) per bin of ``move``: below the first edge, between edges, above the last."""
+    bounds = (0.0, *edges, np.inf)
+    out = {}
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        m = (move >= lo) & (move < hi)
+        out[f"{lo:g}-{hi:g}"] = (int(m.sum()), round(float(success[m].mean()), 3) if m.any() else None)
     return out
 
 

@@ -114,6 +114,9 @@ def test_joint_stop_summary_counts_episodes_joints_and_success_on_each_side():
     assert (c["episodes"], c["ending at a stop"]) == (5, 3)
     assert c["per joint"] == {"wrist 1": 2, "wrist 2": 1, "wrist 3": 1}
     assert c["success at a stop"] == pytest.approx(1 / 3) and c["success elsewhere"] == 1.0
+    from benchmarks.learner_probes import move_bins
+    bins = move_bins(np.array([0.5, 1.5, 1.7, 2.5, 4.0]), np.array([1, 1, 0, 0, 0], bool))
+    assert bins == {"0-1": (1, 1.0), "1-2": (2, 0.5), "2-3": (1, 0.0), "3-inf": (1, 0.0)}
 
 
 def test_joint_stops_probe_moves_the_wrist_stops_only_for_its_episodes(tmp_path, capsys):
