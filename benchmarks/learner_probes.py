@@ -17,7 +17,8 @@ reference's episodes fail"):
     pushing into a joint stop (the last step's command cut by it), the success rate of those
     episodes against the others, and how far the joint's angle in the target's IK solution (the
     one the env checks reachability with) lies from the stop it pushes; and the success rate by
-    how far that IK solution lies from the start in joint space. ``--wrist-stops RAD``
+    how far that IK solution lies from the start in joint space and by the initial orientation
+    error. ``--wrist-stops RAD``
     (diagnostic, not the paper's arm): the same episodes with the wrists' stops at +-RAD.
 """
 
@@ -149,6 +150,8 @@ def _joint_stops(model_path: str, n_envs: int, seed: int, wrist_stops: float | N
     out["... of which more than 1 rad away"] = int((gap > 1.0).sum())
     success = np.array([i["episode_metrics"]["success"] for i in infos], bool)
     out["(episodes, ASR) by the IK goal's largest joint move [rad]"] = move_bins(move, success)
+    e_ori0 = np.array([i["e_ori"] for i in venv.reset_infos])
+    out["(episodes, ASR) by the initial orientation error [rad]"] = move_bins(e_ori0, success, (1.0, 1.5, 2.0, 2.5))
     return out
 
 
