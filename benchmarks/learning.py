@@ -64,9 +64,10 @@ class CurveCallback(BaseCallback):
         args, model = self.args, self.model
         if args.eval_every and model.n_updates_done % args.eval_every == 0:
             ev = evaluate_model(model, args.curve_episodes, seed=777, n_envs=min(64, args.curve_episodes), env_kwargs={"backend": "momentum"})
-            for key in ("ASR", "ABAE", "APE", "AOE"):
-                row[f"eval_{key}"] = ev[key]
-                model.logger.record(f"eval/{key}", ev[key])
+            for key in ("ASR", "ABAE", "APE", "AOE", "joint_stop_end_rate"):
+                if key in ev:  # the stop rate since the joint-stop diagnostic exists
+                    row[f"eval_{key}"] = ev[key]
+                    model.logger.record(f"eval/{key}", ev[key])
         self.rows.append(row)
         model.save(self.ckpt)  # after the evaluation: a resumed run does not repeat it
         with self.curve_path.open("w", newline="") as f:
