@@ -96,6 +96,7 @@ def main(argv=None) -> int:
     parser.add_argument("--name", required=True)
     parser.add_argument("--iterations", type=int, default=40, help="updates (each C = 80 000 transitions)")
     parser.add_argument("--guidance", choices=("tesg", "linear", "none"), default="tesg")
+    parser.add_argument("--k-g", type=int, default=15, help="DualPPO k_g: the guidance updates (paper 15)")
     parser.add_argument("--her-updates", type=int, default=70, help="updates with hindsight relabelling (paper 70)")
     parser.add_argument("--k-collision", type=float, default=0.0, help="collision penalty of the manipulator reward (0: the paper's reward)")
     parser.add_argument("--k-joint-stop", type=float, default=0.0,
@@ -130,6 +131,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.reward_scaling and args.from_model is not None:
         parser.error("--reward-scaling applies to a run from scratch; a fine-tuning run keeps its model's setting")
+    if args.k_g != 15 and (args.from_model is not None or args.guidance == "none"):
+        parser.error("--k-g applies to a guided run from scratch (a fine-tuning run keeps its model's k_g)")
+    if args.k_g < 1:
+        parser.error(f"--k-g must be >= 1 update, got {args.k_g}")
     if args.squash_mean and args.from_model is not None:
         parser.error("--squash-mean applies to a run from scratch; a fine-tuning run keeps its model's policy")
     sigma_schedule = None
@@ -177,7 +182,7 @@ def main(argv=None) -> int:
         if args.guidance == "none" and args.expert != "rrt":
             parser.error("--expert needs guidance (tesg or linear); --guidance none executes no prior")
         expert = priors[args.expert] if args.guidance != "none" else None
-        model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance,
+        model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance, k_g=args.k_g,
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
                         policy_kwargs=({} if sigma_schedule else {"log_std_init": args.log_std_init or 0.0})
@@ -200,7 +205,7 @@ def main(argv=None) -> int:
                              sigma_schedule=getattr(model, "sigma_schedule", None),
                              reward_scaling=getattr(model, "reward_scaling", False),
                              squash_mean=getattr(model.policy, "squash_mean", False),
-                             k_collision=args.k_collision, k_joint_stop=args.k_joint_stop,
+                             k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_g=model.k_g,
                              trained_with_shield=model.shield is not None,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))

@@ -65,6 +65,9 @@ def test_noise_diagnostic_refuses_bad_sigmas(sigmas, capsys):
     (["--sigma-schedule", "1,0.05,150", "--from-model", "m.zip"], "run from scratch"),
     (["--reward-scaling", "--from-model", "m.zip"], "--reward-scaling applies to a run from scratch"),
     (["--squash-mean", "--from-model", "m.zip"], "--squash-mean applies to a run from scratch"),
+    (["--k-g", "30", "--from-model", "m.zip"], "--k-g applies to a guided run from scratch"),
+    (["--k-g", "30", "--guidance", "none"], "--k-g applies to a guided run from scratch"),
+    (["--k-g", "0"], "--k-g must be >= 1"),
 ])
 def test_learning_cli_refuses_bad_sigma_schedules_and_fine_tuning_options(argv, match, capsys):
     with pytest.raises(SystemExit):
