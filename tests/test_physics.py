@@ -118,3 +118,33 @@ def test_ur5_torque_limits_make_the_heavy_joints_lag():
     misses = np.array(misses)
     assert misses[:, :2].max() > 0.01  # shoulder joints miss by centiradians
     env.close()
+
+
+@pytest.mark.parametrize("dt", [1 / 240, 0.1])
+def test_pybullet_itself_holds_the_wrist_at_its_pi_stop(dt):
+    """The paper's wrist ranges (+-pi, its Table 1) are in the URDF and PyBullet enforces them:
+    a wrist motor at the UR5's 28 N m driven at -2 rad/s from -pi/2 stops at -pi, without the
+    env's own kinematic clip, at a fine step and at one 0.1 s step per control step."""
+    import pybullet as p
+
+    cid = p.connect(p.DIRECT)
+    try:
+        p.setGravity(0, 0, 0, physicsClientId=cid)
+        p.setTimeStep(dt, physicsClientId=cid)
+        body = p.loadURDF(str(model.URDF_PATH), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid)
+        joints = {p.getJointInfo(body, j, physicsClientId=cid)[1].decode(): j for j in range(p.getNumJoints(body, physicsClientId=cid))}
+        wrist = joints["wrist_1_joint"]
+        assert p.getJointInfo(body, wrist, physicsClientId=cid)[8:10] == pytest.approx((-np.pi, np.pi))
+        p.resetJointState(body, wrist, -np.pi / 2, physicsClientId=cid)
+        for name, j in joints.items():
+            if p.getJointInfo(body, j, physicsClientId=cid)[2] == p.JOINT_REVOLUTE:
+                p.setJointMotorControl2(body, j, p.VELOCITY_CONTROL, targetVelocity=-2.0 if j == wrist else 0.0, force=28.0,
+                                        physicsClientId=cid)
+        qs = []
+        for _ in range(int(round(3.0 / dt))):
+            p.stepSimulation(physicsClientId=cid)
+            qs.append(p.getJointState(body, wrist, physicsClientId=cid)[0])
+        assert qs[-1] == pytest.approx(-np.pi, abs=2e-3)  # held at the stop after 3 s of pushing
+        assert min(qs) > -np.pi - 0.05  # a transient overshoot of a few hundredths at most
+    finally:
+        p.disconnect(cid)
