@@ -18,7 +18,7 @@ reference's episodes fail"):
     episodes against the others, and how far the joint's angle in the target's IK solution (the
     one the env checks reachability with) lies from the stop it pushes; and the success rate by
     how far that IK solution lies from the start in joint space and by the initial orientation
-    error. ``--wrist-stops RAD``
+    error. ``--model rrt`` runs the paper's prior (RRT*+PID) on the same episodes instead. ``--wrist-stops RAD``
     (diagnostic, not the paper's arm): the same episodes with the wrists' stops at +-RAD.
 """
 
@@ -128,17 +128,31 @@ def _joint_stops(model_path: str, n_envs: int, seed: int, wrist_stops: float | N
     from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
     from sb3_dacmp import DualPPO
 
-    model = DualPPO.load(model_path, device="cpu")
     venv = SpaceManipulatorVecEnv(n_envs)
     venv.seed(seed)
     obs = venv.reset()
+    if model_path == "rrt":  # the paper's prior (RRT* + PID) on the same episodes, for comparison
+        from sb3_dacmp.experts import paper_prior
+
+        expert = paper_prior(n_envs, checker="geometry")
+        for i, info in enumerate(venv.reset_infos):
+            expert.reset(i, info)
+        infos = venv.reset_infos
+
+        def policy(obs):
+            proposal = expert.act(infos)
+            return [{k: v[i] for k, v in proposal.items()} for i in range(n_envs)]
+    else:
+        model = DualPPO.load(model_path, device="cpu")
+
+        def policy(obs):
+            return model.predict(obs, deterministic=True)[0]
     goal = np.array([np.full(6, np.nan) if i["goal_joint_angles"] is None else i["goal_joint_angles"] for i in venv.reset_infos])
     move = np.abs(goal - np.stack([i["joint_angles"] for i in venv.reset_infos])).max(1)  # the IK goal's largest joint move
     if wrist_stops is not None:
         arm.JOINT_LIMITS[3:] = wrist_stops
     for _ in range(venv.core.episode_steps):
-        act, _ = model.predict(obs, deterministic=True)
-        obs, _, done, infos = venv.step(act)
+        obs, _, done, infos = venv.step(policy(obs))
     assert done.all()  # every env ran exactly one episode
     limited = np.stack([i["joint_limited"] for i in infos])
     q = np.stack([i["joint_angles"] for i in infos])
@@ -170,7 +184,8 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="probe", required=True)
     for name, envs, steps in (("base-rate", 32, 200), ("grad-norms", 16, 100), ("joint-stops", 256, None)):
         p = sub.add_parser(name)
-        p.add_argument("--model", default=DEFAULT_MODEL)
+        p.add_argument("--model", default=DEFAULT_MODEL, help="a saved DualPPO model" + (
+            "; or rrt: the paper's prior (RRT*+PID) on the same episodes" if name == "joint-stops" else ""))
         p.add_argument("--envs", type=int, default=envs)
         if steps is not None:  # joint-stops runs one whole episode per env
             p.add_argument("--steps", type=int, default=steps)
