@@ -115,7 +115,8 @@ def main(argv=None) -> int:
     parser.add_argument("--expert", choices=("rrt", "gjm"), default="rrt",
                         help="the prior TESG executes: RRT*+PID (the paper's) or the generalized-Jacobian servo + PID")
     parser.add_argument("--shield", action="store_true",
-                        help="train (and evaluate) with the clearance shield on the arm's executed actions (DualPPO shield=True)")
+                        help="train (and evaluate) with the clearance shield on the arm's executed actions (DualPPO shield=True); "
+                             "with --from-model the fine-tuning turns it on for the loaded model")
     parser.add_argument("--reset-sigma", type=float, default=None,
                         help="with --from-model: set every agent's action σ to this value (> 0) before fine-tuning "
                              "(it stays learned from there); default: keep the model's own σ")
@@ -173,6 +174,10 @@ def main(argv=None) -> int:
         model = DualPPO.load(args.from_model, env=venv, device="cpu")
         if args.reset_sigma is not None:
             reset_sigma(model, args.reset_sigma)
+        if args.shield:  # fine-tune (and evaluate) with the shield from here on; without the flag the model keeps its own
+            from sb3_dacmp.dual_ppo import _make_shield
+
+            model.shield = _make_shield(True)
         args.resume = True
         if curve_path.exists():
             rows = list(csv.DictReader(curve_path.open()))

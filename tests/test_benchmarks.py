@@ -135,3 +135,22 @@ def test_joint_stops_probe_moves_the_wrist_stops_only_for_its_episodes(tmp_path,
     with pytest.raises(SystemExit):
         main(["joint-stops", "--model", str(path), "--wrist-stops", "1.0"])
     assert "--wrist-stops must lie in [pi, 4 pi]" in capsys.readouterr().err
+
+
+def test_fine_tuning_with_shield_turns_the_shield_on_for_the_loaded_model(tmp_path, monkeypatch):
+    # whole 50-step episodes per update: the learning benchmark checkpoints after updates that end episodes
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=50, batch_size=50, n_epochs=1, guidance="none",
+                    her_updates=0, seed=0, policy_kwargs={"net_arch": [8]})
+    model.learn(100)
+    assert model.shield is None
+    model.save(tmp_path / "m.zip")
+    monkeypatch.chdir(tmp_path)  # runs/<name>/ and the results folder stay out of the repository
+    monkeypatch.setattr(learning, "RESULTS", tmp_path / "results")
+    learning.main(["--name", "ft", "--from-model", str(tmp_path / "m.zip"), "--iterations", str(model.n_updates_done + 1),
+                   "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--eval-episodes", "0", "--eval-every", "0", "--shield"])
+    tuned = DualPPO.load(tmp_path / "runs" / "ft" / "model.zip", device="cpu")
+    assert tuned.n_updates_done == model.n_updates_done + 1
+    assert tuned.shield is not None
+    import csv
+    rows = list(csv.DictReader((tmp_path / "results" / "ft_curve.csv").open()))
+    assert rows[-1]["shield_fraction"] != ""  # the fine-tuning rollout ran through the shield
