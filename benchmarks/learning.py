@@ -91,6 +91,11 @@ def reset_sigma(model: DualPPO, sigma: float) -> None:
         policy.optimizer.state.pop(policy.log_std, None)
 
 
+# options that configure a new model (refused with --from-model, whose model keeps its own)
+FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
+                     "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--name", required=True)
@@ -130,14 +135,15 @@ def main(argv=None) -> int:
                              "(the predecessor's actor); default: SB3's unbounded mean")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
-    if args.reward_scaling and args.from_model is not None:
-        parser.error("--reward-scaling applies to a run from scratch; a fine-tuning run keeps its model's setting")
-    if args.k_g != 15 and (args.from_model is not None or args.guidance == "none"):
-        parser.error("--k-g applies to a guided run from scratch (a fine-tuning run keeps its model's k_g)")
+    if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
+        for dest in FROM_SCRATCH_ONLY:
+            if getattr(args, dest) != parser.get_default(dest):
+                parser.error(f"--{dest.replace('_', '-')} applies to a run from scratch; a fine-tuning run (--from-model) "
+                             "keeps its model's setting")
+    if args.k_g != 15 and args.guidance == "none":
+        parser.error("--k-g applies to a guided run; --guidance none executes no prior")
     if args.k_g < 1:
         parser.error(f"--k-g must be >= 1 update, got {args.k_g}")
-    if args.squash_mean and args.from_model is not None:
-        parser.error("--squash-mean applies to a run from scratch; a fine-tuning run keeps its model's policy")
     sigma_schedule = None
     if args.sigma_schedule is not None:
         try:
@@ -147,8 +153,6 @@ def main(argv=None) -> int:
             parser.error(f"--sigma-schedule must be START,END,UPDATES (two numbers and an integer), got {args.sigma_schedule!r}")
         if args.log_std_init is not None:
             parser.error("--sigma-schedule sets σ from the first update on; drop --log-std-init")
-        if args.from_model is not None:
-            parser.error("--sigma-schedule applies to a run from scratch; a fine-tuning run keeps its model's σ (see --reset-sigma)")
     if args.reset_sigma is not None:
         if args.from_model is None:
             parser.error("--reset-sigma applies to a fine-tuning run: give --from-model too")
@@ -195,7 +199,7 @@ def main(argv=None) -> int:
                         sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling)
     t0 = time.time()
     cb = CurveCallback(rows, args, ckpt, curve_path, t0)
-    remaining = (args.iterations - model.n_updates_done) * n_steps * args.n_envs
+    remaining = (args.iterations - model.n_updates_done) * model.n_steps * model.n_envs  # a loaded model's own n_steps
     if remaining > 0:  # one learn() call: SB3's logger and progress bookkeeping stay whole
         model.learn(remaining, callback=cb, reset_num_timesteps=not args.resume, tb_log_name="dualppo")
     if args.eval_episodes:

@@ -62,11 +62,13 @@ def test_noise_diagnostic_refuses_bad_sigmas(sigmas, capsys):
     (["--sigma-schedule", "1,0.05"], "START,END,UPDATES"),
     (["--sigma-schedule", "1,0.05,x"], "START,END,UPDATES"),
     (["--sigma-schedule", "1,0.05,150", "--log-std-init", "-1"], "drop --log-std-init"),
-    (["--sigma-schedule", "1,0.05,150", "--from-model", "m.zip"], "run from scratch"),
+    (["--sigma-schedule", "1,0.05,150", "--from-model", "m.zip"], "--sigma-schedule applies to a run from scratch"),
     (["--reward-scaling", "--from-model", "m.zip"], "--reward-scaling applies to a run from scratch"),
     (["--squash-mean", "--from-model", "m.zip"], "--squash-mean applies to a run from scratch"),
-    (["--k-g", "30", "--from-model", "m.zip"], "--k-g applies to a guided run from scratch"),
-    (["--k-g", "30", "--guidance", "none"], "--k-g applies to a guided run from scratch"),
+    (["--k-g", "30", "--from-model", "m.zip"], "--k-g applies to a run from scratch"),
+    (["--log-std-init", "-1", "--from-model", "m.zip"], "--log-std-init applies to a run from scratch"),
+    (["--grad-clip", "separate", "--from-model", "m.zip"], "--grad-clip applies to a run from scratch"),
+    (["--k-g", "30", "--guidance", "none"], "--k-g applies to a guided run"),
     (["--k-g", "0"], "--k-g must be >= 1"),
 ])
 def test_learning_cli_refuses_bad_sigma_schedules_and_fine_tuning_options(argv, match, capsys):
@@ -147,7 +149,7 @@ def test_fine_tuning_with_shield_turns_the_shield_on_for_the_loaded_model(tmp_pa
     monkeypatch.chdir(tmp_path)  # runs/<name>/ and the results folder stay out of the repository
     monkeypatch.setattr(learning, "RESULTS", tmp_path / "results")
     learning.main(["--name", "ft", "--from-model", str(tmp_path / "m.zip"), "--iterations", str(model.n_updates_done + 1),
-                   "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--eval-episodes", "0", "--eval-every", "0", "--shield"])
+                   "--n-envs", "2", "--eval-episodes", "0", "--eval-every", "0", "--shield"])
     tuned = DualPPO.load(tmp_path / "runs" / "ft" / "model.zip", device="cpu")
     assert tuned.n_updates_done == model.n_updates_done + 1
     assert tuned.shield is not None
