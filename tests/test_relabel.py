@@ -73,35 +73,44 @@ def test_relabel_rejects_bad_shapes():
         r.relabel(np.zeros((3, 41)), {"joint_velocity_command": np.zeros((3, 6))})
 
 
+def _drive(env, action, steps, seed, key, options=None):
+    """One episode with a constant action: manipulator observations, executed commands, the
+    per-step ``info[key]``, manipulator rewards and reward terms."""
+    obs, _ = env.reset(seed=seed, options=options)
+    manip, cmds, extra, rewards, terms = [obs["manipulator"]], [], [], [], []
+    for _ in range(steps):
+        obs, _, _, _, info = env.step(action)
+        manip.append(obs["manipulator"])
+        cmds.append(info["joint_velocity_command"])
+        extra.append(info[key])
+        rewards.append(info["rewards"]["manipulator"])
+        terms.append(info["reward_terms"]["manipulator"])
+    return np.array(manip), np.array(cmds), np.array(extra), np.array(rewards), terms
+
+
+def _assert_relabelling_replays(env, obs, infos, drive):
+    """The relabelled rewards equal those of the same episode re-run with its final pose as the target."""
+    relabeller = HindsightRelabeller(env.core.reward_config, workspace=(0.0, 5.0))
+    assert relabeller.info_keys == tuple(infos)
+    _, new_rewards = relabeller.relabel(obs, infos)
+    goal = {"target_pos": env.origin + obs[-1, 0:3].astype(float), "target_quat": matrix_to_quat(rotation_from_rot6(obs[-1, 3:9]))}
+    *_, ref_rewards, _ = drive(env, goal)
+    np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
+    return relabeller
+
+
 def test_collision_penalty_is_an_opt_in_term_that_relabelling_keeps():
-    from envs.space_manipulator.task import RewardConfig
-
     def drive(env, options=None):
-        obs, _ = env.reset(seed=11, options=options)
-        manip, cmds, cols, rewards, terms = [obs["manipulator"]], [], [], [], []
-        for t in range(20):
-            obs, _, _, _, info = env.step({"manipulator": -0.6 * (np.arange(6) == 1), "base": np.zeros(3)})
-            manip.append(obs["manipulator"])
-            cmds.append(info["joint_velocity_command"])
-            cols.append(info["collision"])
-            rewards.append(info["rewards"]["manipulator"])
-            terms.append(info["reward_terms"]["manipulator"])
-        return np.array(manip), np.array(cmds), np.array(cols), np.array(rewards), terms
+        return _drive(env, {"manipulator": -0.6 * (np.arange(6) == 1), "base": np.zeros(3)}, 20, 11, "collision", options)
 
-    plain = SpaceManipulatorEnv(backend="momentum", episode_steps=20)
-    *_, plain_terms = drive(plain)
+    *_, plain_terms = drive(SpaceManipulatorEnv(backend="momentum", episode_steps=20))
     assert "collision" not in plain_terms[0]  # the paper's reward by default
-    # a wide workspace: the episode's final pose becomes the reset target of the replay below
+    # a wide workspace: the episode's final pose becomes the reset target of the replay
     env = SpaceManipulatorEnv(backend="momentum", episode_steps=20, reward_config={"k_collision": 0.5}, workspace=(0.0, 5.0))
     obs, cmds, cols, rewards, terms = drive(env)
     assert cols.any() and not cols.all()  # the shoulder swings the arm through the bus (no contact forces here)
     np.testing.assert_array_equal([t["collision"] for t in terms], -0.5 * cols)
-    relabeller = HindsightRelabeller(env.core.reward_config, workspace=(0.0, 5.0))
-    assert relabeller.info_keys == ("joint_velocity_command", "collision")
-    _, new_rewards = relabeller.relabel(obs, {"joint_velocity_command": cmds, "collision": cols})
-    goal = {"target_pos": env.origin + obs[-1, 0:3].astype(float), "target_quat": matrix_to_quat(rotation_from_rot6(obs[-1, 3:9]))}
-    *_, ref_rewards, _ = drive(env, goal)
-    np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
+    _assert_relabelling_replays(env, obs, {"joint_velocity_command": cmds, "collision": cols}, drive)
     with pytest.raises(ValueError, match="unknown key"):
         SpaceManipulatorEnv(backend="momentum", reward_config={"k_colision": 1.0})
 
@@ -112,19 +121,9 @@ def test_joint_stop_penalty_is_the_cut_command_and_relabelling_keeps_it(backend)
 
     q0 = model.HOME_JOINT_ANGLES.copy()
     q0[5] = np.pi - 0.25  # wrist 3: 2 rad/s for 0.1 s is free once, then 0.5 of 2 rad/s, then 0
-    push = {"manipulator": np.array([0, 0, 0, 0, 0, 1.0]), "base": np.zeros(3)}
 
     def drive(env, options=None):
-        obs, _ = env.reset(seed=3, options=options)
-        manip, cmds, cuts, rewards, terms = [obs["manipulator"]], [], [], [], []
-        for t in range(6):
-            obs, _, _, _, info = env.step(push)
-            manip.append(obs["manipulator"])
-            cmds.append(info["joint_velocity_command"])
-            cuts.append(info["joint_stop_cut"])
-            rewards.append(info["rewards"]["manipulator"])
-            terms.append(info["reward_terms"]["manipulator"])
-        return np.array(manip), np.array(cmds), np.array(cuts), np.array(rewards), terms
+        return _drive(env, {"manipulator": np.array([0, 0, 0, 0, 0, 1.0]), "base": np.zeros(3)}, 6, 3, "joint_stop_cut", options)
 
     kw = dict(backend=backend, episode_steps=6, initial_joint_angles=q0, workspace=(0.0, 5.0))
     *_, cuts, _, plain_terms = drive(SpaceManipulatorEnv(**kw))
@@ -134,12 +133,7 @@ def test_joint_stop_penalty_is_the_cut_command_and_relabelling_keeps_it(backend)
     env = SpaceManipulatorEnv(reward_config={"k_joint_stop": 0.2}, **kw)
     obs, cmds, cuts, rewards, terms = drive(env)
     np.testing.assert_allclose([t["joint_stop"] for t in terms], -0.2 * cuts)
-    relabeller = HindsightRelabeller(env.core.reward_config, workspace=(0.0, 5.0))
-    assert relabeller.info_keys == ("joint_velocity_command", "joint_stop_cut")
-    _, new_rewards = relabeller.relabel(obs, {"joint_velocity_command": cmds, "joint_stop_cut": cuts})
-    goal = {"target_pos": env.origin + obs[-1, 0:3].astype(float), "target_quat": matrix_to_quat(rotation_from_rot6(obs[-1, 3:9]))}
-    *_, ref_rewards, _ = drive(env, goal)
-    np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
+    relabeller = _assert_relabelling_replays(env, obs, {"joint_velocity_command": cmds, "joint_stop_cut": cuts}, drive)
     with pytest.raises(ValueError, match="k_joint_stop is set: pass the per-step joint_stop_cut"):
         relabeller.relabel(obs, {"joint_velocity_command": cmds})
     env.close()
