@@ -91,6 +91,34 @@ def reset_sigma(model: DualPPO, sigma: float) -> None:
         policy.optimizer.state.pop(policy.log_std, None)
 
 
+def _log_std_init(text: str):
+    """``--log-std-init``: one number for every agent, or ``agent=number`` pairs."""
+    if "=" not in text:
+        value = float(text)
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        return value
+    out = {}
+    for part in text.split(","):
+        agent, _, value = part.partition("=")
+        if agent not in ("manipulator", "base") or agent in out:
+            raise argparse.ArgumentTypeError(f"agents are manipulator and base, each at most once; got {text!r}")
+        try:
+            out[agent] = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{agent}'s value must be a number, got {value!r}") from None
+        if not math.isfinite(out[agent]):
+            raise argparse.ArgumentTypeError(f"{agent}'s value must be finite, got {value!r}")
+    return out
+
+
+def _sigma_policy_kwargs(log_std_init) -> dict:
+    """DualAgentPolicy keywords for ``--log-std-init`` (None: SB3's 0 for every agent)."""
+    if isinstance(log_std_init, dict):
+        return {"agent_kwargs": {a: {"log_std_init": v} for a, v in log_std_init.items()}}
+    return {"log_std_init": log_std_init or 0.0}
+
+
 # options that configure a new model (refused with --from-model, whose model keeps its own)
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean")
@@ -114,7 +142,9 @@ def main(argv=None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=1000)
     parser.add_argument("--eval-every", type=int, default=5, help="deterministic evaluation every N updates (0: never)")
     parser.add_argument("--curve-episodes", type=int, default=256, help="episodes of each periodic evaluation (momentum backend)")
-    parser.add_argument("--log-std-init", type=float, default=None, help="initial log sigma of both agents' actions (default: SB3's 0)")
+    parser.add_argument("--log-std-init", type=_log_std_init, default=None, metavar="X | AGENT=X,...",
+                        help="initial log sigma of both agents' actions, or per agent (manipulator=-1,base=0; an agent "
+                             "not named keeps SB3's 0); default: SB3's 0")
     parser.add_argument("--her-minibatches", choices=("extra", "fixed"), default="fixed", help="DualPPO her_minibatches (default fixed: K = 90)")
     parser.add_argument("--grad-clip", choices=("joint", "separate"), default="joint", help="DualPPO grad_clip")
     parser.add_argument("--expert", choices=("rrt", "gjm"), default="rrt",
@@ -194,7 +224,7 @@ def main(argv=None) -> int:
         model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance, k_g=args.k_g,
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
-                        policy_kwargs=({} if sigma_schedule else {"log_std_init": args.log_std_init or 0.0})
+                        policy_kwargs=({} if sigma_schedule else _sigma_policy_kwargs(args.log_std_init))
                         | ({"squash_mean": True} if args.squash_mean else {}), shield=True if args.shield else None,
                         sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling)
     t0 = time.time()

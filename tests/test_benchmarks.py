@@ -156,3 +156,17 @@ def test_fine_tuning_with_shield_turns_the_shield_on_for_the_loaded_model(tmp_pa
     import csv
     rows = list(csv.DictReader((tmp_path / "results" / "ft_curve.csv").open()))
     assert rows[-1]["shield_fraction"] != ""  # the fine-tuning rollout ran through the shield
+
+
+def test_log_std_init_per_agent_sets_each_agents_initial_sigma(capsys):
+    kw = learning._sigma_policy_kwargs(learning._log_std_init("manipulator=-1"))
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, guidance="none", her_updates=0,
+                    policy_kwargs={**kw, "net_arch": [8]})
+    sigma = {a: p.log_std.exp().detach().numpy() for a, p in model.policy.policies.items()}
+    np.testing.assert_allclose(sigma["manipulator"], np.exp(-1.0), rtol=1e-6)
+    np.testing.assert_allclose(sigma["base"], 1.0)  # not named: SB3's 0
+    assert learning._sigma_policy_kwargs(learning._log_std_init("-0.5")) == {"log_std_init": -0.5}
+    for bad in ("arm=-1", "manipulator=x", "manipulator=-1,manipulator=0", "nan"):
+        with pytest.raises(SystemExit):
+            learning.main(["--name", "x", "--log-std-init", bad])
+        assert "--log-std-init" in capsys.readouterr().err
