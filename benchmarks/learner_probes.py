@@ -95,7 +95,10 @@ def grad_norms(model_path: str, n_envs: int, steps: int) -> Dict[str, float]:
     return {k.replace("train/", ""): v for k, v in logged.items() if k.endswith("grad_norm") or k.endswith("value_loss")}
 
 
-JOINTS = ("shoulder pan", "shoulder lift", "elbow", "wrist 1", "wrist 2", "wrist 3")
+def _joint_labels():
+    from envs.space_manipulator.model import JOINT_NAMES
+
+    return [n.removesuffix("_joint").replace("_", " ") for n in JOINT_NAMES]  # "wrist_1_joint" -> "wrist 1"
 
 
 def stop_summary(limited_end: np.ndarray, success: np.ndarray) -> Dict[str, object]:
@@ -104,7 +107,7 @@ def stop_summary(limited_end: np.ndarray, success: np.ndarray) -> Dict[str, obje
     limited_end, success = np.asarray(limited_end, bool), np.asarray(success, bool)
     at = limited_end.any(1)
     return {"episodes": len(at), "ending at a stop": int(at.sum()),
-            "per joint": {j: int(c) for j, c in zip(JOINTS, limited_end.sum(0)) if c},
+            "per joint": {j: int(c) for j, c in zip(_joint_labels(), limited_end.sum(0)) if c},
             "success at a stop": float(success[at].mean()) if at.any() else float("nan"),
             "success elsewhere": float(success[~at].mean()) if (~at).any() else float("nan")}
 
