@@ -163,6 +163,9 @@ def main(argv=None) -> int:
     parser.add_argument("--squash-mean", action="store_true",
                         help="DualAgentPolicy squash_mean=True: each agent's action mean through tanh into its bounds "
                              "(the predecessor's actor); default: SB3's unbounded mean")
+    parser.add_argument("--goal-joints", action="store_true",
+                        help="env goal_joint_obs=True (beyond the paper): the arm also observes q_goal - q, the offset to the "
+                             "target's IK solution picked at reset (47-D); give it again with --resume / --from-model")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
@@ -192,7 +195,8 @@ def main(argv=None) -> int:
     run_dir = Path("runs") / args.name
     run_dir.mkdir(parents=True, exist_ok=True)
     n_steps = args.n_steps or 80_000 // args.n_envs
-    venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop})
+    venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop},
+                                  goal_joint_obs=args.goal_joints)
     ckpt = run_dir / "model.zip"
     curve_path = RESULTS / f"{args.name}_curve.csv"
     rows = []
@@ -245,7 +249,7 @@ def main(argv=None) -> int:
                              reward_scaling=getattr(model, "reward_scaling", False),
                              squash_mean=getattr(model.policy, "squash_mean", False),
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_g=model.k_g,
-                             trained_with_shield=model.shield is not None,
+                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))

@@ -200,6 +200,9 @@ class AgentView(VecEnvWrapper):
             raise ValueError(f"flat must be True or False, got {flat!r}")
         if not isinstance(venv.observation_space, spaces.Dict) or set(venv.observation_space.spaces) != {"manipulator", "base"}:
             raise ValueError("AgentView wraps a SpaceManipulator-v0 vector env (Dict spaces 'manipulator', 'base')")
+        if venv.observation_space["manipulator"].shape != (41,):
+            raise ValueError(f"AgentView takes the paper's 41-D manipulator observation, got "
+                             f"{venv.observation_space['manipulator'].shape} (build the env with goal_joint_obs=False)")
         self.layout, self.flat = layout, flat
         self.agent, obs_dim, act_dim = LAYOUTS[layout]
         self.bus_spec = bus

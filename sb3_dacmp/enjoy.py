@@ -16,7 +16,7 @@ from envs.space_manipulator import SpaceManipulatorEnv
 from envs.space_manipulator.rendering import record_episode
 
 from .demo import print_episode
-from .evaluate import find_zoo_model, load_model
+from .evaluate import find_zoo_model, load_model, model_env_kwargs
 
 
 def _with_view(env, model, deterministic: bool):
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     try:
         path = args.model if args.model is not None else find_zoo_model(args.folder, args.algo, args.env, args.exp_id)
         model = load_model(path)
-        env = SpaceManipulatorEnv(render_mode="rgb_array", episode_steps=args.steps)
+        env = SpaceManipulatorEnv(render_mode="rgb_array", episode_steps=args.steps, **model_env_kwargs(model))
     except ValueError as e:
         parser.error(str(e))
     try:

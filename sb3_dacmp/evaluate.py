@@ -325,6 +325,25 @@ def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] =
     return path
 
 
+def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    """``env_kwargs`` completed with what the model's observation layout implies: a model whose
+    manipulator observation is 47-D was trained with ``goal_joint_obs=True`` and is evaluated with
+    it; a contradicting ``goal_joint_obs`` is refused (its observation would not fit the model)."""
+    env_kwargs = dict(env_kwargs or {})
+    space = getattr(model, "observation_space", None)
+    if getattr(model, "view_spec", None) is not None or not hasattr(space, "spaces") or "manipulator" not in space.spaces:
+        return env_kwargs
+    from envs.space_manipulator.core import obs_dims
+
+    wanted = space["manipulator"].shape == (obs_dims(True)["manipulator"],)
+    if env_kwargs.get("goal_joint_obs", wanted) != wanted:
+        raise ValueError(f"env_kwargs['goal_joint_obs']={env_kwargs['goal_joint_obs']!r} does not fit the model, whose "
+                         f"manipulator observation is {space['manipulator'].shape[0]}-D (goal_joint_obs={wanted})")
+    if wanted:
+        env_kwargs["goal_joint_obs"] = True
+    return env_kwargs
+
+
 def evaluate_model(
     model, episodes: int = 1000, seed: int = 0, n_envs: int = 1, env_kwargs: Optional[Dict[str, Any]] = None,
     deterministic: bool = True, progress: bool = False, threads: Optional[int] = None,
@@ -348,7 +367,7 @@ def evaluate_model(
     """
     import torch as th
 
-    env_kwargs = dict(env_kwargs or {})
+    env_kwargs = model_env_kwargs(model, env_kwargs)
     if threads is None:
         threads = 1 if n_envs > 1 and env_kwargs.get("backend", "pybullet") != "momentum" else 0
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:

@@ -222,3 +222,37 @@ def test_rgb_rendering_and_gif(tmp_path):
 def test_observation_bounds_are_declared_for_every_key(env):
     for k, n in OBS_DIMS.items():
         assert env.observation_space[k].shape == (n,)
+
+
+@pytest.mark.parametrize("backend", ["momentum", "pybullet"])
+def test_goal_joint_observation_is_the_offset_to_the_env_goal_at_every_step(backend):
+    """goal_joint_obs=True appends q_goal - q (q_goal: info["goal_joint_angles"], the target's IK
+    solution picked at reset) after the paper's 41 entries, which stay as they are."""
+    plain = SpaceManipulatorEnv(backend=backend, episode_steps=5)
+    env = SpaceManipulatorEnv(backend=backend, episode_steps=5, goal_joint_obs=True)
+    assert env.observation_space["manipulator"].shape == (47,) and env.observation_space["base"].shape == (15,)
+    obs, info = env.reset(seed=4)
+    ref, _ = plain.reset(seed=4)
+    goal = np.asarray(info["goal_joint_angles"])
+    rng = np.random.default_rng(0)
+    for t in range(5):
+        np.testing.assert_allclose(obs["manipulator"][:41], ref["manipulator"], atol=1e-6)
+        np.testing.assert_allclose(obs["manipulator"][41:], goal - obs["manipulator"][29:35], atol=1e-5)
+        np.testing.assert_array_equal(obs["base"], ref["base"])
+        a = {"manipulator": rng.uniform(-1, 1, 6), "base": rng.uniform(-1, 1, 3)}
+        obs, *_ , info = env.step(a)
+        ref, *_ = plain.step(a)
+        np.testing.assert_array_equal(np.asarray(info["goal_joint_angles"]), goal)  # solved once, at reset
+    assert np.abs(obs["manipulator"][41:] - (goal - np.asarray(info["joint_angles"]))).max() < 1e-5
+    env.close()
+    plain.close()
+
+
+def test_goal_joint_observation_refuses_moving_or_hidden_targets_and_non_booleans():
+    with pytest.raises(ValueError, match=r"goal_joint_obs=True cannot be combined with \['target_spin'\]"):
+        SpaceManipulatorEnv(backend="momentum", goal_joint_obs=True, target_spin=0.1)
+    with pytest.raises(ValueError, match="target_pos_obs_error"):
+        SpaceManipulatorEnv(backend="momentum", goal_joint_obs=True, target_pos_obs_error=0.1)
+    with pytest.raises(ValueError, match="goal_joint_obs must be True or False"):
+        SpaceManipulatorEnv(backend="momentum", goal_joint_obs="yes")
+    SpaceManipulatorEnv(backend="momentum", goal_joint_obs=True, disturbance_torque=1.0).close()  # other scenarios work

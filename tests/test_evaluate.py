@@ -60,6 +60,27 @@ def test_evaluate_a_saved_model_and_reject_bad_model_files(tmp_path, capsys):
     assert "not a model saved by this package" in capsys.readouterr().err
 
 
+def test_a_model_trained_with_goal_joints_is_evaluated_with_them():
+    """A model of the 47-D manipulator observation gets envs with goal_joint_obs=True (PyBullet and
+    momentum) without being told; a contradicting keyword is refused; a 41-D model gets none."""
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+
+    def tiny(**kw):
+        return DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2, episode_steps=4, **kw), n_steps=4, batch_size=8,
+                       guidance="none", policy_kwargs=dict(net_arch=[8]), seed=0)
+
+    model = tiny(goal_joint_obs=True)
+    assert evaluate.model_env_kwargs(model, {"backend": "pybullet"}) == {"backend": "pybullet", "goal_joint_obs": True}
+    res = evaluate.evaluate_model(model, 2, n_envs=1, env_kwargs={"episode_steps": 4})
+    assert res["config"]["env_kwargs"]["goal_joint_obs"] is True and len(res["per_episode"]) == 2
+    with pytest.raises(ValueError, match=r"goal_joint_obs'\]=False does not fit the model, whose manipulator observation is 47-D"):
+        evaluate.evaluate_model(model, 1, env_kwargs={"goal_joint_obs": False})
+    assert evaluate.model_env_kwargs(tiny(), {"backend": "momentum"}) == {"backend": "momentum"}
+    with pytest.raises(ValueError, match="41-D"):
+        evaluate.model_env_kwargs(tiny(), {"goal_joint_obs": True})
+
+
 def _same_records(a, b):
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # NaN-aware, exact
 

@@ -21,10 +21,11 @@ def run(env, actions, seed, options=None):
     return np.array(manip), np.array(cmds), np.array(rewards)
 
 
+@pytest.mark.parametrize("goal_joint_obs", [False, True])
 @pytest.mark.parametrize("backend", ["momentum", "pybullet"])
-def test_relabelled_episode_matches_the_env_with_that_goal(backend):
+def test_relabelled_episode_matches_the_env_with_that_goal(backend, goal_joint_obs):
     rng = np.random.default_rng(3)
-    env = SpaceManipulatorEnv(backend=backend, episode_steps=20)
+    env = SpaceManipulatorEnv(backend=backend, episode_steps=20, goal_joint_obs=goal_joint_obs)
     # a smooth motion bending the elbow (so the flange ends inside the workspace), with command
     # jumps every 7 steps large enough to trigger the smoothness penalty
     actions, jump = [], rng.choice([-1, 1], 6)
@@ -50,6 +51,11 @@ def test_relabelled_episode_matches_the_env_with_that_goal(backend):
     np.testing.assert_allclose(new_obs, ref_obs, atol=2e-5)
     np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
     assert new_obs[-1, 27] < 1e-5 and new_obs[-1, 28] < 1e-3  # the final pose is the goal
+    if goal_joint_obs:  # the goal configuration's offset was rebuilt: another goal, and the env's own pick
+        assert new_obs.shape == (21, 47)
+        assert np.abs(new_obs[:, 41:] - obs[:, 41:]).max() > 0.1
+        goal = np.asarray(env.unwrapped.core.goal[0])
+        np.testing.assert_allclose(new_obs[:, 41:], goal - ref_obs[:, 29:35], atol=2e-5)
     env.close()
 
 
@@ -71,6 +77,46 @@ def test_relabel_rejects_bad_shapes():
         r.relabel(np.zeros((3, 40)), {"joint_velocity_command": np.zeros((2, 6))})
     with pytest.raises(ValueError, match="joint_velocity_command"):
         r.relabel(np.zeros((3, 41)), {"joint_velocity_command": np.zeros((3, 6))})
+    with pytest.raises(ValueError, match=r"obs must have shape \(T \+ 1, 47\)"):
+        HindsightRelabeller(goal_joint_obs=True).relabel(np.zeros((3, 41)), {"joint_velocity_command": np.zeros((2, 6))})
+    with pytest.raises(ValueError, match="goal_joint_obs must be True or False"):
+        HindsightRelabeller(goal_joint_obs=1)
+
+
+def test_goal_without_a_collision_free_configuration_is_not_replayed():
+    """A final pose every IK solution of which puts the arm into the bus is a goal the env never
+    draws (it resamples such targets), so it is not replayed; a pose with free solutions gets
+    the nearest free one."""
+    from envs.space_manipulator import collision
+    from envs.space_manipulator.kinematics import analytic_ik, forward_kinematics, ik_candidates
+
+    r = HindsightRelabeller(goal_joint_obs=True)
+    # a pose in the workspace all 32 of whose configurations collide (found by sampling)
+    pos, rot = forward_kinematics(np.array([2.552, 1.275, -1.843, 2.931, -0.992, 2.037]))
+    assert r.in_workspace(pos)
+    q, ok = analytic_ik(pos[None], rot[None])
+    assert collision.in_collision(np.stack(ik_candidates(q[0], ok[0], np.zeros(6)))).all()
+    assert r.goal_configuration(pos, rot, np.zeros(6)) is None
+    obs = np.zeros((3, 47), np.float32)
+    obs[:, 3:9] = [1, 0, 0, 0, 1, 0]
+    obs[-1, 0:3], obs[-1, 3:9] = pos, np.concatenate([rot[:, 0], rot[:, 1]])
+    assert r.relabel(obs, {"joint_velocity_command": np.zeros((2, 6))}) is None
+
+    env = SpaceManipulatorEnv(backend="momentum")
+    _, info = env.reset(seed=1)
+    env.close()
+    q_home = np.asarray(info["goal_joint_angles"])  # the env's pick for its target: free, in the workspace
+    pos, rot = forward_kinematics(q_home)
+    assert r.in_workspace(pos)
+    q, ok = analytic_ik(pos[None], rot[None])
+    cands = np.stack(ik_candidates(q[0], ok[0], q_home))
+    free = ~collision.in_collision(cands)
+    assert free[0] and np.abs(cands[0] - q_home).max() < 1e-6  # q_home itself, the nearest
+    np.testing.assert_allclose(r.goal_configuration(pos, rot, q_home), q_home, atol=1e-6)
+    obs[-1, 0:3], obs[-1, 3:9] = pos, np.concatenate([rot[:, 0], rot[:, 1]])
+    obs[:, 29:35] = q_home
+    new, _ = r.relabel(obs, {"joint_velocity_command": np.zeros((2, 6))})
+    np.testing.assert_allclose(new[:, 41:], 0.0, atol=1e-5)  # the arm sits at its goal configuration
 
 
 def _drive(env, action, steps, seed, key, options=None):

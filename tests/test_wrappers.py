@@ -148,6 +148,8 @@ def test_agent_view_refuses_what_it_cannot_honour():
         view.step(np.zeros((2, 9)))
     with pytest.raises(ValueError, match="dicts"):
         view.step([{"base": np.zeros(3)}] * 2)
+    with pytest.raises(ValueError, match="41-D manipulator observation"):
+        AgentView(SpaceManipulatorVecEnv(2, goal_joint_obs=True), "arm")
 
 
 def test_rtpc_reward_preset_has_the_signed_alignment_term():

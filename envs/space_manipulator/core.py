@@ -24,13 +24,19 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 
 from . import model, task
-from .kinematics import analytic_ik, distinct_solutions, equivalent_configurations, matrix_to_quat, quat_to_matrix, rot6
+from .kinematics import analytic_ik, ik_candidates, matrix_to_quat, quat_to_matrix, rot6
 from .relabel import HindsightRelabeller
 from .scenario import Scenario, ScenarioState
 
 AGENTS = ("manipulator", "base")
 ACTION_DIMS = {"manipulator": 6, "base": 3}
 OBS_DIMS = {"manipulator": 41, "base": 15}
+GOAL_JOINT_DIM = 6  # the manipulator observation's extra entries with goal_joint_obs=True
+
+
+def obs_dims(goal_joint_obs: bool = False) -> Dict[str, int]:
+    """Each agent's observation length (the manipulator's 41 + 6 with ``goal_joint_obs``)."""
+    return {"manipulator": OBS_DIMS["manipulator"] + (GOAL_JOINT_DIM if goal_joint_obs else 0), "base": OBS_DIMS["base"]}
 RESET_OPTIONS = ("target_pos", "target_quat", "joint_angles")
 
 
@@ -86,6 +92,7 @@ class SpaceManipulatorCore:
         reward_config: Optional[task.RewardConfig] = None,
         max_target_tries: int = 200,
         scenario: Optional[Scenario] = None,
+        goal_joint_obs: bool = False,
     ):
         if isinstance(episode_steps, bool) or not isinstance(episode_steps, (int, np.integer)) or episode_steps < 1:
             raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
@@ -121,6 +128,17 @@ class SpaceManipulatorCore:
         q0 = model.HOME_JOINT_ANGLES if initial_joint_angles is None else initial_joint_angles
         self.initial_joint_angles = check_joint_angles(q0, "initial_joint_angles")
         self.scenario = scenario or Scenario()
+        if not isinstance(goal_joint_obs, bool):
+            raise ValueError(f"goal_joint_obs must be True or False, got {goal_joint_obs!r}")
+        if goal_joint_obs:
+            moving = [k for k in ("target_spin", "target_pos_obs_error", "target_ori_obs_error") if getattr(self.scenario, k)]
+            if moving:
+                raise ValueError(
+                    f"goal_joint_obs=True cannot be combined with {moving}: the goal configuration is solved once at "
+                    "reset for the true target, so it would be stale under a spinning target and would reveal the "
+                    "target the observation errors hide")
+        self.goal_joint_obs = goal_joint_obs
+        self.obs_dims = obs_dims(goal_joint_obs)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
         self.origin = np.array(model.MOUNT_POS)  # arm mount at reset, in the inertial frame
         self.rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
@@ -133,7 +151,7 @@ class SpaceManipulatorCore:
         self.action = np.zeros((n, 9))  # executed (after an action delay)
         self.prev_sent_action = np.zeros((n, 9))  # the action the agents sent at the preceding step
         self.bus_torque_cmd = np.zeros((n, 3))  # commanded bus torque (N m), the base agent's history input
-        self.fresh_obs = {k: np.zeros((n, OBS_DIMS[k]), np.float32) for k in AGENTS}  # undelayed, this step
+        self.fresh_obs = {k: np.zeros((n, self.obs_dims[k]), np.float32) for k in AGENTS}  # undelayed, this step
         self.bus_torque = np.zeros((n, 3))
         self.success_run = np.zeros(n, int)
         self.joint_limited = np.zeros((n, 6), bool)
@@ -142,7 +160,7 @@ class SpaceManipulatorCore:
         self.collision_pairs: List[list] = [[] for _ in range(n)]
         self.history = {k: np.zeros((n, self.episode_steps)) for k in ("e_pos", "e_ori", "e_att", "collision", "joint_stop")}
         self.prev: Dict[str, np.ndarray] = {}
-        self.obs = {k: np.zeros((n, OBS_DIMS[k]), np.float32) for k in AGENTS}
+        self.obs = {k: np.zeros((n, self.obs_dims[k]), np.float32) for k in AGENTS}
         self.state: Dict[str, np.ndarray] = {}
         self.started = np.zeros(n, bool)
 
@@ -245,10 +263,7 @@ class SpaceManipulatorCore:
         pos = np.stack([draws[i][0] for i in keys]) - self.origin
         rot = np.stack([draws[i][1] for i in keys])
         q, ok = analytic_ik(pos, rot)
-        per_env = {}
-        for n, i in enumerate(keys):
-            sols = [c for s in distinct_solutions(q[n], ok[n]) for c in equivalent_configurations(s)]
-            per_env[i] = sorted(sols, key=lambda c: np.abs(c - q0s[i]).max())
+        per_env = {i: ik_candidates(q[n], ok[n], q0s[i]) for n, i in enumerate(keys)}
         result: Dict[int, Optional[np.ndarray]] = {i: None for i in keys}
         if self.backend.vectorized:  # one call for every candidate of every env
             owners = [i for i in keys for _ in per_env[i]]
@@ -386,7 +401,8 @@ class SpaceManipulatorCore:
                 e_ori[:, None],
                 s["q"],
                 s["qdot"],
-            ],
+            ]
+            + ([np.nan_to_num(self.goal - s["q"])] if self.goal_joint_obs else []),  # 0 where no goal (unreachable given target)
             axis=1,
         )
         # tau_{b,t-1} of the paper's base state: the torque the agent commanded (not what faulty
@@ -396,7 +412,7 @@ class SpaceManipulatorCore:
 
     def make_relabeller(self):
         """A :class:`~envs.space_manipulator.relabel.HindsightRelabeller` with this task's reward and workspace."""
-        return HindsightRelabeller(self.reward_config, self.workspace)
+        return HindsightRelabeller(self.reward_config, self.workspace, goal_joint_obs=self.goal_joint_obs)
 
     def observation(self, i: int) -> Dict[str, np.ndarray]:
         return {k: self.obs[k][i].copy() for k in AGENTS}

@@ -17,7 +17,8 @@ Frames and conventions
 
 Observation ``Dict``:
 * ``manipulator`` (41): CPR_ee (9), CPR_target (9), CPR_err (9: target - ee position, rot6 of
-  R_ee^T R_target), e_pos, e_ori, q (6), q_dot (6).
+  R_ee^T R_target), e_pos, e_ori, q (6), q_dot (6); with ``goal_joint_obs=True`` (beyond the
+  paper) 47: then q_goal - q (6), q_goal the target's IK solution the env picked at reset.
 * ``base`` (15): CRR_bus (6), q_1:3, q_dot_1:3, bus torque delivered in the previous step (N m).
 
 Action ``Dict`` in [-1, 1]: ``manipulator`` (6) scaled to +-2 rad/s joint velocities, ``base``
@@ -38,7 +39,7 @@ import numpy as np
 from gymnasium import spaces
 
 from . import task
-from .core import ACTION_DIMS, AGENTS, OBS_DIMS, RESET_OPTIONS, SpaceManipulatorCore, check_action
+from .core import ACTION_DIMS, AGENTS, OBS_DIMS, RESET_OPTIONS, SpaceManipulatorCore, check_action, obs_dims
 from .robot import DEFAULT_PHYSICS_DT
 from .scenario import Scenario
 
@@ -66,8 +67,9 @@ def make_backend(backend: str, num_envs: int, physics_dt: float, actuation: str)
     raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
 
 
-def make_spaces() -> Tuple[spaces.Dict, spaces.Dict]:
-    obs = spaces.Dict({k: spaces.Box(-np.inf, np.inf, (OBS_DIMS[k],), np.float32) for k in AGENTS})
+def make_spaces(goal_joint_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
+    dims = obs_dims(goal_joint_obs)
+    obs = spaces.Dict({k: spaces.Box(-np.inf, np.inf, (dims[k],), np.float32) for k in AGENTS})
     act = spaces.Dict({k: spaces.Box(-1.0, 1.0, (ACTION_DIMS[k],), np.float32) for k in AGENTS})
     return obs, act
 
@@ -95,6 +97,9 @@ class SpaceManipulatorEnv(gym.Env):
     :param reward_config: reward coefficients (default: the paper's Appendix C)
     :param max_target_tries: targets drawn per reset before giving up on a reachable one
     :param render_size: (width, height) of rendered frames
+    :param goal_joint_obs: beyond the paper, off by default: append q_goal − q (6) to the
+        manipulator observation (47 entries), q_goal the target's nearest collision-free
+        fixed-base IK solution solved at reset (``info["goal_joint_angles"]``, the prior's goal)
     :param scenario_kwargs: robustness scenarios, see :class:`~envs.space_manipulator.scenario.Scenario`
     """
 
@@ -112,6 +117,7 @@ class SpaceManipulatorEnv(gym.Env):
         reward_config: Optional[task.RewardConfig] = None,
         max_target_tries: int = 200,
         render_size: Tuple[int, int] = (320, 240),
+        goal_joint_obs: bool = False,
         **scenario_kwargs: Any,
     ):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorEnv")
@@ -122,9 +128,10 @@ class SpaceManipulatorEnv(gym.Env):
         self.backend_name = backend
         self._backend = make_backend(backend, 1, physics_dt, actuation)
         self.core = SpaceManipulatorCore(
-            self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario
+            self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
+            goal_joint_obs,
         )
-        self.observation_space, self.action_space = make_spaces()
+        self.observation_space, self.action_space = make_spaces(goal_joint_obs)
         self._marker = None
         self._render_sim = None  # the PyBullet sim that draws the state (its own one for other backends)
 

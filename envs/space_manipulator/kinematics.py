@@ -280,6 +280,15 @@ def distinct_solutions(q: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return np.array(distinct).reshape(-1, 6)
 
 
+def ik_candidates(q: np.ndarray, ok: np.ndarray, q0: np.ndarray) -> list:
+    """Every configuration that reaches one target — its distinct IK solutions ``q[ok]`` and their
+    2pi-shifted equivalents within the joint ranges — nearest to ``q0`` first (by the largest joint
+    displacement; a stable sort, so ties keep the solvers' order)."""
+    q0 = np.asarray(q0, dtype=float)
+    sols = [c for s in distinct_solutions(q, ok) for c in equivalent_configurations(s)]
+    return sorted(sols, key=lambda c: np.abs(c - q0).max())
+
+
 def inverse_kinematics(target_pos: np.ndarray, target_rot: np.ndarray) -> np.ndarray:
     """The distinct fixed-base UR5 inverse-kinematics solutions (n <= 8, 6) of one flange pose in
     the arm base frame, wrapped to [-pi, pi); empty (0, 6) if the pose is out of reach."""

@@ -16,7 +16,13 @@ Manipulator observation layout (41 values, see ``core.SpaceManipulatorCore._obse
 relative to the arm mount at reset, rotations in the continuous 6-D form (first two columns):
 ``[0:3]`` flange position, ``[3:9]`` flange rotation, ``[9:12]`` target position, ``[12:18]``
 target rotation, ``[18:21]`` target − flange, ``[21:27]`` R_ee^T R_target, ``[27]`` e_pos,
-``[28]`` e_ori, ``[29:35]`` q, ``[35:41]`` q̇. Scenario effects on the *observation* (perception
+``[28]`` e_ori, ``[29:35]`` q, ``[35:41]`` q̇; with ``goal_joint_obs=True`` (beyond the paper)
+``[41:47]`` q_goal − q, q_goal the target's nearest collision-free fixed-base IK solution at reset
+(nearest to the initial joint angles by the largest joint displacement, the env's own rule),
+solved here for the new goal with the collision geometry of the momentum backend (the training
+physics; the PyBullet env checks candidates with PyBullet, which can differ at the boundary). A
+new goal without a collision-free solution is not replayed: the env would never have drawn it.
+Scenario effects on the *observation* (perception
 noise, delays) are not replayed: relabelling assumes the default scenario, as in training.
 """
 
@@ -26,8 +32,8 @@ from typing import Dict, Mapping, Optional, Tuple
 
 import numpy as np
 
-from . import task
-from .kinematics import rot6
+from . import collision, task
+from .kinematics import analytic_ik, ik_candidates, rot6
 
 SLICES = {
     "ee_pos": slice(0, 3),
@@ -40,6 +46,8 @@ SLICES = {
     "e_ori": slice(28, 29),
 }
 OBS_DIM = 41
+GOAL_JOINTS = slice(41, 47)  # q_goal - q, with goal_joint_obs=True
+Q = slice(29, 35)
 
 
 def rotation_from_rot6(x: np.ndarray) -> np.ndarray:
@@ -58,13 +66,20 @@ class HindsightRelabeller:
 
     :param reward_config: the env's reward coefficients
     :param workspace: (inner, outer) radius of the target hemisphere shell around the arm mount
+    :param goal_joint_obs: the observations hold the goal configuration's offset (47 entries, see
+        the module docstring), rebuilt for the new goal
     """
 
     agent = "manipulator"
 
-    def __init__(self, reward_config: task.RewardConfig = task.DEFAULT_REWARD, workspace: Tuple[float, float] = (0.25, 0.65)):
+    def __init__(self, reward_config: task.RewardConfig = task.DEFAULT_REWARD, workspace: Tuple[float, float] = (0.25, 0.65),
+                 goal_joint_obs: bool = False):
+        if not isinstance(goal_joint_obs, bool):
+            raise ValueError(f"goal_joint_obs must be True or False, got {goal_joint_obs!r}")
         self.reward_config = reward_config
         self.workspace = (float(workspace[0]), float(workspace[1]))
+        self.goal_joint_obs = goal_joint_obs
+        self.obs_dim = OBS_DIM + (GOAL_JOINTS.stop - GOAL_JOINTS.start if goal_joint_obs else 0)
         # the collision flags and the stops' cuts too when the reward has those terms (they do not
         # depend on the goal)
         self.info_keys = (("joint_velocity_command",) + (("collision",) if reward_config.k_collision else ())
@@ -75,19 +90,31 @@ class HindsightRelabeller:
         r = float(np.linalg.norm(pos_rel))
         return self.workspace[0] <= r <= self.workspace[1] and float(pos_rel[2]) >= 0.0
 
+    @staticmethod
+    def goal_configuration(pos_rel: np.ndarray, rot: np.ndarray, q0: np.ndarray) -> Optional[np.ndarray]:
+        """The nearest collision-free fixed-base IK solution of a flange pose relative to the
+        mount (the env's rule at reset), or None."""
+        q, ok = analytic_ik(np.asarray(pos_rel, float)[None], np.asarray(rot, float)[None])
+        cands = ik_candidates(q[0], ok[0], q0)
+        if not cands:
+            return None
+        free = ~collision.in_collision(np.stack(cands))
+        return cands[int(np.argmax(free))] if free.any() else None
+
     def relabel(self, obs: np.ndarray, infos: Mapping[str, np.ndarray]) -> Optional[Tuple[np.ndarray, np.ndarray]]:
         """Replay one episode with its final flange pose as the goal.
 
-        :param obs: raw manipulator observations ``(T + 1, 41)``, the last one terminal
+        :param obs: raw manipulator observations ``(T + 1, 41)`` (47 with ``goal_joint_obs``), the last one terminal
         :param infos: ``{"joint_velocity_command": (T, 6)}``, the executed commands per step (and
             ``"collision": (T,)`` when the reward penalises collisions, ``"joint_stop_cut": (T,)``
             when it penalises pushing the joint stops)
-        :return: relabelled observations ``(T + 1, 41)`` and rewards ``(T,)``, or None when the
-            final pose lies outside the workspace (the episode is not replayed)
+        :return: relabelled observations and rewards ``(T,)``, or None when the final pose lies
+            outside the workspace or (with ``goal_joint_obs``) has no collision-free IK solution
+            (the episode is not replayed)
         """
         obs = np.asarray(obs, dtype=np.float64)
-        if obs.ndim != 2 or obs.shape[1] != OBS_DIM or len(obs) < 2:
-            raise ValueError(f"obs must have shape (T + 1, {OBS_DIM}) with T >= 1, got {obs.shape}")
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim or len(obs) < 2:
+            raise ValueError(f"obs must have shape (T + 1, {self.obs_dim}) with T >= 1, got {obs.shape}")
         cmd = np.asarray(infos["joint_velocity_command"], dtype=np.float64)
         if cmd.shape != (len(obs) - 1, 6):
             raise ValueError(f"infos['joint_velocity_command'] must have shape ({len(obs) - 1}, 6), got {cmd.shape}")
@@ -95,6 +122,10 @@ class HindsightRelabeller:
         if not self.in_workspace(goal_pos):
             return None
         goal_rot = rotation_from_rot6(obs[-1, SLICES["ee_rot6"]])
+        if self.goal_joint_obs:
+            q_goal = self.goal_configuration(goal_pos, goal_rot, obs[0, Q])
+            if q_goal is None:
+                return None
         ee_pos = obs[:, SLICES["ee_pos"]]
         ee_rot = rotation_from_rot6(obs[:, SLICES["ee_rot6"]])
         e_pos, e_ori = task.pose_errors(ee_pos, ee_rot, goal_pos, goal_rot)
@@ -105,6 +136,8 @@ class HindsightRelabeller:
         new[:, SLICES["delta_rot6"]] = rot6(np.swapaxes(ee_rot, -1, -2) @ goal_rot)
         new[:, SLICES["e_pos"]] = e_pos[:, None]
         new[:, SLICES["e_ori"]] = e_ori[:, None]
+        if self.goal_joint_obs:
+            new[:, GOAL_JOINTS] = q_goal - obs[:, Q]
         prev_cmd = np.vstack([np.zeros((1, 6)), cmd[:-1]])  # the command is zero at reset
         collision, cut = infos.get("collision"), infos.get("joint_stop_cut")
         terms = task.manipulator_reward_terms(e_pos[1:], e_ori[1:], e_ori[:-1], cmd, prev_cmd, self.reward_config, collision, cut)

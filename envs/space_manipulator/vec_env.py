@@ -35,7 +35,7 @@ class SpaceManipulatorVecEnv(VecEnv):
     :param backend: ``"momentum"`` (default, fast) or ``"pybullet"``
     :param kwargs: as for :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
         (``episode_steps``, ``physics_dt``, ``actuation``, ``workspace``, ``initial_joint_angles``,
-        ``reward_config``, ``max_target_tries`` and the scenario keywords)
+        ``reward_config``, ``max_target_tries``, ``goal_joint_obs`` and the scenario keywords)
     """
 
     env_id = "SpaceManipulator-v0"  # the Gymnasium id these envs replay (default expert lookup)
@@ -51,6 +51,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         initial_joint_angles=None,
         reward_config=None,
         max_target_tries: int = 200,
+        goal_joint_obs: bool = False,
         **scenario_kwargs: Any,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -59,9 +60,10 @@ class SpaceManipulatorVecEnv(VecEnv):
         self.backend_name = backend
         self._backend = make_backend(backend, int(num_envs), physics_dt, actuation)
         self.core = SpaceManipulatorCore(
-            self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario
+            self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
+            goal_joint_obs,
         )
-        obs_space, act_space = make_spaces()
+        obs_space, act_space = make_spaces(goal_joint_obs)
         self.render_mode = None  # no renderer here: render with the PyBullet env
         super().__init__(int(num_envs), obs_space, act_space)
         self._actions: Optional[Dict[str, np.ndarray]] = None
