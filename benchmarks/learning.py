@@ -134,6 +134,8 @@ def main(argv=None) -> int:
     parser.add_argument("--k-collision", type=float, default=0.0, help="collision penalty of the manipulator reward (0: the paper's reward)")
     parser.add_argument("--k-joint-stop", type=float, default=0.0,
                         help="penalty of the manipulator reward on the commanded speed a joint stop cuts off (0: the paper's reward)")
+    parser.add_argument("--k-arm-attitude", type=float, default=0.0,
+                        help="reward_config k_arm_attitude (not in the paper): the arm's reward also penalises the bus attitude error")
     parser.add_argument("--from-model", type=Path, default=None, help="start from this saved model (fine-tuning) instead of from scratch")
     parser.add_argument("--n-envs", type=int, default=64)
     parser.add_argument("--n-steps", type=int, default=None, help="steps per env per update (default 80 000 / n-envs)")
@@ -195,7 +197,8 @@ def main(argv=None) -> int:
     run_dir = Path("runs") / args.name
     run_dir.mkdir(parents=True, exist_ok=True)
     n_steps = args.n_steps or 80_000 // args.n_envs
-    venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop},
+    venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
+                                                              "k_arm_attitude": args.k_arm_attitude},
                                   goal_joint_obs=args.goal_joints)
     ckpt = run_dir / "model.zip"
     curve_path = RESULTS / f"{args.name}_curve.csv"
@@ -248,7 +251,7 @@ def main(argv=None) -> int:
                              sigma_schedule=getattr(model, "sigma_schedule", None),
                              reward_scaling=getattr(model, "reward_scaling", False),
                              squash_mean=getattr(model.policy, "squash_mean", False),
-                             k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_g=model.k_g,
+                             k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))

@@ -183,3 +183,28 @@ def test_joint_stop_penalty_is_the_cut_command_and_relabelling_keeps_it(backend)
     with pytest.raises(ValueError, match="k_joint_stop is set: pass the per-step joint_stop_cut"):
         relabeller.relabel(obs, {"joint_velocity_command": cmds})
     env.close()
+
+
+@pytest.mark.parametrize("backend", ["momentum", "pybullet"])
+def test_arm_attitude_term_is_the_bus_attitude_error_and_relabelling_keeps_it(backend):
+    """reward_config k_arm_attitude adds -k e_att (the bus attitude error after the step) to the
+    arm's reward; the base's reward is unchanged; relabelled rewards replay the env's."""
+    def drive(env, options=None):  # the shoulder swings: the bus turns the other way
+        return _drive(env, {"manipulator": 0.8 * (np.arange(6) == 0), "base": np.zeros(3)}, 8, 5, "e_att", options)
+
+    kw = dict(backend=backend, episode_steps=8, workspace=(0.0, 5.0))
+    *_, plain_att, plain_rewards, plain_terms = drive(SpaceManipulatorEnv(**kw))
+    assert "bus_attitude" not in plain_terms[0]
+    env = SpaceManipulatorEnv(**kw, reward_config={"k_arm_attitude": 2.0})
+    obs, cmds, att, rewards, terms = drive(env)
+    assert att[-1] > 0.02  # the bus did turn (about 0.01 rad per step here)
+    np.testing.assert_allclose(att, plain_att)
+    np.testing.assert_allclose([t["bus_attitude"] for t in terms], -2.0 * att)
+    np.testing.assert_allclose(rewards, plain_rewards - 2.0 * att, atol=1e-9)
+    _assert_relabelling_replays(env, obs, {"joint_velocity_command": cmds, "e_att": att}, drive)
+    env.close()
+    from envs.space_manipulator import task
+
+    z = np.zeros(6)
+    with pytest.raises(ValueError, match="k_arm_attitude is set: pass the per-step bus attitude error"):
+        task.manipulator_reward_terms(0.1, 0.2, 0.3, z, z, task.RewardConfig(k_arm_attitude=1.0))

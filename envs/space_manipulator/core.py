@@ -338,7 +338,7 @@ class SpaceManipulatorCore:
 
         cfg, prev = self.reward_config, self.prev
         terms_m = task.manipulator_reward_terms(state["e_pos"], state["e_ori"], prev["e_ori"], qdot, prev_qdot_cmd, cfg, collision,
-                                                self.joint_stop_cut)
+                                                self.joint_stop_cut, state["e_att"])
         terms_b = task.base_reward_terms(state["e_att"], prev["e_att"], state["euler"], prev["euler"], cfg)
         r_m, r_b = sum(terms_m.values()), sum(terms_b.values())
         ok = task.within_thresholds(state["e_pos"], state["e_ori"], state["e_att"], cfg)

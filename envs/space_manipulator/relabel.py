@@ -83,7 +83,8 @@ class HindsightRelabeller:
         # the collision flags and the stops' cuts too when the reward has those terms (they do not
         # depend on the goal)
         self.info_keys = (("joint_velocity_command",) + (("collision",) if reward_config.k_collision else ())
-                          + (("joint_stop_cut",) if reward_config.k_joint_stop else ()))
+                          + (("joint_stop_cut",) if reward_config.k_joint_stop else ())
+                          + (("e_att",) if reward_config.k_arm_attitude else ()))
 
     def in_workspace(self, pos_rel: np.ndarray) -> bool:
         """Whether a position relative to the mount lies in the upper hemisphere shell targets are drawn from."""
@@ -107,7 +108,8 @@ class HindsightRelabeller:
         :param obs: raw manipulator observations ``(T + 1, 41)`` (47 with ``goal_joint_obs``), the last one terminal
         :param infos: ``{"joint_velocity_command": (T, 6)}``, the executed commands per step (and
             ``"collision": (T,)`` when the reward penalises collisions, ``"joint_stop_cut": (T,)``
-            when it penalises pushing the joint stops)
+            when it penalises pushing the joint stops, ``"e_att": (T,)`` when it shares the bus
+            attitude error)
         :return: relabelled observations and rewards ``(T,)``, or None when the final pose lies
             outside the workspace or (with ``goal_joint_obs``) has no collision-free IK solution
             (the episode is not replayed)
@@ -139,7 +141,8 @@ class HindsightRelabeller:
         if self.goal_joint_obs:
             new[:, GOAL_JOINTS] = q_goal - obs[:, Q]
         prev_cmd = np.vstack([np.zeros((1, 6)), cmd[:-1]])  # the command is zero at reset
-        collision, cut = infos.get("collision"), infos.get("joint_stop_cut")
-        terms = task.manipulator_reward_terms(e_pos[1:], e_ori[1:], e_ori[:-1], cmd, prev_cmd, self.reward_config, collision, cut)
+        collision, cut, e_att = infos.get("collision"), infos.get("joint_stop_cut"), infos.get("e_att")
+        terms = task.manipulator_reward_terms(e_pos[1:], e_ori[1:], e_ori[:-1], cmd, prev_cmd, self.reward_config, collision, cut,
+                                              e_att)
         rewards = sum(terms.values())
         return new.astype(np.float32), np.asarray(rewards, dtype=np.float32)

@@ -42,6 +42,11 @@ class RewardConfig:
     # +-pi stop (README, "Why the reference's episodes fail"); robot-learning rewards commonly
     # penalise joint-limit violations (e.g. legged_gym's dof_pos_limits term). 0 keeps the paper's reward.
     k_joint_stop: float = 0.0
+    # Not in the paper (whose arm reward ignores the bus): a penalty -k e_att on the arm's reward,
+    # the base's Eq. (17) attitude term shared with the arm. The bus torque can turn the bus by only
+    # about tau T^2 / (2 I) ~ 0.03 rad per axis in an episode, so the attitude at the end is set
+    # mostly by the arm's path, which the paper's arm reward does not see. 0 keeps the paper's reward.
+    k_arm_attitude: float = 0.0
     # The predecessor's (RTPC's) alignment term is the *signed* decrease k_aln * (e[t-1] - e[t]),
     # which also penalises a growing error (shared/notes/rtpc-reference.md); False: the paper's
     # Eq. (14) as implemented here, the decrease only.
@@ -87,13 +92,14 @@ def attitude_error(bus_rot) -> Tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------------------------
 def manipulator_reward_terms(
     e_pos, e_ori, prev_e_ori, joint_velocities, prev_joint_velocities, cfg: RewardConfig = DEFAULT_REWARD,
-    collision=None, joint_stop_cut=None,
+    collision=None, joint_stop_cut=None, e_att=None,
 ) -> Dict[str, np.ndarray]:
     """The four terms of r^m from errors and the executed joint velocities (rad/s), plus a
-    ``collision`` term ``-k_collision * collision`` when ``cfg.k_collision`` is not 0 and a
+    ``collision`` term ``-k_collision * collision`` when ``cfg.k_collision`` is not 0, a
     ``joint_stop`` term ``-k_joint_stop * joint_stop_cut`` when ``cfg.k_joint_stop`` is not 0
     (``joint_stop_cut``: the commanded speed the stops cut off, summed over joints, in units of
-    the joint velocity limit).
+    the joint velocity limit) and a ``bus_attitude`` term ``-k_arm_attitude * e_att`` when
+    ``cfg.k_arm_attitude`` is not 0 (``e_att``: the bus attitude error after the step, rad).
 
     The orientation-alignment term rewards the *decrease* of the orientation error,
     ``k_aln * max(e_ori[t-1] - e_ori[t], 0)``. The paper prints ``max(|e[t-1] - e[t]|, 0)``,
@@ -116,6 +122,10 @@ def manipulator_reward_terms(
         if joint_stop_cut is None:
             raise ValueError("reward_config.k_joint_stop is set: pass the per-step joint_stop_cut")
         terms["joint_stop"] = -cfg.k_joint_stop * np.asarray(joint_stop_cut, dtype=float)
+    if cfg.k_arm_attitude:
+        if e_att is None:
+            raise ValueError("reward_config.k_arm_attitude is set: pass the per-step bus attitude error e_att")
+        terms["bus_attitude"] = -cfg.k_arm_attitude * np.asarray(e_att, dtype=float)
     return terms
 
 
