@@ -240,7 +240,8 @@ class DualAgentPolicy(BasePolicy):
             raise ValueError(f"observation must be a dict with keys {list(self.agents)}")
         first = np.asarray(observation[self.agents[0]])
         batched = first.ndim == len(self.observation_space[self.agents[0]].shape) + 1
-        self.set_training_mode(False)
+        if self.training or any(p.training for p in self.policies.values()):  # the walk over every module costs ~1 ms
+            self.set_training_mode(False)
         with th.no_grad():
             obs = {}
             for a in self.agents:

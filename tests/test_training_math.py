@@ -134,6 +134,11 @@ def test_predict_returns_the_clipped_mean_of_the_normalised_observation():
         p = m.policy.policies[a]
         mean = p.action_net(p.mlp_extractor.forward_actor(x)).detach().numpy()
         np.testing.assert_allclose(np.stack([g[a] for g in got]), np.clip(mean, -1, 1), rtol=0, atol=1e-6)
+    # predict puts every sub-policy in evaluation mode, also one switched to training on its own
+    m.policy.set_training_mode(False)
+    m.policy.policies["base"].set_training_mode(True)
+    m.predict(obs, deterministic=True)
+    assert not any(mod.training for p in m.policy.policies.values() for mod in p.modules())
 
 
 def test_fixed_her_minibatches_keep_the_gradient_steps_and_separate_clipping_clips_each_group(monkeypatch):
