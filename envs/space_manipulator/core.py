@@ -31,13 +31,13 @@ from .scenario import Scenario, ScenarioState
 AGENTS = ("manipulator", "base")
 ACTION_DIMS = {"manipulator": 6, "base": 3}
 OBS_DIMS = {"manipulator": 41, "base": 15}
+RESET_OPTIONS = ("target_pos", "target_quat", "joint_angles")
 GOAL_JOINT_DIM = 6  # the manipulator observation's extra entries with goal_joint_obs=True
 
 
 def obs_dims(goal_joint_obs: bool = False) -> Dict[str, int]:
     """Each agent's observation length (the manipulator's 41 + 6 with ``goal_joint_obs``)."""
     return {"manipulator": OBS_DIMS["manipulator"] + (GOAL_JOINT_DIM if goal_joint_obs else 0), "base": OBS_DIMS["base"]}
-RESET_OPTIONS = ("target_pos", "target_quat", "joint_angles")
 
 
 def check_vector(value, n: int, name: str) -> np.ndarray:

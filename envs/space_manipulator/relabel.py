@@ -22,8 +22,8 @@ target rotation, ``[18:21]`` target − flange, ``[21:27]`` R_ee^T R_target, ``[
 solved here for the new goal with the collision geometry of the momentum backend (the training
 physics; the PyBullet env checks candidates with PyBullet, which can differ at the boundary). A
 new goal without a collision-free solution is not replayed: the env would never have drawn it.
-Scenario effects on the *observation* (perception
-noise, delays) are not replayed: relabelling assumes the default scenario, as in training.
+Scenario effects on the *observation* (perception noise, delays) are not replayed: relabelling
+assumes the default scenario, as in training.
 """
 
 from __future__ import annotations
