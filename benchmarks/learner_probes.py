@@ -63,8 +63,10 @@ def base_rate(model_path: str, n_envs: int, steps: int, seed: int = 1) -> Dict[s
     from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
     from sb3_dacmp import DualPPO
 
+    from sb3_dacmp.evaluate import model_env_kwargs
+
     model = DualPPO.load(model_path, device="cpu")
-    venv = SpaceManipulatorVecEnv(n_envs)
+    venv = SpaceManipulatorVecEnv(n_envs, **model_env_kwargs(model))
     venv.seed(seed)
     obs = venv.reset()
     base, arm, rate = [], [], []
@@ -131,10 +133,13 @@ def _joint_stops(model_path: str, n_envs: int, seed: int, wrist_stops: float | N
     from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
     from sb3_dacmp import DualPPO
 
-    venv = SpaceManipulatorVecEnv(n_envs)
+    from sb3_dacmp.evaluate import model_env_kwargs
+
+    model = None if model_path == "rrt" else DualPPO.load(model_path, device="cpu")
+    venv = SpaceManipulatorVecEnv(n_envs, **({} if model is None else model_env_kwargs(model)))  # the model's observation layout
     venv.seed(seed)
     obs = venv.reset()
-    if model_path == "rrt":  # the paper's prior (RRT* + PID) on the same episodes, for comparison
+    if model is None:  # the paper's prior (RRT* + PID) on the same episodes, for comparison
         from sb3_dacmp.experts import paper_prior
 
         expert = paper_prior(n_envs, checker="geometry")
@@ -146,8 +151,6 @@ def _joint_stops(model_path: str, n_envs: int, seed: int, wrist_stops: float | N
             proposal = expert.act(infos)
             return [{k: v[i] for k, v in proposal.items()} for i in range(n_envs)]
     else:
-        model = DualPPO.load(model_path, device="cpu")
-
         def policy(obs):
             return model.predict(obs, deterministic=True)[0]
     goal = np.array([np.full(6, np.nan) if i["goal_joint_angles"] is None else i["goal_joint_angles"] for i in venv.reset_infos])

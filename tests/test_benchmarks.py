@@ -137,6 +137,11 @@ def test_joint_stops_probe_moves_the_wrist_stops_only_for_its_episodes(tmp_path,
     with pytest.raises(SystemExit):
         main(["joint-stops", "--model", str(path), "--wrist-stops", "1.0"])
     assert "--wrist-stops must lie in [pi, 4 pi]" in capsys.readouterr().err
+    # a model of the 47-D observation (goal_joint_obs) is probed on envs of its own layout
+    goal_model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2, goal_joint_obs=True), n_steps=8, batch_size=16,
+                         guidance="none", her_updates=0, seed=0, policy_kwargs={"net_arch": [8]})
+    goal_model.save(tmp_path / "g.zip")
+    assert joint_stops(str(tmp_path / "g.zip"), 2)["episodes"] == 2
 
 
 def test_fine_tuning_with_shield_turns_the_shield_on_for_the_loaded_model(tmp_path, monkeypatch):
