@@ -122,6 +122,31 @@ def _sigma_policy_kwargs(log_std_init) -> dict:
 # options that configure a new model (refused with --from-model, whose model keeps its own)
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean")
+# options that shape the training env (its reward and observation); a checkpoint does not hold them
+ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints")
+RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
+
+
+def _adopt_run_config(parser: argparse.ArgumentParser, args, run_dir: Path) -> None:
+    """``--resume`` of a run with a checkpoint: take the options of ``runs/<name>/run_config.json``.
+
+    An option left at its default takes the run's own value (so ``--resume`` alone continues the
+    run as it was started); one given with another value than the run's is refused, since the
+    loaded model (or its env) would not follow it. A run started before this file existed keeps
+    the command's options as given.
+    """
+    path = run_dir / RUN_CONFIG
+    if not (args.resume and (run_dir / "model.zip").exists() and path.exists()):
+        return
+    saved = json.loads(path.read_text())
+    for dest in FROM_SCRATCH_ONLY + ENV_OPTIONS:
+        if dest not in saved:
+            continue
+        given, default = getattr(args, dest), parser.get_default(dest)
+        if given != default and given != saved[dest]:
+            parser.error(f"--{dest.replace('_', '-')} {given!r} contradicts the run being resumed ({path}: {saved[dest]!r}); "
+                         "drop it, or start a run of another --name")
+        setattr(args, dest, saved[dest])
 
 
 def main(argv=None) -> int:
@@ -167,7 +192,7 @@ def main(argv=None) -> int:
                              "(the predecessor's actor); default: SB3's unbounded mean")
     parser.add_argument("--goal-joints", action="store_true",
                         help="env goal_joint_obs=True (beyond the paper): the arm also observes q_goal - q, the offset to the "
-                             "target's IK solution picked at reset (47-D); give it again with --resume / --from-model")
+                             "target's IK solution picked at reset (47-D); --resume takes it from the run, --from-model needs it given")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
@@ -196,6 +221,7 @@ def main(argv=None) -> int:
     RESULTS.mkdir(parents=True, exist_ok=True)
     run_dir = Path("runs") / args.name
     run_dir.mkdir(parents=True, exist_ok=True)
+    _adopt_run_config(parser, args, run_dir)
     n_steps = args.n_steps or 80_000 // args.n_envs
     venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
                                                               "k_arm_attitude": args.k_arm_attitude},
@@ -203,7 +229,8 @@ def main(argv=None) -> int:
     ckpt = run_dir / "model.zip"
     curve_path = RESULTS / f"{args.name}_curve.csv"
     rows = []
-    if args.resume and ckpt.exists():
+    resuming = args.resume and ckpt.exists()
+    if resuming:
         try:  # exact continuation: the env's episodes in flight and the random streams too
             model = DualPPO.load(ckpt, env=venv, device="cpu", resume=True)
         except ValueError as e:  # a checkpoint written before resumable checkpoints existed
@@ -234,6 +261,8 @@ def main(argv=None) -> int:
                         policy_kwargs=({} if sigma_schedule else _sigma_policy_kwargs(args.log_std_init))
                         | ({"squash_mean": True} if args.squash_mean else {}), shield=True if args.shield else None,
                         sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling)
+    if not resuming:  # a new run (from scratch or fine-tuning) records its options
+        (run_dir / RUN_CONFIG).write_text(json.dumps({d: getattr(args, d) for d in FROM_SCRATCH_ONLY + ENV_OPTIONS}, indent=2))
     t0 = time.time()
     cb = CurveCallback(rows, args, ckpt, curve_path, t0)
     remaining = (args.iterations - model.n_updates_done) * model.n_steps * model.n_envs  # a loaded model's own n_steps

@@ -1,5 +1,6 @@
 """The learning benchmark's fine-tuning options, the noise diagnostic's argument checks, the failure classes and the probes."""
 
+import json
 import math
 
 import numpy as np
@@ -175,3 +176,33 @@ def test_log_std_init_per_agent_sets_each_agents_initial_sigma(capsys):
         with pytest.raises(SystemExit):
             learning.main(["--name", "x", "--log-std-init", bad])
         assert "--log-std-init" in capsys.readouterr().err
+
+
+def test_resume_takes_the_runs_own_env_options_and_refuses_contradicting_ones(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # runs/<name>/ and the results folder stay out of the repository
+    monkeypatch.setattr(learning, "RESULTS", tmp_path / "results")
+    common = ["--name", "r", "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--guidance", "none",
+              "--her-updates", "0", "--eval-episodes", "0", "--eval-every", "0"]
+    learning.main(common + ["--iterations", "1", "--goal-joints", "--k-arm-attitude", "0.5"])
+    saved = json.loads((tmp_path / "runs" / "r" / learning.RUN_CONFIG).read_text())
+    assert saved["goal_joints"] is True and saved["k_arm_attitude"] == 0.5 and saved["guidance"] == "none"
+    # a contradicting option is refused before anything trains
+    with pytest.raises(SystemExit):
+        learning.main(["--name", "r", "--n-envs", "2", "--resume", "--iterations", "2", "--k-arm-attitude", "1"])
+    err = capsys.readouterr().err
+    assert "--k-arm-attitude" in err and "0.5" in err
+    assert DualPPO.load(tmp_path / "runs" / "r" / "model.zip", device="cpu").n_updates_done == 1
+    # --resume alone continues the run as it was started: the 47-D observation (without it SB3's
+    # space check refuses the checkpoint) and the reward term
+    seen = {}
+    real = learning.SpaceManipulatorVecEnv
+
+    def spy(*a, **kw):
+        seen.update(kw)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(learning, "SpaceManipulatorVecEnv", spy)
+    learning.main(["--name", "r", "--n-envs", "2", "--resume", "--iterations", "2", "--eval-episodes", "0", "--eval-every", "0"])
+    assert seen["goal_joint_obs"] is True and seen["reward_config"]["k_arm_attitude"] == 0.5
+    resumed = DualPPO.load(tmp_path / "runs" / "r" / "model.zip", device="cpu")
+    assert resumed.n_updates_done == 2 and resumed.observation_space["manipulator"].shape == (47,)
