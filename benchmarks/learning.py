@@ -5,7 +5,8 @@ minibatch 8 000, 9 epochs, gamma 0.96, lambda 0.95, clip 0.1, paper networks and
 TESG with k_g = 15 and the RRT*+PID expert) for a given number of updates, writes the learning
 curve (ASR, ABAE, APE, AOE of the rollout episodes per update) to
 ``benchmarks/results/<name>_curve.csv``, checkpoints to ``runs/<name>/`` every update (``--resume``
-continues from there exactly: ``DualPPO.load(..., resume=True)``), and finally evaluates the deterministic policy over ``--eval-episodes``
+continues from there exactly: ``DualPPO.load(..., resume=True)``, with the options the run was started with, kept in
+``runs/<name>/run_config.json``), and finally evaluates the deterministic policy over ``--eval-episodes``
 episodes on the PyBullet env (``<name>_eval.json``, with the per-episode records). ``--from-model M --k-collision 0.5`` fine-tunes a
 saved model with the opt-in collision penalty of the manipulator reward; ``--shield`` trains with the
 clearance shield on the arm's executed actions (and every evaluation of the model applies it).
