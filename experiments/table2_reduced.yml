@@ -11,7 +11,8 @@ curve_every: 5
 curve_episodes: 256
 cpus_per_trial: 1
 methods:
-  DACMP: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 10}
+  DACMP: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 10}
+  DACMP + goal configuration: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 10}  # the package's default (not in the paper)
   RTPC: {algo: rtpc, config: zoo_configs/rtpc.yml, updates: 10}
   RTPC-9D: {algo: rtpc9d, config: zoo_configs/rtpc9d.yml, updates: 10}
   PPO: {algo: sappo, config: zoo_configs/sappo.yml, updates: 10}

@@ -9,11 +9,11 @@ curve_every: 5
 curve_episodes: 256
 cpus_per_trial: 2
 methods:
-  DACMP: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 150}
+  DACMP: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 150}
   w/o dual-agent: {algo: dualppo, config: zoo_configs/dacmp_wo_dual.yml, updates: 150}
-  w/o TESG: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 150, hyperparams: {guidance: none}}
-  w/o RRT*: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 150,
+  w/o TESG: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 150, hyperparams: {guidance: none}}
+  w/o RRT*: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 150,
              hyperparams: {expert: {class: sb3_dacmp.experts.paper_prior, kwargs: {arm: false}}}}
-  w/o PID: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 150,
+  w/o PID: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 150,
             hyperparams: {expert: {class: sb3_dacmp.experts.paper_prior, kwargs: {base: false, checker: geometry}}}}
-  linear blending: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 150, hyperparams: {guidance: linear}}
+  linear blending: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 150, hyperparams: {guidance: linear}}

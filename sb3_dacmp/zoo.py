@@ -41,6 +41,27 @@ def register() -> None:
     # The zoo builds envs with make_vec_env(..., vec_env_cls=...); this class keeps DummyVecEnv
     # for every other env id.
     ExperimentManager.default_vec_env_cls = SpaceManipulatorVecEnv.from_env_fns
+    _eval_env_as_training_env(ExperimentManager)
+
+
+def _eval_env_as_training_env(manager_cls) -> None:
+    """Build the zoo's evaluation envs (``--eval-freq``, ``-optimize``) with the training env's
+    keywords when ``--eval-env-kwargs`` is not given — the zoo's stated default (rl-baselines3-zoo
+    PR #406), which its code applies only to ``--env-kwargs`` from the command line, not to
+    ``env_kwargs`` from the YAML: a config with ``goal_joint_obs: true`` got 41-D evaluation envs
+    for its 47-D policy."""
+    if getattr(manager_cls, "_sb3_dacmp_eval_kwargs", False):
+        return
+    original = manager_cls._preprocess_hyperparams
+
+    def _preprocess_hyperparams(self, hyperparams):
+        out = original(self, hyperparams)  # moves the YAML's env_kwargs into self.env_kwargs
+        if self._eval_env_kwargs_args is None:
+            self.eval_env_kwargs = dict(self.env_kwargs)
+        return out
+
+    manager_cls._preprocess_hyperparams = _preprocess_hyperparams
+    manager_cls._sb3_dacmp_eval_kwargs = True
 
 
 def sample_dualppo_params(trial, n_actions: int, n_envs: int, additional_args: dict) -> dict:

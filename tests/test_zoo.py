@@ -14,13 +14,21 @@ from sb3_dacmp.enjoy import main as enjoy_main
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_zoo_config_holds_the_paper_values():
-    cfg = yaml.safe_load((ROOT / "zoo_configs" / "dualppo.yml").read_text())["SpaceManipulator-v0"]
+@pytest.mark.parametrize("name", ["dualppo.yml", "dualppo_paper.yml"])
+def test_zoo_configs_hold_the_paper_hyperparameters(name):
+    cfg = yaml.safe_load((ROOT / "zoo_configs" / name).read_text())["SpaceManipulator-v0"]
     assert cfg["n_envs"] * cfg["n_steps"] == 80_000  # C
     assert cfg["batch_size"] == 8000 and cfg["n_epochs"] * cfg["n_envs"] * cfg["n_steps"] // cfg["batch_size"] == 90
     assert (cfg["gamma"], cfg["gae_lambda"], cfg["clip_range"]) == (0.96, 0.95, 0.1)
     assert (cfg["learning_rate"], cfg["critic_learning_rate"]) == (2e-4, 1e-4)
     assert cfg["n_timesteps"] == 2.4e5 * 50 and cfg["k_g"] == 15 and cfg["her_updates"] == 70
+
+
+def test_default_zoo_config_departs_from_the_paper_only_in_the_goal_configuration_observation():
+    default, paper = (yaml.safe_load((ROOT / "zoo_configs" / n).read_text())["SpaceManipulator-v0"]
+                      for n in ("dualppo.yml", "dualppo_paper.yml"))
+    assert default.pop("env_kwargs") == {**paper.pop("env_kwargs"), "goal_joint_obs": True}
+    assert default == paper
 
 
 def test_zoo_train_entry_point_trains_and_saves(tmp_path):
@@ -36,6 +44,7 @@ def test_zoo_train_entry_point_trains_and_saves(tmp_path):
     model = DualPPO.load(path)
     assert model.num_timesteps == 400 and model.n_updates_done == 2 and model.guidance_mode == "tesg"
     assert model.n_envs == 4 and model.n_steps == 50
+    assert model.observation_space["manipulator"].shape == (47,)  # the config's goal_joint_obs reached the env
     assert list((tmp_path / "tb").rglob("events.out.tfevents*"))
 
     gif = tmp_path / "replay.gif"

@@ -1,4 +1,7 @@
-# DualPPO hyperparameters in rl-zoo3 format: the paper's values (Appendix A, Table A.1).
+# DACMP as this package trains it by default, in rl-zoo3 format: the paper's hyperparameters
+# (Appendix A, Table A.1) and one departure the experiments support, goal_joint_obs: the arm also
+# observes q_goal - q, the offset to the target's IK configuration (47-D state; README, "Measured
+# results", the goal-configuration A/B). The paper's literal setting: zoo_configs/dualppo_paper.yml.
 # Train: python -m sb3_dacmp.train --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml
 SpaceManipulator-v0:
   # 2.4e5 training episodes x 50 steps (Table A.1: M = 2.4e5)
@@ -26,6 +29,7 @@ SpaceManipulator-v0:
   policy_kwargs: "dict()"
   env_kwargs:
     backend: momentum       # the batched, validated momentum model (see README, Speed)
+    goal_joint_obs: true    # not in the paper (see the header)
   # eval/ASR, eval/APE, eval/AOE, eval/ABAE in TensorBoard every 5 updates (256 episodes)
   callback:
     - sb3_dacmp.callbacks.PaperMetricsCallback:
