@@ -183,6 +183,33 @@ def test_a_suite_runs_every_sweep_skips_finished_ones_and_puts_the_paper_beside(
         sw.load_suite(suite)
 
 
+def test_a_suite_of_a_model_is_evaluated_again_when_the_file_holds_another_model(tmp_path, monkeypatch):
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.experiments import sweep as sw
+
+    def tiny(seed):
+        return DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=16, guidance="none", her_updates=0,
+                       seed=seed, policy_kwargs={"net_arch": [8]})
+
+    model = tmp_path / "m.zip"
+    tiny(0).save(model)
+    suite = tmp_path / "suite.yml"
+    suite.write_text("episodes: 2\nsweeps:\n  disturbance_torque: {values: [0], extra: {episode_steps: 10}}\n")
+    out = str(tmp_path / "out")
+    first = sw.run_suite(suite, model=str(model), out=out, num_cpus=1, backend="momentum")
+    assert first["sweeps"]["disturbance_torque"]["model_sha256"] == sw._sha256(str(model))
+
+    def no_ray(*a, **k):
+        raise AssertionError("evaluated again")
+    with monkeypatch.context() as m:
+        m.setattr(sw, "ray_session", no_ray)
+        sw.run_suite(suite, model=str(model), out=out, backend="momentum")  # the same file: skipped
+        tiny(1).save(model)  # the same argument, another model
+        with pytest.raises(AssertionError, match="evaluated again"):
+            sw.run_suite(suite, model=str(model), out=out, backend="momentum")
+
+
 def test_the_committed_robustness_suite_names_real_scenarios_with_a_nominal_point():
     from sb3_dacmp.experiments.sweep import load_suite, scenario_names
 

@@ -11,6 +11,7 @@ the scenario's default) as a marker.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import fields
 from pathlib import Path
@@ -88,10 +89,16 @@ def _write(report: Dict[str, Any], out: str, stem: str) -> None:
     plot_sweep(report, out_dir / f"{stem}.png")
 
 
-def _report(label, scenario, values, extra, episodes, seed, backend, model, expert, results) -> Dict[str, Any]:
+def _sha256(path: Optional[str]) -> Optional[str]:
+    """The model file's digest: a report names its model by the argument given (``reference``, a
+    path), which may later hold another model; the digest says which one was evaluated."""
+    return None if path is None else hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _report(label, scenario, values, extra, episodes, seed, backend, model, expert, results, path=None) -> Dict[str, Any]:
     rows = [{"value": v, **{k: r[k] for k in ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate")}} for v, r in zip(values, results)]
     return {"label": label, "scenario": scenario, "extra": extra, "episodes": episodes, "seed": seed, "backend": backend,
-            "model": model, "expert": expert, "points": rows}
+            "model": model, "model_sha256": _sha256(path), "expert": expert, "points": rows}
 
 
 def run_sweep(scenario: str, values: Sequence[float], model: Optional[str] = None, expert: Optional[str] = None,
@@ -109,7 +116,7 @@ def run_sweep(scenario: str, values: Sequence[float], model: Optional[str] = Non
         task = ray.remote(_point)
         refs = [task.options(num_cpus=n_envs_per_point).remote(path, expert, kw, episodes, seed, n_envs_per_point) for kw in points]
         results = ray.get(refs)
-    report = _report(label, scenario, list(values), extra, episodes, seed, backend, model, expert, results)
+    report = _report(label, scenario, list(values), extra, episodes, seed, backend, model, expert, results, path)
     _write(report, out, f"{label}_{scenario}")
     return report
 
@@ -176,6 +183,7 @@ def run_suite(suite_path, model: Optional[str] = None, expert: Optional[str] = N
         if unknown:
             raise ValueError(f"--only names unknown sweeps {unknown}; the suite has {names}")
         names = [n for n in names if n in only]
+    sha = _sha256(path)
     plan = {}
     for name in names:
         sw = suite["sweeps"][name]
@@ -186,7 +194,8 @@ def run_suite(suite_path, model: Optional[str] = None, expert: Optional[str] = N
         if f.exists():
             old = json.loads(f.read_text())
             same = (old.get("episodes"), old.get("seed"), old.get("backend"), old.get("extra"), [p["value"] for p in old["points"]]) \
-                == (episodes, seed, backend, sw["extra"], sw["values"]) and old.get("model") == model and old.get("expert") == expert
+                == (episodes, seed, backend, sw["extra"], sw["values"]) and old.get("model") == model and old.get("expert") == expert \
+                and old.get("model_sha256") == sha  # the same model file: "reference" may name another model by now
             if same:
                 reports[name] = old
                 continue
@@ -197,7 +206,8 @@ def run_suite(suite_path, model: Optional[str] = None, expert: Optional[str] = N
             refs = {name: [task.options(num_cpus=1).remote(path, expert, kw, episodes, seed, 1) for kw in plan[name][1]] for name in todo}
             for name in todo:  # in suite order; the later sweeps' points run meanwhile
                 sw = plan[name][0]
-                rep = _report(label, sw["scenario"], sw["values"], sw["extra"], episodes, seed, backend, model, expert, ray.get(refs[name]))
+                rep = _report(label, sw["scenario"], sw["values"], sw["extra"], episodes, seed, backend, model, expert, ray.get(refs[name]),
+                              path)
                 rep["sweep"] = name
                 _write(rep, out, f"{label}_{name}")
                 reports[name] = rep
