@@ -40,9 +40,16 @@ def sign_test(won: int, lost: int) -> float:
     return min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n)
 
 
+# keywords that change what an agent observes, not the episodes' tasks or physics (the env tests
+# hold a goal_joint_obs env's episodes, its first 41 entries included, to the plain env's)
+OBSERVATION_ONLY = ("goal_joint_obs",)
+
+
 def _env(result: dict) -> dict:
-    """The env keywords with the env's defaults filled in (the learning benchmark omits them)."""
-    return {"backend": "pybullet", "episode_steps": 50, **(result["config"].get("env_kwargs") or {})}
+    """The env keywords that set the episodes, with the env's defaults filled in (the learning
+    benchmark omits them)."""
+    kw = {"backend": "pybullet", "episode_steps": 50, **(result["config"].get("env_kwargs") or {})}
+    return {k: v for k, v in kw.items() if k not in OBSERVATION_ONLY}
 
 
 def compare(base: dict, variant: dict) -> dict:

@@ -138,3 +138,6 @@ def test_paired_comparison_matches_episodes_by_env_and_index():
     assert sign_test(7, 0) == pytest.approx(2 / 128) and sign_test(3, 3) == 1.0
     with pytest.raises(ValueError, match="env keywords"):
         compare(long, evaluate_expert(2, 0, 2, {**kw, "disturbance_torque": 1.0}, {}, kind="gjm"))
+    # a model of the goal-configuration observation plays the same episodes: it pairs
+    seen = {**short, "config": {**short["config"], "env_kwargs": {**kw, "goal_joint_obs": True}}}
+    assert compare(long, seen)["episodes"] == 4
