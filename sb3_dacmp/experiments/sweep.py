@@ -95,10 +95,10 @@ def _sha256(path: Optional[str]) -> Optional[str]:
     return None if path is None else hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def _report(label, scenario, values, extra, episodes, seed, backend, model, expert, results, path=None) -> Dict[str, Any]:
+def _report(label, scenario, values, extra, episodes, seed, backend, model, expert, results, sha=None) -> Dict[str, Any]:
     rows = [{"value": v, **{k: r[k] for k in ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate")}} for v, r in zip(values, results)]
     return {"label": label, "scenario": scenario, "extra": extra, "episodes": episodes, "seed": seed, "backend": backend,
-            "model": model, "model_sha256": _sha256(path), "expert": expert, "points": rows}
+            "model": model, "model_sha256": sha, "expert": expert, "points": rows}
 
 
 def run_sweep(scenario: str, values: Sequence[float], model: Optional[str] = None, expert: Optional[str] = None,
@@ -116,7 +116,7 @@ def run_sweep(scenario: str, values: Sequence[float], model: Optional[str] = Non
         task = ray.remote(_point)
         refs = [task.options(num_cpus=n_envs_per_point).remote(path, expert, kw, episodes, seed, n_envs_per_point) for kw in points]
         results = ray.get(refs)
-    report = _report(label, scenario, list(values), extra, episodes, seed, backend, model, expert, results, path)
+    report = _report(label, scenario, list(values), extra, episodes, seed, backend, model, expert, results, _sha256(path))
     _write(report, out, f"{label}_{scenario}")
     return report
 
@@ -207,7 +207,7 @@ def run_suite(suite_path, model: Optional[str] = None, expert: Optional[str] = N
             for name in todo:  # in suite order; the later sweeps' points run meanwhile
                 sw = plan[name][0]
                 rep = _report(label, sw["scenario"], sw["values"], sw["extra"], episodes, seed, backend, model, expert, ray.get(refs[name]),
-                              path)
+                              sha)
                 rep["sweep"] = name
                 _write(rep, out, f"{label}_{name}")
                 reports[name] = rep
