@@ -248,11 +248,62 @@ def test_goal_joint_observation_is_the_offset_to_the_env_goal_at_every_step(back
     plain.close()
 
 
-def test_goal_joint_observation_refuses_moving_or_hidden_targets_and_non_booleans():
-    with pytest.raises(ValueError, match=r"goal_joint_obs=True cannot be combined with \['target_spin'\]"):
-        SpaceManipulatorEnv(backend="momentum", goal_joint_obs=True, target_spin=0.1)
-    with pytest.raises(ValueError, match="target_pos_obs_error"):
-        SpaceManipulatorEnv(backend="momentum", goal_joint_obs=True, target_pos_obs_error=0.1)
+def _observed_goal(obs, info):
+    """The goal configuration the manipulator observation holds (q_goal = (q_goal - q) + q)."""
+    return obs["manipulator"][41:47].astype(float) + np.asarray(info["joint_angles"])
+
+
+def test_goal_joint_observation_tracks_a_spinning_target():
+    """Under target_spin the observed goal configuration reaches the target's pose at each step
+    (the forward kinematics of q_goal is the turning target, in the mount frame), moves
+    continuously, and the paper's 41 entries are those of the plain env with the same spin."""
+    kw = dict(backend="momentum", episode_steps=12, target_spin=0.2)
+    env, plain = SpaceManipulatorEnv(goal_joint_obs=True, **kw), SpaceManipulatorEnv(**kw)
+    obs, info = env.reset(seed=3)
+    ref, _ = plain.reset(seed=3)
+    np.testing.assert_allclose(_observed_goal(obs, info), info["goal_joint_angles"], atol=1e-5)  # step 0: the reset goal
+    rng = np.random.default_rng(1)
+    prev, first_rot = _observed_goal(obs, info), K.quat_to_matrix(np.asarray(info["target_quat"]))
+    for _ in range(12):
+        a = {"manipulator": rng.uniform(-1, 1, 6), "base": rng.uniform(-1, 1, 3)}
+        (obs, _, _, _, info), (ref, *_) = env.step(a), plain.step(a)
+        np.testing.assert_allclose(obs["manipulator"][:41], ref["manipulator"], atol=1e-6)
+        goal = _observed_goal(obs, info)
+        pos, rot = K.forward_kinematics(goal)
+        target_rot = K.quat_to_matrix(np.asarray(info["target_quat"]))
+        np.testing.assert_allclose(pos, np.asarray(info["target_pos"]) - np.asarray(model.MOUNT_POS), atol=1e-4)
+        np.testing.assert_allclose(rot, target_rot, atol=1e-4)
+        assert np.abs(goal - prev).max() < 0.2  # the target turns 0.02 rad a step: no jump to another branch
+        prev = goal
+    assert K.rotation_angle(first_rot.T @ target_rot) > 0.2  # the target did turn (0.2 rad/s for 1.2 s)
+    # the true target's reset goal in the info is unchanged, the observed one has moved
+    assert np.abs(goal - np.asarray(info["goal_joint_angles"])).max() > 0.05
+    env.close()
+    plain.close()
+
+
+def test_goal_joint_observation_follows_the_perceived_target_under_observation_errors():
+    """With a target position observation error the observed goal configuration is that of the
+    perceived target (it does not reveal the true one) until the error has faded, then the true
+    target's."""
+    kw = dict(backend="momentum", episode_steps=6, target_pos_obs_error=0.1, obs_error_steps=4)
+    env = SpaceManipulatorEnv(goal_joint_obs=True, **kw)
+    obs, info = env.reset(seed=5)
+    true_pos = np.asarray(info["target_pos"]) - np.asarray(model.MOUNT_POS)
+    perceived = obs["manipulator"][9:12].astype(float)  # the observed target position, mount frame
+    assert np.linalg.norm(perceived - true_pos) > 0.09
+    pos, _ = K.forward_kinematics(_observed_goal(obs, info))
+    np.testing.assert_allclose(pos, perceived, atol=1e-4)
+    zero = {"manipulator": np.zeros(6), "base": np.zeros(3)}
+    for t in range(1, 7):
+        obs, _, _, _, info = env.step(zero)
+        pos, _ = K.forward_kinematics(_observed_goal(obs, info))
+        np.testing.assert_allclose(pos, obs["manipulator"][9:12].astype(float), atol=1e-4)
+        if t >= 4:  # the error is gone: the true target
+            np.testing.assert_allclose(pos, true_pos, atol=1e-4)
+    env.close()
+
+
+def test_goal_joint_observation_refuses_non_booleans():
     with pytest.raises(ValueError, match="goal_joint_obs must be True or False"):
         SpaceManipulatorEnv(backend="momentum", goal_joint_obs="yes")
-    SpaceManipulatorEnv(backend="momentum", goal_joint_obs=True, disturbance_torque=1.0).close()  # other scenarios work

@@ -130,13 +130,11 @@ class SpaceManipulatorCore:
         self.scenario = scenario or Scenario()
         if not isinstance(goal_joint_obs, bool):
             raise ValueError(f"goal_joint_obs must be True or False, got {goal_joint_obs!r}")
-        if goal_joint_obs:
-            moving = [k for k in ("target_spin", "target_pos_obs_error", "target_ori_obs_error") if getattr(self.scenario, k)]
-            if moving:
-                raise ValueError(
-                    f"goal_joint_obs=True cannot be combined with {moving}: the goal configuration is solved once at "
-                    "reset for the true target, so it would be stale under a spinning target and would reveal the "
-                    "target the observation errors hide")
+        # Under a spinning target or target observation errors the target the arm perceives moves,
+        # so its goal configuration is tracked step by step (see _track_goal); otherwise it is the
+        # one solved at reset.
+        self.goal_moves = goal_joint_obs and any(
+            getattr(self.scenario, k) for k in ("target_spin", "target_pos_obs_error", "target_ori_obs_error"))
         self.goal_joint_obs = goal_joint_obs
         self.obs_dims = obs_dims(goal_joint_obs)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
@@ -146,7 +144,8 @@ class SpaceManipulatorCore:
         self.t = np.zeros(n, int)
         self.target_pos0 = np.zeros((n, 3))
         self.target_rot0 = np.tile(np.eye(3), (n, 1, 1))
-        self.goal = np.full((n, 6), np.nan)
+        self.goal = np.full((n, 6), np.nan)  # the true target's goal configuration, solved at reset
+        self.obs_goal = np.full((n, 6), np.nan)  # the perceived target's (the observation's), see _track_goal
         self.qdot_cmd = np.zeros((n, 6))
         self.action = np.zeros((n, 9))  # executed (after an action delay)
         self.prev_sent_action = np.zeros((n, 9))  # the action the agents sent at the preceding step
@@ -251,6 +250,13 @@ class SpaceManipulatorCore:
             for h in self.history.values():
                 h[i] = 0.0
             self.started[i] = True
+        if self.goal_moves:  # the goal configuration of the target as perceived at step 0
+            tpos, trot = self.sc.perceived_target(self.t, self.target_pos0, self.sc.target_rotation(self.t, self.target_rot0))
+            seen = self._reachable({i: (tpos[i], trot[i]) for i in idx}, q0s)
+            for i in idx:
+                self.obs_goal[i] = np.nan if seen[i] is None else seen[i]
+        else:
+            self.obs_goal[idx] = self.goal[idx]
 
     def _reachable(self, draws: Dict[int, tuple], q0s: Dict[int, np.ndarray]) -> Dict[int, Optional[np.ndarray]]:
         """Per env: the nearest collision-free fixed-base IK solution of its drawn target (by the
@@ -279,6 +285,23 @@ class SpaceManipulatorCore:
                         result[i] = c
                         break
         return result
+
+    def _track_goal(self, s: Dict[str, np.ndarray]) -> None:
+        """Re-solve the observed goal configuration for the target as perceived now.
+
+        Of the perceived target's fixed-base IK solutions (and their 2pi-shifted equivalents) the
+        one nearest to the preceding observed goal, by the largest joint displacement, so the
+        goal moves continuously along one solution branch as the target turns or its observation
+        error fades (from the current configuration where there was none). Only the reset's
+        solution is checked for collisions; a pose out of reach gives no goal (0 in the
+        observation), as at reset.
+        """
+        tpos, trot = self.sc.perceived_target(self.t, s["target_pos"], s["target_rot"])
+        q, ok = analytic_ik(tpos - self.origin, trot)
+        for i in range(self.num_envs):
+            prev = self.obs_goal[i]
+            cands = ik_candidates(q[i], ok[i], s["q"][i] if np.isnan(prev).any() else prev)
+            self.obs_goal[i] = cands[0] if cands else np.nan
 
     def refresh(self, idx: np.ndarray) -> None:
         """Read the backend state after resets of envs ``idx``: errors, previous values, obs."""
@@ -352,6 +375,8 @@ class SpaceManipulatorCore:
         self.prev = state
         self.state = state
 
+        if self.goal_moves:
+            self._track_goal(state)
         obs = self._observe(state)
         keep = sc.repeat_observation(t, self.rngs)
         for k in AGENTS:  # a delayed observation is the preceding step's own (undelayed) one
@@ -402,7 +427,7 @@ class SpaceManipulatorCore:
                 s["q"],
                 s["qdot"],
             ]
-            + ([np.nan_to_num(self.goal - s["q"])] if self.goal_joint_obs else []),  # 0 where no goal (unreachable given target)
+            + ([np.nan_to_num(self.obs_goal - s["q"])] if self.goal_joint_obs else []),  # 0 where no goal
             axis=1,
         )
         # tau_{b,t-1} of the paper's base state: the torque the agent commanded (not what faulty

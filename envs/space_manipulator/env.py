@@ -18,7 +18,8 @@ Frames and conventions
 Observation ``Dict``:
 * ``manipulator`` (41): CPR_ee (9), CPR_target (9), CPR_err (9: target - ee position, rot6 of
   R_ee^T R_target), e_pos, e_ori, q (6), q_dot (6); with ``goal_joint_obs=True`` (beyond the
-  paper) 47: then q_goal - q (6), q_goal the target's IK solution the env picked at reset.
+  paper) 47: then q_goal - q (6), q_goal the target's IK solution the env picked at reset (under
+  a spinning target or target observation errors: re-solved each step for the perceived target).
 * ``base`` (15): CRR_bus (6), q_1:3, q_dot_1:3, bus torque delivered in the previous step (N m).
 
 Action ``Dict`` in [-1, 1]: ``manipulator`` (6) scaled to +-2 rad/s joint velocities, ``base``
@@ -99,7 +100,9 @@ class SpaceManipulatorEnv(gym.Env):
     :param render_size: (width, height) of rendered frames
     :param goal_joint_obs: beyond the paper, off by default: append q_goal − q (6) to the
         manipulator observation (47 entries), q_goal the target's nearest collision-free
-        fixed-base IK solution solved at reset (``info["goal_joint_angles"]``, the prior's goal)
+        fixed-base IK solution solved at reset (``info["goal_joint_angles"]``, the prior's goal);
+        where the perceived target moves (``target_spin``, target observation errors) it is
+        re-solved each step for the perceived target on the nearest solution branch
     :param scenario_kwargs: robustness scenarios, see :class:`~envs.space_manipulator.scenario.Scenario`
     """
 
