@@ -68,8 +68,10 @@ def test_planning_failure_is_reported_and_handled():
     expert = RRTStarArmExpert(n_envs=2, planning_time=0.05)
     info = {
         "joint_angles": model.HOME_JOINT_ANGLES,
-        "target_pos_base": np.array([0.0, -0.4, 3.0]),  # 2.4 m above the mount: out of reach
-        "target_quat_base": np.array([0, 0, 0, 1.0]),
+        "observed_target_pos_base": np.array([0.0, -0.4, 3.0]),  # 2.4 m above the mount: out of reach
+        "observed_target_quat_base": np.array([0, 0, 0, 1.0]),
+        "observed_target_pos": np.array([0.0, -0.4, 3.0]),
+        "observed_target_quat": np.array([0, 0, 0, 1.0]),
     }
     expert.reset(1, info)
     assert expert.status[1]["status"] == "no_ik"
@@ -127,3 +129,45 @@ def test_expert_config_is_plain_data_and_parts_can_be_off():
         CompositeExpert(1, experts={"manipulator": PIDExpert(1)})
     with pytest.raises(ValueError, match="one info per env"):
         rebuilt.act([{}])
+
+
+def test_rrt_prior_plans_on_the_observed_target_and_replans_as_its_error_fades():
+    """Under a target position observation error the prior plans for the target the agents
+    see (not the hidden true one), re-plans as the error fades, and ends on the true target's
+    goal; in the nominal task it plans once."""
+    env = SpaceManipulatorEnv(backend="momentum", target_pos_obs_error=0.1, obs_error_steps=5)
+    expert = RRTStarArmExpert(n_envs=1, checker="geometry")
+    _, info = env.reset(seed=2)
+    assert np.linalg.norm(info["observed_target_pos"] - info["target_pos"]) > 0.09
+    expert.reset(0, info)
+    pos, _ = forward_kinematics(expert.goals[0])
+    np.testing.assert_allclose(pos + np.array(model.MOUNT_POS), info["observed_target_pos_base"], atol=1e-5)
+    assert np.linalg.norm(pos + np.array(model.MOUNT_POS) - info["target_pos_base"]) > 0.09
+    for _ in range(8):
+        a = expert.act([info])["manipulator"][0]
+        _, _, _, _, info = env.step({"manipulator": a, "base": np.zeros(3)})
+    expert.act([info])
+    assert expert.status[0]["replans"] == 5  # steps 1-5: the error shrinks by 0.02 m a step, then it is gone
+    np.testing.assert_allclose(info["observed_target_pos"], info["target_pos"])
+    pos, rot = forward_kinematics(expert.goals[0])  # planned from the bus frame at the last re-plan
+    assert np.linalg.norm(pos + np.array(model.MOUNT_POS) - info["target_pos_base"]) < 0.02
+    env.close()
+
+    nominal = SpaceManipulatorEnv(backend="momentum")
+    _, info = nominal.reset(seed=2)
+    np.testing.assert_array_equal(info["observed_target_pos_base"], info["target_pos_base"])
+    expert.reset(0, info)
+    for _ in range(10):
+        _, _, _, _, info = nominal.step({"manipulator": expert.act([info])["manipulator"][0], "base": np.zeros(3)})
+    assert expert.status[0]["replans"] == 0
+    # a state saved before re-planning existed resumes (its episodes are not re-planned)
+    state = expert.get_state()
+    del state["planned_for"]
+    expert.set_state(state)
+    assert expert.planned_for == [None]
+    expert.act([info])
+    assert expert.status[0]["replans"] == 0
+    with pytest.raises(ValueError, match="replan_ori_tol must be a number > 0"):
+        RRTStarArmExpert(n_envs=1, replan_ori_tol=0)
+    nominal.close()
+    expert.close()

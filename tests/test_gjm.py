@@ -118,3 +118,16 @@ def test_batched_compiled_servo_equals_the_numpy_reference():
         step = fast / model.JOINT_VELOCITY_LIMIT + rng.normal(0, 0.3, fast.shape)
         _, _, _, infos = venv.step([{"manipulator": np.clip(step[i], -1, 1), "base": np.zeros(3)} for i in range(12)])
     assert all(v > 0 for v in flags.values()), flags  # every limit acted somewhere, so each path was compared
+
+
+def test_servo_steers_to_the_observed_target_not_the_hidden_true_one():
+    """Under a target observation error the servo's rates depend on the observed target only."""
+    env = SpaceManipulatorEnv(backend="momentum", target_pos_obs_error=0.15, target_ori_obs_error=0.3)
+    _, info = env.reset(seed=1)
+    expert = GeneralizedJacobianArmExpert(n_envs=1)
+    rates, _ = expert.joint_rates(info)
+    moved = dict(info, target_pos=info["target_pos"] + 0.3, target_quat=np.array([1.0, 0, 0, 0]))
+    np.testing.assert_array_equal(expert.joint_rates(moved)[0], rates)  # the true target is not seen
+    seen_elsewhere = dict(info, observed_target_pos=info["target_pos"], observed_target_quat=info["target_quat"])
+    assert np.abs(expert.joint_rates(seen_elsewhere)[0] - rates).max() > 0.05
+    env.close()

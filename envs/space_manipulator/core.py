@@ -162,6 +162,7 @@ class SpaceManipulatorCore:
         self.obs = {k: np.zeros((n, self.obs_dims[k]), np.float32) for k in AGENTS}
         self.state: Dict[str, np.ndarray] = {}
         self.started = np.zeros(n, bool)
+        self.seen_target = (self.target_pos0.copy(), self.target_rot0.copy())  # perceived target, see _observe
 
     # =========================================================================================
     # reset
@@ -412,6 +413,7 @@ class SpaceManipulatorCore:
 
     def _observe(self, s: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
         tpos, trot = self.sc.perceived_target(self.t, s["target_pos"], s["target_rot"])
+        self.seen_target = (tpos, trot)  # published in the infos (the experts plan on it)
         e_pos, e_ori = task.pose_errors(s["ee_pos"], s["ee_rot"], tpos, trot)
         ee_rot_t = np.swapaxes(s["ee_rot"], -1, -2)
         manip = np.concatenate(
@@ -447,6 +449,8 @@ class SpaceManipulatorCore:
         s = self.state
         bus_rot_t = np.swapaxes(s["bus_rot"], -1, -2)
         rel = np.einsum("nij,nj->ni", bus_rot_t, s["target_pos"] - s["bus_pos"])
+        seen_pos, seen_rot = self.seen_target
+        seen_rel = np.einsum("nij,nj->ni", bus_rot_t, seen_pos - s["bus_pos"])
         arrays = {
             "joint_angles": s["q"],
             "joint_velocities": s["qdot"],
@@ -465,6 +469,12 @@ class SpaceManipulatorCore:
             "target_quat": matrix_to_quat(s["target_rot"]),
             "target_pos_base": rel,
             "target_quat_base": matrix_to_quat(bus_rot_t @ s["target_rot"]),
+            # the target as the agents observe it (offset by the target observation errors while
+            # they last; the true target otherwise), what a fair prior plans on
+            "observed_target_pos": seen_pos,
+            "observed_target_quat": matrix_to_quat(seen_rot),
+            "observed_target_pos_base": seen_rel,
+            "observed_target_quat_base": matrix_to_quat(bus_rot_t @ seen_rot),
             "goal_joint_angles": self.goal,
             "wheel_momentum": self.sc.wheel_momentum,
         }

@@ -130,8 +130,9 @@ class GeneralizedJacobianArmExpert(ExpertPolicy):
         get = lambda key: np.array([np.asarray(i[key], float) for i in infos])  # noqa: E731
         q = get("joint_angles")
         n = len(q)
-        bus_rot, ee_rot, target_rot = (quat_to_matrix(get(k)) for k in ("base_quat", "ee_quat", "target_quat"))
-        e_pos = get("target_pos") - get("ee_pos")
+        # the target as the agents observe it (the true one unless target observation errors offset it)
+        bus_rot, ee_rot, target_rot = (quat_to_matrix(get(k)) for k in ("base_quat", "ee_quat", "observed_target_quat"))
+        e_pos = get("observed_target_pos") - get("ee_pos")
         e_rot = rotation_log(target_rot @ np.swapaxes(ee_rot, -1, -2))  # inertial-frame rotation vectors to the target
         v, w = self.gain * e_pos, self.gain * e_rot
         v *= np.minimum(1.0, self.max_linear / np.maximum(np.linalg.norm(v, axis=1), 1e-12))[:, None]

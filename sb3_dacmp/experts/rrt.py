@@ -3,7 +3,8 @@
 Per episode, under the fixed-base assumption the paper makes:
 
 1. Goal configurations: the robot model's fixed-base inverse kinematics of the target pose
-   (taken from the reset info, bus frame), every solution with its 2pi-equivalents of joints 1-2
+   as the agents observe it (``info["observed_target_*_base"]``, bus frame: the true target
+   unless target observation errors offset it), every solution with its 2pi-equivalents of joints 1-2
    (``kinematics.equivalent_configurations``), collision-free ones only, nearest first by the
    largest joint displacement.
 2. Path: the nearest goal whose straight joint-space segment is valid (then the path is already
@@ -15,6 +16,12 @@ Per episode, under the fixed-base assumption the paper makes:
    max|dq|/2 s), sampled at the 0.1 s control steps; the action drives the arm from its
    measured joint angles to the next sample (so small tracking errors are corrected), and after
    the path ends keeps steering to the goal configuration (zero once there).
+
+Re-planning: planning is done at reset and again, from the measured joint angles, at every step
+where the observed target has moved more than ``replan_pos_tol`` / ``replan_ori_tol`` from the
+one the plan was made for (a spinning target, an observation error fading out); in the nominal
+task the target never moves and the prior plans once, as the paper's does.
+``status[i]["replans"]`` counts them.
 
 Failures never raise inside a rollout and are reported in ``status[i]`` (``"no_ik"``: no
 collision-free IK solution -> the expert holds the arm still; ``"failed"``: no valid path in the
@@ -128,6 +135,11 @@ def time_parameterise(path: np.ndarray, steps: int) -> np.ndarray:
     return np.stack([np.interp(t, t_knots, path[:, j]) for j in range(6)], axis=1)
 
 
+def _observed_target(info: Mapping[str, Any]) -> tuple:
+    """The observed target's inertial position and unit quaternion from an env info."""
+    return np.array(info["observed_target_pos"], dtype=float), np.array(info["observed_target_quat"], dtype=float)
+
+
 class RRTStarArmExpert(ExpertPolicy):
     """The RRT* arm prior as a batched expert for the ``manipulator`` agent.
 
@@ -137,12 +149,15 @@ class RRTStarArmExpert(ExpertPolicy):
     :param checker: ``"pybullet"`` (a private PyBullet client, the reference) or ``"geometry"``
         (the batched primitive-shape check, for fast training rollouts)
     :param horizon: control steps of reference kept per episode (>= the episode length)
+    :param replan_pos_tol: re-plan when the observed target has moved this far (m) from the one
+        planned for
+    :param replan_ori_tol: ... or turned this far (rad)
     :param seed: seed, once per process, of OMPL's sampler. Planning
         stops on a time budget, so an RRT* path (not a straight one) can differ between runs.
     """
 
     agents = ("manipulator",)
-    state_attrs = ("refs", "goals", "steps")
+    state_attrs = ("refs", "goals", "steps", "planned_for")
 
     def __init__(
         self,
@@ -153,11 +168,17 @@ class RRTStarArmExpert(ExpertPolicy):
         horizon: int = 200,
         seed: int = 0,
         checker: str = "pybullet",
+        replan_pos_tol: float = 0.005,
+        replan_ori_tol: float = 0.01,
     ):
         super().__init__(
             n_envs, planning_time=planning_time, resolution=resolution, max_motion=max_motion, horizon=horizon, seed=seed,
-            checker=checker,
+            checker=checker, replan_pos_tol=replan_pos_tol, replan_ori_tol=replan_ori_tol,
         )
+        for name, v in (("replan_pos_tol", replan_pos_tol), ("replan_ori_tol", replan_ori_tol)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"{name} must be a number > 0, got {v!r}")
+        self.replan_pos_tol, self.replan_ori_tol = float(replan_pos_tol), float(replan_ori_tol)
         if checker not in ("pybullet", "geometry"):
             raise ValueError(f"checker must be 'pybullet' or 'geometry', got {checker!r}")
         if not max_motion > 0:
@@ -174,13 +195,14 @@ class RRTStarArmExpert(ExpertPolicy):
         self.refs: list = [None] * self.n_envs
         self.goals: list = [None] * self.n_envs
         self.steps = [0] * self.n_envs
+        self.planned_for: list = [None] * self.n_envs  # (position, quaternion) of the observed target planned for
         _quiet_ompl(seed)
 
     # ---------------------------------------------------------------------------------------
     def goal_candidates(self, info: Mapping[str, Any], q0: np.ndarray) -> list:
-        """Collision-free fixed-base IK solutions of the target (bus frame at reset), nearest first."""
-        pos = np.asarray(info["target_pos_base"]) - np.array(model.MOUNT_POS)
-        rot = quat_to_matrix(np.asarray(info["target_quat_base"]))
+        """Collision-free fixed-base IK solutions of the observed target (bus frame), nearest first."""
+        pos = np.asarray(info["observed_target_pos_base"]) - np.array(model.MOUNT_POS)
+        rot = quat_to_matrix(np.asarray(info["observed_target_quat_base"]))
         sols = inverse_kinematics(pos, rot)
         cands = sorted((c for s in sols for c in equivalent_configurations(s)), key=lambda c: np.abs(c - q0).max())
         if not cands:
@@ -262,21 +284,43 @@ class RRTStarArmExpert(ExpertPolicy):
 
     # ---------------------------------------------------------------------------------------
     def _reset(self, env_index: int, info: Mapping[str, Any]) -> None:
+        self._plan_episode(env_index, info, replans=0, spent=0.0)
+
+    def _plan_episode(self, env_index: int, info: Mapping[str, Any], replans: int, spent: float) -> None:
+        """(Re-)plan env ``env_index`` from its measured joint angles to the observed target."""
         q0 = np.asarray(info["joint_angles"], dtype=float)
         self.steps[env_index] = 0
+        self.planned_for[env_index] = _observed_target(info)
         try:
             goal, path, status, seconds = self.plan_to_target(info, q0)
         except Exception as e:  # never raise inside a rollout: hold still and report
             goal, path, status, seconds = None, None, "error", 0.0
-            self.status[env_index] = {"status": status, "planning_time": seconds, "error": repr(e)}
+            self.status[env_index] = {"status": status, "planning_time": spent, "error": repr(e)}
         else:
-            self.status[env_index] = {"status": status, "planning_time": seconds}
+            self.status[env_index] = {"status": status, "planning_time": spent + seconds}
+        self.status[env_index]["replans"] = replans
         self.goals[env_index] = goal
         self.refs[env_index] = None if path is None else time_parameterise(path, self.horizon)
+
+    def _target_moved(self, i: int, info: Mapping[str, Any]) -> bool:
+        pos, quat = _observed_target(info)
+        pos0, quat0 = self.planned_for[i]
+        turned = 2.0 * np.arccos(min(1.0, abs(float(np.dot(quat, quat0)))))
+        return bool(np.linalg.norm(pos - pos0) > self.replan_pos_tol or turned > self.replan_ori_tol)
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        """As the base class; a state saved before re-planning existed (no ``planned_for``)
+        resumes its episodes without re-planning them."""
+        if "planned_for" not in state and "refs" in state:
+            state = {**state, "planned_for": [None] * len(state.get("status", []))}
+        super().set_state(state)
 
     def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
         out = np.zeros((self.n_envs, 6))
         for i, info in enumerate(infos):
+            if self.planned_for[i] is not None and self._target_moved(i, info):
+                st = self.status[i]
+                self._plan_episode(i, info, replans=st.get("replans", 0) + 1, spent=st.get("planning_time", 0.0))
             ref = self.refs[i]
             if ref is None:
                 continue  # no IK: hold still
