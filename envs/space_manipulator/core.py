@@ -450,7 +450,12 @@ class SpaceManipulatorCore:
         bus_rot_t = np.swapaxes(s["bus_rot"], -1, -2)
         rel = np.einsum("nij,nj->ni", bus_rot_t, s["target_pos"] - s["bus_pos"])
         seen_pos, seen_rot = self.seen_target
-        seen_rel = np.einsum("nij,nj->ni", bus_rot_t, seen_pos - s["bus_pos"])
+        target_quat, target_quat_base = matrix_to_quat(s["target_rot"]), matrix_to_quat(bus_rot_t @ s["target_rot"])
+        if seen_pos is s["target_pos"] and seen_rot is s["target_rot"]:  # no observation error: the true target
+            seen_rel, seen_quat, seen_quat_base = rel, target_quat, target_quat_base
+        else:
+            seen_rel = np.einsum("nij,nj->ni", bus_rot_t, seen_pos - s["bus_pos"])
+            seen_quat, seen_quat_base = matrix_to_quat(seen_rot), matrix_to_quat(bus_rot_t @ seen_rot)
         arrays = {
             "joint_angles": s["q"],
             "joint_velocities": s["qdot"],
@@ -466,15 +471,15 @@ class SpaceManipulatorCore:
             "ee_pos": s["ee_pos"],
             "ee_quat": matrix_to_quat(s["ee_rot"]),
             "target_pos": s["target_pos"],
-            "target_quat": matrix_to_quat(s["target_rot"]),
+            "target_quat": target_quat,
             "target_pos_base": rel,
-            "target_quat_base": matrix_to_quat(bus_rot_t @ s["target_rot"]),
+            "target_quat_base": target_quat_base,
             # the target as the agents observe it (offset by the target observation errors while
             # they last; the true target otherwise), what a fair prior plans on
             "observed_target_pos": seen_pos,
-            "observed_target_quat": matrix_to_quat(seen_rot),
+            "observed_target_quat": seen_quat,
             "observed_target_pos_base": seen_rel,
-            "observed_target_quat_base": matrix_to_quat(bus_rot_t @ seen_rot),
+            "observed_target_quat_base": seen_quat_base,
             "goal_joint_angles": self.goal,
             "wheel_momentum": self.sc.wheel_momentum,
         }

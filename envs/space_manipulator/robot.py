@@ -102,6 +102,7 @@ class SpaceRobotSim:
 
         with _silence_stdout():
             self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        self._cid = self.client._client  # the physics client id, for the direct calls in step()
         self._load()
 
     # ---------------------------------------------------------------------------------------
@@ -178,18 +179,26 @@ class SpaceRobotSim:
             forces=self.motor_forces.tolist(),
         )
         torques = np.broadcast_to(np.asarray(bus_torques, dtype=float), (self.n_substeps, 3))
-        applied = np.zeros(6)
+        push = torques.any(axis=1).tolist()
+        tau = torques.tolist()
+        # The substep loop calls pybullet's functions directly with the client id (the client
+        # wrapper builds a partial on every attribute access, a tenth of an evaluation's time).
+        cid, body, joints = self._cid, self.body, self.joint_indices
+        step_sim, joint_states, contact_points = pybullet.stepSimulation, pybullet.getJointStates, pybullet.getContactPoints
+        applied = [0.0] * 6
         touched = set()
         for k in range(self.n_substeps):
-            tau = torques[k]
-            if tau.any():
-                c.applyExternalTorque(self.body, BUS_LINK, tau.tolist(), pybullet.LINK_FRAME)
-            c.stepSimulation()
-            applied += [s[3] for s in c.getJointStates(self.body, self.joint_indices)]
+            if push[k]:
+                pybullet.applyExternalTorque(body, BUS_LINK, tau[k], pybullet.LINK_FRAME, physicsClientId=cid)
+            step_sim(physicsClientId=cid)
+            for j, st in enumerate(joint_states(body, joints, physicsClientId=cid)):
+                applied[j] += st[3]
             # Every substep's contacts count: a link can pass a thin panel within one step.
-            touched.update(self._contact_pairs())
-        self._step_contacts = sorted(touched)
-        return applied / self.n_substeps
+            for cp in contact_points(body, body, physicsClientId=cid):
+                if cp[8] <= 0.0:
+                    touched.add((cp[3], cp[4]) if cp[3] <= cp[4] else (cp[4], cp[3]))
+        self._step_contacts = sorted({(LINK_LABELS[a], LINK_LABELS[b]) for a, b in touched})
+        return np.array(applied) / self.n_substeps
 
     # ---------------------------------------------------------------------------------------
     def joint_state(self) -> Tuple[np.ndarray, np.ndarray]:
