@@ -20,6 +20,14 @@ reference's episodes fail"):
     how far that IK solution lies from the start in joint space and by the initial orientation
     error. ``--model rrt`` runs the paper's prior (RRT*+PID) on the same episodes instead. ``--wrist-stops RAD``
     (diagnostic, not the paper's arm): the same episodes with the wrists' stops at +-RAD.
+
+``python -m benchmarks.learner_probes base-swap [--model M] [--envs 256]``
+    Which agent sets the bus attitude at the end? The same 50-step episodes (one per env,
+    deterministic policy) with each arm (the model's agent, the RRT* prior) paired with each bus
+    controller (the model's base agent, the attitude PID, no torque): per pair ASR, ABAE, the
+    collision rate and the failures by the bus attitude alone. If the PID with the model's arm
+    fails as often on the attitude as the base agent does, the arm's path, not the base agent,
+    is what a better learner has to change.
 """
 
 from __future__ import annotations
@@ -175,6 +183,58 @@ def _joint_stops(model_path: str, n_envs: int, seed: int, wrist_stops: float | N
     return out
 
 
+BASE_CONTROLLERS = ("model", "pid", "none")
+ARMS = ("model", "rrt")
+
+
+def base_swap(model_path: str, n_envs: int, seed: int = 0) -> Dict[str, Dict[str, float]]:
+    """Each (arm, bus controller) pair on the same episodes: ASR, ABAE, collision rate and the
+    number of failures by the bus attitude alone (see the module docstring)."""
+    from envs.space_manipulator.task import DEFAULT_REWARD
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp.evaluate import load_model, model_env_kwargs
+    from sb3_dacmp.experts import PIDExpert, RRTStarArmExpert
+
+    model = load_model(model_path)  # a path or "reference"
+    out = {}
+    for arm_name in ARMS:
+        for base_name in BASE_CONTROLLERS:
+            if arm_name == "rrt" and base_name == "none":
+                continue  # not informative: the prior's arm without a bus controller
+            venv = SpaceManipulatorVecEnv(n_envs, **model_env_kwargs(model))
+            venv.seed(seed)  # the same episodes for every pair
+            obs, infos = venv.reset(), venv.reset_infos
+            arm = RRTStarArmExpert(n_envs, checker="geometry") if arm_name == "rrt" else None
+            pid = PIDExpert(n_envs) if base_name == "pid" else None
+            for expert in (arm, pid):
+                for i, info in enumerate(infos):
+                    if expert is not None:
+                        expert.reset(i, info)
+            for _ in range(venv.core.episode_steps):
+                act = model.predict(obs, deterministic=True)[0]  # one dict per env
+                act = {k: np.stack([a[k] for a in act]) for k in ("manipulator", "base")}
+                manip = arm.act(infos)["manipulator"] if arm is not None else act["manipulator"]
+                base = pid.act(infos)["base"] if pid is not None else (
+                    np.zeros((n_envs, 3)) if base_name == "none" else act["base"])
+                obs, _, done, infos = venv.step([{"manipulator": manip[i], "base": base[i]} for i in range(n_envs)])
+            assert done.all()  # every env ran exactly one episode
+            m = [i["episode_metrics"] for i in infos]
+            success = np.array([e["success"] for e in m], bool)
+            abae = np.array([e["abae"] for e in m])
+            ape, aoe = np.array([e["ape"] for e in m]), np.array([e["aoe"] for e in m])
+            att_only = (~success & (abae > DEFAULT_REWARD.eps_att) & (ape <= DEFAULT_REWARD.eps_pos)
+                        & (aoe <= DEFAULT_REWARD.eps_ori))
+            out[f"arm {arm_name}, bus {base_name}"] = {
+                "ASR": float(success.mean()), "ABAE": float(abae.mean()),
+                "collision rate": float(np.mean([e["collision"] for e in m])),
+                "failures by the bus attitude alone": int(att_only.sum()),
+            }
+            venv.close()
+            if arm is not None:
+                arm.close()
+    return out
+
+
 def move_bins(move: np.ndarray, success: np.ndarray, edges=(1.0, 2.0, 3.0)) -> Dict[str, tuple]:
     """(episodes, success rate) per bin of ``move``: below the first edge, between edges, above the last."""
     bounds = (0.0, *edges, np.inf)
@@ -188,14 +248,15 @@ def move_bins(move: np.ndarray, success: np.ndarray, edges=(1.0, 2.0, 3.0)) -> D
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.learner_probes", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="probe", required=True)
-    for name, envs, steps in (("base-rate", 32, 200), ("grad-norms", 16, 100), ("joint-stops", 256, None)):
+    for name, envs, steps in (("base-rate", 32, 200), ("grad-norms", 16, 100), ("joint-stops", 256, None),
+                              ("base-swap", 256, None)):
         p = sub.add_parser(name)
         p.add_argument("--model", default=DEFAULT_MODEL, help="a saved DualPPO model" + (
             "; or rrt: the paper's prior (RRT*+PID) on the same episodes" if name == "joint-stops" else ""))
         p.add_argument("--envs", type=int, default=envs)
-        if steps is not None:  # joint-stops runs one whole episode per env
+        if steps is not None:  # joint-stops and base-swap run one whole episode per env
             p.add_argument("--steps", type=int, default=steps)
-        else:
+        elif name == "joint-stops":
             p.add_argument("--wrist-stops", type=float, default=None, metavar="RAD",
                            help="diagnostic: the wrists' stops at +-RAD instead of the paper's +-pi, after the reset")
     args = parser.parse_args(argv)
@@ -207,6 +268,9 @@ def main(argv=None) -> int:
             parser.error(f"--wrist-stops must lie in [pi, 4 pi] rad (the paper's stop or wider), got {args.wrist_stops}")
         for k, v in joint_stops(args.model, args.envs, wrist_stops=args.wrist_stops).items():
             print(f"{k}: {round(v, 3) if isinstance(v, float) else v}")
+    elif args.probe == "base-swap":
+        for pair, res in base_swap(args.model, args.envs).items():
+            print(f"{pair}: " + ", ".join(f"{k} {round(v, 4) if isinstance(v, float) else v}" for k, v in res.items()))
     elif args.probe == "base-rate":
         for k, v in base_rate(args.model, args.envs, args.steps).items():
             print(f"{k}: {np.round(v, 3)}" if np.ndim(v) else f"{k}: {int(v)}")

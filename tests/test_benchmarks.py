@@ -145,6 +145,19 @@ def test_joint_stops_probe_moves_the_wrist_stops_only_for_its_episodes(tmp_path,
     assert joint_stops(str(tmp_path / "g.zip"), 2)["episodes"] == 2
 
 
+def test_base_swap_probe_runs_each_arm_with_each_bus_controller_on_the_same_episodes(tmp_path, capsys):
+    from benchmarks.learner_probes import base_swap
+
+    path = tmp_path / "m.zip"
+    _trained_once().save(path)
+    res = base_swap(str(path), 4)
+    assert set(res) == {"arm model, bus model", "arm model, bus pid", "arm model, bus none", "arm rrt, bus model",
+                        "arm rrt, bus pid"}
+    # the controller is swapped: the PID holds the bus better than no torque under the same arm
+    assert res["arm model, bus pid"]["ABAE"] < res["arm model, bus none"]["ABAE"]
+    assert res["arm rrt, bus pid"]["collision rate"] == 0.0  # the prior's collision-checked paths
+
+
 def test_fine_tuning_with_shield_turns_the_shield_on_for_the_loaded_model(tmp_path, monkeypatch):
     # whole 50-step episodes per update: the learning benchmark checkpoints after updates that end episodes
     model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=50, batch_size=50, n_epochs=1, guidance="none",
