@@ -175,8 +175,9 @@ def main(argv=None) -> int:
                              "not named keeps SB3's 0); default: SB3's 0")
     parser.add_argument("--her-minibatches", choices=("extra", "fixed"), default="fixed", help="DualPPO her_minibatches (default fixed: K = 90)")
     parser.add_argument("--grad-clip", choices=("joint", "separate"), default="joint", help="DualPPO grad_clip")
-    parser.add_argument("--expert", choices=("rrt", "gjm"), default="rrt",
-                        help="the prior TESG executes: RRT*+PID (the paper's) or the generalized-Jacobian servo + PID")
+    parser.add_argument("--expert", choices=("rrt", "gjm", "rrt-closed"), default="rrt",
+                        help="the prior TESG executes: RRT*+PID (the paper's), the generalized-Jacobian servo + PID, or "
+                             "RRT*+PID re-planning as the bus turns under the arm (replan_frame='bus'; beyond the paper)")
     parser.add_argument("--shield", action="store_true",
                         help="train (and evaluate) with the clearance shield on the arm's executed actions (DualPPO shield=True); "
                              "with --from-model the fine-tuning turns it on for the loaded model")
@@ -252,7 +253,9 @@ def main(argv=None) -> int:
             rows = list(csv.DictReader(curve_path.open()))
     else:
         priors = {"rrt": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}},
-                  "gjm": {"class": "sb3_dacmp.experts.gjm_prior"}}
+                  "gjm": {"class": "sb3_dacmp.experts.gjm_prior"},
+                  "rrt-closed": {"class": "sb3_dacmp.experts.paper_prior",
+                                 "kwargs": {"checker": "geometry", "replan_frame": "bus"}}}
         if args.guidance == "none" and args.expert != "rrt":
             parser.error("--expert needs guidance (tesg or linear); --guidance none executes no prior")
         expert = priors[args.expert] if args.guidance != "none" else None

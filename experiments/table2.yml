@@ -20,3 +20,4 @@ methods:
   PPO: {algo: sappo, config: zoo_configs/sappo.yml, updates: 250, seeds: [0]}
   RRT*+PID: {expert: rrt}
   GJM+PID: {expert: gjm}
+  RRT*+PID, closed loop: {expert: rrt-closed}  # re-plans as the bus turns under the arm (not in the paper)

@@ -19,3 +19,4 @@ methods:
   TD3: {algo: td3split, config: zoo_configs/td3split.yml, updates: 2}
   RRT*+PID: {expert: rrt}
   GJM+PID: {expert: gjm}
+  RRT*+PID, closed loop: {expert: rrt-closed}  # re-plans as the bus turns under the arm (not in the paper)

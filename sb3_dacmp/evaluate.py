@@ -198,7 +198,15 @@ def _metrics(i: int, info: Dict[str, Any]) -> Dict[str, Any]:
     return dict(info["episode_metrics"])
 
 
-EXPERT_KINDS = {"rrt": "RRT*+PID", "gjm": "GJM+PID"}
+EXPERT_KINDS = {"rrt": "RRT*+PID", "gjm": "GJM+PID", "rrt-closed": "RRT*+PID, closed loop"}
+PLANNING_KINDS = ("rrt", "rrt-closed")  # the kinds whose arm plans with RRT* (a time budget and a seed)
+
+
+def planner_kwargs(kind: str, seed: int, planning_time: float = 0.5) -> Dict[str, Any]:
+    """The expert keywords of an evaluation of ``kind``: RRT*'s time budget and seed where it plans."""
+    if kind not in EXPERT_KINDS:
+        raise ValueError(f"expert must be one of {tuple(EXPERT_KINDS)}, got {kind!r}")
+    return {"planning_time": planning_time, "seed": seed} if kind in PLANNING_KINDS else {}
 
 
 def gjm_failure_cause(record: Dict[str, Any], info: Dict[str, Any], counts: Dict[str, int]) -> str:
@@ -233,7 +241,8 @@ def evaluate_expert(
     """Run a model-based baseline for ``episodes`` episodes; return aggregate and per-episode
     metrics. ``kind``: ``"rrt"`` — the paper's RRT*+PID prior; ``"gjm"`` — the generalized-
     Jacobian servo with the PID (``sb3_dacmp/experts/gjm.py``), each episode with its failure
-    cause (``failure_causes`` counts them). ``workers``: see :func:`_episodes` (default: one
+    cause (``failure_causes`` counts them); ``"rrt-closed"`` — RRT*+PID re-planning whenever the
+    target has moved in the bus frame (``replan_frame="bus"``, beyond the paper). ``workers``: see :func:`_episodes` (default: one
     process per env on PyBullet with several envs, each planning its own episodes)."""
     from sb3_dacmp.experts import paper_prior
     from sb3_dacmp.experts.gjm import gjm_prior
@@ -241,7 +250,11 @@ def evaluate_expert(
     if kind not in EXPERT_KINDS:
         raise ValueError(f"kind must be one of {tuple(EXPERT_KINDS)}, got {kind!r}")
     env_kwargs = dict(env_kwargs or {})
-    make_expert = paper_prior if kind == "rrt" else gjm_prior
+    if kind == "rrt-closed":
+        if "replan_frame" in (expert_kwargs or {}):
+            raise ValueError("kind='rrt-closed' sets replan_frame='bus'; pass kind='rrt' to choose replan_frame yourself")
+        expert_kwargs = {**dict(expert_kwargs or {}), "replan_frame": "bus"}
+    make_expert = gjm_prior if kind == "gjm" else paper_prior
 
     def setup(venv, n):
         expert = make_expert(n, **dict(expert_kwargs or {}))
@@ -451,8 +464,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.evaluate", description=__doc__.split("\n\n")[0])
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--expert", nargs="?", const="rrt", choices=tuple(EXPERT_KINDS),
-                      help="evaluate a model-based baseline: rrt (default; RRT*+PID, the paper's prior) or gjm "
-                           "(generalized-Jacobian servo + PID)")
+                      help="evaluate a model-based baseline: rrt (default; RRT*+PID, the paper's prior), gjm "
+                           "(generalized-Jacobian servo + PID) or rrt-closed (RRT*+PID re-planning as the bus turns; "
+                           "beyond the paper)")
     what.add_argument("--model", type=Path, help="evaluate a saved model (.zip), or 'reference': the shipped reference policy")
     what.add_argument("--folder", type=Path, help="evaluate the model of an rl-zoo3 log folder (with --algo, --env, --exp-id)")
     parser.add_argument("--algo", default="dualppo")
@@ -489,7 +503,9 @@ def main(argv=None) -> int:
         if args.expert and (args.shield or args.no_shield):
             raise ValueError("--shield filters a model's commands; the experts avoid collisions themselves (--expert refuses it)")
         if args.expert:
-            kwargs = {"planning_time": args.planning_time, "seed": args.seed} if args.expert == "rrt" else {}
+            if args.expert not in PLANNING_KINDS and args.planning_time != 0.5:
+                raise ValueError(f"--planning-time is RRT*'s time budget; --expert {args.expert} does not plan")
+            kwargs = planner_kwargs(args.expert, args.seed, args.planning_time)
             result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs, kwargs,
                                      progress=not args.no_progress, kind=args.expert)
             title = EXPERT_KINDS[args.expert]

@@ -35,6 +35,16 @@ def test_bad_flags_get_a_clear_error(capsys):
     assert "obs_delay must be in [0.0, 1.0]" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         evaluate.main(["--episodes", "1"])  # neither --expert nor a model
+    with pytest.raises(SystemExit):
+        evaluate.main(["--expert", "gjm", "--episodes", "1", "--planning-time", "1.0"])
+    assert "--planning-time is RRT*'s time budget; --expert gjm does not plan" in capsys.readouterr().err
+
+
+def test_closed_loop_prior_is_an_expert_kind_of_its_own():
+    res = evaluate.evaluate_expert(2, seed=0, env_kwargs={"episode_steps": 20, "backend": "momentum"}, kind="rrt-closed")
+    assert res["config"]["policy"] == "RRT*+PID, closed loop" and res["config"]["expert_kwargs"] == {"replan_frame": "bus"}
+    with pytest.raises(ValueError, match="kind='rrt-closed' sets replan_frame='bus'"):
+        evaluate.evaluate_expert(1, expert_kwargs={"replan_frame": "inertial"}, kind="rrt-closed")
 
 
 def test_evaluate_a_saved_model_and_reject_bad_model_files(tmp_path, capsys):

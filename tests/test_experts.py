@@ -171,3 +171,43 @@ def test_rrt_prior_plans_on_the_observed_target_and_replans_as_its_error_fades()
         RRTStarArmExpert(n_envs=1, replan_ori_tol=0)
     nominal.close()
     expert.close()
+
+
+def test_closed_loop_prior_replans_as_the_bus_turns_and_lands_nearer_the_target():
+    """replan_frame="bus": in the nominal task the target moves in the bus frame as the bus turns
+    under the arm, so the prior re-plans and ends nearer the target than the paper's open-loop
+    plan on the same episodes; a re-plan that finds no IK solution keeps the plan it had."""
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    n, final = 8, {}
+    for frame in ("inertial", "bus"):
+        venv = SpaceManipulatorVecEnv(n, episode_steps=40)
+        venv.seed(0)
+        venv.reset()
+        infos = venv.reset_infos
+        expert = paper_prior(n, checker="geometry", replan_frame=frame)
+        for i, info in enumerate(infos):
+            expert.reset(i, info)
+        for _ in range(40):
+            a = expert.act(infos)
+            _, _, _, infos = venv.step([{k: v[i] for k, v in a.items()} for i in range(n)])
+        replans = [s["replans"] for s in expert.parts["manipulator"].status]
+        final[frame] = np.mean([i["episode_metrics"]["ape"] for i in infos])
+        assert (max(replans) == 0) if frame == "inertial" else (min(replans) > 0)
+        expert.close()
+        venv.close()
+    assert final["bus"] < 0.5 * final["inertial"]
+
+    arm = RRTStarArmExpert(n_envs=1, checker="geometry", replan_frame="bus")
+    env = SpaceManipulatorEnv(backend="momentum")
+    _, info = env.reset(seed=0)
+    arm.reset(0, info)
+    ref, goal = arm.refs[0], arm.goals[0]
+    away = dict(info, observed_target_pos_base=np.array([0.0, -0.4, 3.0]))  # out of reach
+    arm.act([away])
+    assert arm.status[0]["replans"] == 1 and arm.status[0]["replan_failures"] == 1
+    assert arm.refs[0] is ref and arm.goals[0] is goal  # the plan it had
+    with pytest.raises(ValueError, match="replan_frame must be one of"):
+        RRTStarArmExpert(n_envs=1, replan_frame="body")
+    arm.close()
+    env.close()

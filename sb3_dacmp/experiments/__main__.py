@@ -11,6 +11,9 @@ import sys
 
 
 def main(argv=None) -> int:
+    from ..evaluate import EXPERT_KINDS
+
+    EXPERTS = tuple(EXPERT_KINDS)
     parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.experiments", description="Grids of methods x seeds on Ray, and their reports")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run (or continue) the trials of a grid file")
@@ -25,7 +28,7 @@ def main(argv=None) -> int:
     sw = sub.add_parser("sweep", help="evaluate a model (or a model-based baseline) across the values of one scenario")
     what = sw.add_mutually_exclusive_group(required=True)
     what.add_argument("--model", help="a saved model (.zip)")
-    what.add_argument("--expert", choices=("rrt", "gjm"), help="a model-based baseline")
+    what.add_argument("--expert", choices=EXPERTS, help="a model-based baseline")
     sw.add_argument("--scenario", required=True, help="a scenario keyword of the env, e.g. disturbance_torque")
     sw.add_argument("--values", required=True, help="comma-separated values, e.g. 0,1,3,5,10")
     sw.add_argument("--episodes", type=int, default=1000)
@@ -39,10 +42,10 @@ def main(argv=None) -> int:
     su.add_argument("suite", help="suite file, e.g. experiments/robustness.yml")
     what = su.add_mutually_exclusive_group(required=True)
     what.add_argument("--model", help="a saved model (.zip), or 'reference' (the shipped one)")
-    what.add_argument("--expert", choices=("rrt", "gjm"), help="a model-based baseline")
+    what.add_argument("--expert", choices=EXPERTS, help="a model-based baseline")
     su.add_argument("--episodes", type=int, default=None, help="episodes per point (default: the suite's)")
     su.add_argument("--only", nargs="+", default=None, help="run only these sweeps of the suite")
-    su.add_argument("--label", default=None, help="file prefix (default: the model's file name, or rrt_pid / gjm_pid)")
+    su.add_argument("--label", default=None, help="file prefix (default: the model's file name, or rrt_pid / gjm_pid / rrt-closed_pid)")
     su.add_argument("--out", default=None, help="folder (default: the suite's 'out')")
     su.add_argument("--address", default=None)
     su.add_argument("--num-cpus", type=int, default=None)

@@ -2,7 +2,7 @@
 baseline), evaluated without fine-tuning on the PyBullet env at each value of one scenario
 keyword, the points in parallel as Ray tasks.
 
-``python -m sb3_dacmp.experiments sweep (--model M.zip | --expert rrt|gjm) --scenario NAME
+``python -m sb3_dacmp.experiments sweep (--model M.zip | --expert rrt|gjm|rrt-closed) --scenario NAME
 --values 0,1,2 [--episodes 1000] [--extra KEY=VALUE ...] [--out DIR] [--address ADDR]`` writes
 ``<out>/<label>_<scenario>.json`` (every point's metrics) and ``.png``: the paper's form — bars
 for ABAE, APE, AOE per value, the ASR as a curve on its own axis, the nominal ASR (value 0 or
@@ -19,7 +19,10 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from ..evaluate import EXPERT_KINDS
 from .runner import ray_session
+
+EXPERTS = tuple(EXPERT_KINDS)
 
 
 def scenario_names() -> List[str]:
@@ -32,11 +35,11 @@ def _point(model_path: Optional[str], expert: Optional[str], env_kwargs: Dict[st
            n_envs: int) -> Dict[str, Any]:
     import torch as th
 
-    from ..evaluate import evaluate_expert, evaluate_model, load_model
+    from ..evaluate import evaluate_expert, evaluate_model, load_model, planner_kwargs
 
     th.set_num_threads(1)
     if expert is not None:
-        kw = {"planning_time": 0.5, "seed": seed} if expert == "rrt" else {}
+        kw = planner_kwargs(expert, seed)
         res = evaluate_expert(episodes, seed, n_envs, env_kwargs, kw, kind=expert)
     else:
         res = evaluate_model(load_model(Path(model_path)), episodes, seed, n_envs, env_kwargs)
@@ -48,9 +51,9 @@ def _check_subject(model: Optional[str], expert: Optional[str]) -> Optional[str]
     """The model's path (``"reference"`` resolved to the shipped model), after checking that
     exactly one of model and expert is given."""
     if (model is None) == (expert is None):
-        raise ValueError("give exactly one of model (a saved model) or expert ('rrt' or 'gjm')")
-    if expert is not None and expert not in ("rrt", "gjm"):
-        raise ValueError(f"expert must be 'rrt' or 'gjm', got {expert!r}")
+        raise ValueError(f"give exactly one of model (a saved model) or expert (one of {EXPERTS})")
+    if expert is not None and expert not in EXPERTS:
+        raise ValueError(f"expert must be one of {EXPERTS}, got {expert!r}")
     if model is None:
         return None
     from ..reference import resolve_model_argument

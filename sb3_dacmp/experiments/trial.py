@@ -28,10 +28,11 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 
+from ..evaluate import EXPERT_KINDS, planner_kwargs
 from .config import algo_kwargs, algorithms, load_hyperparams, make_env
 
 CURVE_KEYS = ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate")
-EXPERTS = ("rrt", "gjm")
+EXPERTS = tuple(EXPERT_KINDS)
 
 
 class EpisodeMetrics(BaseCallback):
@@ -72,7 +73,7 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
     """Train (or resume) and evaluate one trial; return its result.
 
     :param method: ``{"algo": name, "config": zoo YAML, "updates": budget, "hyperparams": {...}
-        overrides, "chunk_timesteps": TD3's update size}`` or ``{"expert": "rrt" | "gjm"}`` (a
+        overrides, "chunk_timesteps": TD3's update size}`` or ``{"expert": "rrt" | "gjm" | "rrt-closed"}`` (a
         model-based baseline: evaluated only)
     :param eval_env_kwargs: the final evaluation's env (default ``{"backend": "pybullet"}``, the reference)
     :param stop_after: stop (without evaluating) once this many updates are done — for tests
@@ -91,7 +92,7 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
     if "expert" in method:
         if method["expert"] not in EXPERTS:
             raise ValueError(f"expert must be one of {EXPERTS}, got {method['expert']!r}")
-        kw = {"planning_time": 0.5, "seed": seed} if method["expert"] == "rrt" else {}
+        kw = planner_kwargs(method["expert"], seed)
         res = evaluate_expert(eval_episodes, 0, eval_n_envs, eval_env_kwargs, kw, kind=method["expert"])
         res.pop("per_episode")
         _atomic_write(out / "config.json", json.dumps({"method": dict(method), "seed": seed}, indent=2))

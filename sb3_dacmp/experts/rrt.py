@@ -21,7 +21,10 @@ Re-planning: planning is done at reset and again, from the measured joint angles
 where the observed target has moved more than ``replan_pos_tol`` / ``replan_ori_tol`` from the
 one the plan was made for (a spinning target, an observation error fading out); in the nominal
 task the target never moves and the prior plans once, as the paper's does.
-``status[i]["replans"]`` counts them.
+``status[i]["replans"]`` counts them. ``replan_frame="bus"`` (beyond the paper) compares the
+observed target in the bus frame instead, so the prior also re-plans when the bus has turned
+under the arm: the loop is closed on the fixed-base assumption, whose plan otherwise misses the
+target by the bus's rotation.
 
 Failures never raise inside a rollout and are reported in ``status[i]`` (``"no_ik"``: no
 collision-free IK solution -> the expert holds the arm still; ``"failed"``: no valid path in the
@@ -135,9 +138,15 @@ def time_parameterise(path: np.ndarray, steps: int) -> np.ndarray:
     return np.stack([np.interp(t, t_knots, path[:, j]) for j in range(6)], axis=1)
 
 
-def _observed_target(info: Mapping[str, Any]) -> tuple:
-    """The observed target's inertial position and unit quaternion from an env info."""
-    return np.array(info["observed_target_pos"], dtype=float), np.array(info["observed_target_quat"], dtype=float)
+REPLAN_FRAMES = ("inertial", "bus")
+
+
+def _observed_target(info: Mapping[str, Any], frame: str = "inertial") -> tuple:
+    """The observed target's position and unit quaternion from an env info, in the inertial
+    frame or the bus frame."""
+    suffix = "_base" if frame == "bus" else ""
+    return (np.array(info[f"observed_target_pos{suffix}"], dtype=float),
+            np.array(info[f"observed_target_quat{suffix}"], dtype=float))
 
 
 class RRTStarArmExpert(ExpertPolicy):
@@ -152,6 +161,8 @@ class RRTStarArmExpert(ExpertPolicy):
     :param replan_pos_tol: re-plan when the observed target has moved this far (m) from the one
         planned for
     :param replan_ori_tol: ... or turned this far (rad)
+    :param replan_frame: ``"inertial"`` (the target as observed moves: spin, fading observation
+        errors) or ``"bus"`` (beyond the paper: also when the bus turns under the arm)
     :param seed: seed, once per process, of OMPL's sampler. Planning
         stops on a time budget, so an RRT* path (not a straight one) can differ between runs.
     """
@@ -170,11 +181,15 @@ class RRTStarArmExpert(ExpertPolicy):
         checker: str = "pybullet",
         replan_pos_tol: float = 0.005,
         replan_ori_tol: float = 0.01,
+        replan_frame: str = "inertial",
     ):
         super().__init__(
             n_envs, planning_time=planning_time, resolution=resolution, max_motion=max_motion, horizon=horizon, seed=seed,
-            checker=checker, replan_pos_tol=replan_pos_tol, replan_ori_tol=replan_ori_tol,
+            checker=checker, replan_pos_tol=replan_pos_tol, replan_ori_tol=replan_ori_tol, replan_frame=replan_frame,
         )
+        if replan_frame not in REPLAN_FRAMES:
+            raise ValueError(f"replan_frame must be one of {REPLAN_FRAMES}, got {replan_frame!r}")
+        self.replan_frame = replan_frame
         for name, v in (("replan_pos_tol", replan_pos_tol), ("replan_ori_tol", replan_ori_tol)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ValueError(f"{name} must be a number > 0, got {v!r}")
@@ -287,10 +302,13 @@ class RRTStarArmExpert(ExpertPolicy):
         self._plan_episode(env_index, info, replans=0, spent=0.0)
 
     def _plan_episode(self, env_index: int, info: Mapping[str, Any], replans: int, spent: float) -> None:
-        """(Re-)plan env ``env_index`` from its measured joint angles to the observed target."""
+        """(Re-)plan env ``env_index`` from its measured joint angles to the observed target.
+        A re-plan that finds no plan (no collision-free IK solution, an error) keeps the plan the
+        env had, so the arm does not stop half-way; ``status["replan_failures"]`` counts those."""
         q0 = np.asarray(info["joint_angles"], dtype=float)
+        kept = (self.refs[env_index], self.goals[env_index], self.steps[env_index], self.status[env_index])
         self.steps[env_index] = 0
-        self.planned_for[env_index] = _observed_target(info)
+        self.planned_for[env_index] = _observed_target(info, self.replan_frame)
         try:
             goal, path, status, seconds = self.plan_to_target(info, q0)
         except Exception as e:  # never raise inside a rollout: hold still and report
@@ -298,12 +316,20 @@ class RRTStarArmExpert(ExpertPolicy):
             self.status[env_index] = {"status": status, "planning_time": spent, "error": repr(e)}
         else:
             self.status[env_index] = {"status": status, "planning_time": spent + seconds}
+        failures = kept[3].get("replan_failures", 0) if replans else 0
+        if replans and path is None and kept[0] is not None:
+            self.refs[env_index], self.goals[env_index], self.steps[env_index] = kept[:3]
+            self.status[env_index] = {**kept[3], "planning_time": spent + seconds, "replans": replans,
+                                      "replan_failures": failures + 1}
+            return
         self.status[env_index]["replans"] = replans
+        if replans:
+            self.status[env_index]["replan_failures"] = failures
         self.goals[env_index] = goal
         self.refs[env_index] = None if path is None else time_parameterise(path, self.horizon)
 
     def _target_moved(self, i: int, info: Mapping[str, Any]) -> bool:
-        pos, quat = _observed_target(info)
+        pos, quat = _observed_target(info, self.replan_frame)
         pos0, quat0 = self.planned_for[i]
         turned = 2.0 * np.arccos(min(1.0, abs(float(np.dot(quat, quat0)))))
         return bool(np.linalg.norm(pos - pos0) > self.replan_pos_tol or turned > self.replan_ori_tol)
