@@ -38,8 +38,8 @@ class RewardConfig:
     k_collision: float = 0.0
     # Not in the paper: a penalty per step on the commanded joint speed a joint stop cuts off
     # (summed over the joints, in units of the 2 rad/s limit: 1 = one joint pushing its stop at
-    # full speed). The shipped reference ends a fifth of its episodes pushing a wrist into its
-    # +-pi stop (README, "Why the reference's episodes fail"); robot-learning rewards commonly
+    # full speed). The previous shipped reference ends a fifth of its episodes pushing a wrist into its
+    # +-pi stop (README, "Why the previous reference's episodes fail"); robot-learning rewards commonly
     # penalise joint-limit violations (e.g. legged_gym's dof_pos_limits term). 0 keeps the paper's reward.
     k_joint_stop: float = 0.0
     # Not in the paper (whose arm reward ignores the bus): a penalty -k e_att on the arm's reward,
