@@ -268,10 +268,12 @@ def evaluate_expert(
             proposal = expert.act(infos)
             return [{k: v[i] for k, v in proposal.items()} for i in range(n)]
 
-        def with_plan(i, info):
+        def with_plan(i, info):  # at the episode's end, before the next reset
             record = _metrics(i, info)
-            record["planning_status"] = status[i]["status"]
-            record["planning_time"] = status[i]["planning_time"]
+            final = expert.parts["manipulator"].status[i]  # the arm's own, after any re-plans of the episode
+            record["planning_status"] = status[i]["status"]  # the reset's plan
+            record["planning_time"] = final["planning_time"]  # all of the episode's planning
+            record["replans"] = int(final.get("replans", 0))
             if kind == "gjm":
                 counts = dict(expert.parts["manipulator"].counts[i])
                 record.update({f"{k}_steps": v for k, v in counts.items() if k != "steps"})
@@ -288,6 +290,7 @@ def evaluate_expert(
         "status_counts": {s: statuses.count(s) for s in sorted(set(statuses))},
         "median_time_s": float(np.median(times)),
         "p95_time_s": float(np.percentile(times, 95)),
+        "mean_replans": float(np.mean([r["replans"] for r in records])),
     }
     if kind == "gjm":
         causes = [r["failure_cause"] for r in records]
@@ -440,7 +443,9 @@ def format_table(result: Dict[str, Any], title: str) -> str:
     if "planning" in result:
         p = result["planning"]
         lines.append(f"{'planning median / p95':<26}{p['median_time_s']:>7.3f} / {p['p95_time_s']:.3f}  s")
-        lines.append(f"{'planning outcomes':<26}{json.dumps(p['status_counts'])}")
+        lines.append(f"{'planning outcomes':<26}{json.dumps(p['status_counts'])}  (the reset's plans)")
+        if "mean_replans" in p:
+            lines.append(f"{'re-plans per episode':<26}{p['mean_replans']:>12.2f}")
     if "failure_causes" in result:
         lines.append(f"{'episodes by outcome':<26}{json.dumps(result['failure_causes'])}")
     if "shield" in result:

@@ -43,6 +43,9 @@ def test_bad_flags_get_a_clear_error(capsys):
 def test_closed_loop_prior_is_an_expert_kind_of_its_own():
     res = evaluate.evaluate_expert(2, seed=0, env_kwargs={"episode_steps": 20, "backend": "momentum"}, kind="rrt-closed")
     assert res["config"]["policy"] == "RRT*+PID, closed loop" and res["config"]["expert_kwargs"] == {"replan_frame": "bus"}
+    assert res["planning"]["mean_replans"] > 0 and all(r["replans"] > 0 for r in res["per_episode"])  # the bus turns
+    assert evaluate.evaluate_expert(1, seed=0, env_kwargs={"episode_steps": 20, "backend": "momentum"})["planning"][
+        "mean_replans"] == 0  # the paper's open loop plans once
     with pytest.raises(ValueError, match="kind='rrt-closed' sets replan_frame='bus'"):
         evaluate.evaluate_expert(1, expert_kwargs={"replan_frame": "inertial"}, kind="rrt-closed")
 
