@@ -190,7 +190,7 @@ ARMS = ("model", "rrt")
 def base_swap(model_path: str, n_envs: int, seed: int = 0) -> Dict[str, Dict[str, float]]:
     """Each (arm, bus controller) pair on the same episodes: ASR, ABAE, collision rate and the
     number of failures by the bus attitude alone (see the module docstring)."""
-    from envs.space_manipulator.task import DEFAULT_REWARD
+    from benchmarks.failures import classify
     from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
     from sb3_dacmp.evaluate import load_model, model_env_kwargs
     from sb3_dacmp.experts import PIDExpert, RRTStarArmExpert
@@ -206,10 +206,9 @@ def base_swap(model_path: str, n_envs: int, seed: int = 0) -> Dict[str, Dict[str
             obs, infos = venv.reset(), venv.reset_infos
             arm = RRTStarArmExpert(n_envs, checker="geometry") if arm_name == "rrt" else None
             pid = PIDExpert(n_envs) if base_name == "pid" else None
-            for expert in (arm, pid):
+            for expert in (e for e in (arm, pid) if e is not None):
                 for i, info in enumerate(infos):
-                    if expert is not None:
-                        expert.reset(i, info)
+                    expert.reset(i, info)
             for _ in range(venv.core.episode_steps):
                 act = model.predict(obs, deterministic=True)[0]  # one dict per env
                 act = {k: np.stack([a[k] for a in act]) for k in ("manipulator", "base")}
@@ -219,15 +218,10 @@ def base_swap(model_path: str, n_envs: int, seed: int = 0) -> Dict[str, Dict[str
                 obs, _, done, infos = venv.step([{"manipulator": manip[i], "base": base[i]} for i in range(n_envs)])
             assert done.all()  # every env ran exactly one episode
             m = [i["episode_metrics"] for i in infos]
-            success = np.array([e["success"] for e in m], bool)
-            abae = np.array([e["abae"] for e in m])
-            ape, aoe = np.array([e["ape"] for e in m]), np.array([e["aoe"] for e in m])
-            att_only = (~success & (abae > DEFAULT_REWARD.eps_att) & (ape <= DEFAULT_REWARD.eps_pos)
-                        & (aoe <= DEFAULT_REWARD.eps_ori))
             out[f"arm {arm_name}, bus {base_name}"] = {
-                "ASR": float(success.mean()), "ABAE": float(abae.mean()),
+                "ASR": float(np.mean([e["success"] for e in m])), "ABAE": float(np.mean([e["abae"] for e in m])),
                 "collision rate": float(np.mean([e["collision"] for e in m])),
-                "failures by the bus attitude alone": int(att_only.sum()),
+                "failures by the bus attitude alone": classify(m)["att"],  # the failure class of benchmarks.failures
             }
             venv.close()
             if arm is not None:
