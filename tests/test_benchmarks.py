@@ -219,3 +219,30 @@ def test_resume_takes_the_runs_own_env_options_and_refuses_contradicting_ones(tm
     assert seen["goal_joint_obs"] is True and seen["reward_config"]["k_arm_attitude"] == 0.5
     resumed = DualPPO.load(tmp_path / "runs" / "r" / "model.zip", device="cpu")
     assert resumed.n_updates_done == 2 and resumed.observation_space["manipulator"].shape == (47,)
+
+
+def _eval_json(path, seed_env=0, **metrics):
+    rec = {"ASR": 0.5, "SSR": 0.4, "collision_rate": 0.1, "APE": 0.02, "AOE": 0.05, "ABAE": 0.03,
+           "episodes": 1000.0, "config": {"episodes": 1000, "seed": seed_env, "n_envs": 2,
+                                          "env_kwargs": {"backend": "pybullet"}}}
+    rec.update(metrics)
+    path.write_text(json.dumps(rec))
+    return str(path)
+
+
+def test_seed_summary_gives_the_sample_std_and_refuses_evaluations_over_other_episodes(tmp_path, capsys):
+    from benchmarks import seeds
+
+    files = [_eval_json(tmp_path / f"s{k}.json", ASR=a, APE=e)
+             for k, (a, e) in enumerate([(0.6, 0.01), (0.7, 0.02), (0.8, 0.03)])]
+    s = seeds.summarize(seeds.load(files))
+    assert s["ASR"]["mean"] == pytest.approx(0.7) and s["ASR"]["std"] == pytest.approx(0.1)
+    assert s["ASR"]["sem"] == pytest.approx(0.1 / math.sqrt(3))
+    assert s["APE"]["std"] == pytest.approx(0.01) and s["SSR"]["std"] == pytest.approx(0.0, abs=1e-12)
+    seeds.main(files + ["--markdown", "--label", "three"])
+    assert "| three | 0.700 ± 0.100 | 0.400 ± 0.000 |" in capsys.readouterr().out
+    other = _eval_json(tmp_path / "other.json", seed_env=1)
+    with pytest.raises(ValueError, match=r"config\['seed'\] = 1.*same episodes"):
+        seeds.load(files[:1] + [other])
+    with pytest.raises(ValueError, match="at least 2 seeds"):
+        seeds.load(files[:1])
