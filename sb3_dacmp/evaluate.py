@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 import numpy as np
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from envs.space_manipulator import SpaceManipulatorEnv, Scenario, aggregate_metrics
 
@@ -39,15 +40,39 @@ def _make_env(env_kwargs: Dict[str, Any]):
     return lambda: SpaceManipulatorEnv(**env_kwargs)
 
 
+class OneEnvVecEnv(DummyVecEnv):
+    """SB3's ``DummyVecEnv`` of one env, without its per-step deep copy of the infos.
+
+    ``DummyVecEnv`` deep-copies every step's info dicts so that a caller keeping them cannot see
+    them change; ``SpaceManipulatorEnv`` returns new dicts of new arrays each step, so the copy
+    protects nothing and cost ~5 % of an evaluation worker's time.
+    """
+
+    def __init__(self, env_fn):
+        super().__init__([env_fn])
+
+    def step_wait(self):
+        env = self.envs[0]
+        obs, reward, terminated, truncated, info = env.step(self.actions[0])
+        info["TimeLimit.truncated"] = truncated and not terminated
+        done = terminated or truncated
+        if done:
+            info["terminal_observation"] = obs
+            obs, self.reset_infos[0] = env.reset()
+        self.buf_rews[0], self.buf_dones[0], self.buf_infos[0] = reward, done, info
+        self._save_obs(0, obs)
+        return self._obs_from_buf(), self.buf_rews.copy(), self.buf_dones.copy(), [info]
+
+
 def make_vec_env(n_envs: int, env_kwargs: Dict[str, Any]):
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    from stable_baselines3.common.vec_env import SubprocVecEnv
 
     if env_kwargs.get("backend") == "momentum":  # one batched env; env i seeded like SpaceManipulatorEnv(seed + i)
         from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 
         return SpaceManipulatorVecEnv(n_envs, **env_kwargs)
     fns = [_make_env(env_kwargs) for _ in range(n_envs)]
-    return DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns, start_method="fork")
+    return OneEnvVecEnv(fns[0]) if n_envs == 1 else SubprocVecEnv(fns, start_method="fork")
 
 
 def _use_workers(workers: Optional[bool], n_envs: int, env_kwargs: Dict[str, Any]) -> bool:

@@ -22,6 +22,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
+from stable_baselines3.common.distributions import DiagGaussianDistribution
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
@@ -225,7 +226,17 @@ class DualAgentPolicy(BasePolicy):
         return actions, values, log_probs
 
     def _predict(self, observation: Dict[str, th.Tensor], deterministic: bool = False) -> Dict[str, th.Tensor]:
-        return {a: self.policies[a]._predict(self.normalize(a, observation[a]), deterministic) for a in self.agents}
+        out = {}
+        for a in self.agents:
+            p, x = self.policies[a], self.normalize(a, observation[a])
+            if deterministic and type(p.action_dist) is DiagGaussianDistribution:
+                # the Gaussian's mode is its mean, the action head's output: the same tensor SB3's
+                # path returns, without building the distribution (a third of predict's time)
+                features = BasePolicy.extract_features(p, x, p.pi_features_extractor)
+                out[a] = p.action_net(p.mlp_extractor.forward_actor(features))
+            else:
+                out[a] = p._predict(x, deterministic)
+        return out
 
     def predict(
         self,

@@ -599,3 +599,26 @@ def test_squash_mean_refuses_an_unbounded_action_box():
     with pytest.raises(ValueError, match="bounded Box action space; agent 'manipulator'"):
         DualAgentPolicy(obs_space, act_space, lambda _: 1e-3, net_arch=[8], squash_mean=True)
     DualAgentPolicy(obs_space, act_space, lambda _: 1e-3, net_arch=[8], squash_mean=["base"])  # only the bounded one: fine
+
+
+@pytest.mark.parametrize("squash", [False, True])
+def test_deterministic_fast_path_returns_exactly_sb3s_distribution_mode(squash):
+    """The deterministic predict skips building the Gaussian; its action must be SB3's mode, bit for bit."""
+    model = make_model(policy_kwargs=dict(TINY, squash_mean=squash))
+    policy = model.policy
+    with th.no_grad():  # move the heads away from their near-zero initialisation
+        for p in policy.policies.values():
+            for prm in p.parameters():
+                prm.add_(0.3 * th.randn_like(prm))
+    obs = {k: th.as_tensor(v) for k, v in model.env.reset().items()}
+    with th.no_grad():
+        fast = policy._predict(obs, deterministic=True)
+        for a in policy.agents:
+            sb3 = policy.policies[a].get_distribution(policy.normalize(a, obs[a])).get_actions(deterministic=True)
+            assert th.equal(fast[a], sb3)
+        th.manual_seed(1)
+        sampled = policy._predict(obs, deterministic=False)
+        th.manual_seed(1)
+        for a in policy.agents:  # the stochastic path is SB3's own, unchanged
+            assert th.equal(sampled[a], policy.policies[a]._predict(policy.normalize(a, obs[a]), False))
+    assert not th.equal(sampled["manipulator"], fast["manipulator"])

@@ -158,3 +158,43 @@ def test_paired_comparison_matches_episodes_by_env_and_index():
     # a model of the goal-configuration observation plays the same episodes: it pairs
     seen = {**short, "config": {**short["config"], "env_kwargs": {**kw, "goal_joint_obs": True}}}
     assert compare(long, seen)["episodes"] == 4
+
+
+def test_one_env_vec_env_steps_as_dummy_vec_env_and_its_kept_infos_stay_as_returned():
+    """The workers' one-env VecEnv drops DummyVecEnv's deep copy of the infos: the same steps,
+    and an info kept from one step must not change when the env steps on (what the copy guarded)."""
+    import copy
+
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from envs.space_manipulator import SpaceManipulatorEnv
+
+    fn = lambda: SpaceManipulatorEnv(episode_steps=7)  # noqa: E731 - resets within the run
+    ours, sb3 = evaluate.OneEnvVecEnv(fn), DummyVecEnv([fn])
+    for v in (ours, sb3):
+        v.seed(3)
+    obs_a, obs_b = ours.reset(), sb3.reset()
+    rng = np.random.default_rng(0)
+    kept, snapshots, dones = [], [], 0
+    for _ in range(16):
+        act = [{k: rng.uniform(s.low, s.high).astype(s.dtype) for k, s in ours.action_space.spaces.items()}]
+        (obs_a, rew_a, done_a, info_a), (obs_b, rew_b, done_b, info_b) = ours.step(act), sb3.step(act)
+        for k in obs_a:
+            np.testing.assert_array_equal(obs_a[k], obs_b[k])
+        np.testing.assert_array_equal(rew_a, rew_b)
+        np.testing.assert_array_equal(done_a, done_b)
+        assert info_a[0].keys() == info_b[0].keys()
+        for k, v in info_a[0].items():
+            if isinstance(v, (np.ndarray, dict)):
+                continue
+            assert v == info_b[0][k], k
+        np.testing.assert_array_equal(info_a[0]["ee_pos"], info_b[0]["ee_pos"])
+        dones += int(done_a[0])
+        kept.append(info_a[0])
+        snapshots.append(copy.deepcopy(info_a[0]))
+    assert dones == 2  # two episodes ended (and reset) inside the run
+    for info, snap in zip(kept, snapshots):
+        np.testing.assert_array_equal(info["ee_pos"], snap["ee_pos"])
+        np.testing.assert_array_equal(info["joint_angles"], snap["joint_angles"])
+        assert info["step"] == snap["step"] and info["collision_pairs"] == snap["collision_pairs"]
+    ours.close(), sb3.close()

@@ -22,14 +22,13 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=float)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
+    # filled in place rather than stacked: the same numbers, a third of the NumPy calls (this runs
+    # every env step)
+    r = np.empty(q.shape[:-1] + (3, 3))
+    r[..., 0, 0], r[..., 0, 1], r[..., 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    r[..., 1, 0], r[..., 1, 1], r[..., 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    r[..., 2, 0], r[..., 2, 1], r[..., 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+    return r
 
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
@@ -37,18 +36,20 @@ def matrix_to_quat(r: np.ndarray) -> np.ndarray:
     m = np.asarray(r, dtype=float)
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     tr = m00 + m11 + m22
-    # The four candidate formulas, each well conditioned where its pivot is largest.
-    cands = np.stack(
-        [
-            np.stack([1 + m00 - m11 - m22, m[..., 1, 0] + m[..., 0, 1], m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] - m[..., 1, 2]], -1),
-            np.stack([m[..., 1, 0] + m[..., 0, 1], 1 - m00 + m11 - m22, m[..., 2, 1] + m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0]], -1),
-            np.stack([m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] + m[..., 1, 2], 1 - m00 - m11 + m22, m[..., 1, 0] - m[..., 0, 1]], -1),
-            np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + tr], -1),
-        ],
-        -2,
-    )
-    choice = np.argmax(np.stack([m00, m11, m22, tr], -1), -1)
-    q = np.take_along_axis(cands, choice[..., None, None], -2)[..., 0, :]
+    s10, s20, s21 = m[..., 1, 0] + m[..., 0, 1], m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] + m[..., 1, 2]
+    d21, d02, d10 = m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]
+    # The four candidate formulas (rows), each well conditioned where its pivot is largest; the
+    # row of the largest of m00, m11, m22, tr is taken.
+    batch = m.shape[:-2]
+    cands = np.empty(batch + (4, 4))
+    cands[..., 0, 0], cands[..., 0, 1], cands[..., 0, 2], cands[..., 0, 3] = 1 + m00 - m11 - m22, s10, s20, d21
+    cands[..., 1, 0], cands[..., 1, 1], cands[..., 1, 2], cands[..., 1, 3] = s10, 1 - m00 + m11 - m22, s21, d02
+    cands[..., 2, 0], cands[..., 2, 1], cands[..., 2, 2], cands[..., 2, 3] = s20, s21, 1 - m00 - m11 + m22, d10
+    cands[..., 3, 0], cands[..., 3, 1], cands[..., 3, 2], cands[..., 3, 3] = d21, d02, d10, 1 + tr
+    pivots = np.empty(batch + (4,))
+    pivots[..., 0], pivots[..., 1], pivots[..., 2], pivots[..., 3] = m00, m11, m22, tr
+    flat = cands.reshape(-1, 4, 4)
+    q = flat[np.arange(len(flat)), np.argmax(pivots, -1).reshape(-1)].reshape(batch + (4,))
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return q * np.where(q[..., 3:4] < 0, -1.0, 1.0)
 
