@@ -246,3 +246,29 @@ def test_seed_summary_gives_the_sample_std_and_refuses_evaluations_over_other_ep
         seeds.load(files[:1] + [other])
     with pytest.raises(ValueError, match="at least 2 seeds"):
         seeds.load(files[:1])
+
+
+def test_seed_curves_plot_the_mean_and_sample_std_over_the_updates_every_seed_reached(tmp_path, monkeypatch, capsys):
+    from benchmarks import plot_learning
+
+    monkeypatch.setattr(plot_learning, "RESULTS", tmp_path)
+    head = "update,ASR,ABAE,APE,AOE,eval_ASR,eval_ABAE,eval_APE,eval_AOE\n"
+    for name, asr, updates in (("a", 0.2, 4), ("b", 0.4, 3)):
+        rows = [f"{u},{asr},0.03,0.02,0.05," + (f"{asr + 0.1},0.03,0.02,0.05" if u % 2 else ",,,") for u in range(updates)]
+        (tmp_path / f"{name}_curve.csv").write_text(head + "\n".join(rows) + "\n")
+    drawn, mean_std = {}, plot_learning._mean_std
+
+    def recording(cols):  # what each band is computed from, in drawing order
+        drawn[len(drawn)] = np.asarray(cols)
+        return mean_std(cols)
+
+    monkeypatch.setattr(plot_learning, "_mean_std", recording)
+    out = tmp_path / "seeds.png"
+    assert plot_learning.main(["a", "b", "--seeds", "cfg", "--baseline", "", "--out", str(out)]) == 0
+    assert out.stat().st_size > 0
+    asr_rollouts, asr_evals = drawn[0], drawn[1]
+    np.testing.assert_allclose(asr_rollouts, [[0.2] * 3, [0.4] * 3])  # update 3 of seed a alone is left out
+    np.testing.assert_allclose(asr_evals, [[0.3], [0.5]])  # the one evaluated update both seeds reached
+    with pytest.raises(SystemExit):
+        plot_learning.main(["a", "--seeds", "cfg"])
+    assert "at least 2 seeds" in capsys.readouterr().err
