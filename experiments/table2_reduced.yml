@@ -1,7 +1,13 @@
-# Table 2 at the budget that fits one 3-hour session on this 2-core machine beside another run:
-# 10 updates (800 000 transitions) per learner, TD3 2 updates (160 000 transitions, one gradient
-# step each), one seed; the same 1000 PyBullet episodes as every other evaluation. The paper's
-# budgets are in experiments/table2.yml (150 updates DACMP, 250 the baselines, 3 seeds).
+# Table 2 at a budget this 2-core machine can run in about two sessions (one heavy job at a time):
+# 40 updates (3.2 M transitions, a quarter of DACMP's 150 and a sixth of the baselines' 250) per
+# PPO-family learner, TD3 5 updates (400 000 transitions, one gradient step each, so about as
+# long as a 40-update PPO trial here), one seed each; every trial evaluated over the same 1000
+# PyBullet episodes (seed 0) as every other evaluation in the README. Trials checkpoint every
+# update and resume where they stopped (TD3 only within a session: its replay buffer is not
+# committed). The paper's budgets are in experiments/table2.yml (150 updates DACMP, 250 the
+# baselines, 3 seeds).
+#   python -m sb3_dacmp.experiments run experiments/table2_reduced.yml
+#   python -m sb3_dacmp.experiments report benchmarks/results/table2_reduced
 name: table2_reduced
 results: benchmarks/results/table2_reduced
 seeds: [0]
@@ -11,12 +17,12 @@ curve_every: 5
 curve_episodes: 256
 cpus_per_trial: 1
 methods:
-  DACMP: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 10}
-  DACMP + goal configuration: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 10}  # the package's default (not in the paper)
-  RTPC: {algo: rtpc, config: zoo_configs/rtpc.yml, updates: 10}
-  RTPC-9D: {algo: rtpc9d, config: zoo_configs/rtpc9d.yml, updates: 10}
-  PPO: {algo: sappo, config: zoo_configs/sappo.yml, updates: 10}
-  TD3: {algo: td3split, config: zoo_configs/td3split.yml, updates: 2}
+  TD3: {algo: td3split, config: zoo_configs/td3split.yml, updates: 5}
+  DACMP + goal configuration: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 40}  # the package's default (not in the paper)
+  DACMP: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 40}
+  RTPC: {algo: rtpc, config: zoo_configs/rtpc.yml, updates: 40}
+  RTPC-9D: {algo: rtpc9d, config: zoo_configs/rtpc9d.yml, updates: 40}
+  PPO: {algo: sappo, config: zoo_configs/sappo.yml, updates: 40}
   RRT*+PID: {expert: rrt}
   GJM+PID: {expert: gjm}
   RRT*+PID, closed loop: {expert: rrt-closed}  # re-plans as the bus turns under the arm (not in the paper)
