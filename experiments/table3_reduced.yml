@@ -1,0 +1,24 @@
+# The paper's ablations (Tables 3-4, Figs. 7-8) at the reduced budget of table2_reduced.yml:
+# 40 updates (3.2 M transitions) each, one seed, the same 1000 PyBullet episodes. DACMP is run
+# again here (the same trial as table2_reduced's DACMP row) so that the table is whole on its own.
+# About 35 min per trial on this 2-core machine, two at once: about two hours in all.
+#   python -m sb3_dacmp.experiments run experiments/table3_reduced.yml
+#   python -m sb3_dacmp.experiments report benchmarks/results/table3_reduced
+# The paper's budget (150 updates, 3 seeds): experiments/table3.yml.
+name: table3_reduced
+results: benchmarks/results/table3_reduced
+seeds: [0]
+eval_episodes: 1000
+eval_n_envs: 2
+curve_every: 5
+curve_episodes: 256
+cpus_per_trial: 1
+methods:
+  DACMP: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 40}
+  w/o dual-agent: {algo: dualppo, config: zoo_configs/dacmp_wo_dual.yml, updates: 40}
+  w/o TESG: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 40, hyperparams: {guidance: none}}
+  w/o RRT*: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 40,
+             hyperparams: {expert: {class: sb3_dacmp.experts.paper_prior, kwargs: {arm: false}}}}
+  w/o PID: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 40,
+            hyperparams: {expert: {class: sb3_dacmp.experts.paper_prior, kwargs: {base: false, checker: geometry}}}}
+  linear blending: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 40, hyperparams: {guidance: linear}}
