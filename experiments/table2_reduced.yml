@@ -1,8 +1,8 @@
 # Table 2 at a budget this 2-core machine can run in about two sessions (one heavy job at a time):
 # 40 updates (3.2 M transitions, a quarter of DACMP's 150 and a sixth of the baselines' 250) per
 # PPO-family learner, TD3 3 updates (240 000 transitions, one gradient step each: about 7-15 ms
-# per transition on one thread here, measured beside a training run, so a 3-update trial is
-# already most of a session, and its replay buffer, too large to commit, does not survive one),
+# per transition on one thread here, measured beside a training run, so a 3-update trial takes
+# half an hour to an hour, and its replay buffer, too large to commit, does not survive a session),
 # one seed each; every trial evaluated over the same 1000
 # PyBullet episodes (seed 0) as every other evaluation in the README. Trials checkpoint every
 # update and resume where they stopped (TD3 only within a session: its replay buffer is not
