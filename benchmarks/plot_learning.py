@@ -37,6 +37,19 @@ def _mean_std(columns):
     return a.mean(0), a.std(0, ddof=1)
 
 
+def _plot_runs(axes, names) -> None:
+    for n, name in enumerate(names):
+        rows = read_curve(name)
+        colour = f"C{n}"
+        x = [int(r["update"]) + 1 for r in rows]
+        for ax, (key, label) in zip(axes.flat, METRICS):
+            ax.plot(x, [float(r[key]) for r in rows], color=colour, lw=1.2, label=f"{name} (rollouts)")
+            ev = [(xi, float(r[f"eval_{key}"])) for xi, r in zip(x, rows) if r.get(f"eval_{key}", "") != ""]
+            if ev:
+                ax.plot(*zip(*ev), "o--", color=colour, ms=3, lw=0.8, label=f"{name} (deterministic eval)")
+            ax.set_ylabel(label)
+
+
 def _plot_seeds(axes, label, curves) -> None:
     n = min(len(rows) for rows in curves)  # the updates every seed reached
     x = [int(r["update"]) + 1 for r in curves[0][:n]]
@@ -44,8 +57,7 @@ def _plot_seeds(axes, label, curves) -> None:
         mean, std = _mean_std([[float(r[key]) for r in rows[:n]] for rows in curves])
         ax.plot(x, mean, color="C0", lw=1.2, label=f"{label} (rollouts, mean of {len(curves)} seeds)")
         ax.fill_between(x, mean - std, mean + std, color="C0", alpha=0.2)
-        at = [i for i, r in enumerate(curves[0][:n]) if r.get(f"eval_{key}", "") != ""
-              and all(rows[i].get(f"eval_{key}", "") != "" for rows in curves)]
+        at = [i for i in range(n) if all(rows[i].get(f"eval_{key}", "") != "" for rows in curves)]
         if at:
             mean, std = _mean_std([[float(rows[i][f"eval_{key}"]) for i in at] for rows in curves])
             xs = [x[i] for i in at]
@@ -72,16 +84,8 @@ def main(argv=None) -> int:
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
     if args.seeds is not None:
         _plot_seeds(axes, args.seeds, [read_curve(name) for name in args.names])
-    for n, name in enumerate(args.names if args.seeds is None else []):
-        rows = read_curve(name)
-        colour = f"C{n}"
-        x = [int(r["update"]) + 1 for r in rows]
-        for ax, (key, label) in zip(axes.flat, METRICS):
-            ax.plot(x, [float(r[key]) for r in rows], color=colour, lw=1.2, label=f"{name} (rollouts)")
-            ev = [(xi, float(r[f"eval_{key}"])) for xi, r in zip(x, rows) if r.get(f"eval_{key}", "") != ""]
-            if ev:
-                ax.plot(*zip(*ev), "o--", color=colour, ms=3, lw=0.8, label=f"{name} (deterministic eval)")
-            ax.set_ylabel(label)
+    else:
+        _plot_runs(axes, args.names)
     for ax, (key, _) in zip(axes.flat, METRICS):
         if baseline is not None:
             ax.axhline(baseline[key], color="k", ls=":", lw=1, label="RRT*+PID")
