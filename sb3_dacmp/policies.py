@@ -23,8 +23,10 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.distributions import DiagGaussianDistribution
+from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
+from torch.nn import functional as F
 
 PAPER_NET_ARCH = {"manipulator": [256, 256, 128], "base": [32, 128, 32]}
 
@@ -51,8 +53,19 @@ class RunningNormalizer(nn.Module):
         self.count.copy_(total)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        z = (x - self.mean.to(x.dtype)) / th.sqrt(self.var.to(x.dtype) + self.epsilon)
-        return th.clamp(z, -self.clip, self.clip)
+        mean, std = self._stats(x.dtype)
+        return th.clamp((x - mean) / std, -self.clip, self.clip)
+
+    def _stats(self, dtype: th.dtype) -> Tuple[th.Tensor, th.Tensor]:
+        """``mean`` and ``sqrt(var + epsilon)`` in ``dtype``, computed as before but once per change of
+        the statistics (an evaluation step otherwise spends four tensor operations per agent on them).
+        The cache is keyed on the buffers themselves and their version counters, which every in-place
+        change (``update``, ``load_state_dict``, a user's ``fill_``) advances."""
+        key, versions = (dtype, self.mean, self.var), (self.mean._version, self.var._version)
+        cached = getattr(self, "_cached_stats", None)
+        if cached is None or cached[1] != versions or any(a is not b for a, b in zip(cached[0], key)):
+            cached = self._cached_stats = (key, versions, (self.mean.to(dtype), th.sqrt(self.var.to(dtype) + self.epsilon)))
+        return cached[2]
 
 
 class SquashedMean(nn.Module):
@@ -232,11 +245,37 @@ class DualAgentPolicy(BasePolicy):
             if deterministic and type(p.action_dist) is DiagGaussianDistribution:
                 # the Gaussian's mode is its mean, the action head's output: the same tensor SB3's
                 # path returns, without building the distribution (a third of predict's time)
-                features = BasePolicy.extract_features(p, x, p.pi_features_extractor)
-                out[a] = p.action_net(p.mlp_extractor.forward_actor(features))
+                mean = self._actor_mean(a, x)
+                if mean is None:
+                    mean = p.action_net(p.mlp_extractor.forward_actor(BasePolicy.extract_features(p, x, p.pi_features_extractor)))
+                out[a] = mean
             else:
                 out[a] = p._predict(x, deterministic)
         return out
+
+    def _actor_mean(self, agent: str, x: th.Tensor) -> Optional[th.Tensor]:
+        """The agent's actor mean from a normalised observation, bitwise SB3's
+        ``action_net(mlp_extractor.forward_actor(extract_features(x)))``, without the module calls
+        (half of a batch-1 evaluation's inference): ``F.linear`` on each ``nn.Linear``'s current weight
+        and bias and ``th.tanh`` / ``th.relu`` for those activations, which is exactly what each
+        module's ``forward`` calls; any other layer runs as itself. ``None`` where the policy is not
+        SB3's flat MLP on a 1-D observation (a custom extractor), which then takes SB3's own path."""
+        p = self.policies[agent]
+        mlp = p.mlp_extractor
+        if type(mlp) is not MlpExtractor or type(p.pi_features_extractor) is not FlattenExtractor or x.ndim != 2:
+            return None
+        z = x.float()  # SB3's preprocessing of a Box observation; the flatten is the identity on (B, d)
+        for m in (*mlp.policy_net, p.action_net):
+            kind = type(m)
+            if kind is nn.Linear:
+                z = F.linear(z, m.weight, m.bias)
+            elif kind is nn.Tanh:
+                z = th.tanh(z)
+            elif kind is nn.ReLU and not m.inplace:
+                z = th.relu(z)
+            else:
+                z = m(z)
+        return z
 
     def predict(
         self,
@@ -253,11 +292,12 @@ class DualAgentPolicy(BasePolicy):
         batched = first.ndim == len(self.observation_space[self.agents[0]].shape) + 1
         if self.training or any(p.training for p in self.policies.values()):  # the walk over every module costs ~1 ms
             self.set_training_mode(False)
+        device = self.device  # SB3's property walks the parameters: once per call, not per agent
         with th.no_grad():
             obs = {}
             for a in self.agents:
                 x = np.asarray(observation[a], dtype=np.float32)
-                obs[a] = th.as_tensor(x if batched else x[None], device=self.device)
+                obs[a] = th.as_tensor(x if batched else x[None], device=device)
             acts = self._predict(obs, deterministic)
         out = {}
         for a in self.agents:

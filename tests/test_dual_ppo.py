@@ -601,11 +601,29 @@ def test_squash_mean_refuses_an_unbounded_action_box():
     DualAgentPolicy(obs_space, act_space, lambda _: 1e-3, net_arch=[8], squash_mean=["base"])  # only the bounded one: fine
 
 
-@pytest.mark.parametrize("squash", [False, True])
-def test_deterministic_fast_path_returns_exactly_sb3s_distribution_mode(squash):
-    """The deterministic predict skips building the Gaussian; its action must be SB3's mode, bit for bit."""
-    model = make_model(policy_kwargs=dict(TINY, squash_mean=squash))
+class _NotFlat(th.nn.Module):  # a features extractor the fast path does not know
+    def __init__(self, observation_space):
+        super().__init__()
+        self.features_dim = int(np.prod(observation_space.shape))
+
+    def forward(self, x):
+        return 2.0 * x.flatten(1)
+
+
+@pytest.mark.parametrize("squash,activation,extractor", [
+    (False, th.nn.Tanh, None), (True, th.nn.Tanh, None), (False, th.nn.ReLU, None), (False, th.nn.ELU, None),
+    (False, th.nn.Tanh, _NotFlat)])
+def test_deterministic_fast_path_returns_exactly_sb3s_distribution_mode(squash, activation, extractor):
+    """The deterministic predict skips building the Gaussian and the module calls; its action must be
+    SB3's mode, bit for bit, for every activation (ELU runs as its module) and with a custom extractor
+    (SB3's own path)."""
+    kw = dict(TINY, squash_mean=squash, activation_fn=activation)
+    if extractor is not None:
+        kw.update(features_extractor_class=extractor)
+    model = make_model(policy_kwargs=kw)
     policy = model.policy
+    fast_path = policy._actor_mean("manipulator", th.zeros((1,) + policy.observation_space["manipulator"].shape))
+    assert (fast_path is None) == (extractor is not None)
     with th.no_grad():  # move the heads away from their near-zero initialisation
         for p in policy.policies.values():
             for prm in p.parameters():
@@ -622,3 +640,31 @@ def test_deterministic_fast_path_returns_exactly_sb3s_distribution_mode(squash):
         for a in policy.agents:  # the stochastic path is SB3's own, unchanged
             assert th.equal(sampled[a], policy.policies[a]._predict(policy.normalize(a, obs[a]), False))
     assert not th.equal(sampled["manipulator"], fast["manipulator"])
+
+
+def test_normalizer_statistics_cache_follows_every_change_of_the_buffers():
+    """The normaliser caches mean and sqrt(var + eps) per dtype; after an update, a load, an in-place
+    edit or a replaced buffer its output must still be the formula on the current statistics."""
+    from sb3_dacmp.policies import RunningNormalizer
+
+    rng = np.random.default_rng(0)
+    norm = RunningNormalizer(3)
+    x = th.as_tensor(rng.normal(0, 3, (5, 3)), dtype=th.float32)
+
+    def formula(n):
+        return th.clamp((x - n.mean.float()) / th.sqrt(n.var.float() + n.epsilon), -n.clip, n.clip)
+
+    before = norm(x)
+    assert th.equal(before, formula(norm))
+    norm.update(rng.normal(5, 2, (50, 3)))
+    assert th.equal(norm(x), formula(norm)) and not th.equal(norm(x), before)
+    other = RunningNormalizer(3)
+    other.update(rng.normal(-4, 1, (50, 3)))
+    norm.load_state_dict(other.state_dict())
+    assert th.equal(norm(x), formula(other))
+    with th.no_grad():
+        norm.mean.fill_(1.5)
+    assert th.equal(norm(x), formula(norm))
+    norm.var = th.full((3,), 4.0, dtype=th.float64)  # a new tensor object, version 0 like a fresh one
+    assert th.equal(norm(x), formula(norm))
+    assert th.equal(norm(x.double()), th.clamp((x.double() - 1.5) / th.sqrt(th.tensor(4.0 + 1e-8, dtype=th.float64)), -10, 10))
