@@ -57,3 +57,37 @@ def test_equivalents_shift_only_shoulder_joints_within_range():
     assert len(eq) == 4  # joint 1: 1, 1-2pi; joint 2: -2, -2+2pi
     assert np.all(eq[:, 2] == 3.0)
     np.testing.assert_allclose(np.sort(eq[:, 0]), np.sort([1.0, 1.0, 1 - 2 * np.pi, 1 - 2 * np.pi]))
+
+
+def _candidates_by_definition(q, ok, q0):
+    """ik_candidates spelled out: distinct solutions, each one's 2pi-shifted equivalents, sorted."""
+    sols = [c for s in K.distinct_solutions(q, ok) for c in K.equivalent_configurations(s)]
+    return sorted(sols, key=lambda c: np.abs(c - q0).max())
+
+
+def test_batched_ik_candidates_are_the_definitions_bit_for_bit():
+    rng = np.random.default_rng(3)
+    n = 400
+    pos, rot = K.forward_kinematics(rng.uniform(-np.pi, np.pi, (n, 6)))
+    q, ok = K.analytic_ik(pos, rot)
+    # the awkward cases: a repeated solution (dropped as not distinct), a shoulder angle exactly 0
+    # (both shifts inside the range) and exactly -pi, unreachable poses, ties of the sort key
+    q[:40, 1], ok[:40, 1] = q[:40, 0] + 5e-4, ok[:40, 0]
+    q[40:80, :, 0] = 0.0
+    q[80:120, :, 1] = -np.pi
+    ok[120:140] = False
+    q0 = rng.uniform(-2 * np.pi, 2 * np.pi, (n, 6))
+    q0[140:180] = 0.0
+    got = K.ik_candidates_batch(q, ok, q0)
+    counts = []
+    for p in range(n):
+        want = _candidates_by_definition(q[p], ok[p], q0[p])
+        assert got[p].shape == (len(want), 6)
+        if want:
+            assert np.array_equal(got[p], np.stack(want))
+        assert [c.tolist() for c in K.ik_candidates(q[p], ok[p], q0[p])] == [c.tolist() for c in want]
+        counts.append(len(want))
+    # the cases were exercised: repeats dropped, shifts added, unreachable poses empty
+    distinct = np.array([len(K.distinct_solutions(q[p], ok[p])) for p in range(n)])
+    assert (distinct[:40] < ok[:40].sum(1))[ok[:40, 0]].all()
+    assert (np.array(counts)[:120] > distinct[:120]).all() and not any(counts[120:140])

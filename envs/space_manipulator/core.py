@@ -24,7 +24,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 
 from . import model, task
-from .kinematics import analytic_ik, ik_candidates, matrix_to_quat, quat_to_matrix, rot6
+from .kinematics import analytic_ik, ik_candidates_batch, matrix_to_quat, quat_to_matrix, rot6
 from .relabel import HindsightRelabeller
 from .scenario import Scenario, ScenarioState
 
@@ -270,7 +270,7 @@ class SpaceManipulatorCore:
         pos = np.stack([draws[i][0] for i in keys]) - self.origin
         rot = np.stack([draws[i][1] for i in keys])
         q, ok = analytic_ik(pos, rot)
-        per_env = {i: ik_candidates(q[n], ok[n], q0s[i]) for n, i in enumerate(keys)}
+        per_env = dict(zip(keys, ik_candidates_batch(q, ok, np.stack([q0s[i] for i in keys]))))
         result: Dict[int, Optional[np.ndarray]] = {i: None for i in keys}
         if self.backend.vectorized:  # one call for every candidate of every env
             owners = [i for i in keys for _ in per_env[i]]
@@ -299,10 +299,10 @@ class SpaceManipulatorCore:
         """
         tpos, trot = self.sc.perceived_target(self.t, s["target_pos"], s["target_rot"])
         q, ok = analytic_ik(tpos - self.origin, trot)
-        for i in range(self.num_envs):
-            prev = self.obs_goal[i]
-            cands = ik_candidates(q[i], ok[i], s["q"][i] if np.isnan(prev).any() else prev)
-            self.obs_goal[i] = cands[0] if cands else np.nan
+        prev = self.obs_goal
+        cands = ik_candidates_batch(q, ok, np.where(np.isnan(prev).any(1)[:, None], s["q"], prev))
+        for i, c in enumerate(cands):
+            self.obs_goal[i] = c[0] if len(c) else np.nan
 
     def refresh(self, idx: np.ndarray) -> None:
         """Read the backend state after resets of envs ``idx``: errors, previous values, obs."""

@@ -285,9 +285,46 @@ def ik_candidates(q: np.ndarray, ok: np.ndarray, q0: np.ndarray) -> list:
     """Every configuration that reaches one target — its distinct IK solutions ``q[ok]`` and their
     2pi-shifted equivalents within the joint ranges — nearest to ``q0`` first (by the largest joint
     displacement; a stable sort, so ties keep the solvers' order)."""
+    return list(ik_candidates_batch(np.asarray(q)[None], np.asarray(ok)[None], np.asarray(q0, dtype=float)[None])[0])
+
+
+# The 2pi shifts of joints 1 and 2 in the order ``equivalent_configurations`` grows them: the
+# solution itself, joint 1 -2pi / +2pi, then joint 2 -2pi / +2pi of each of those three.
+_SHIFTS = np.zeros((9, 6))
+_SHIFTS[[1, 5, 6], 0], _SHIFTS[[2, 7, 8], 0] = -2 * np.pi, 2 * np.pi
+_SHIFTS[[3, 5, 7], 1], _SHIFTS[[4, 6, 8], 1] = -2 * np.pi, 2 * np.pi
+
+
+def ik_candidates_batch(q: np.ndarray, ok: np.ndarray, q0: np.ndarray) -> list:
+    """:func:`ik_candidates` of P targets at once, vectorised over the targets (the same
+    configurations in the same order, bit for bit: an element of a shifted solution is the
+    solution's own plus 0 or +-2pi, its key the same ``abs(c - q0).max()``, the sort as stable).
+
+    :param q: (P, 8, 6) solver configurations, wrapped to [-pi, pi) (``analytic_ik``)
+    :param ok: (P, 8) validity flags
+    :param q0: (P, 6) the configuration each target's candidates are ordered from
+    :return: a list of P arrays (n_p, 6), nearest first
+    """
+    q = np.asarray(q, dtype=float)
+    ok = np.asarray(ok, dtype=bool)
     q0 = np.asarray(q0, dtype=float)
-    sols = [c for s in distinct_solutions(q, ok) for c in equivalent_configurations(s)]
-    return sorted(sols, key=lambda c: np.abs(c - q0).max())
+    n_targets, n_sol = ok.shape
+    # distinct_solutions, in seed order: a valid solution is kept unless it is within 1e-3 rad
+    # (wrapped, on every joint) of one kept before it
+    near = np.abs(wrap_angle(q[:, :, None] - q[:, None, :])).max(-1) <= 1e-3  # (P, 8, 8)
+    keep = np.zeros_like(ok)
+    for k in range(n_sol):
+        keep[:, k] = ok[:, k] & ~(near[:, k, :k] & keep[:, :k]).any(1)
+    # equivalent_configurations of each kept solution (shifted joints within their ranges)
+    cand = q[:, :, None, :] + _SHIFTS  # (P, 8, 9, 6)
+    inside = ((_SHIFTS[:, :2] == 0) | (np.abs(cand[..., :2]) <= model.JOINT_LIMITS[:2])).all(-1) & keep[:, :, None]
+    key = np.abs(cand - q0[:, None, None, :]).max(-1)
+    out = []
+    for p in range(n_targets):
+        m = inside[p].ravel()
+        c, k = cand[p].reshape(-1, 6)[m], key[p].ravel()[m]
+        out.append(c[np.argsort(k, kind="stable")])
+    return out
 
 
 def inverse_kinematics(target_pos: np.ndarray, target_rot: np.ndarray) -> np.ndarray:

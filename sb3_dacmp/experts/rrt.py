@@ -41,7 +41,7 @@ from typing import Any, Dict, Mapping, Optional, Sequence
 import numpy as np
 
 from envs.space_manipulator import model
-from envs.space_manipulator.kinematics import equivalent_configurations, inverse_kinematics, quat_to_matrix
+from envs.space_manipulator.kinematics import analytic_ik, ik_candidates, quat_to_matrix
 from envs.space_manipulator.robot import SpaceRobotSim
 
 from .base import ExpertPolicy
@@ -218,8 +218,8 @@ class RRTStarArmExpert(ExpertPolicy):
         """Collision-free fixed-base IK solutions of the observed target (bus frame), nearest first."""
         pos = np.asarray(info["observed_target_pos_base"]) - np.array(model.MOUNT_POS)
         rot = quat_to_matrix(np.asarray(info["observed_target_quat_base"]))
-        sols = inverse_kinematics(pos, rot)
-        cands = sorted((c for s in sols for c in equivalent_configurations(s)), key=lambda c: np.abs(c - q0).max())
+        q, ok = analytic_ik(pos[None], rot[None])
+        cands = ik_candidates(q[0], ok[0], q0)
         if not cands:
             return []
         ok = self.checker.valid_many(np.stack(cands))
