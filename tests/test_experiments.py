@@ -114,6 +114,21 @@ def test_a_killed_trial_resumes_and_ends_as_an_uninterrupted_one(tmp_path):
     assert ra["APE"] == rb["APE"] and ra["ASR"] == rb["ASR"]
 
 
+def test_trials_are_queued_seed_rank_first_so_rows_complete_early(tmp_path):
+    from sb3_dacmp.experiments import load_grid
+    from sb3_dacmp.experiments.runner import trials
+
+    grid = tmp_path / "g.yml"
+    grid.write_text("seeds: [0]\nmethods:\n"
+                    "  A: {algo: dualppo, config: x.yml, updates: 1, seeds: [0, 1, 2]}\n"
+                    "  B: {algo: dualppo, config: x.yml, updates: 1}\n"
+                    "  C: {algo: rtpc, config: y.yml, updates: 1, seeds: [4, 5]}\n"
+                    "  E: {expert: rrt}\n")
+    order = [(t["name"], t["seed"]) for t in trials(load_grid(grid))]
+    assert order == [("A", 0), ("B", 0), ("C", 4), ("E", 0), ("A", 1), ("C", 5), ("A", 2)]
+    assert all("seeds" not in t["method"] for t in trials(load_grid(grid)))
+
+
 def test_grid_files_with_unknown_keys_are_refused(tmp_path):
     from sb3_dacmp.experiments import load_grid
 

@@ -71,20 +71,23 @@ def trial_dir(results, method: str, seed: int) -> Path:
 
 
 def trials(grid: Mapping[str, Any], results: Optional[str] = None) -> List[Dict[str, Any]]:
-    """The grid's trials: one per method and seed (model-based baselines: seed 0 only)."""
-    out = []
+    """The grid's trials: one per method and seed (model-based baselines: seed 0 only), in the
+    order they are queued: every method's first seed in the grid's order, then every method's
+    second, and so on, so that an interrupted grid has as many whole rows as it can."""
+    per_method = []
     results = results or grid["results"]
     for name, m in grid["methods"].items():
         seeds = [0] if "expert" in m else m.get("seeds", grid["seeds"])
         method = {k: copy.deepcopy(v) for k, v in m.items() if k != "seeds"}
+        per_method.append([])
         for seed in seeds:
-            out.append({
+            per_method[-1].append({
                 "name": name, "seed": int(seed), "out_dir": str(trial_dir(results, name, seed)), "method": method,
                 "eval_episodes": int(grid.get("eval_episodes", 1000)), "eval_env_kwargs": grid.get("eval_env_kwargs"),
                 "curve_every": int(grid.get("curve_every", 5)), "curve_episodes": int(grid.get("curve_episodes", 256)),
                 "threads": int(grid.get("cpus_per_trial", 1)), "eval_n_envs": int(grid.get("eval_n_envs", 2)),
             })
-    return out
+    return [ts[rank] for rank in range(max(map(len, per_method), default=0)) for ts in per_method if rank < len(ts)]
 
 
 @contextlib.contextmanager
