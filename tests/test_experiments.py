@@ -129,6 +129,27 @@ def test_trials_are_queued_seed_rank_first_so_rows_complete_early(tmp_path):
     assert all("seeds" not in t["method"] for t in trials(load_grid(grid)))
 
 
+def test_a_one_seed_row_has_no_std_rather_than_a_zero_one(tmp_path):
+    from sb3_dacmp.experiments.report import METRICS, write_report
+
+    for name, seeds in (("A", (0, 1)), ("B", (0,))):
+        for seed in seeds:
+            d = tmp_path / name / f"seed{seed}"
+            d.mkdir(parents=True)
+            res = {k: 0.1 * (seed + 1) for k in METRICS}
+            res["config"] = {"updates": 3}
+            (d / "result.json").write_text(json.dumps(res))
+            (d / "done").touch()
+    (tmp_path / "index.json").write_text(json.dumps({"grid": "g.yml", "methods": {"A": "A", "B": "B"}}))
+    paths = write_report(tmp_path)
+    lines = paths["table_md"].read_text().splitlines()
+    row_a = next(x for x in lines if x.startswith("| A |"))
+    row_b = next(x for x in lines if x.startswith("| B |"))
+    assert "0.1500 ± 0.0707" in row_a and "±" not in row_b and "0.1000" in row_b
+    rows = {r["method"]: r for r in csv.DictReader(paths["table_csv"].open())}
+    assert rows["B"]["ASR_std"] == "" and float(rows["A"]["ASR_std"]) == pytest.approx(np.std([0.1, 0.2], ddof=1))
+
+
 def test_grid_files_with_unknown_keys_are_refused(tmp_path):
     from sb3_dacmp.experiments import load_grid
 

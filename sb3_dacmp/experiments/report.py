@@ -59,8 +59,9 @@ def collect(results) -> Dict[str, Dict[str, Any]]:
 
 
 def _mean_std(values: List[float]):
+    """Mean and sample std; the std is None for one seed (undefined, not zero)."""
     v = np.asarray(values, float)
-    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else None
 
 
 def table(data: Dict[str, Dict[str, Any]]) -> List[Dict[str, Any]]:
@@ -94,7 +95,7 @@ def write_report(results, out: Optional[str] = None) -> Dict[str, Path]:
     head = "| method | seeds | updates | ASR | SSR | ABAE [rad] | APE [m] | AOE [rad] | collision rate | paper ASR |"
     lines = [head, "|" + "---|" * 10]
     for r in rows:
-        cells = [f"{r[k]:.4f} ± {r[k + '_std']:.4f}" for k in METRICS]
+        cells = [f"{r[k]:.4f}" + (f" ± {r[k + '_std']:.4f}" if r[k + "_std"] is not None else "") for k in METRICS]
         paper = f"{r['paper_ASR']:.4f}" if r["paper_ASR"] is not None else "-"
         lines.append(f"| {r['method']} | {r['seeds']} | {r['updates']} | " + " | ".join(cells) + f" | {paper} |")
     pending = {n: e["unfinished"] for n, e in data.items() if e["unfinished"]}
