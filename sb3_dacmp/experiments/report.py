@@ -134,7 +134,8 @@ def _figure(data: Dict[str, Dict[str, Any]], path: Path) -> None:
                 continue
             y = np.array([[s[u] for u in common] for s in series])
             mean, std = y.mean(0), y.std(0, ddof=1) if len(y) > 1 else np.zeros(len(common))
-            (line,) = ax.plot(common, mean, label=f"{name} ({len(y)} seed{'s' if len(y) > 1 else ''})")
+            marker = "o" if len(common) < 3 else None  # a curve of one or two points (TD3's short budget) shows
+            (line,) = ax.plot(common, mean, marker=marker, label=f"{name} ({len(y)} seed{'s' if len(y) > 1 else ''})")
             ax.fill_between(common, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax.set_xlabel("update (epoch)")
         ax.set_ylabel(f"{metric} [{unit}]" if unit else metric)
