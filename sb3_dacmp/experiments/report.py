@@ -114,13 +114,18 @@ def _figure(data: Dict[str, Dict[str, Any]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    # the model-based baselines as horizontal lines, each its own dash pattern and shade of grey
+    levels = [name for name, e in data.items() if e["results"] and not e["curves"]]
+    styles = {name: (("--", ":", "-.", (0, (5, 1, 1, 1)))[k % 4], str(0.2 + 0.5 * k / max(1, len(levels) - 1)))
+              for k, name in enumerate(levels)}
     for ax, (metric, unit) in zip(axes.flat, CURVE_PANELS):
         for name, e in data.items():
             if not e["results"]:
                 continue
             if not e["curves"]:  # a model-based baseline: its evaluated level
                 level = float(np.mean([r[metric] for r in e["results"]]))
-                ax.axhline(level, ls="--", color="gray", label=name)
+                ls, grey = styles[name]
+                ax.axhline(level, ls=ls, color=grey, label=name)
                 continue
             col = f"eval_{metric}"
             series = []
