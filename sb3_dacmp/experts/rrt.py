@@ -218,8 +218,8 @@ class RRTStarArmExpert(ExpertPolicy):
         """Collision-free fixed-base IK solutions of the observed target (bus frame), nearest first."""
         pos = np.asarray(info["observed_target_pos_base"]) - np.array(model.MOUNT_POS)
         rot = quat_to_matrix(np.asarray(info["observed_target_quat_base"]))
-        q, ok = analytic_ik(pos[None], rot[None])
-        cands = ik_candidates(q[0], ok[0], q0)
+        sols, reached = analytic_ik(pos[None], rot[None])
+        cands = ik_candidates(sols[0], reached[0], q0)
         if not cands:
             return []
         ok = self.checker.valid_many(np.stack(cands))
