@@ -1,13 +1,17 @@
 # The paper's ablations (Tables 3-4, Figs. 7-8) at the reduced budget of table2_reduced.yml:
-# 40 updates (3.2 M transitions) each, one seed, the same 1000 PyBullet episodes. DACMP is run
-# again here (the same trial as table2_reduced's DACMP row) so that the table is whole on its own.
-# About 35 min per trial on this 2-core machine, two at once: about two hours in all.
+# 40 updates (3.2 M transitions) each, seeds 0-2 (the issue's minimum; the paper: 5), the same
+# 1000 PyBullet episodes. The DACMP row is the same computation as table2_reduced's DACMP row (the
+# same zoo config, seeds, budget and evaluation), so its finished trials were copied from
+# benchmarks/results/table2_reduced/DACMP rather than trained twice; run from scratch, this file
+# trains them again (same seed, same result: what the runner's resume test checks on a tiny grid).
+# About 35 min per trial on this 2-core machine, two at once: about 4.5 hours for the 15 others.
+# The runner queues seed 0 of every method first, so an interrupted grid has whole rows.
 #   python -m sb3_dacmp.experiments run experiments/table3_reduced.yml
 #   python -m sb3_dacmp.experiments report benchmarks/results/table3_reduced
 # The paper's budget (150 updates, 3 seeds): experiments/table3.yml.
 name: table3_reduced
 results: benchmarks/results/table3_reduced
-seeds: [0]
+seeds: [0, 1, 2]
 eval_episodes: 1000
 eval_n_envs: 2
 curve_every: 5

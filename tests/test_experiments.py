@@ -129,6 +129,23 @@ def test_trials_are_queued_seed_rank_first_so_rows_complete_early(tmp_path):
     assert all("seeds" not in t["method"] for t in trials(load_grid(grid)))
 
 
+def test_the_ablation_grid_s_dacmp_row_is_table2_reduced_s_trial_so_its_results_can_be_shared():
+    """table3_reduced's DACMP results are copied from table2_reduced's (the yml says so): that is
+    honest only while both grids define the same trials, apart from the folder they write to."""
+    from sb3_dacmp.experiments import load_grid
+    from sb3_dacmp.experiments.runner import trials
+
+    def dacmp(path):
+        specs = [dict(t) for t in trials(load_grid(path)) if t["name"] == "DACMP"]
+        for t in specs:
+            t.pop("out_dir")
+        return specs
+
+    t2, t3 = dacmp("experiments/table2_reduced.yml"), dacmp("experiments/table3_reduced.yml")
+    assert [t["seed"] for t in t3] == [0, 1, 2]
+    assert t3 == t2
+
+
 def test_a_one_seed_row_has_no_std_rather_than_a_zero_one(tmp_path):
     from sb3_dacmp.experiments.report import METRICS, write_report
 
