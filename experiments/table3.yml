@@ -17,3 +17,6 @@ methods:
   w/o PID: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 150,
             hyperparams: {expert: {class: sb3_dacmp.experts.paper_prior, kwargs: {base: false, checker: geometry}}}}
   linear blending: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 150, hyperparams: {guidance: linear}}
+tables:  # the report writes each apart (table_3.md, curves_table_3.png, ...): the paper's Tables 3-4, Figs. 7-8
+  Table 3: [DACMP, w/o dual-agent, w/o TESG]
+  Table 4: [DACMP, w/o RRT*, w/o PID, linear blending, w/o TESG]

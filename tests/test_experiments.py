@@ -29,6 +29,7 @@ def _grid(tmp_path, updates=2):
             "DACMP": {"algo": "dualppo", "config": str(ROOT / "zoo_configs/dualppo.yml"), "updates": updates, "hyperparams": TINY_DACMP},
             "RTPC": {"algo": "rtpc", "config": str(ROOT / "zoo_configs/rtpc.yml"), "updates": updates, "hyperparams": TINY_RTPC},
         },
+        "tables": {"Table 9 (RTPC first)": ["RTPC", "DACMP"], "only DACMP": ["DACMP"]},
     }
     import yaml
 
@@ -63,6 +64,12 @@ def test_a_tiny_grid_runs_on_ray_and_reports_mean_and_std(tmp_path):
         assert by[name]["seeds"] == "2"
     assert float(by["DACMP"]["paper_ASR"]) == pytest.approx(0.908)
     assert paths["figure"].stat().st_size > 10_000 and "± " in paths["table_md"].read_text()
+    # the grid's sub-tables, each its own table and figure with its rows in the declared order
+    sub = list(csv.DictReader((results / "table_9__rtpc_first.csv").open()))
+    assert [r["method"] for r in sub] == ["RTPC", "DACMP"] and sub[1] == by["DACMP"] and sub[0] == by["RTPC"]
+    assert [r["method"] for r in csv.DictReader((results / "only_dacmp.csv").open())] == ["DACMP"]
+    assert (results / "curves_only_dacmp.png").stat().st_size > 10_000
+    assert "| RTPC |" not in (results / "only_dacmp.md").read_text()
     # the second seed is a different run
     assert asr[("DACMP", 0)][1] != asr[("DACMP", 1)][1]
     # a finished grid run again does nothing new
@@ -176,6 +183,15 @@ def test_grid_files_with_unknown_keys_are_refused(tmp_path):
         load_grid(bad)
     bad.write_text("methods: {A: {algo: dualppo, expert: rrt}}\n")
     with pytest.raises(ValueError, match="exactly one"):
+        load_grid(bad)
+    bad.write_text("methods: {A: {expert: rrt}}\ntables: {T: [A, B]}\n")
+    with pytest.raises(ValueError, match=r"table 'T' names \['B'\]"):
+        load_grid(bad)
+    bad.write_text("methods: {A: {expert: rrt}}\ntables: {Table: [A]}\n")
+    with pytest.raises(ValueError, match="overwrite"):
+        load_grid(bad)
+    bad.write_text("methods: {A: {expert: rrt}}\ntables: {T: A}\n")
+    with pytest.raises(ValueError, match="non-empty list"):
         load_grid(bad)
     bad.write_text("metods: {}\n")
     with pytest.raises(ValueError, match="unknown key"):

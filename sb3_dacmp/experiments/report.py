@@ -79,16 +79,39 @@ def table(data: Dict[str, Dict[str, Any]]) -> List[Dict[str, Any]]:
     return rows
 
 
+def _slug(title: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in title.lower()).strip("_")
+
+
 def write_report(results, out: Optional[str] = None) -> Dict[str, Path]:
-    """Write ``table.md``, ``table.csv`` and ``curves.png`` into ``out`` (default: the results folder)."""
+    """Write ``table.md``, ``table.csv`` and ``curves.png`` into ``out`` (default: the results folder),
+    and for each sub-table the grid declares (``tables:``, e.g. the paper's Tables 3 and 4 from one
+    ablation grid) ``<title>.md``, ``.csv`` and ``curves_<title>.png`` (the title in lower case, other
+    characters than letters and digits as ``_``: ``Table 3`` -> ``table_3.md``) with its rows in order."""
     data = collect(results)
+    out = Path(out or results)
+    written = _write(data, out, "table", "curves")
+    if written is None:
+        raise ValueError(f"{results}: no finished trial yet")
+    tables = json.loads((Path(results) / "index.json").read_text()).get("tables", {})
+    for title, names in tables.items():
+        missing = [n for n in names if n not in data]
+        if missing:
+            raise ValueError(f"{results}: table {title!r} names {missing}, not methods of this results folder")
+        part = _write({n: data[n] for n in names}, out, _slug(title), f"curves_{_slug(title)}")
+        if part is not None:
+            written.update({f"{k} ({title})": v for k, v in part.items()})
+    return written
+
+
+def _write(data: Dict[str, Dict[str, Any]], out: Path, table_name: str, figure_name: str) -> Optional[Dict[str, Path]]:
     rows = table(data)
     if not rows:
-        raise ValueError(f"{results}: no finished trial yet")
-    out = Path(out or results)
+        return None
     out.mkdir(parents=True, exist_ok=True)
+    md, csv_path, fig = out / f"{table_name}.md", out / f"{table_name}.csv", out / f"{figure_name}.png"
     keys = ["method", "seeds", "updates"] + [x for k in METRICS for x in (k, f"{k}_std")] + ["paper_ASR"]
-    with (out / "table.csv").open("w", newline="") as f:
+    with csv_path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
@@ -102,9 +125,9 @@ def write_report(results, out: Optional[str] = None) -> Dict[str, Path]:
     if pending:
         lines.append("")
         lines.append("Unfinished (not in the table): " + ", ".join(f"{n} seeds {s}" for n, s in pending.items()))
-    (out / "table.md").write_text("\n".join(lines) + "\n")
-    _figure(data, out / "curves.png")
-    return {"table_md": out / "table.md", "table_csv": out / "table.csv", "figure": out / "curves.png"}
+    md.write_text("\n".join(lines) + "\n")
+    _figure(data, fig)
+    return {"table_md": md, "table_csv": csv_path, "figure": fig}
 
 
 def _figure(data: Dict[str, Dict[str, Any]], path: Path) -> None:

@@ -13,6 +13,8 @@ A grid file (``experiments/*.yml``)::
       DACMP:    {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 150}
       RTPC:     {algo: rtpc, config: zoo_configs/rtpc.yml, updates: 250, seeds: [0]}
       RRT*+PID: {expert: rrt}                 # evaluated once (seed 0)
+    tables:                                  # optional: sub-tables the report writes apart, rows in this order
+      Table 3: [DACMP, RTPC]
 
 Each trial is one Ray task (``num_cpus = cpus_per_trial``), so Ray runs as many at once as
 the cluster has CPUs: ``ray.init()`` on this machine by default, or an existing cluster with
@@ -34,7 +36,7 @@ from typing import Any, Dict, List, Mapping, Optional
 import yaml
 
 GRID_KEYS = {"name", "results", "seeds", "eval_episodes", "eval_env_kwargs", "curve_every", "curve_episodes",
-             "cpus_per_trial", "methods", "eval_n_envs"}
+             "cpus_per_trial", "methods", "eval_n_envs", "tables"}
 METHOD_KEYS = {"algo", "config", "updates", "hyperparams", "seeds", "chunk_timesteps", "expert"}
 
 
@@ -59,6 +61,16 @@ def load_grid(path) -> Dict[str, Any]:
             raise ValueError(f"grid {path}: method {name!r} has unknown key(s) {bad}; accepted: {sorted(METHOD_KEYS)}")
         if ("expert" in m) == ("algo" in m):
             raise ValueError(f"grid {path}: method {name!r} needs exactly one of 'algo' (a learner) or 'expert' (rrt, gjm)")
+    tables = grid.get("tables", {})
+    if not isinstance(tables, dict) or not all(isinstance(v, list) and v for v in tables.values()):
+        raise ValueError(f"grid {path}: 'tables' must map a table's title to a non-empty list of method names")
+    for title, names in tables.items():
+        if "".join(c if c.isalnum() else "_" for c in str(title).lower()).strip("_") in ("", "table"):
+            raise ValueError(f"grid {path}: table title {title!r} would overwrite the whole grid's table.md")
+        missing = [n for n in names if n not in grid["methods"]]
+        if missing:
+            raise ValueError(f"grid {path}: table {title!r} names {missing}, not methods of this grid; "
+                             f"the methods: {sorted(grid['methods'])}")
     grid.setdefault("name", path.stem)
     grid.setdefault("seeds", [0])
     grid.setdefault("results", str(Path("benchmarks/results") / grid["name"]))
@@ -133,7 +145,8 @@ def run_grid(grid_path, results: Optional[str] = None, address: Optional[str] = 
     res_root = Path(results or grid["results"])
     res_root.mkdir(parents=True, exist_ok=True)
     index = {name: trial_dir(res_root, name, 0).parent.name for name in grid["methods"]}
-    (res_root / "index.json").write_text(json.dumps({"grid": str(grid_path), "methods": index}, indent=2))
+    (res_root / "index.json").write_text(json.dumps(
+        {"grid": str(grid_path), "methods": index, "tables": grid.get("tables", {})}, indent=2))
     for s in specs:  # paths as seen from here: workers may start elsewhere
         s["out_dir"] = str((root / s["out_dir"]).resolve())
         if "config" in s["method"]:
