@@ -75,6 +75,51 @@ def test_observation_delay_gives_the_preceding_steps_observation_not_a_chain(bac
     assert np.abs(delayed[3] - delayed[1]).max() > 0.01
 
 
+def test_observation_delay_delays_the_measurements_in_info_too(backend):
+    """What the priors read (info's measurements) is delayed with the observation, so a baseline
+    evaluated under obs_delay meets the delay; errors and metrics stay this step's."""
+    from envs.space_manipulator.core import MEASURED_KEYS
+
+    move = {"manipulator": np.full(6, 0.5), "base": np.full(3, 0.5)}
+    fresh_env, _, _ = make(backend)
+    env, _, _ = make(backend, obs_delay=1.0)
+    fresh = [fresh_env.step(move)[4] for _ in range(4)]
+    delayed = [env.step(move)[4] for _ in range(4)]
+    for k in MEASURED_KEYS:
+        np.testing.assert_array_equal(delayed[0][k], fresh[0][k])  # delays start at the second step
+        for t in (1, 2, 3):
+            np.testing.assert_allclose(delayed[t][k], fresh[t - 1][k], rtol=0, atol=1e-9, err_msg=k)
+    for t in (1, 2, 3):
+        assert delayed[t]["e_pos"] == pytest.approx(fresh[t]["e_pos"], abs=1e-9)
+        np.testing.assert_allclose(delayed[t]["target_pos"], fresh[t]["target_pos"])
+    assert np.abs(delayed[3]["joint_angles"] - delayed[1]["joint_angles"]).max() > 0.01
+    assert np.abs(delayed[3]["base_euler"] - delayed[1]["base_euler"]).max() > 1e-4
+
+
+def test_delays_leave_the_episodes_targets_those_of_the_nominal_env(backend):
+    """A delay sweep compares like with like: the delays draw from a side stream, so with the same
+    seed the env runs the nominal env's targets episode after episode (they used to draw from the
+    episode's own stream and shifted every later target), and the same delays again."""
+    def targets_and_obs(**kw):
+        env = SpaceManipulatorEnv(backend=backend, episode_steps=6, **kw)
+        _, info = env.reset(seed=3)
+        out, obs_seen = [], []
+        for _ in range(3):
+            out.append(np.r_[info["target_pos"], info["target_quat"]])
+            for _ in range(6):
+                obs, _, _, trunc, info = env.step({"manipulator": np.full(6, 0.5), "base": np.zeros(3)})
+                obs_seen.append(obs["manipulator"].copy())
+            _, info = env.reset()
+        return np.array(out), np.array(obs_seen)
+
+    nominal, obs_nominal = targets_and_obs()
+    delayed, obs_delayed = targets_and_obs(obs_delay=0.5, action_delay=0.5)
+    again, obs_again = targets_and_obs(obs_delay=0.5, action_delay=0.5)
+    np.testing.assert_array_equal(delayed, nominal)
+    assert np.abs(obs_delayed - obs_nominal).max() > 1e-3  # the delays did act
+    np.testing.assert_array_equal(obs_again, obs_delayed)
+
+
 def test_action_delay_executes_the_action_sent_at_the_preceding_step(backend):
     env, _, _ = make(backend, action_delay=1.0)
     sent = [0.5, -0.5, 0.25, -0.25]

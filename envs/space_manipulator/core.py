@@ -18,7 +18,7 @@ observations, rewards and infos. The Gymnasium env is a core of one env; the SB3
 from __future__ import annotations
 
 import dataclasses
-
+import hashlib
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
@@ -33,6 +33,20 @@ ACTION_DIMS = {"manipulator": 6, "base": 3}
 OBS_DIMS = {"manipulator": 41, "base": 15}
 RESET_OPTIONS = ("target_pos", "target_quat", "joint_angles")
 GOAL_JOINT_DIM = 6  # the manipulator observation's extra entries with goal_joint_obs=True
+
+
+# info entries that are measurements (delayed with the observation under ``obs_delay``)
+MEASURED_TARGET_KEYS = ("observed_target_pos", "observed_target_quat", "observed_target_pos_base", "observed_target_quat_base")
+MEASURED_KEYS = ("joint_angles", "joint_velocities", "base_pos", "base_quat", "base_euler", "base_ang_vel", "ee_pos",
+                 "ee_quat") + MEASURED_TARGET_KEYS
+
+
+def _side_stream(rng: np.random.Generator) -> np.random.Generator:
+    """A generator determined by ``rng``'s current state that leaves ``rng`` where it is (its
+    state is read, not drawn from): the same episode gives the same side stream, and the main
+    stream goes on as if the side stream did not exist."""
+    digest = hashlib.sha256(repr(rng.bit_generator.state).encode()).digest()
+    return np.random.default_rng(np.frombuffer(digest, dtype=np.uint32))
 
 
 def obs_dims(goal_joint_obs: bool = False) -> Dict[str, int]:
@@ -140,6 +154,10 @@ class SpaceManipulatorCore:
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
         self.origin = np.array(model.MOUNT_POS)  # arm mount at reset, in the inertial frame
         self.rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
+        # the delays' per-step draws come from a side stream of each episode's generator, so the
+        # episode's own stream (targets, scenario draws) is the nominal one: a delay sweep's points
+        # run the same targets as its nominal point (see _side_stream)
+        self.delay_rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
 
         self.t = np.zeros(n, int)
         self.target_pos0 = np.zeros((n, 3))
@@ -151,6 +169,12 @@ class SpaceManipulatorCore:
         self.prev_sent_action = np.zeros((n, 9))  # the action the agents sent at the preceding step
         self.bus_torque_cmd = np.zeros((n, 3))  # commanded bus torque (N m), the base agent's history input
         self.fresh_obs = {k: np.zeros((n, self.obs_dims[k]), np.float32) for k in AGENTS}  # undelayed, this step
+        # Under an observation delay the measurements that info publishes (what the priors and any
+        # controller read: joint angles and rates, bus and end-effector pose, the observed target)
+        # are delayed with the observation: on a delayed step, the preceding step's own values.
+        self.delay_measurements = bool(self.scenario.obs_delay)
+        self.fresh_meas: Dict[str, np.ndarray] = {}  # this step's undelayed measurements
+        self.seen_meas: Dict[str, np.ndarray] = {}  # what info publishes
         self.bus_torque = np.zeros((n, 3))
         self.success_run = np.zeros(n, int)
         self.joint_limited = np.zeros((n, 6), bool)
@@ -205,6 +229,8 @@ class SpaceManipulatorCore:
                         f"(z >= {self.origin[2]}); build the env with another workspace=(inner, outer) to widen it")
                 fixed[i] = (pos, quat_to_matrix(quat))
             self.rngs[i] = rng
+            if self.scenario.obs_delay or self.scenario.action_delay:
+                self.delay_rngs[i] = _side_stream(rng)
             self.sc.draw(i, rng)
             self.backend.set_bus_mass_scale(i, 1.0 + self.scenario.base_mass_variation)
             self.backend.reset(i, q0)
@@ -316,6 +342,14 @@ class SpaceManipulatorCore:
         for k in AGENTS:
             self.obs[k][idx] = obs[k][idx]
             self.fresh_obs[k][idx] = obs[k][idx]
+        if self.delay_measurements:
+            meas = self._measured(state)
+            if not self.fresh_meas:
+                self.fresh_meas = {k: v.copy() for k, v in meas.items()}
+                self.seen_meas = {k: v.copy() for k, v in meas.items()}
+            for k, v in meas.items():
+                self.fresh_meas[k][idx] = v[idx]
+                self.seen_meas[k][idx] = v[idx]
 
     # =========================================================================================
     # step
@@ -332,7 +366,7 @@ class SpaceManipulatorCore:
             raise RuntimeError("the episode is over (truncated); call reset()")
         sc, t = self.sc, self.t.copy()
         a = np.concatenate([actions["manipulator"], actions["base"]], axis=1)
-        repeat = sc.repeat_action(t, self.rngs)
+        repeat = sc.repeat_action(t, self.delay_rngs)
         sent = a  # what the agents sent at this step
         a = np.where(repeat[:, None], self.prev_sent_action, sent)  # one step stale, not a chain
         self.prev_sent_action = sent
@@ -379,10 +413,15 @@ class SpaceManipulatorCore:
         if self.goal_moves:
             self._track_goal(state)
         obs = self._observe(state)
-        keep = sc.repeat_observation(t, self.rngs)
+        keep = sc.repeat_observation(t, self.delay_rngs)
         for k in AGENTS:  # a delayed observation is the preceding step's own (undelayed) one
             self.obs[k] = np.where(keep[:, None], self.fresh_obs[k], obs[k])
             self.fresh_obs[k] = obs[k]
+        if self.delay_measurements:
+            meas = self._measured(state)
+            self.seen_meas = {k: np.where(keep.reshape((-1,) + (1,) * (v.ndim - 1)), self.fresh_meas[k], v)
+                              for k, v in meas.items()}
+            self.fresh_meas = meas
         truncated = self.t >= self.episode_steps
         infos = self.infos()
         # Python floats per env from one tolist() per array (cheaper than float(v[i]) each).
@@ -444,9 +483,10 @@ class SpaceManipulatorCore:
     def observation(self, i: int) -> Dict[str, np.ndarray]:
         return {k: self.obs[k][i].copy() for k in AGENTS}
 
-    def infos(self) -> List[Dict[str, Any]]:
-        """One info dict per env (fresh arrays, safe to keep)."""
-        s = self.state
+    def _target_views(self, s: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        """The true target in the bus frame and the target as the agents observe it (offset by the
+        target observation errors while they last; the true target otherwise), what a fair prior
+        plans on."""
         bus_rot_t = np.swapaxes(s["bus_rot"], -1, -2)
         rel = np.einsum("nij,nj->ni", bus_rot_t, s["target_pos"] - s["bus_pos"])
         seen_pos, seen_rot = self.seen_target
@@ -456,6 +496,25 @@ class SpaceManipulatorCore:
         else:
             seen_rel = np.einsum("nij,nj->ni", bus_rot_t, seen_pos - s["bus_pos"])
             seen_quat, seen_quat_base = matrix_to_quat(seen_rot), matrix_to_quat(bus_rot_t @ seen_rot)
+        return {"target_quat": target_quat, "target_pos_base": rel, "target_quat_base": target_quat_base,
+                "observed_target_pos": seen_pos, "observed_target_quat": seen_quat,
+                "observed_target_pos_base": seen_rel, "observed_target_quat_base": seen_quat_base}
+
+    def _measured(self, s: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        """What a controller on board measures (copies): delayed with the observation."""
+        t = self._target_views(s)
+        out = {"joint_angles": s["q"], "joint_velocities": s["qdot"], "base_pos": s["bus_pos"], "base_quat": s["bus_quat"],
+               "base_euler": s["euler"], "base_ang_vel": s["bus_ang_vel"], "ee_pos": s["ee_pos"],
+               "ee_quat": matrix_to_quat(s["ee_rot"])}
+        out.update({k: t[k] for k in MEASURED_TARGET_KEYS})
+        return {k: np.array(v, copy=True) for k, v in out.items()}
+
+    def infos(self) -> List[Dict[str, Any]]:
+        """One info dict per env (fresh arrays, safe to keep). Under an observation delay the
+        measurement entries (``MEASURED_KEYS``) of a delayed step are the preceding step's, as the
+        observation is; the errors, metrics and true target entries are always this step's."""
+        s = self.state
+        t = self._target_views(s)
         arrays = {
             "joint_angles": s["q"],
             "joint_velocities": s["qdot"],
@@ -471,18 +530,12 @@ class SpaceManipulatorCore:
             "ee_pos": s["ee_pos"],
             "ee_quat": matrix_to_quat(s["ee_rot"]),
             "target_pos": s["target_pos"],
-            "target_quat": target_quat,
-            "target_pos_base": rel,
-            "target_quat_base": target_quat_base,
-            # the target as the agents observe it (offset by the target observation errors while
-            # they last; the true target otherwise), what a fair prior plans on
-            "observed_target_pos": seen_pos,
-            "observed_target_quat": seen_quat,
-            "observed_target_pos_base": seen_rel,
-            "observed_target_quat_base": seen_quat_base,
+            **t,
             "goal_joint_angles": self.goal,
             "wheel_momentum": self.sc.wheel_momentum,
         }
+        if self.delay_measurements and self.seen_meas:
+            arrays.update(self.seen_meas)
         arrays = {k: np.array(v, copy=True) for k, v in arrays.items()}  # one copy, rows are views
         rows = {k: list(v) for k, v in arrays.items()}  # the row views, made in one pass per array
         no_goal = np.isnan(self.goal).any(1).tolist()

@@ -24,7 +24,12 @@ Timing and modelling choices (the paper leaves them open):
   the action the agents sent at the preceding step is executed instead of the new one (the
   paper: values "replaced by their values from the preceding step"). One step stale, never a
   chain: a delayed step gets the preceding step's own value, not a value that was itself
-  delayed.
+  delayed. The per-step delay draws come from a side stream of the episode's generator
+  (``core._side_stream``), so an env with delays runs the same targets as the nominal env of
+  the same seed, and a delay sweep compares its points on the same episodes. A delayed
+  observation delays info's measurements with it (``core.MEASURED_KEYS``), which is what the
+  priors and the other model-based controllers read: evaluated as baselines, they meet the
+  same delay as the agents.
 * ``arm_efficiency_loss`` / ``base_efficiency_loss`` (fractions): the realised joint velocities
   / bus torques are (1 - loss) times the commanded ones.
 * ``wheel_capacity`` (N m s, paper: 3) and ``wheel_saturation`` (fraction): three reaction wheels
