@@ -161,6 +161,29 @@ def test_bus_mass_variation_agrees_between_backends():
     assert rotation_angle(r) < 0.002 and infos["momentum"]["e_att"] > 0.01
 
 
+@pytest.mark.parametrize("scenario", [
+    {"disturbance_torque": 5.0},
+    {"wheel_capacity": 3.0, "wheel_saturation": 1.0, "wheel_model": "physical"},
+    {"wheel_capacity": 3.0, "wheel_saturation": 0.95, "wheel_model": "budget"},
+], ids=["disturbance", "wheels_physical", "wheels_budget"])
+def test_bus_scenarios_agree_between_backends(scenario):
+    """The disturbance pulse and the reaction wheels (saturation, gyroscopic term) act the same in
+    both backends: the bus attitudes agree to well under what the scenario itself changes."""
+    bus_cmds = np.tile([1.0, -1.0, 1.0], (40, 1))  # one direction: the wheels fill up or block it
+    quats = {}
+    for kw in ({}, scenario):
+        for b in ("pybullet", "momentum"):
+            env = SpaceManipulatorEnv(backend=b, **kw)
+            env.reset(seed=0)
+            for a, tau in zip(random_commands(COLLISION_FREE_SEEDS[0], 40), bus_cmds):
+                info = env.step({"manipulator": a, "base": tau})[-1]
+            quats[(bool(kw), b)] = quat_to_matrix(info["base_quat"])
+            env.close()
+    between = rotation_angle(quats[(True, "pybullet")].T @ quats[(True, "momentum")])
+    effect = rotation_angle(quats[(False, "momentum")].T @ quats[(True, "momentum")])
+    assert effect > 0.005 and between < 0.05 * effect, (effect, between)
+
+
 def test_momentum_env_renders_its_state_like_the_pybullet_env():
     frames = {}
     for backend in ("pybullet", "momentum"):
