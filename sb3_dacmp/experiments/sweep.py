@@ -348,6 +348,13 @@ def _plot_compare(reports, suite, labels, path: Path) -> None:
     rows = -(-len(names) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 2.7 * rows), squeeze=False)
     pn = suite["paper_nominal"]
+    top = 1.3  # every panel the same scale, raised to hold the highest ratio (a subject above its nominal)
+    for name in names:
+        for label in labels:
+            rep = reports[name].get(label)
+            nom = _nominal_asr(rep) if rep else None
+            if nom:
+                top = max(top, 1.05 * max(p["ASR"] / nom for p in rep["points"]))
     for ax, name in zip(axes.flat, names):
         for label in labels:
             rep = reports[name].get(label)
@@ -359,7 +366,7 @@ def _plot_compare(reports, suite, labels, path: Path) -> None:
             if pts:
                 ax.plot(*zip(*pts), "k*", ms=9, label="paper (read off)")
         ax.set_title(name, fontsize=8)
-        ax.set_ylim(0, 1.3)
+        ax.set_ylim(0, top)
         ax.axhline(1.0, color="grey", lw=0.5, ls=":")
         ax.tick_params(labelsize=7)
     spare = list(axes.flat)[len(names):]
