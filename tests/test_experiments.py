@@ -174,27 +174,20 @@ def test_a_one_seed_row_has_no_std_rather_than_a_zero_one(tmp_path):
     assert rows["B"]["ASR_std"] == "" and float(rows["A"]["ASR_std"]) == pytest.approx(np.std([0.1, 0.2], ddof=1))
 
 
-def test_grid_files_with_unknown_keys_are_refused(tmp_path):
+@pytest.mark.parametrize("text, error", [
+    ("methods: {A: {algo: dualppo, config: x.yml, updates: 1, sedes: [0]}}\n", "unknown key"),
+    ("methods: {A: {algo: dualppo, expert: rrt}}\n", "exactly one"),
+    ("methods: {A: {expert: rrt}}\ntables: {T: [A, B]}\n", r"table 'T' names \['B'\]"),
+    ("methods: {A: {expert: rrt}}\ntables: {Table: [A]}\n", "overwrite"),
+    ("methods: {A: {expert: rrt}}\ntables: {T: A}\n", "non-empty list"),
+    ("metods: {}\n", "unknown key"),
+])
+def test_grid_files_with_unknown_keys_or_bad_tables_are_refused(tmp_path, text, error):
     from sb3_dacmp.experiments import load_grid
 
     bad = tmp_path / "bad.yml"
-    bad.write_text("methods: {A: {algo: dualppo, config: x.yml, updates: 1, sedes: [0]}}\n")
-    with pytest.raises(ValueError, match="unknown key"):
-        load_grid(bad)
-    bad.write_text("methods: {A: {algo: dualppo, expert: rrt}}\n")
-    with pytest.raises(ValueError, match="exactly one"):
-        load_grid(bad)
-    bad.write_text("methods: {A: {expert: rrt}}\ntables: {T: [A, B]}\n")
-    with pytest.raises(ValueError, match=r"table 'T' names \['B'\]"):
-        load_grid(bad)
-    bad.write_text("methods: {A: {expert: rrt}}\ntables: {Table: [A]}\n")
-    with pytest.raises(ValueError, match="overwrite"):
-        load_grid(bad)
-    bad.write_text("methods: {A: {expert: rrt}}\ntables: {T: A}\n")
-    with pytest.raises(ValueError, match="non-empty list"):
-        load_grid(bad)
-    bad.write_text("metods: {}\n")
-    with pytest.raises(ValueError, match="unknown key"):
+    bad.write_text(text)
+    with pytest.raises(ValueError, match=error):
         load_grid(bad)
 
 
