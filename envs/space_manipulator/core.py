@@ -500,14 +500,19 @@ class SpaceManipulatorCore:
                 "observed_target_pos": seen_pos, "observed_target_quat": seen_quat,
                 "observed_target_pos_base": seen_rel, "observed_target_quat_base": seen_quat_base}
 
-    def _measured(self, s: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
-        """What a controller on board measures (copies): delayed with the observation."""
-        t = self._target_views(s)
+    @staticmethod
+    def _measured_views(s: Dict[str, np.ndarray], targets: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        """What a controller on board measures (``MEASURED_KEYS``; views of ``s``): what an
+        observation delay delays."""
         out = {"joint_angles": s["q"], "joint_velocities": s["qdot"], "base_pos": s["bus_pos"], "base_quat": s["bus_quat"],
                "base_euler": s["euler"], "base_ang_vel": s["bus_ang_vel"], "ee_pos": s["ee_pos"],
                "ee_quat": matrix_to_quat(s["ee_rot"])}
-        out.update({k: t[k] for k in MEASURED_TARGET_KEYS})
-        return {k: np.array(v, copy=True) for k, v in out.items()}
+        out.update({k: targets[k] for k in MEASURED_TARGET_KEYS})
+        return out
+
+    def _measured(self, s: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        """This step's undelayed measurements, copied (kept for the next step's delay)."""
+        return {k: np.array(v, copy=True) for k, v in self._measured_views(s, self._target_views(s)).items()}
 
     def infos(self) -> List[Dict[str, Any]]:
         """One info dict per env (fresh arrays, safe to keep). Under an observation delay the
@@ -515,27 +520,21 @@ class SpaceManipulatorCore:
         observation is; the errors, metrics and true target entries are always this step's."""
         s = self.state
         t = self._target_views(s)
+        delayed = self.delay_measurements and self.seen_meas
         arrays = {
-            "joint_angles": s["q"],
-            "joint_velocities": s["qdot"],
+            **(self.seen_meas if delayed else self._measured_views(s, t)),
             "joint_velocity_command": self.qdot_cmd,
             "joint_limited": self.joint_limited,
             "joint_stop_cut": self.joint_stop_cut,
             "joint_torques": self.joint_torques,
             "bus_torque": self.bus_torque,
-            "base_pos": s["bus_pos"],
-            "base_quat": s["bus_quat"],
-            "base_euler": s["euler"],
-            "base_ang_vel": s["bus_ang_vel"],
-            "ee_pos": s["ee_pos"],
-            "ee_quat": matrix_to_quat(s["ee_rot"]),
             "target_pos": s["target_pos"],
-            **t,
+            "target_quat": t["target_quat"],
+            "target_pos_base": t["target_pos_base"],
+            "target_quat_base": t["target_quat_base"],
             "goal_joint_angles": self.goal,
             "wheel_momentum": self.sc.wheel_momentum,
         }
-        if self.delay_measurements and self.seen_meas:
-            arrays.update(self.seen_meas)
         arrays = {k: np.array(v, copy=True) for k, v in arrays.items()}  # one copy, rows are views
         rows = {k: list(v) for k, v in arrays.items()}  # the row views, made in one pass per array
         no_goal = np.isnan(self.goal).any(1).tolist()

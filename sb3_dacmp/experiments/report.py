@@ -79,15 +79,17 @@ def table(data: Dict[str, Dict[str, Any]]) -> List[Dict[str, Any]]:
     return rows
 
 
-def _slug(title: str) -> str:
+def table_slug(title: str) -> str:
+    """The file stem of a sub-table: the title in lower case, other characters than letters and
+    digits as ``_`` (``Table 3`` -> ``table_3``)."""
     return "".join(c if c.isalnum() else "_" for c in title.lower()).strip("_")
 
 
 def write_report(results, out: Optional[str] = None) -> Dict[str, Path]:
     """Write ``table.md``, ``table.csv`` and ``curves.png`` into ``out`` (default: the results folder),
     and for each sub-table the grid declares (``tables:``, e.g. the paper's Tables 3 and 4 from one
-    ablation grid) ``<title>.md``, ``.csv`` and ``curves_<title>.png`` (the title in lower case, other
-    characters than letters and digits as ``_``: ``Table 3`` -> ``table_3.md``) with its rows in order."""
+    ablation grid) ``<stem>.md``, ``.csv`` and ``curves_<stem>.png`` (stem: :func:`table_slug`) with
+    its rows in order."""
     data = collect(results)
     out = Path(out or results)
     written = _write(data, out, "table", "curves")
@@ -98,7 +100,7 @@ def write_report(results, out: Optional[str] = None) -> Dict[str, Path]:
         missing = [n for n in names if n not in data]
         if missing:
             raise ValueError(f"{results}: table {title!r} names {missing}, not methods of this results folder")
-        part = _write({n: data[n] for n in names}, out, _slug(title), f"curves_{_slug(title)}")
+        part = _write({n: data[n] for n in names}, out, table_slug(title), f"curves_{table_slug(title)}")
         if part is not None:
             written.update({f"{k} ({title})": v for k, v in part.items()})
     return written

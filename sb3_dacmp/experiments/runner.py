@@ -35,6 +35,8 @@ from typing import Any, Dict, List, Mapping, Optional
 
 import yaml
 
+from .report import table_slug
+
 GRID_KEYS = {"name", "results", "seeds", "eval_episodes", "eval_env_kwargs", "curve_every", "curve_episodes",
              "cpus_per_trial", "methods", "eval_n_envs", "tables"}
 METHOD_KEYS = {"algo", "config", "updates", "hyperparams", "seeds", "chunk_timesteps", "expert"}
@@ -65,7 +67,7 @@ def load_grid(path) -> Dict[str, Any]:
     if not isinstance(tables, dict) or not all(isinstance(v, list) and v for v in tables.values()):
         raise ValueError(f"grid {path}: 'tables' must map a table's title to a non-empty list of method names")
     for title, names in tables.items():
-        if "".join(c if c.isalnum() else "_" for c in str(title).lower()).strip("_") in ("", "table"):
+        if table_slug(str(title)) in ("", "table"):
             raise ValueError(f"grid {path}: table title {title!r} would overwrite the whole grid's table.md")
         missing = [n for n in names if n not in grid["methods"]]
         if missing:

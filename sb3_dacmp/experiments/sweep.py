@@ -348,19 +348,19 @@ def _plot_compare(reports, suite, labels, path: Path) -> None:
     rows = -(-len(names) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 2.7 * rows), squeeze=False)
     pn = suite["paper_nominal"]
-    top = 1.3  # every panel the same scale, raised to hold the highest ratio (a subject above its nominal)
+    curves = {}  # (sweep, label) -> (values, ASR / the subject's nominal ASR)
     for name in names:
         for label in labels:
             rep = reports[name].get(label)
             nom = _nominal_asr(rep) if rep else None
             if nom:
-                top = max(top, 1.05 * max(p["ASR"] / nom for p in rep["points"]))
+                curves[name, label] = ([p["value"] for p in rep["points"]], [p["ASR"] / nom for p in rep["points"]])
+    # every panel the same scale, raised to hold the highest ratio (a subject above its nominal)
+    top = max([1.3] + [1.05 * max(r) for _, r in curves.values()])
     for ax, name in zip(axes.flat, names):
         for label in labels:
-            rep = reports[name].get(label)
-            nom = _nominal_asr(rep) if rep else None
-            if nom:
-                ax.plot([p["value"] for p in rep["points"]], [p["ASR"] / nom for p in rep["points"]], "-o", ms=3, label=label)
+            if (name, label) in curves:
+                ax.plot(*curves[name, label], "-o", ms=3, label=label)
         if pn:
             pts = [(v, a / pn) for v, a in suite["sweeps"][name]["paper"].items() if isinstance(a, (int, float))]
             if pts:
