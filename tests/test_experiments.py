@@ -119,6 +119,9 @@ def test_a_killed_trial_resumes_and_ends_as_an_uninterrupted_one(tmp_path):
     ra = json.loads((Path(straight["out_dir"]) / "result.json").read_text())
     rb = json.loads((Path(spec["out_dir"]) / "result.json").read_text())
     assert ra["APE"] == rb["APE"] and ra["ASR"] == rb["ASR"]
+    # TensorBoard: one run folder and one event file per process (not one per update)
+    events = lambda out: sorted(p.parent.name for p in (Path(out) / "tb").rglob("events.out.tfevents*"))  # noqa: E731
+    assert events(straight["out_dir"]) == ["trial_0"] and events(spec["out_dir"]) == ["trial_0", "trial_0"]
 
 
 def test_trials_are_queued_seed_rank_first_so_rows_complete_early(tmp_path):

@@ -27,6 +27,7 @@ from typing import Any, Dict, List, Mapping, Optional
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.utils import configure_logger
 
 from ..evaluate import EXPERT_KINDS, planner_kwargs
 from .config import algo_kwargs, algorithms, load_hyperparams, make_env
@@ -135,10 +136,14 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
         _atomic_write(out / "config.json", json.dumps(
             {"method": dict(method), "seed": seed, "hyperparams": hp, "dropped": {k: str(v) for k, v in dropped.items()},
              "chunk_timesteps": chunk, "eval_env_kwargs": eval_env_kwargs}, indent=2, default=str))
+    # one logger for the whole process: SB3 would open a new TensorBoard writer (a new event file in
+    # tb/trial_0) at every learn() call, i.e. at every update; resumed runs append to the same run folder
+    model.set_logger(configure_logger(model.verbose, model.tensorboard_log, "trial", reset_num_timesteps=False))
     metrics = EpisodeMetrics()
     t0 = time.time()
     while done_updates < updates:
         if stop_after is not None and done_updates >= stop_after:
+            model.logger.close()
             return {"stopped_after": done_updates}
         metrics.episodes.clear()
         model.learn(chunk, callback=metrics, reset_num_timesteps=False, tb_log_name="trial")
@@ -166,6 +171,7 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
     res["config"].update(algo=name, seed=seed, updates=done_updates, timesteps=int(model.num_timesteps))
     _atomic_write(out / "result.json", json.dumps(res, indent=2, default=float))
     model.save(out / "model.zip")
+    model.logger.close()
     (out / "done").touch()
     venv.close()
     return res
