@@ -4,7 +4,7 @@
 # same zoo config, seeds, budget and evaluation), so its finished trials were copied from
 # benchmarks/results/table2_reduced/DACMP rather than trained twice; run from scratch, this file
 # trains them again (same seed, same result: what the runner's resume test checks on a tiny grid).
-# About 35 min per trial on this 2-core machine, two at once: about 4.5 hours for the 15 others.
+# 35-50 min per trial on this 2-core machine, two at once: about 5.5 hours for the 15 others.
 # The runner queues seed 0 of every method first, so an interrupted grid has whole rows.
 #   python -m sb3_dacmp.experiments run experiments/table3_reduced.yml
 #   python -m sb3_dacmp.experiments report benchmarks/results/table3_reduced
