@@ -52,7 +52,7 @@ def test_a_tiny_grid_runs_on_ray_and_reports_mean_and_std(tmp_path):
             rows = list(csv.DictReader((trial / "curve.csv").open()))
             assert [int(r["update"]) for r in rows] == [1, 2] and all(r["eval_ASR"] != "" for r in rows)
             res = json.loads((trial / "result.json").read_text())
-            assert res["episodes"] == 4 and res["config"]["seed"] == seed
+            assert res["episodes"] == 4 and res["config"]["train_seed"] == seed and res["config"]["seed"] == 0
             asr[(name, seed)] = (res["ASR"], res["APE"])
     paths = write_report(results)
     table = list(csv.DictReader(paths["table_csv"].open()))

@@ -168,7 +168,8 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
         _atomic_write(state_path, json.dumps({"updates": done_updates}))
     res = evaluate_model(model, eval_episodes, seed=0, n_envs=eval_n_envs, env_kwargs=eval_env_kwargs)
     res.pop("per_episode")
-    res["config"].update(algo=name, seed=seed, updates=done_updates, timesteps=int(model.num_timesteps))
+    # config.seed stays the evaluation's seed, as `evaluate` writes it; the trial's training seed is train_seed
+    res["config"].update(algo=name, train_seed=seed, updates=done_updates, timesteps=int(model.num_timesteps))
     _atomic_write(out / "result.json", json.dumps(res, indent=2, default=float))
     model.save(out / "model.zip")
     model.logger.close()
