@@ -122,7 +122,7 @@ def _sigma_policy_kwargs(log_std_init) -> dict:
 
 # options that configure a new model (refused with --from-model, whose model keeps its own)
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
-                     "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean")
+                     "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
 ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
@@ -195,6 +195,8 @@ def main(argv=None) -> int:
     parser.add_argument("--goal-joints", action="store_true",
                         help="env goal_joint_obs=True (beyond the paper): the arm also observes q_goal - q, the offset to the "
                              "target's IK solution picked at reset (47-D); --resume takes it from the run, --from-model needs it given")
+    parser.add_argument("--train-precision", choices=("fp32", "bf16", "auto"), default="fp32",
+                        help="DualPPO train_precision: the numerics of the gradient steps (bf16: mixed precision)")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
@@ -264,7 +266,10 @@ def main(argv=None) -> int:
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
                         policy_kwargs=({} if sigma_schedule else _sigma_policy_kwargs(args.log_std_init))
                         | ({"squash_mean": True} if args.squash_mean else {}), shield=True if args.shield else None,
-                        sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling)
+                        sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling,
+                        train_precision=args.train_precision)
+    print(f"gradient steps in {'bf16' if model._train_dtype is not None else 'fp32'} (train_precision={model.train_precision!r})",
+          flush=True)
     if not resuming:  # a new run (from scratch or fine-tuning) records its options
         (run_dir / RUN_CONFIG).write_text(json.dumps({d: getattr(args, d) for d in FROM_SCRATCH_ONLY + ENV_OPTIONS}, indent=2))
     t0 = time.time()
@@ -283,6 +288,7 @@ def main(argv=None) -> int:
                              her_minibatches=model.her_minibatches, grad_clip=model.grad_clip,
                              sigma_schedule=getattr(model, "sigma_schedule", None),
                              reward_scaling=getattr(model, "reward_scaling", False),
+                             train_precision=model.train_precision,
                              squash_mean=getattr(model.policy, "squash_mean", False),
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints,

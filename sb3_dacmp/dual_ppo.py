@@ -17,8 +17,13 @@ overrides per agent.
 
 from __future__ import annotations
 
+import contextlib
+import json
+import logging
+import os
 import time
 import warnings
+import zipfile
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Type, Union
 
 import numpy as np
@@ -47,6 +52,37 @@ def view_spec_of(env) -> Optional[Dict[str, Any]]:
             return layer.view_spec()
         layer = getattr(layer, "venv", None)
     return None
+
+
+TRAIN_PRECISIONS = ("fp32", "bf16", "auto")
+
+
+def bf16_is_fast(device: Union[th.device, str]) -> bool:
+    """Whether ``device`` runs bfloat16 matrix products natively (so mixed precision pays off):
+    a CUDA device that torch reports bf16 support for, or a CPU whose flags (Linux
+    ``/proc/cpuinfo``) include AVX-512 BF16 or AMX-BF16, which oneDNN uses for bf16 matmuls.
+    Elsewhere bf16 is emulated and slower than fp32."""
+    device = th.device(device)
+    if device.type == "cuda":
+        return bool(th.cuda.is_available() and th.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def resolve_train_precision(train_precision: str, device: Union[th.device, str]) -> str:
+    """``"fp32"`` or ``"bf16"`` for ``train_precision`` on ``device`` (``"auto"``: bf16 where
+    :func:`bf16_is_fast`, else fp32)."""
+    if train_precision not in TRAIN_PRECISIONS:
+        raise ValueError(f"train_precision must be one of {TRAIN_PRECISIONS}, got {train_precision!r}")
+    if train_precision == "auto":
+        return "bf16" if bf16_is_fast(device) else "fp32"
+    return train_precision
 
 
 METRIC_KEYS = (("ASR", "success"), ("APE", "ape"), ("AOE", "aoe"), ("ABAE", "abae"))
@@ -80,6 +116,22 @@ def _check_sigma_schedule(schedule) -> Optional[Dict[str, Any]]:
     if isinstance(updates, bool) or not isinstance(updates, (int, np.integer)) or updates < 1:
         raise ValueError(f"sigma_schedule['updates'] must be an integer >= 1, got {updates!r}")
     return {"start": float(start), "end": float(end), "updates": int(updates)}
+
+
+def _saved_keys(path) -> set:
+    """The attribute names a saved model's ``data`` holds (cheap: its JSON only, no parameters)."""
+    if hasattr(path, "read"):  # a file object: read it, then rewind for SB3's own load
+        pos = path.tell()
+        try:
+            with zipfile.ZipFile(path) as z:
+                return set(json.loads(z.read("data")))
+        finally:
+            path.seek(pos)
+    name = os.fspath(path)
+    if not os.path.exists(name) and os.path.exists(name + ".zip"):  # SB3 adds the suffix too
+        name += ".zip"
+    with zipfile.ZipFile(name) as z:
+        return set(json.loads(z.read("data")))
 
 
 class DualPPO(OnPolicyAlgorithm):
@@ -136,6 +188,14 @@ class DualPPO(OnPolicyAlgorithm):
         s0 (s1/s0)^(min(k, N)/N) — log-linear from s0 to s1 over N updates, then constant. Beyond
         the paper: a learned σ falls about 0.01 per update, while a trained policy's episodes
         meet the success thresholds only below σ ≈ 0.05 (``benchmarks/noise_success.py``)
+    :param train_precision: the numerics of the gradient steps: ``"fp32"`` (default), ``"bf16"``
+        (mixed precision: the forward and backward passes of each minibatch under bfloat16
+        autocast, while the master weights, Adam's state, the losses, log-probability ratios,
+        advantages and value targets stay fp32; the rollout's log-probabilities are recomputed in
+        bf16 before the first step so that the first ratio is 1) or ``"auto"`` (bf16 where the
+        device runs it natively — AVX-512 BF16 / AMX CPUs, CUDA GPUs with bf16 — else fp32). The
+        choice is logged once (``logging`` name ``sb3_dacmp``; printed with ``verbose >= 1``).
+        Rollout inference stays fp32. A model saved before the option existed loads as fp32
     :param reward_scaling: False (default, the paper's text) or True: each agent's rewards are
         divided by the running standard deviation of its discounted return (the predecessor's
         "reward scaling", the same statistic as SB3's ``VecNormalize(norm_reward=True)`` keeps;
@@ -179,6 +239,7 @@ class DualPPO(OnPolicyAlgorithm):
         shield: Any = None,
         sigma_schedule: Optional[Dict[str, Any]] = None,
         reward_scaling: bool = False,
+        train_precision: str = "fp32",
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -271,6 +332,9 @@ class DualPPO(OnPolicyAlgorithm):
         self.reward_scaling = bool(reward_scaling)
         self.reward_rms: Optional[Dict[str, RunningMeanStd]] = None  # per agent, built in _setup_model
         self._running_returns: Optional[Dict[str, np.ndarray]] = None
+        if train_precision not in TRAIN_PRECISIONS:
+            raise ValueError(f"train_precision must be one of {TRAIN_PRECISIONS}, got {train_precision!r}")
+        self.train_precision = train_precision
         self.sigma_schedule = _check_sigma_schedule(sigma_schedule)
         if self.sigma_schedule is not None and "log_std_init" in (policy_kwargs or {}):
             raise ValueError("sigma_schedule sets every agent's σ from the first update on, so policy_kwargs['log_std_init'] "
@@ -347,6 +411,39 @@ class DualPPO(OnPolicyAlgorithm):
         self._her_data: Optional[Dict[str, th.Tensor]] = None
         if getattr(self, "reward_scaling", False) and getattr(self, "reward_rms", None) is None:  # load() brings the saved ones
             self.reward_rms = {a: RunningMeanStd(shape=()) for a in self.agents}
+        self._set_precision()
+
+    def _set_precision(self) -> None:
+        """Resolve ``train_precision`` for this model's device, and say which was chosen."""
+        chosen = resolve_train_precision(self.train_precision, self.device)
+        self._train_dtype = th.bfloat16 if chosen == "bf16" else None
+        why = {"fp32": "as asked", "bf16": "as asked"}.get(self.train_precision) or (
+            "auto: this device runs bf16 matrix products natively" if chosen == "bf16" else "auto: no native bf16 on this device")
+        message = (f"DualPPO gradient steps in {chosen} ({why})"
+                   + ("; master weights, optimiser state, losses, ratios, advantages and targets in fp32" if chosen == "bf16" else ""))
+        logging.getLogger("sb3_dacmp").info(message)
+        if self.verbose >= 1:
+            print(message)
+
+    def _autocast(self):
+        """The context of a gradient step's forward pass: bf16 autocast, or nothing (fp32)."""
+        if self._train_dtype is None:
+            return contextlib.nullcontext()
+        return th.autocast(device_type=self.device.type, dtype=self._train_dtype)
+
+    @th.no_grad()
+    def _old_log_prob(self, agent: str, observations: th.Tensor, actions: th.Tensor, chunk: int) -> th.Tensor:
+        """The log-probabilities of ``actions`` under the current (rollout) policy, computed as a
+        gradient step computes them. With bf16 the stored rollout log-probabilities (fp32
+        inference) differ from the training precision's by more than PPO's clip cares to see, so
+        the ratio of the first gradient step would not be 1; recomputing them in the training
+        precision from the same parameters is the same π_old, in the same numerics."""
+        out = []
+        for start in range(0, len(actions), chunk):
+            with self._autocast():
+                _, log_prob, _ = self.policy.evaluate_actions(agent, observations[start:start + chunk], actions[start:start + chunk])
+            out.append(log_prob.float())
+        return th.cat(out)
 
     def reward_scale(self, agent: str) -> float:
         """The divisor of ``agent``'s rewards (1.0 without ``reward_scaling``): the running std of
@@ -488,7 +585,8 @@ class DualPPO(OnPolicyAlgorithm):
         # Saved besides SB3's: _guidance_rng (its draws continue after load), _relabeller_arg
         # (None stays None, a custom relabeller is pickled), _resume_state (``save``).
         return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "timings", "_reward_checked",
-                                                      "relabeller", "_her_data", "_lenient_expert", "rollout_stats"]
+                                                      "relabeller", "_her_data", "_lenient_expert", "rollout_stats",
+                                                      "_train_dtype"]
 
     def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
         return ["policy"] + [f"policy.policies.{a}.optimizer" for a in self.policy.agents], []
@@ -732,6 +830,9 @@ class DualPPO(OnPolicyAlgorithm):
         if extra is not None and getattr(self, "her_minibatches", "extra") == "fixed":
             n_mini = -(-buf.buffer_size * buf.n_envs // self.batch_size)  # minibatches per epoch without HER
             batch = -(-n // n_mini)
+        if self._train_dtype is not None:
+            data_all["old_log_prob"] = self._old_log_prob(agent, data_all["observations"], data_all["actions"], batch)
+        first_ratio_dev = None
         steps_left = getattr(self, "gradient_steps", None) or self.n_epochs * -(-n // batch)
         self.timings[f"gradient_steps_{agent}"] = steps_left  # with relabelled data: more than K
         self.timings[f"minibatch_{agent}"] = batch  # with relabelled data and "fixed": above batch_size
@@ -742,12 +843,17 @@ class DualPPO(OnPolicyAlgorithm):
                     break
                 steps_left -= 1
                 data = RolloutBufferSamples(**{key: v[perm[start : start + batch]] for key, v in data_all.items()})
-                values, log_prob, entropy = self.policy.evaluate_actions(agent, data.observations, data.actions)
-                values = values.flatten()
+                with self._autocast():
+                    values, log_prob, entropy = self.policy.evaluate_actions(agent, data.observations, data.actions)
+                # the loss and everything PPO's clip reads in fp32 (casts are no-ops without autocast)
+                values, log_prob = values.float().flatten(), log_prob.float()
+                entropy = entropy.float() if entropy is not None else None
                 adv = data.advantages
                 if self.normalize_advantage and len(adv) > 1:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
                 ratio = th.exp(log_prob - data.old_log_prob)
+                if first_ratio_dev is None:  # parameters still the rollout's: ratio 1 up to rounding
+                    first_ratio_dev = float(th.max(th.abs(ratio.detach() - 1)))
                 policy_loss = -th.min(adv * ratio, adv * th.clamp(ratio, 1 - clip_range, 1 + clip_range)).mean()
                 value_loss = F.mse_loss(data.returns, values)
                 entropy_loss = -th.mean(entropy) if entropy is not None else -th.mean(-log_prob)
@@ -770,6 +876,8 @@ class DualPPO(OnPolicyAlgorithm):
                 clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
         ev = explained_variance(buf.values.flatten(), buf.returns.flatten())
         p = f"train/{agent}"
+        self.timings[f"first_ratio_dev_{agent}"] = first_ratio_dev
+        self.logger.record(f"{p}/first_ratio_dev", first_ratio_dev)
         self.logger.record(f"{p}/policy_loss", float(np.mean(pg_losses)))
         self.logger.record(f"{p}/value_loss", float(np.mean(value_losses)))
         self.logger.record(f"{p}/entropy", float(-np.mean(entropy_losses)))
@@ -803,6 +911,8 @@ class DualPPO(OnPolicyAlgorithm):
         if not isinstance(resume, bool):
             raise ValueError(f"resume must be True or False, got {resume!r}")
         kwargs["_lenient_expert"] = True
+        if "train_precision" not in kwargs and "train_precision" not in _saved_keys(path):
+            kwargs["train_precision"] = "fp32"  # saved before the option existed: it trained in fp32, and goes on so
         if expert is not None:
             if not isinstance(expert, ExpertPolicy):
                 raise ValueError(f"expert must be an ExpertPolicy instance, got {type(expert).__name__}")
