@@ -55,6 +55,7 @@ def view_spec_of(env) -> Optional[Dict[str, Any]]:
 
 
 TRAIN_PRECISIONS = ("fp32", "bf16", "auto")
+PAPER_UPDATES = 150  # the paper's budget: 12 M steps of C = 80 000 transitions per update
 
 
 def bf16_is_fast(device: Union[th.device, str]) -> bool:
@@ -928,8 +929,13 @@ class DualPPO(OnPolicyAlgorithm):
             model.__dict__.pop("_resume_state", None)
         return model
 
-    def learn(self, total_timesteps: int, callback=None, log_interval: int = 1, tb_log_name: str = "DualPPO",
+    def learn(self, total_timesteps: Optional[int] = None, callback=None, log_interval: int = 1, tb_log_name: str = "DualPPO",
               reset_num_timesteps: bool = True, progress_bar: bool = False):
+        """SB3's ``learn``; ``total_timesteps`` defaults to the paper's budget, ``PAPER_UPDATES`` (150)
+        updates of this model's buffer C = ``n_steps * n_envs`` (12 M steps for C = 80 000: the
+        paper's M T = 2.4e5 episodes x 50 steps)."""
+        if total_timesteps is None:
+            total_timesteps = PAPER_UPDATES * self.n_steps * self.n_envs
         if reset_num_timesteps or self._last_obs is None:  # the env is reset: episodes start anew
             self._expert_infos = None
         super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)

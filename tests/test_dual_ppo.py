@@ -756,3 +756,28 @@ def test_train_precision_is_validated_resolved_saved_and_defaults_to_fp32_for_ol
             z.writestr(n, b)
     old = DualPPO.load(tmp_path / "old")
     assert old.train_precision == "fp32" and old._train_dtype is None
+
+
+def test_learn_without_a_budget_trains_the_papers_150_updates(monkeypatch):
+    # DualPPO("DualAgentPolicy", env).learn(), the design card's call: the paper's 12 M steps
+    import gymnasium as gym
+    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+
+    import envs  # noqa: F401
+
+    from stable_baselines3.common.logger import configure
+
+    asked = []
+
+    def record(self, total_timesteps, *args, **kwargs):  # SB3's loop replaced: only the budget is looked at
+        asked.append(total_timesteps)
+        self.set_logger(configure(None, []))
+        return self
+
+    monkeypatch.setattr(OnPolicyAlgorithm, "learn", record)
+    env = gym.make("envs:SpaceManipulator-v0")
+    DualPPO("DualAgentPolicy", env).learn()
+    env.close()
+    model = make_model()
+    model.learn()
+    assert asked == [12_000_000, 150 * 20 * 4]
