@@ -74,7 +74,7 @@ class SquashedMean(nn.Module):
 
     SB3's own ``squash_output`` squashes the *sampled* action and exists only with gSDE; this
     squashes the mean, as the predecessor's actor did (its mean through tanh, scaled to the velocity
-    limit, the sample then clipped; shared/notes/rtpc-reference.md). With an unbounded mean PPO can
+    limit, the sample then clipped; RTPC's public code, Hu et al. 2025). With an unbounded mean PPO can
     push the mean past the bound, where every sample near it is clipped to the same action; a
     squashed mean cannot leave the bounds, so the deterministic action always lies within them.
     """

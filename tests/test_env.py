@@ -307,3 +307,38 @@ def test_goal_joint_observation_follows_the_perceived_target_under_observation_e
 def test_goal_joint_observation_refuses_non_booleans():
     with pytest.raises(ValueError, match="goal_joint_obs must be True or False"):
         SpaceManipulatorEnv(backend="momentum", goal_joint_obs="yes")
+
+
+def test_observations_follow_the_one_layout_field_by_field():
+    """The env builds each agent's vector in ``envs.space_manipulator.layout``'s order: every field
+    read through the layout's slices equals the state it describes (from the infos)."""
+    from scipy.spatial.transform import Rotation
+
+    from envs.space_manipulator.kinematics import rot6
+    from envs.space_manipulator.layout import layouts
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    venv = SpaceManipulatorVecEnv(2, goal_joint_obs=True)
+    venv.seed(3)
+    venv.reset()
+    act = [{"manipulator": np.full(6, 0.3, np.float32), "base": np.array([0.5, -0.2, 0.1], np.float32)}] * 2
+    obs, _, _, infos = venv.step(act)
+    lay = layouts(goal_joint_obs=True)
+    assert {a: lay[a].dim for a in lay} == {a: obs[a].shape[1] for a in obs}
+    for i, info in enumerate(infos):
+        m = {f.name: obs["manipulator"][i, s] for f, s in zip(lay["manipulator"], lay["manipulator"].slices.values())}
+        b = {f.name: obs["base"][i, s] for f, s in zip(lay["base"], lay["base"].slices.values())}
+        q = np.asarray(info["joint_angles"])
+        np.testing.assert_allclose(m["q"], q, atol=1e-6)
+        np.testing.assert_allclose(m["qdot"], info["joint_velocities"], atol=1e-5)
+        np.testing.assert_allclose(m["e_pos"], [info["e_pos"]], atol=1e-6)
+        np.testing.assert_allclose(m["e_ori"], [info["e_ori"]], atol=1e-6)
+        np.testing.assert_allclose(m["delta_pos"], m["target_pos"] - m["ee_pos"], atol=1e-6)
+        ee_rot = Rotation.from_quat(info["ee_quat"]).as_matrix()
+        np.testing.assert_allclose(m["ee_rot6"], rot6(ee_rot[None])[0], atol=1e-5)
+        np.testing.assert_allclose(m["goal_joints"], np.asarray(info["goal_joint_angles"]) - q, atol=1e-5)
+        np.testing.assert_allclose(b["q_123"], q[:3], atol=1e-6)
+        np.testing.assert_allclose(b["qdot_123"], m["qdot"][:3], atol=1e-6)
+        np.testing.assert_allclose(b["torque_prev"], [0.05, -0.02, 0.01], atol=1e-6)
+        bus_rot = Rotation.from_quat(info["base_quat"]).as_matrix()
+        np.testing.assert_allclose(b["bus_rot6"], rot6(bus_rot[None])[0], atol=1e-5)

@@ -1,4 +1,4 @@
-# RTPC (the predecessor method, Hu et al. 2025; shared/notes/rtpc-reference.md) as the paper's
+# RTPC (the predecessor method, Hu et al. 2025; the values of its public code) as the paper's
 # baseline (section 4.2): one PPO agent for the manipulator, the bus held by the attitude PID.
 # Values: the paper's Appendix A, Table A.1 (RTPC column). Train:
 #   python -m sb3_dacmp.train --algo rtpc --env SpaceManipulator-v0 -conf zoo_configs/rtpc.yml

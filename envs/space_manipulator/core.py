@@ -25,14 +25,15 @@ import numpy as np
 
 from . import model, task
 from .kinematics import analytic_ik, ik_candidates_batch, matrix_to_quat, quat_to_matrix, rot6
+from .layout import GOAL_JOINTS, layouts
 from .relabel import HindsightRelabeller
 from .scenario import Scenario, ScenarioState
 
 AGENTS = ("manipulator", "base")
 ACTION_DIMS = {"manipulator": 6, "base": 3}
-OBS_DIMS = {"manipulator": 41, "base": 15}
+OBS_DIMS = {a: lay.dim for a, lay in layouts().items()}  # the paper's states: 41 and 15
 RESET_OPTIONS = ("target_pos", "target_quat", "joint_angles")
-GOAL_JOINT_DIM = 6  # the manipulator observation's extra entries with goal_joint_obs=True
+GOAL_JOINT_DIM = GOAL_JOINTS.dim  # the manipulator observation's extra entries with goal_joint_obs=True
 
 
 # info entries that are measurements (delayed with the observation under ``obs_delay``)
@@ -455,7 +456,7 @@ class SpaceManipulatorCore:
         self.seen_target = (tpos, trot)  # published in the infos (the experts plan on it)
         e_pos, e_ori = task.pose_errors(s["ee_pos"], s["ee_rot"], tpos, trot)
         ee_rot_t = np.swapaxes(s["ee_rot"], -1, -2)
-        manip = np.concatenate(
+        manip = np.concatenate(  # in the order of layout.MANIPULATOR (+ GOAL_JOINTS)
             [
                 s["ee_pos"] - self.origin,
                 rot6(s["ee_rot"]),

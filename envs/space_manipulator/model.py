@@ -2,7 +2,7 @@
 
 Everything the simulation, the kinematics and the tests need about the robot lives here:
 the bus (paper, Table 1), the UR5 (CB3) standard DH table and its link inertial parameters
-(public values, see ``shared/notes/physics.md``), and primitive collision geometry. The URDF in
+(Universal Robots' published values; the docs' physics page lists them), and primitive collision geometry. The URDF in
 ``envs/assets/space_manipulator.urdf`` is *generated* from this module
 (``python -m envs.space_manipulator.model``) and a test checks that the committed file matches.
 

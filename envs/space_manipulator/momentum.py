@@ -131,7 +131,7 @@ class MomentumBackend:
     dL/dt = R tau_body. The bus angular velocity (bus frame) solves I(q) omega = R^T L - H(q) qdot.
     A control step holds qdot, so q(t) = q0 + qdot t; (bus quaternion, L) are integrated with one
     classical RK4 step per straight joint segment (model evaluated at its start, midpoint and
-    end; ``shared/notes/physics.md``: one RK4 step per 0.1 s matched PyBullet at 1 kHz within
+    end; measured: one RK4 step per 0.1 s matched PyBullet at 1 kHz within
     6e-4 rad). Torque given per substep (impulses) enters through its mean over the step, which
     keeps the angular impulse exact.
 

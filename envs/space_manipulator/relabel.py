@@ -12,7 +12,7 @@ The relabeller works on what a learner records anyway: the agent's raw observati
 command ``info["joint_velocity_command"]`` (the smoothness term needs the command, which the
 measured joint velocities in the observation match only up to the joint stops).
 
-Manipulator observation layout (41 values, see ``core.SpaceManipulatorCore._observe``), positions
+Manipulator observation layout (41 values, ``layout.MANIPULATOR``), positions
 relative to the arm mount at reset, rotations in the continuous 6-D form (first two columns):
 ``[0:3]`` flange position, ``[3:9]`` flange rotation, ``[9:12]`` target position, ``[12:18]``
 target rotation, ``[18:21]`` target − flange, ``[21:27]`` R_ee^T R_target, ``[27]`` e_pos,
@@ -34,20 +34,14 @@ import numpy as np
 
 from . import collision, task
 from .kinematics import analytic_ik, ik_candidates, rot6
+from .layout import MANIPULATOR, manipulator_layout
 
-SLICES = {
-    "ee_pos": slice(0, 3),
-    "ee_rot6": slice(3, 9),
-    "target_pos": slice(9, 12),
-    "target_rot6": slice(12, 18),
-    "delta_pos": slice(18, 21),
-    "delta_rot6": slice(21, 27),
-    "e_pos": slice(27, 28),
-    "e_ori": slice(28, 29),
-}
-OBS_DIM = 41
-GOAL_JOINTS = slice(41, 47)  # q_goal - q, with goal_joint_obs=True
-Q = slice(29, 35)
+# positions in the manipulator's observation, from its one layout (``layout.MANIPULATOR``)
+SLICES = {k: MANIPULATOR.slices[k] for k in ("ee_pos", "ee_rot6", "target_pos", "target_rot6", "delta_pos", "delta_rot6",
+                                            "e_pos", "e_ori")}
+OBS_DIM = MANIPULATOR.dim
+GOAL_JOINTS = manipulator_layout(goal_joint_obs=True).slices["goal_joints"]  # q_goal - q, with goal_joint_obs=True
+Q = MANIPULATOR.slices["q"]
 
 
 def rotation_from_rot6(x: np.ndarray) -> np.ndarray:

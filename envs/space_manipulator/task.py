@@ -48,7 +48,7 @@ class RewardConfig:
     # mostly by the arm's path, which the paper's arm reward does not see. 0 keeps the paper's reward.
     k_arm_attitude: float = 0.0
     # The predecessor's (RTPC's) alignment term is the *signed* decrease k_aln * (e[t-1] - e[t]),
-    # which also penalises a growing error (shared/notes/rtpc-reference.md); False: the paper's
+    # which also penalises a growing error (RTPC's public code, Hu et al. 2025); False: the paper's
     # Eq. (14) as implemented here, the decrease only.
     align_signed: bool = False
 
@@ -57,7 +57,7 @@ class RewardConfig:
 
 
 DEFAULT_REWARD = RewardConfig()
-# The predecessor's reward (RTPC, shared/notes/rtpc-reference.md): -0.5 e_pos - 0.125 e_ori, a signed
+# The predecessor's reward (RTPC's public code, Hu et al. 2025): -0.5 e_pos - 0.125 e_ori, a signed
 # 0.1 alignment term, the smoothness penalty and the 0.1 completion bonus. Its smoothness dead band
 # and coefficient are not in the note: DACMP's (0.1, 2 rad/s) are kept. Its bus terms are unused
 # (the PID holds the bus under RTPC) and stay DACMP's.

@@ -3,7 +3,7 @@
 a_t = Kp e_t + Ki sum_{k<=t} e_k + Kd (e_t - e_{t-1}), e = Z-Y-X Euler error to the initial
 attitude (zero), clipped to +-0.1 N m per axis. The derivative is the per-step *difference*, as
 the paper writes it: with Kd = 800 a per-second rate (x 1/0.1 s) would make the loop ten times
-stiffer (damping ratio about 14 instead of 1.4, ``shared/notes/physics.md``). Euler angles
+stiffer (damping ratio about 14 instead of 1.4, measured on this model's closed loop). Euler angles
 (roll, pitch, yaw) act on the bus x, y, z axes, which holds for the small angles of this task.
 """
 

@@ -1,0 +1,97 @@
+"""The agents' observation layouts: one definition that the env, the relabeller and the docs read.
+
+Each layout is an ordered list of named fields; positions (slices) and sizes follow from the
+order, so no index or length is typed anywhere else. ``SpaceManipulatorCore._observe`` builds
+the vectors in this order (``tests/test_env.py`` checks every field against the state it
+comes from).
+
+Positions are relative to the arm mount at reset (the bus frame at reset), rotations in the
+continuous 6-D form (the first two columns of the rotation matrix, Zhou et al. 2019).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, Iterator, Sequence, Tuple
+
+
+@dataclass(frozen=True)
+class Field:
+    """One named block of an observation vector."""
+
+    name: str
+    size: int
+    unit: str
+    description: str
+
+
+class ObservationLayout:
+    """An ordered set of :class:`Field`; ``slices[name]`` is each field's place in the vector.
+
+    :param fields: the fields in the order the vector holds them
+    """
+
+    def __init__(self, fields: Sequence[Field]):
+        names = [f.name for f in fields]
+        if len(set(names)) != len(names):
+            raise ValueError(f"field names must be unique, got {names}")
+        self.fields: Tuple[Field, ...] = tuple(fields)
+        self.slices: Dict[str, slice] = {}
+        start = 0
+        for f in self.fields:
+            self.slices[f.name] = slice(start, start + f.size)
+            start += f.size
+        self.dim = start
+
+    def __iter__(self) -> Iterator[Field]:
+        return iter(self.fields)
+
+    def __add__(self, other: "ObservationLayout") -> "ObservationLayout":
+        return ObservationLayout(self.fields + other.fields)
+
+    def markdown_table(self) -> str:
+        """The layout as a Markdown table (index range, field, size, unit, meaning)."""
+        rows = ["| index | field | size | unit | meaning |", "|---|---|---|---|---|"]
+        for f in self.fields:
+            s = self.slices[f.name]
+            index = f"{s.start}" if f.size == 1 else f"{s.start}–{s.stop - 1}"
+            rows.append(f"| {index} | `{f.name}` | {f.size} | {f.unit} | {f.description} |")
+        return "\n".join(rows)
+
+
+#: The manipulator agent's state (paper, section 3.2.1: CPR_ee, CPR_target, CPR_err, errors, q, q̇).
+MANIPULATOR = ObservationLayout([
+    Field("ee_pos", 3, "m", "flange position"),
+    Field("ee_rot6", 6, "–", "flange rotation R_ee (6-D form)"),
+    Field("target_pos", 3, "m", "target position (as perceived)"),
+    Field("target_rot6", 6, "–", "target rotation R_target (6-D form)"),
+    Field("delta_pos", 3, "m", "target position − flange position"),
+    Field("delta_rot6", 6, "–", "R_eeᵀ R_target (6-D form)"),
+    Field("e_pos", 1, "m", "position error ‖p_target − p_ee‖"),
+    Field("e_ori", 1, "rad", "orientation error (rotation angle of R_eeᵀ R_target)"),
+    Field("q", 6, "rad", "joint angles"),
+    Field("qdot", 6, "rad/s", "measured joint velocities"),
+])
+
+#: Appended with ``goal_joint_obs=True`` (beyond the paper).
+GOAL_JOINTS = ObservationLayout([
+    Field("goal_joints", 6, "rad", "q_goal − q: offset to the target's collision-free IK solution picked at reset (0 where none)"),
+])
+
+#: The base agent's state (paper, section 3.2.2: CRR_bus, q_1:3, q̇_1:3, τ_b,t−1).
+BASE = ObservationLayout([
+    Field("bus_rot6", 6, "–", "bus attitude relative to its initial attitude (6-D form)"),
+    Field("q_123", 3, "rad", "the first three joint angles"),
+    Field("qdot_123", 3, "rad/s", "the first three joint velocities"),
+    Field("torque_prev", 3, "N·m", "bus torque commanded in the previous step (bus frame)"),
+])
+
+
+def manipulator_layout(goal_joint_obs: bool = False) -> ObservationLayout:
+    """The manipulator's layout, with the goal-configuration offset when ``goal_joint_obs``."""
+    return MANIPULATOR + GOAL_JOINTS if goal_joint_obs else MANIPULATOR
+
+
+def layouts(goal_joint_obs: bool = False) -> Dict[str, ObservationLayout]:
+    """Every agent's layout, by agent name."""
+    return {"manipulator": manipulator_layout(goal_joint_obs), "base": BASE}
