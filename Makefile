@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run demo test venv benchmark clean
+.PHONY: run demo test docs venv benchmark clean
 
 venv: $(STAMP)
 
@@ -15,7 +15,7 @@ $(STAMP): setup.cfg pyproject.toml
 	# A plain torch requirement pulls a multi-GB CUDA build: install the CPU build first,
 	# unless some torch is already importable.
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ".[test]"
+	$(PY) -m pip install --quiet -e ".[test,docs]"
 	touch $(STAMP)
 
 # The main job: train DACMP with the paper's configuration through rl-zoo3 (TensorBoard logs in
@@ -35,6 +35,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The documentation site (Sphinx + myst-parser), warnings as errors, into docs/_build/html
+docs: $(STAMP)
+	$(PY) -m sphinx -b html -E -n -W --keep-going docs docs/_build/html
 
 benchmark: $(STAMP)
 	$(PY) -m benchmarks.env_speed

@@ -62,7 +62,10 @@ def bf16_is_fast(device: Union[th.device, str]) -> bool:
     """Whether ``device`` runs bfloat16 matrix products natively (so mixed precision pays off):
     a CUDA device that torch reports bf16 support for, or a CPU whose flags (Linux
     ``/proc/cpuinfo``) include AVX-512 BF16 or AMX-BF16, which oneDNN uses for bf16 matmuls.
-    Elsewhere bf16 is emulated and slower than fp32."""
+    Elsewhere bf16 is emulated and slower than fp32.
+
+    :param device: a torch device or its name
+    """
     device = th.device(device)
     if device.type == "cuda":
         return bool(th.cuda.is_available() and th.cuda.is_bf16_supported())
@@ -78,7 +81,11 @@ def bf16_is_fast(device: Union[th.device, str]) -> bool:
 
 def resolve_train_precision(train_precision: str, device: Union[th.device, str]) -> str:
     """``"fp32"`` or ``"bf16"`` for ``train_precision`` on ``device`` (``"auto"``: bf16 where
-    :func:`bf16_is_fast`, else fp32)."""
+    :func:`bf16_is_fast`, else fp32).
+
+    :param train_precision: ``"fp32"``, ``"bf16"`` or ``"auto"``
+    :param device: the device the gradient steps run on
+    """
     if train_precision not in TRAIN_PRECISIONS:
         raise ValueError(f"train_precision must be one of {TRAIN_PRECISIONS}, got {train_precision!r}")
     if train_precision == "auto":
@@ -149,14 +156,23 @@ class DualPPO(OnPolicyAlgorithm):
         N = 8 000 for C = 80 000)
     :param n_epochs: passes over the buffer per update (gradient steps = n_epochs * C / N); default
         9 (the paper's 9 x 10 = 90), unless ``gradient_steps`` is given
-    :param gamma: discount; :param gae_lambda: GAE lambda; :param clip_range: PPO clip epsilon
+    :param gamma: discount factor (paper 0.96)
+    :param gae_lambda: GAE lambda (paper 0.95)
+    :param clip_range: PPO clip epsilon (schedule allowed; paper 0.1)
+    :param normalize_advantage: normalise each minibatch's advantages (SB3's default, True)
+    :param ent_coef: entropy coefficient of the loss (paper 0)
+    :param vf_coef: value-loss coefficient (SB3's 0.5)
+    :param max_grad_norm: gradient-norm clip (SB3's 0.5; see ``grad_clip``)
     :param guidance: ``"tesg"``, ``"linear"`` or ``"none"``; default (None): ``"tesg"`` when an
         expert is given or registered for the env's id (``sb3_dacmp.experts.registry``), else
         ``"none"`` with a warning
     :param expert: an ExpertPolicy, its config ``{"class": ..., "kwargs": ...}`` / class or factory
         path, or None: the expert registered for the env's id (the paper's RRT*+PID for
         ``SpaceManipulator-v0``)
-    :param k_g: guidance updates (paper 15); ``guidance_p0``, ``guidance_span``: p(k) = p0 + span k/k_g
+    :param k_g: guidance updates (paper 15): TESG's probability of executing the agents' actions
+        rises over the first ``k_g`` updates, then guidance stops
+    :param guidance_p0: TESG's probability at update 0 (paper 0.3): p(k) = p0 + span k / k_g
+    :param guidance_span: its rise over the ``k_g`` updates (paper 0.5)
     :param guidance_agents: agents whose actions the guidance may replace (default: the expert's)
     :param her_updates: hindsight relabelling during the first ``her_updates`` updates (paper 70;
         0 disables): each finished episode whose final pose the relabeller accepts is added once
@@ -174,6 +190,8 @@ class DualPPO(OnPolicyAlgorithm):
         offered: counting relabelled transitions into C (the predecessor's buffer, which then
         fills, and updates, sooner): the paper's own budget, M T = 2.4e5 x 50 = 12 M steps for 150
         updates of C = 80 000, holds only if they do not count
+    :param gradient_steps: None (default: ``n_epochs`` passes of C / N minibatches) or the number
+        of minibatch steps per update (e.g. RTPC's K = 45); not with ``n_epochs``
     :param grad_clip: ``"joint"`` (SB3: one norm clip of ``max_grad_norm`` over actor and critic
         together) or ``"separate"`` (the actor's and the critic's gradients clipped each on its own,
         so the critic's larger gradient does not shrink the actor's step)
@@ -204,6 +222,13 @@ class DualPPO(OnPolicyAlgorithm):
         unit scale whatever its reward's magnitude. The statistic is updated with the raw
         rewards of each rollout, then that rollout's rewards — real and relabelled alike — are
         divided by the one scale it gives, before GAE; saved and resumed with the model
+    :param stats_window_size: episodes over which the rollout/ statistics are averaged (SB3)
+    :param tensorboard_log: TensorBoard log folder, or None (SB3)
+    :param policy_kwargs: keywords of :class:`sb3_dacmp.DualAgentPolicy` (``agent_kwargs``: per
+        agent)
+    :param verbose: 0 quiet, 1 SB3's rollout and train tables (SB3)
+    :param seed: seed of every random stream of the run: torch, NumPy, the env, the guidance
+    :param device: torch device (default ``"cpu"``: these networks are small)
     """
 
     policy_aliases = {"DualAgentPolicy": DualAgentPolicy}

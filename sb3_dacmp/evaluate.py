@@ -392,12 +392,19 @@ def evaluate_model(
 ) -> Dict[str, Any]:
     """Evaluate a trained dual-agent model (its ``predict``) with the paper's metrics.
 
+    :param model: a trained model with ``predict`` (a DualPPO, a baseline on its view)
+    :param episodes: number of episodes (the paper's tables: 1000)
+    :param seed: evaluation seed: the same seed gives the same targets for every model
+    :param n_envs: envs run side by side
+    :param env_kwargs: keywords of the evaluation env (default: PyBullet, with the observation
+        options the model was trained with)
+    :param deterministic: the policy's mean action (True, the paper's evaluation) or samples
+    :param progress: show a progress bar
     :param shield: a :class:`sb3_dacmp.shield.ClearanceShield` between the policy and the
         joints (``True``: one with its default distances); None (default): the model's own
         (``DualPPO(shield=...)``), if it was trained with one; False: none. Each record then
         holds ``shield_steps`` and the result ``shield`` (its distances, the share of episodes
         and of steps on which it acted)
-
     :param threads: torch threads of this process while it evaluates (restored after); None:
         1 when the envs run in subprocesses (PyBullet, ``n_envs`` > 1), whose cores torch's
         own threads would otherwise compete for, else unchanged; 0: unchanged

@@ -122,6 +122,7 @@ class DualAgentPolicy(BasePolicy):
     :param agent_kwargs: per-agent overrides of any ``ActorCriticPolicy`` keyword,
         e.g. ``{"base": {"net_arch": [32, 32]}}``
     :param normalize_observations: keep running per-agent observation statistics
+    :param optimizer_class: each agent's optimiser (default Adam, as SB3 and the paper)
     :param optimizer_kwargs: Adam keywords (default ``eps=1e-5``)
     :param squash_mean: squash the action mean into the action bounds (``SquashedMean``): True for
         every agent, or a list of agent names; default False (SB3's unbounded mean)

@@ -59,7 +59,7 @@ class ObservationLayout:
         return "\n".join(rows)
 
 
-#: The manipulator agent's state (paper, section 3.2.1: CPR_ee, CPR_target, CPR_err, errors, q, q̇).
+#: The manipulator agent's state, the paper's CPR_ee, CPR_target, CPR_err, errors, q and q̇ (its section 3.2.1).
 MANIPULATOR = ObservationLayout([
     Field("ee_pos", 3, "m", "flange position"),
     Field("ee_rot6", 6, "–", "flange rotation R_ee (6-D form)"),
@@ -73,12 +73,12 @@ MANIPULATOR = ObservationLayout([
     Field("qdot", 6, "rad/s", "measured joint velocities"),
 ])
 
-#: Appended with ``goal_joint_obs=True`` (beyond the paper).
+#: Appended to the manipulator's state with ``goal_joint_obs=True``, beyond the paper.
 GOAL_JOINTS = ObservationLayout([
     Field("goal_joints", 6, "rad", "q_goal − q: offset to the target's collision-free IK solution picked at reset (0 where none)"),
 ])
 
-#: The base agent's state (paper, section 3.2.2: CRR_bus, q_1:3, q̇_1:3, τ_b,t−1).
+#: The base agent's state, the paper's CRR_bus, q_1..3, q̇_1..3 and the previous torque (its section 3.2.2).
 BASE = ObservationLayout([
     Field("bus_rot6", 6, "–", "bus attitude relative to its initial attitude (6-D form)"),
     Field("q_123", 3, "rad", "the first three joint angles"),

@@ -33,9 +33,19 @@ class SpaceManipulatorVecEnv(VecEnv):
 
     :param num_envs: number of environments in the batch
     :param backend: ``"momentum"`` (default, fast) or ``"pybullet"``
-    :param kwargs: as for :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
-        (``episode_steps``, ``physics_dt``, ``actuation``, ``workspace``, ``initial_joint_angles``,
-        ``reward_config``, ``max_target_tries``, ``goal_joint_obs`` and the scenario keywords)
+    :param episode_steps: control steps per episode (50, 0.1 s each)
+    :param physics_dt: physics step of the PyBullet backend, s (the momentum backend integrates
+        each control step exactly in RK4 segments)
+    :param actuation: ``"kinematic"`` (commanded joint velocities are realised) or ``"ur5"`` (the
+        UR5's joint torque limits)
+    :param workspace: (inner, outer) radius of the target hemisphere about the arm mount, m
+    :param initial_joint_angles: the arm's joint angles at reset (default: the paper's)
+    :param reward_config: a :class:`~envs.space_manipulator.task.RewardConfig`, its keywords, or
+        ``"rtpc"`` (the predecessor's reward)
+    :param max_target_tries: draws per reset to find a target with a collision-free IK solution
+    :param goal_joint_obs: append q_goal − q to the manipulator's observation (beyond the paper)
+    :param scenario_kwargs: the robustness scenario keywords (all off by default), as for
+        :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     """
 
     env_id = "SpaceManipulator-v0"  # the Gymnasium id these envs replay (default expert lookup)
