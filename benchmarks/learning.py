@@ -124,7 +124,7 @@ def _sigma_policy_kwargs(log_std_init) -> dict:
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
-ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints")
+ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints", "bus_obs")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
 
 
@@ -197,6 +197,9 @@ def main(argv=None) -> int:
                              "target's IK solution picked at reset (47-D); --resume takes it from the run, --from-model needs it given")
     parser.add_argument("--train-precision", choices=("fp32", "bf16", "auto"), default="fp32",
                         help="DualPPO train_precision: the numerics of the gradient steps (bf16: mixed precision)")
+    parser.add_argument("--bus-obs", action="store_true",
+                        help="env bus_obs=True (beyond the paper): the arm also observes the bus attitude error, its "
+                             "angular velocity and e_att (7 more entries)")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
@@ -229,7 +232,7 @@ def main(argv=None) -> int:
     n_steps = args.n_steps or 80_000 // args.n_envs
     venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
                                                               "k_arm_attitude": args.k_arm_attitude},
-                                  goal_joint_obs=args.goal_joints)
+                                  goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs)
     ckpt = run_dir / "model.zip"
     curve_path = RESULTS / f"{args.name}_curve.csv"
     rows = []
@@ -291,7 +294,7 @@ def main(argv=None) -> int:
                              train_precision=model.train_precision,
                              squash_mean=getattr(model.policy, "squash_mean", False),
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_g=model.k_g,
-                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints,
+                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (RESULTS / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))

@@ -369,19 +369,21 @@ def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] =
 def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
     """``env_kwargs`` completed with what the model's observation layout implies: a model whose
     manipulator observation is 47-D was trained with ``goal_joint_obs=True`` and is evaluated with
-    it; a contradicting ``goal_joint_obs`` is refused (its observation would not fit the model)."""
+    it (likewise ``bus_obs``, ``envs.space_manipulator.layout.observation_options``); a
+    contradicting option is refused (its observation would not fit the model)."""
     env_kwargs = dict(env_kwargs or {})
     space = getattr(model, "observation_space", None)
     if getattr(model, "view_spec", None) is not None or not hasattr(space, "spaces") or "manipulator" not in space.spaces:
         return env_kwargs
-    from envs.space_manipulator.core import obs_dims
+    from envs.space_manipulator.layout import observation_options
 
-    wanted = space["manipulator"].shape == (obs_dims(True)["manipulator"],)
-    if env_kwargs.get("goal_joint_obs", wanted) != wanted:
-        raise ValueError(f"env_kwargs['goal_joint_obs']={env_kwargs['goal_joint_obs']!r} does not fit the model, whose "
-                         f"manipulator observation is {space['manipulator'].shape[0]}-D (goal_joint_obs={wanted})")
-    if wanted:
-        env_kwargs["goal_joint_obs"] = True
+    dim = space["manipulator"].shape[0]
+    for key, wanted in observation_options(dim).items():
+        if env_kwargs.get(key, wanted) != wanted:
+            raise ValueError(f"env_kwargs[{key!r}]={env_kwargs[key]!r} does not fit the model, whose "
+                             f"manipulator observation is {dim}-D ({key}={wanted})")
+        if wanted:
+            env_kwargs[key] = True
     return env_kwargs
 
 

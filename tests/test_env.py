@@ -342,3 +342,39 @@ def test_observations_follow_the_one_layout_field_by_field():
         np.testing.assert_allclose(b["torque_prev"], [0.05, -0.02, 0.01], atol=1e-6)
         bus_rot = Rotation.from_quat(info["base_quat"]).as_matrix()
         np.testing.assert_allclose(b["bus_rot6"], rot6(bus_rot[None])[0], atol=1e-5)
+
+
+def test_bus_obs_appends_the_bus_state_and_evaluation_infers_the_options():
+    from scipy.spatial.transform import Rotation
+
+    from envs.space_manipulator.layout import manipulator_layout, observation_options
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp.evaluate import model_env_kwargs
+
+    for goal in (False, True):
+        venv = SpaceManipulatorVecEnv(2, goal_joint_obs=goal, bus_obs=True)
+        venv.seed(1)
+        venv.reset()
+        obs = None
+        for _ in range(3):
+            obs, _, _, infos = venv.step([{"manipulator": np.full(6, 0.8, np.float32), "base": np.zeros(3, np.float32)}] * 2)
+        lay = manipulator_layout(goal, True)
+        assert obs["manipulator"].shape == (2, lay.dim) == (2, 41 + 6 * goal + 7)
+        for i, info in enumerate(infos):
+            row = obs["manipulator"][i]
+            np.testing.assert_allclose(row[lay.slices["bus_euler"]], info["base_euler"], atol=1e-6)
+            np.testing.assert_allclose(row[lay.slices["e_att"]], [info["e_att"]], atol=1e-6)
+            omega = Rotation.from_quat(info["base_quat"]).as_matrix().T @ np.asarray(info["base_ang_vel"])
+            np.testing.assert_allclose(row[lay.slices["bus_ang_vel"]], omega, atol=1e-6)
+            assert np.abs(omega).max() > 1e-4  # the arm's motion turns the bus: the check sees values, not zeros
+        # the relabeller takes these observations (the bus state kept as recorded)
+        assert venv.relabeller.obs_dim == lay.dim
+
+        class Model:
+            observation_space = venv.observation_space
+        assert model_env_kwargs(Model()) == ({"goal_joint_obs": True, "bus_obs": True} if goal else {"bus_obs": True})
+        with pytest.raises(ValueError, match="bus_obs"):
+            model_env_kwargs(Model(), {"bus_obs": False})
+    assert observation_options(41) == {"goal_joint_obs": False, "bus_obs": False}
+    with pytest.raises(ValueError, match="no observation layout"):
+        observation_options(50)

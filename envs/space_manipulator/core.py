@@ -50,9 +50,9 @@ def _side_stream(rng: np.random.Generator) -> np.random.Generator:
     return np.random.default_rng(np.frombuffer(digest, dtype=np.uint32))
 
 
-def obs_dims(goal_joint_obs: bool = False) -> Dict[str, int]:
-    """Each agent's observation length (the manipulator's 41 + 6 with ``goal_joint_obs``)."""
-    return {"manipulator": OBS_DIMS["manipulator"] + (GOAL_JOINT_DIM if goal_joint_obs else 0), "base": OBS_DIMS["base"]}
+def obs_dims(goal_joint_obs: bool = False, bus_obs: bool = False) -> Dict[str, int]:
+    """Each agent's observation length (the manipulator's 41, + 6 with ``goal_joint_obs``, + 7 with ``bus_obs``)."""
+    return {a: lay.dim for a, lay in layouts(goal_joint_obs, bus_obs).items()}
 
 
 def check_vector(value, n: int, name: str) -> np.ndarray:
@@ -108,6 +108,7 @@ class SpaceManipulatorCore:
         max_target_tries: int = 200,
         scenario: Optional[Scenario] = None,
         goal_joint_obs: bool = False,
+        bus_obs: bool = False,
     ):
         if isinstance(episode_steps, bool) or not isinstance(episode_steps, (int, np.integer)) or episode_steps < 1:
             raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
@@ -151,7 +152,10 @@ class SpaceManipulatorCore:
         self.goal_moves = goal_joint_obs and any(
             getattr(self.scenario, k) for k in ("target_spin", "target_pos_obs_error", "target_ori_obs_error"))
         self.goal_joint_obs = goal_joint_obs
-        self.obs_dims = obs_dims(goal_joint_obs)
+        if not isinstance(bus_obs, bool):
+            raise ValueError(f"bus_obs must be True or False, got {bus_obs!r}")
+        self.bus_obs = bus_obs
+        self.obs_dims = obs_dims(goal_joint_obs, bus_obs)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
         self.origin = np.array(model.MOUNT_POS)  # arm mount at reset, in the inertial frame
         self.rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
@@ -469,7 +473,8 @@ class SpaceManipulatorCore:
                 s["q"],
                 s["qdot"],
             ]
-            + ([np.nan_to_num(self.obs_goal - s["q"])] if self.goal_joint_obs else []),  # 0 where no goal
+            + ([np.nan_to_num(self.obs_goal - s["q"])] if self.goal_joint_obs else [])  # 0 where no goal
+            + ([s["euler"], np.einsum("nji,nj->ni", s["bus_rot"], s["bus_ang_vel"]), s["e_att"][:, None]] if self.bus_obs else []),
             axis=1,
         )
         # tau_{b,t-1} of the paper's base state: the torque the agent commanded (not what faulty
@@ -479,7 +484,7 @@ class SpaceManipulatorCore:
 
     def make_relabeller(self):
         """A :class:`~envs.space_manipulator.relabel.HindsightRelabeller` with this task's reward and workspace."""
-        return HindsightRelabeller(self.reward_config, self.workspace, goal_joint_obs=self.goal_joint_obs)
+        return HindsightRelabeller(self.reward_config, self.workspace, goal_joint_obs=self.goal_joint_obs, bus_obs=self.bus_obs)
 
     def observation(self, i: int) -> Dict[str, np.ndarray]:
         return {k: self.obs[k][i].copy() for k in AGENTS}

@@ -68,8 +68,8 @@ def make_backend(backend: str, num_envs: int, physics_dt: float, actuation: str)
     raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
 
 
-def make_spaces(goal_joint_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
-    dims = obs_dims(goal_joint_obs)
+def make_spaces(goal_joint_obs: bool = False, bus_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
+    dims = obs_dims(goal_joint_obs, bus_obs)
     obs = spaces.Dict({k: spaces.Box(-np.inf, np.inf, (dims[k],), np.float32) for k in AGENTS})
     act = spaces.Dict({k: spaces.Box(-1.0, 1.0, (ACTION_DIMS[k],), np.float32) for k in AGENTS})
     return obs, act
@@ -103,6 +103,10 @@ class SpaceManipulatorEnv(gym.Env):
         fixed-base IK solution solved at reset (``info["goal_joint_angles"]``, the prior's goal);
         where the perceived target moves (``target_spin``, target observation errors) it is
         re-solved each step for the perceived target on the nearest solution branch
+    :param bus_obs: beyond the paper, off by default: append the bus state (attitude error as
+        Z-Y-X Euler angles, bus angular velocity in the bus frame, e_att; 7 entries,
+        ``layout.BUS_STATE``) to the manipulator observation, so the arm sees what its path does
+        to the bus
     :param scenario_kwargs: robustness scenarios, see :class:`~envs.space_manipulator.scenario.Scenario`
     """
 
@@ -121,6 +125,7 @@ class SpaceManipulatorEnv(gym.Env):
         max_target_tries: int = 200,
         render_size: Tuple[int, int] = (320, 240),
         goal_joint_obs: bool = False,
+        bus_obs: bool = False,
         **scenario_kwargs: Any,
     ):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorEnv")
@@ -132,9 +137,9 @@ class SpaceManipulatorEnv(gym.Env):
         self._backend = make_backend(backend, 1, physics_dt, actuation)
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
-            goal_joint_obs,
+            goal_joint_obs, bus_obs,
         )
-        self.observation_space, self.action_space = make_spaces(goal_joint_obs)
+        self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs)
         self._marker = None
         self._render_sim = None  # the PyBullet sim that draws the state (its own one for other backends)
 

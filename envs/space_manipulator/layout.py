@@ -78,6 +78,14 @@ GOAL_JOINTS = ObservationLayout([
     Field("goal_joints", 6, "rad", "q_goal − q: offset to the target's collision-free IK solution picked at reset (0 where none)"),
 ])
 
+#: Appended to the manipulator's state with ``bus_obs=True``, beyond the paper: what the arm's path
+#: does to the bus, so the arm agent can see the attitude it is responsible for.
+BUS_STATE = ObservationLayout([
+    Field("bus_euler", 3, "rad", "bus attitude error, Z-Y-X Euler angles (the PID's and the base reward's error)"),
+    Field("bus_ang_vel", 3, "rad/s", "bus angular velocity in the bus frame (what the arm's motion induces)"),
+    Field("e_att", 1, "rad", "bus attitude error (rotation angle from the initial attitude)"),
+])
+
 #: The base agent's state, the paper's CRR_bus, q_1..3, q̇_1..3 and the previous torque (its section 3.2.2).
 BASE = ObservationLayout([
     Field("bus_rot6", 6, "–", "bus attitude relative to its initial attitude (6-D form)"),
@@ -87,11 +95,26 @@ BASE = ObservationLayout([
 ])
 
 
-def manipulator_layout(goal_joint_obs: bool = False) -> ObservationLayout:
-    """The manipulator's layout, with the goal-configuration offset when ``goal_joint_obs``."""
-    return MANIPULATOR + GOAL_JOINTS if goal_joint_obs else MANIPULATOR
+def manipulator_layout(goal_joint_obs: bool = False, bus_obs: bool = False) -> ObservationLayout:
+    """The manipulator's layout: the paper's, then the goal-configuration offset when
+    ``goal_joint_obs``, then the bus state when ``bus_obs``."""
+    layout = MANIPULATOR
+    if goal_joint_obs:
+        layout = layout + GOAL_JOINTS
+    if bus_obs:
+        layout = layout + BUS_STATE
+    return layout
 
 
-def layouts(goal_joint_obs: bool = False) -> Dict[str, ObservationLayout]:
+def layouts(goal_joint_obs: bool = False, bus_obs: bool = False) -> Dict[str, ObservationLayout]:
     """Every agent's layout, by agent name."""
-    return {"manipulator": manipulator_layout(goal_joint_obs), "base": BASE}
+    return {"manipulator": manipulator_layout(goal_joint_obs, bus_obs), "base": BASE}
+
+
+def observation_options(manipulator_dim: int) -> Dict[str, bool]:
+    """The observation options (``goal_joint_obs``, ``bus_obs``) a manipulator observation of
+    ``manipulator_dim`` entries was built with (each combination has its own length)."""
+    found = {manipulator_layout(g, b).dim: {"goal_joint_obs": g, "bus_obs": b} for g in (False, True) for b in (False, True)}
+    if manipulator_dim not in found:
+        raise ValueError(f"no observation layout has a {manipulator_dim}-D manipulator state; lengths are {sorted(found)}")
+    return found[manipulator_dim]

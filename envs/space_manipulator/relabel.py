@@ -62,18 +62,23 @@ class HindsightRelabeller:
     :param workspace: (inner, outer) radius of the target hemisphere shell around the arm mount
     :param goal_joint_obs: the observations hold the goal configuration's offset (47 entries, see
         the module docstring), rebuilt for the new goal
+    :param bus_obs: the observations end with the bus state (``layout.BUS_STATE``), which does not
+        depend on the goal and is kept as recorded
     """
 
     agent = "manipulator"
 
     def __init__(self, reward_config: task.RewardConfig = task.DEFAULT_REWARD, workspace: Tuple[float, float] = (0.25, 0.65),
-                 goal_joint_obs: bool = False):
+                 goal_joint_obs: bool = False, bus_obs: bool = False):
         if not isinstance(goal_joint_obs, bool):
             raise ValueError(f"goal_joint_obs must be True or False, got {goal_joint_obs!r}")
         self.reward_config = reward_config
         self.workspace = (float(workspace[0]), float(workspace[1]))
         self.goal_joint_obs = goal_joint_obs
-        self.obs_dim = OBS_DIM + (GOAL_JOINTS.stop - GOAL_JOINTS.start if goal_joint_obs else 0)
+        if not isinstance(bus_obs, bool):
+            raise ValueError(f"bus_obs must be True or False, got {bus_obs!r}")
+        self.bus_obs = bus_obs  # the bus state does not depend on the goal: kept as recorded
+        self.obs_dim = manipulator_layout(goal_joint_obs, bus_obs).dim
         # the collision flags and the stops' cuts too when the reward has those terms (they do not
         # depend on the goal)
         self.info_keys = (("joint_velocity_command",) + (("collision",) if reward_config.k_collision else ())

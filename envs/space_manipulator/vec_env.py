@@ -44,6 +44,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         ``"rtpc"`` (the predecessor's reward)
     :param max_target_tries: draws per reset to find a target with a collision-free IK solution
     :param goal_joint_obs: append q_goal − q to the manipulator's observation (beyond the paper)
+    :param bus_obs: append the bus state to the manipulator's observation (beyond the paper)
     :param scenario_kwargs: the robustness scenario keywords (all off by default), as for
         :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     """
@@ -62,6 +63,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         reward_config=None,
         max_target_tries: int = 200,
         goal_joint_obs: bool = False,
+        bus_obs: bool = False,
         **scenario_kwargs: Any,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -71,9 +73,9 @@ class SpaceManipulatorVecEnv(VecEnv):
         self._backend = make_backend(backend, int(num_envs), physics_dt, actuation)
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
-            goal_joint_obs,
+            goal_joint_obs, bus_obs,
         )
-        obs_space, act_space = make_spaces(goal_joint_obs)
+        obs_space, act_space = make_spaces(goal_joint_obs, bus_obs)
         self.render_mode = None  # no renderer here: render with the PyBullet env
         super().__init__(int(num_envs), obs_space, act_space)
         self._actions: Optional[Dict[str, np.ndarray]] = None
