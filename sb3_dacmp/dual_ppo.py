@@ -690,6 +690,8 @@ class DualPPO(OnPolicyAlgorithm):
         # timeout bootstraps, in the critic's units: added to the rewards once they are scaled
         boot = {a: np.zeros((n_rollout_steps, self.n_envs), np.float32) for a in self.agents}
         timer = {"inference": 0.0, "expert": 0.0, "env": 0.0}
+        # the task's env may take the batch of actions as arrays (the wrappers between pass them on)
+        action_batch = getattr(self._base_env(), "accepts_action_batch", False) is True
         n_steps = 0
         while n_steps < n_rollout_steps:
             t0 = time.perf_counter()
@@ -721,9 +723,11 @@ class DualPPO(OnPolicyAlgorithm):
                             _, lp, _ = self.policy.evaluate_actions(a, obs_t[a], act_t)
                             log_probs[a] = lp
             expert_share.append(share.mean())
-            env_actions = []
-            for i in range(self.n_envs):
-                env_actions.append({a: np.clip(executed[a][i], self.action_space[a].low, self.action_space[a].high) for a in self.agents})
+            if action_batch:  # the env takes the arrays themselves
+                env_actions = {a: np.clip(executed[a], self.action_space[a].low, self.action_space[a].high) for a in self.agents}
+            else:  # SB3's form: one action dict per env
+                env_actions = [{a: np.clip(executed[a][i], self.action_space[a].low, self.action_space[a].high) for a in self.agents}
+                               for i in range(self.n_envs)]
             t2 = time.perf_counter()
             new_obs, env_rewards, dones, infos = env.step(env_actions)
             timer["env"] += time.perf_counter() - t2

@@ -25,6 +25,7 @@ import numpy as np
 
 from . import model, task
 from .kinematics import analytic_ik, ik_candidates_batch, matrix_to_quat, quat_to_matrix, rot6
+from .infos import InfoBatch
 from .layout import GOAL_JOINTS, layouts
 from .relabel import HindsightRelabeller
 from .scenario import Scenario, ScenarioState
@@ -428,18 +429,18 @@ class SpaceManipulatorCore:
                               for k, v in meas.items()}
             self.fresh_meas = meas
         truncated = self.t >= self.episode_steps
-        infos = self.infos()
-        # Python floats per env from one tolist() per array (cheaper than float(v[i]) each).
+        # Python floats per env from one tolist() per array (cheaper than float(v[i]) each); the
+        # per-env dicts are made when an info entry is read (infos.StepInfo)
         r_m_l, r_b_l = np.asarray(r_m, float).tolist(), np.asarray(r_b, float).tolist()
         tm = {k: np.asarray(v, float).tolist() for k, v in terms_m.items()}
         tb = {k: np.asarray(v, float).tolist() for k, v in terms_b.items()}
-        for i in range(self.num_envs):
-            info = infos[i]
-            info["rewards"] = {"manipulator": r_m_l[i], "base": r_b_l[i]}
-            info["reward_terms"] = {"manipulator": {k: v[i] for k, v in tm.items()}, "base": {k: v[i] for k, v in tb.items()}}
-            if truncated[i]:
-                h = {k: v[i] for k, v in self.history.items()}
-                info["episode_metrics"] = task.episode_metrics(h["e_pos"], h["e_ori"], h["e_att"], h["collision"] > 0, cfg,
+        infos = self.infos({
+            "rewards": lambda i: {"manipulator": r_m_l[i], "base": r_b_l[i]},
+            "reward_terms": lambda i: {"manipulator": {k: v[i] for k, v in tm.items()}, "base": {k: v[i] for k, v in tb.items()}},
+        })
+        for i in np.flatnonzero(truncated):
+            h = {k: v[i] for k, v in self.history.items()}
+            infos[i]["episode_metrics"] = task.episode_metrics(h["e_pos"], h["e_ori"], h["e_att"], h["collision"] > 0, cfg,
                                                                joint_stop=h["joint_stop"] > 0)
         return r_m + r_b, truncated, infos
 
@@ -520,10 +521,12 @@ class SpaceManipulatorCore:
         """This step's undelayed measurements, copied (kept for the next step's delay)."""
         return {k: np.array(v, copy=True) for k, v in self._measured_views(s, self._target_views(s)).items()}
 
-    def infos(self) -> List[Dict[str, Any]]:
-        """One info dict per env (fresh arrays, safe to keep). Under an observation delay the
-        measurement entries (``MEASURED_KEYS``) of a delayed step are the preceding step's, as the
-        observation is; the errors, metrics and true target entries are always this step's."""
+    def infos(self, extra: Optional[Dict[str, Any]] = None) -> List[Dict[str, Any]]:
+        """One info mapping per env (fresh arrays, safe to keep), each entry made when it is first
+        read (:class:`~envs.space_manipulator.infos.StepInfo`); ``extra``: more entries, as
+        functions of the env index. Under an observation delay the measurement entries
+        (``MEASURED_KEYS``) of a delayed step are the preceding step's, as the observation is; the
+        errors, metrics and true target entries are always this step's."""
         s = self.state
         t = self._target_views(s)
         delayed = self.delay_measurements and self.seen_meas
@@ -542,17 +545,17 @@ class SpaceManipulatorCore:
             "wheel_momentum": self.sc.wheel_momentum,
         }
         arrays = {k: np.array(v, copy=True) for k, v in arrays.items()}  # one copy, rows are views
-        rows = {k: list(v) for k, v in arrays.items()}  # the row views, made in one pass per array
         no_goal = np.isnan(self.goal).any(1).tolist()
         success = (self.success_run >= task.SUCCESS_HOLD_STEPS).tolist()
         step, e_pos, e_ori, e_att = (np.asarray(x).tolist() for x in (self.t, s["e_pos"], s["e_ori"], s["e_att"]))
-        out = []
-        for i in range(self.num_envs):
-            info = {k: v[i] for k, v in rows.items()}
-            if no_goal[i]:
-                info["goal_joint_angles"] = None
-            pairs = self.collision_pairs[i]
-            info.update(step=int(step[i]), e_pos=e_pos[i], e_ori=e_ori[i], e_att=e_att[i], is_success=success[i],
-                        collision=bool(pairs), collision_pairs=list(pairs))
-            out.append(info)
-        return out
+        pairs = list(self.collision_pairs)  # a reset later in the step replaces entries of the env's list
+        makers = {k: v.__getitem__ for k, v in arrays.items()}
+        goal = arrays["goal_joint_angles"]
+        makers["goal_joint_angles"] = lambda i: None if no_goal[i] else goal[i]
+        makers.update(
+            step=lambda i: int(step[i]), e_pos=e_pos.__getitem__, e_ori=e_ori.__getitem__, e_att=e_att.__getitem__,
+            is_success=success.__getitem__, collision=lambda i: bool(pairs[i]), collision_pairs=lambda i: list(pairs[i]),
+        )
+        if extra:
+            makers.update(extra)
+        return InfoBatch(self.num_envs, makers).infos()

@@ -176,7 +176,7 @@ class SpaceManipulatorEnv(gym.Env):
             if self._marker is None:
                 self._marker = sim.add_marker(pos, self.core.target_rot0[0])
             sim.move_marker(self._marker, pos)
-        return self.core.observation(0), self.core.infos()[0]
+        return self.core.observation(0), self.core.infos()[0].copy()  # a plain dict, as Gymnasium asks
 
     def _renderer(self):
         if self._render_sim is None:
@@ -193,7 +193,7 @@ class SpaceManipulatorEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         a = check_action(action)
         rewards, truncated, infos = self.core.step({k: v[None] for k, v in a.items()})
-        return self.core.observation(0), float(rewards[0]), False, bool(truncated[0]), infos[0]
+        return self.core.observation(0), float(rewards[0]), False, bool(truncated[0]), infos[0].copy()
 
     def render(self) -> Optional[np.ndarray]:
         if self.render_mode != "rgb_array":

@@ -50,6 +50,9 @@ class SpaceManipulatorVecEnv(VecEnv):
     """
 
     env_id = "SpaceManipulator-v0"  # the Gymnasium id these envs replay (default expert lookup)
+    #: ``step`` also takes one dict of ``(num_envs, dim)`` arrays per agent instead of a list of
+    #: per-env dicts (a learner that has the batch as arrays then skips building the list)
+    accepts_action_batch = True
 
     def __init__(
         self,
