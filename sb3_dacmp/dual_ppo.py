@@ -18,6 +18,7 @@ overrides per agent.
 from __future__ import annotations
 
 import contextlib
+import inspect
 import json
 import logging
 import os
@@ -44,11 +45,18 @@ from .guidance import MODES as GUIDANCE_MODES
 from .guidance import Guidance, GuidanceSchedule
 from .policies import DualAgentPolicy
 
+def _defines(layer, name: str) -> bool:
+    """Whether ``layer``'s own class (not a layer below it: SB3's VecEnvWrapper forwards unknown
+    attributes down the stack) defines ``name``."""
+    return any(name in vars(c) for c in type(layer).__mro__)
+
+
 def view_spec_of(env) -> Optional[Dict[str, Any]]:
-    """The spec of the ``envs.wrappers.AgentView`` inside ``env`` (None: the env's own two agents)."""
+    """The spec of the single-agent view inside ``env`` (a layer whose class defines
+    ``view_spec()``, as ``envs.wrappers.AgentView`` does); None: the env's own agents."""
     layer = env
     while layer is not None:
-        if hasattr(layer, "view_spec") and type(layer).__name__ == "AgentView":
+        if _defines(layer, "view_spec"):
             return layer.view_spec()
         layer = getattr(layer, "venv", None)
     return None
@@ -124,6 +132,12 @@ def _check_sigma_schedule(schedule) -> Optional[Dict[str, Any]]:
     if isinstance(updates, bool) or not isinstance(updates, (int, np.integer)) or updates < 1:
         raise ValueError(f"sigma_schedule['updates'] must be an integer >= 1, got {updates!r}")
     return {"start": float(start), "end": float(end), "updates": int(updates)}
+
+
+# What DualPPO did before each of these options existed: a model saved then loads with that value,
+# so it goes on training as it was trained (never silently with today's default)
+BEFORE_THE_OPTION = {"her_minibatches": "extra", "grad_clip": "joint", "gradient_steps": None, "sigma_schedule": None,
+                     "reward_scaling": False, "train_precision": "fp32", "shield": None}
 
 
 def _saved_keys(path) -> set:
@@ -375,7 +389,7 @@ class DualPPO(OnPolicyAlgorithm):
     # ==========================================================================================
     def _setup_model(self) -> None:
         sizes = (("n_steps", self.n_steps), ("batch_size", self.batch_size))
-        sizes += (("n_epochs", self.n_epochs),) if getattr(self, "gradient_steps", None) is None else ()
+        sizes += (("n_epochs", self.n_epochs),) if self.gradient_steps is None else ()
         for name, v in sizes:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
@@ -395,7 +409,7 @@ class DualPPO(OnPolicyAlgorithm):
             **self.policy_kwargs,
         ).to(self.device)
         self.agents = self.policy.agents
-        if getattr(self, "sigma_schedule", None) is not None:
+        if self.sigma_schedule is not None:
             for policy in self.policy.policies.values():
                 if not hasattr(policy, "log_std"):
                     raise ValueError("sigma_schedule needs agents with a state-independent Gaussian log-std (SB3's DiagGaussian)")
@@ -435,7 +449,7 @@ class DualPPO(OnPolicyAlgorithm):
         self._expert_infos: Optional[List[Dict[str, Any]]] = None
         self.relabeller = self._make_relabeller()
         self._her_data: Optional[Dict[str, th.Tensor]] = None
-        if getattr(self, "reward_scaling", False) and getattr(self, "reward_rms", None) is None:  # load() brings the saved ones
+        if self.reward_scaling and getattr(self, "reward_rms", None) is None:  # load() brings the saved ones
             self.reward_rms = {a: RunningMeanStd(shape=()) for a in self.agents}
         self._set_precision()
 
@@ -474,7 +488,7 @@ class DualPPO(OnPolicyAlgorithm):
     def reward_scale(self, agent: str) -> float:
         """The divisor of ``agent``'s rewards (1.0 without ``reward_scaling``): the running std of
         its discounted return."""
-        if not getattr(self, "reward_scaling", False):
+        if not self.reward_scaling:
             return 1.0
         return float(np.sqrt(self.reward_rms[agent].var + 1e-8))
 
@@ -627,11 +641,13 @@ class DualPPO(OnPolicyAlgorithm):
 
     # ==========================================================================================
     def _base_env(self) -> VecEnv:
-        """The task's own vector env: the outermost layer below SB3's generic wrappers (VecMonitor,
-        VecNormalize ...), i.e. ``SpaceManipulatorVecEnv`` or a view over it such as
-        ``envs.wrappers.AgentView``, whose ``reset_infos`` and ``get_state`` are the task's."""
+        """The task's own vector env, found by interface: the outermost layer whose class defines
+        ``get_state`` and ``set_state`` (the task's resumable state: ``SpaceManipulatorVecEnv``, or
+        a view over it such as ``envs.wrappers.AgentView``), else the innermost vector env; its
+        ``reset_infos`` are the task's. Generic wrappers (SB3's VecMonitor, VecNormalize, a
+        user's) between it and the algorithm pass the actions and infos on."""
         layer = self.env
-        while isinstance(layer, VecEnvWrapper) and type(layer).__module__.startswith("stable_baselines3."):
+        while isinstance(layer, VecEnvWrapper) and not (_defines(layer, "get_state") and _defines(layer, "set_state")):
             layer = layer.venv
         return layer
 
@@ -643,7 +659,7 @@ class DualPPO(OnPolicyAlgorithm):
 
     def sigma_at(self, k: int) -> Optional[float]:
         """The scheduled σ before update ``k`` (None without a ``sigma_schedule``)."""
-        sched = getattr(self, "sigma_schedule", None)
+        sched = self.sigma_schedule
         if sched is None:
             return None
         frac = min(k, sched["updates"]) / sched["updates"]
@@ -686,7 +702,7 @@ class DualPPO(OnPolicyAlgorithm):
         self._her_data = None
         expert_share, episodes, terms = [], [], {}
         shield_acted = 0
-        scaling = getattr(self, "reward_scaling", False)
+        scaling = self.reward_scaling
         # timeout bootstraps, in the critic's units: added to the rewards once they are scaled
         boot = {a: np.zeros((n_rollout_steps, self.n_envs), np.float32) for a in self.agents}
         timer = {"inference": 0.0, "expert": 0.0, "env": 0.0}
@@ -837,7 +853,7 @@ class DualPPO(OnPolicyAlgorithm):
         for agent in self.agents:
             self._train_agent(agent, clip_range)
         self.n_updates_done += 1
-        self._n_updates += getattr(self, "gradient_steps", None) or self.n_epochs
+        self._n_updates += self.gradient_steps or self.n_epochs
         self.logger.record("train/n_updates", self.n_updates_done, exclude="tensorboard")
         self.logger.record("train/clip_range", clip_range)
         self.timings = dict(getattr(self, "timings", {}), update_s=time.perf_counter() - t0)
@@ -848,7 +864,7 @@ class DualPPO(OnPolicyAlgorithm):
         opt = self.policy.policies[agent].optimizer
         params = list(self.policy.policies[agent].parameters())
         # "separate": each parameter group (actor, critic) clipped on its own
-        clip_sets = [g["params"] for g in opt.param_groups] if getattr(self, "grad_clip", "joint") == "separate" else [params]
+        clip_sets = [g["params"] for g in opt.param_groups] if self.grad_clip == "separate" else [params]
         pg_losses, value_losses, entropy_losses, clip_fractions, kls = [], [], [], [], []
         grad_norms = {g.get("name", str(k)): [] for k, g in enumerate(opt.param_groups)}  # before clipping
         data_all = next(buf.get(None))._asdict()  # the whole buffer, flattened
@@ -857,13 +873,13 @@ class DualPPO(OnPolicyAlgorithm):
             data_all = {key: th.cat([v, extra[key]]) for key, v in data_all.items()}
         n = len(data_all["actions"])
         batch = self.batch_size
-        if extra is not None and getattr(self, "her_minibatches", "extra") == "fixed":
+        if extra is not None and self.her_minibatches == "fixed":
             n_mini = -(-buf.buffer_size * buf.n_envs // self.batch_size)  # minibatches per epoch without HER
             batch = -(-n // n_mini)
         if self._train_dtype is not None:
             data_all["old_log_prob"] = self._old_log_prob(agent, data_all["observations"], data_all["actions"], batch)
         first_ratio_dev = None
-        steps_left = getattr(self, "gradient_steps", None) or self.n_epochs * -(-n // batch)
+        steps_left = self.gradient_steps or self.n_epochs * -(-n // batch)
         self.timings[f"gradient_steps_{agent}"] = steps_left  # with relabelled data: more than K
         self.timings[f"minibatch_{agent}"] = batch  # with relabelled data and "fixed": above batch_size
         while steps_left > 0:
@@ -941,8 +957,14 @@ class DualPPO(OnPolicyAlgorithm):
         if not isinstance(resume, bool):
             raise ValueError(f"resume must be True or False, got {resume!r}")
         kwargs["_lenient_expert"] = True
-        if "train_precision" not in kwargs and "train_precision" not in _saved_keys(path):
-            kwargs["train_precision"] = "fp32"  # saved before the option existed: it trained in fp32, and goes on so
+        saved = _saved_keys(path)
+        older = {k: v for k, v in BEFORE_THE_OPTION.items() if k not in saved and k not in kwargs}
+        defaults = inspect.signature(cls.__init__).parameters
+        changed = {k: v for k, v in older.items() if v != defaults[k].default}
+        if changed:  # say so where today's default would have trained it differently
+            warnings.warn(f"{path} was saved before DualPPO had {sorted(changed)}: it goes on as it was trained "
+                          f"({', '.join(f'{k}={v!r}' for k, v in changed.items())}); pass load(..., {next(iter(changed))}=...) to change it")
+        kwargs.update(older)
         if expert is not None:
             if not isinstance(expert, ExpertPolicy):
                 raise ValueError(f"expert must be an ExpertPolicy instance, got {type(expert).__name__}")

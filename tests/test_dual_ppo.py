@@ -790,3 +790,29 @@ def test_learns_and_relabels_with_the_bus_observed_by_the_arm():
     model.learn(160)
     assert model.policy.observation_space["manipulator"].shape == (54,)
     assert model.rollout_stats["her_episodes"] > 0  # relabelled episodes of 54-D observations entered the update
+
+
+def test_a_model_saved_before_an_option_goes_on_as_it_was_trained(tmp_path):
+    # her_minibatches: "extra" was the behaviour before the option existed; today's default is "fixed"
+    import json
+    import zipfile
+
+    model = make_model()
+    model.save(tmp_path / "m.zip")
+    with zipfile.ZipFile(tmp_path / "m.zip") as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    data = json.loads(members["data"])
+    for key in ("her_minibatches", "grad_clip"):
+        del data[key]
+    members["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(tmp_path / "old.zip", "w") as z:
+        for n, b in members.items():
+            z.writestr(n, b)
+    with pytest.warns(UserWarning, match=r"before DualPPO had \['her_minibatches'\].*her_minibatches='extra'"):
+        old = DualPPO.load(tmp_path / "old.zip")
+    assert old.her_minibatches == "extra" and old.grad_clip == "joint"
+    assert DualPPO.load(tmp_path / "old.zip", her_minibatches="fixed").her_minibatches == "fixed"
+    import warnings as w
+    with w.catch_warnings():
+        w.simplefilter("error")  # today's checkpoint: nothing to say
+        assert DualPPO.load(tmp_path / "m.zip").her_minibatches == "fixed"
