@@ -14,6 +14,7 @@ import envs  # noqa: F401  (registers SpaceManipulator-v0)
 from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 
 from .dual_ppo import DualPPO
+from .optional import require
 
 ALGO_NAME = "dualppo"
 # The paper's learning baselines (Table 2), each with its YAML in zoo_configs/: RTPC, RTPC-9D and
@@ -24,7 +25,7 @@ BASELINE_ALGOS = {"rtpc": "DualPPO", "rtpc9d": "DualPPO", "sappo": "DualPPO", "t
 
 def register() -> None:
     """Add ``dualppo`` to rl-zoo3 and make the zoo batch ``SpaceManipulator-v0`` envs."""
-    import rl_zoo3
+    rl_zoo3 = require("rl_zoo3", "zoo")
     from rl_zoo3.exp_manager import ExperimentManager
 
     from .baselines import SplitTD3

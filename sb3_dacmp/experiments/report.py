@@ -11,6 +11,8 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from ..optional import require
+
 # The paper's Table 2 (ASR, ABAE, APE, AOE: mean +- std over its seeds), for the comparison column.
 PAPER_TABLE2 = {
     "DACMP": (0.9080, 0.0322, 0.0156, 0.0457),
@@ -133,7 +135,7 @@ def _write(data: Dict[str, Dict[str, Any]], out: Path, table_name: str, figure_n
 
 
 def _figure(data: Dict[str, Dict[str, Any]], path: Path) -> None:
-    import matplotlib
+    matplotlib = require("matplotlib", "plots")
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -35,6 +35,7 @@ from typing import Any, Dict, List, Mapping, Optional
 
 import yaml
 
+from ..optional import require
 from .report import table_slug
 
 GRID_KEYS = {"name", "results", "seeds", "eval_episodes", "eval_env_kwargs", "curve_every", "curve_episodes",
@@ -109,7 +110,7 @@ def ray_session(address: Optional[str] = None, num_cpus: Optional[int] = None):
     """Ray for the duration of a command: the cluster at ``address``, else a local instance with
     ``num_cpus`` (default: all); workers get this folder on their path and one OpenMP thread
     (torch's threads are set per task). An already initialised Ray is used as it is."""
-    import ray
+    ray = require("ray", "experiments")
 
     if ray.is_initialized():
         yield
@@ -134,7 +135,7 @@ def _run(spec: Dict[str, Any]) -> Dict[str, Any]:
 def run_grid(grid_path, results: Optional[str] = None, address: Optional[str] = None, num_cpus: Optional[int] = None,
              only: Optional[List[str]] = None) -> List[Dict[str, Any]]:
     """Run (or continue) every trial of a grid on Ray; return one summary per trial."""
-    import ray
+    ray = require("ray", "experiments")
 
     grid = load_grid(grid_path)
     specs = trials(grid, results)

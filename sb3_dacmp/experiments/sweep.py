@@ -20,6 +20,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 
 from ..evaluate import EXPERT_KINDS
+from ..optional import require
 from .runner import ray_session
 
 EXPERTS = tuple(EXPERT_KINDS)
@@ -109,7 +110,7 @@ def run_sweep(scenario: str, values: Sequence[float], model: Optional[str] = Non
               label: Optional[str] = None, address: Optional[str] = None, num_cpus: Optional[int] = None,
               n_envs_per_point: int = 1, backend: str = "pybullet") -> Dict[str, Any]:
     """Evaluate at each value of ``scenario`` (plus ``extra`` keywords fixed), write JSON + figure."""
-    import ray
+    ray = require("ray", "experiments")
 
     path = _check_subject(model, expert)
     extra = dict(extra or {})
@@ -173,7 +174,7 @@ def run_suite(suite_path, model: Optional[str] = None, expert: Optional[str] = N
     in, a sweep whose file already holds the same evaluation skipped (an interrupted suite
     continues); then ``<label>_summary.md`` / ``.json``: every point, and the paper's read-off
     points beside ours."""
-    import ray
+    ray = require("ray", "experiments")
 
     suite = load_suite(suite_path)
     path = _check_subject(model, expert)
@@ -247,7 +248,7 @@ def summary_markdown(summary: Dict[str, Any], paper: Dict[str, Dict[float, Any]]
 
 def plot_sweep(report: Dict[str, Any], path: Path) -> None:
     """Bars for ABAE, APE, AOE per value; ASR as a curve on a second axis; the nominal ASR as a marker."""
-    import matplotlib
+    matplotlib = require("matplotlib", "plots")
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -338,7 +339,7 @@ def compare_sweeps(suite_path, labels: Sequence[str], folder: Optional[str] = No
 
 
 def _plot_compare(reports, suite, labels, path: Path) -> None:
-    import matplotlib
+    matplotlib = require("matplotlib", "plots")
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
