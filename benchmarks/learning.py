@@ -195,7 +195,7 @@ def main(argv=None) -> int:
     parser.add_argument("--goal-joints", action="store_true",
                         help="env goal_joint_obs=True (beyond the paper): the arm also observes q_goal - q, the offset to the "
                              "target's IK solution picked at reset (47-D); --resume takes it from the run, --from-model needs it given")
-    parser.add_argument("--train-precision", choices=("fp32", "bf16", "auto"), default="fp32",
+    parser.add_argument("--train-precision", choices=("fp32", "bf16", "auto"), default="auto",
                         help="DualPPO train_precision: the numerics of the gradient steps (bf16: mixed precision)")
     parser.add_argument("--bus-obs", action="store_true",
                         help="env bus_obs=True (beyond the paper): the arm also observes the bus attitude error, its "

@@ -221,12 +221,14 @@ class DualPPO(OnPolicyAlgorithm):
         s0 (s1/s0)^(min(k, N)/N) — log-linear from s0 to s1 over N updates, then constant. Beyond
         the paper: a learned σ falls about 0.01 per update, while a trained policy's episodes
         meet the success thresholds only below σ ≈ 0.05 (``benchmarks/noise_success.py``)
-    :param train_precision: the numerics of the gradient steps: ``"fp32"`` (default), ``"bf16"``
+    :param train_precision: the numerics of the gradient steps: ``"auto"`` (default), ``"fp32"``, ``"bf16"``
         (mixed precision: the forward and backward passes of each minibatch under bfloat16
         autocast, while the master weights, Adam's state, the losses, log-probability ratios,
         advantages and value targets stay fp32; the rollout's log-probabilities are recomputed in
         bf16 before the first step so that the first ratio is 1) or ``"auto"`` (bf16 where the
-        device runs it natively — AVX-512 BF16 / AMX CPUs, CUDA GPUs with bf16 — else fp32). The
+        device runs it natively — AVX-512 BF16 / AMX CPUs, CUDA GPUs with bf16 — else fp32; the
+        default since the 150-update A/B, ``docs/results/learning.md``, found bf16's ASR, SSR and
+        collision rate within the fp32 seeds' noise). The
         choice is logged once (``logging`` name ``sb3_dacmp``; printed with ``verbose >= 1``).
         Rollout inference stays fp32. A model saved before the option existed loads as fp32
     :param reward_scaling: False (default, the paper's text) or True: each agent's rewards are
@@ -279,7 +281,7 @@ class DualPPO(OnPolicyAlgorithm):
         shield: Any = None,
         sigma_schedule: Optional[Dict[str, Any]] = None,
         reward_scaling: bool = False,
-        train_precision: str = "fp32",
+        train_precision: str = "auto",
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -626,7 +628,7 @@ class DualPPO(OnPolicyAlgorithm):
         # (None stays None, a custom relabeller is pickled), _resume_state (``save``).
         return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "timings", "_reward_checked",
                                                       "relabeller", "_her_data", "_lenient_expert", "rollout_stats",
-                                                      "_train_dtype"]
+                                                      "_train_dtype", "_legacy_options"]
 
     def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
         return ["policy"] + [f"policy.policies.{a}.optimizer" for a in self.policy.agents], []
@@ -961,10 +963,10 @@ class DualPPO(OnPolicyAlgorithm):
         older = {k: v for k, v in BEFORE_THE_OPTION.items() if k not in saved and k not in kwargs}
         defaults = inspect.signature(cls.__init__).parameters
         changed = {k: v for k, v in older.items() if v != defaults[k].default}
-        if changed:  # say so where today's default would have trained it differently
-            warnings.warn(f"{path} was saved before DualPPO had {sorted(changed)}: it goes on as it was trained "
-                          f"({', '.join(f'{k}={v!r}' for k, v in changed.items())}); pass load(..., {next(iter(changed))}=...) to change it")
         kwargs.update(older)
+        # said when the loaded model trains (predicting is the same either way), where today's
+        # default would have trained it differently
+        kwargs["_legacy_options"] = {"path": str(path), "options": changed} if changed else None
         if expert is not None:
             if not isinstance(expert, ExpertPolicy):
                 raise ValueError(f"expert must be an ExpertPolicy instance, got {type(expert).__name__}")
@@ -987,6 +989,12 @@ class DualPPO(OnPolicyAlgorithm):
         paper's M T = 2.4e5 episodes x 50 steps)."""
         if total_timesteps is None:
             total_timesteps = PAPER_UPDATES * self.n_steps * self.n_envs
+        legacy = self.__dict__.pop("_legacy_options", None)
+        if legacy:
+            changed = legacy["options"]
+            warnings.warn(f"{legacy['path']} was saved before DualPPO had {sorted(changed)}: it trains on as it was trained "
+                          f"({', '.join(f'{k}={v!r}' for k, v in changed.items())}); pass DualPPO.load(..., "
+                          f"{next(iter(changed))}=...) to change it")
         if reset_num_timesteps or self._last_obs is None:  # the env is reset: episodes start anew
             self._expert_infos = None
         super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)

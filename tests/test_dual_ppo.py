@@ -808,9 +808,10 @@ def test_a_model_saved_before_an_option_goes_on_as_it_was_trained(tmp_path):
     with zipfile.ZipFile(tmp_path / "old.zip", "w") as z:
         for n, b in members.items():
             z.writestr(n, b)
-    with pytest.warns(UserWarning, match=r"before DualPPO had \['her_minibatches'\].*her_minibatches='extra'"):
-        old = DualPPO.load(tmp_path / "old.zip")
+    old = DualPPO.load(tmp_path / "old.zip", env=SpaceManipulatorVecEnv(4, episode_steps=10))
     assert old.her_minibatches == "extra" and old.grad_clip == "joint"
+    with pytest.warns(UserWarning, match=r"before DualPPO had \['her_minibatches'\].*her_minibatches='extra'"):
+        old.learn(80)  # said when it trains
     assert DualPPO.load(tmp_path / "old.zip", her_minibatches="fixed").her_minibatches == "fixed"
     import warnings as w
     with w.catch_warnings():
