@@ -15,7 +15,10 @@ TINY = dict(net_arch=[16, 16])
 
 
 def small(n_envs=2, n_steps=15, **kw):
-    args = dict(n_steps=n_steps, batch_size=10, n_epochs=2, guidance="none", policy_kwargs=TINY, seed=1, her_updates=0)
+    # fp32: these tests count the samples evaluate_actions sees per minibatch; bf16 adds one pass over
+    # the buffer before the first step to recompute the log-probabilities (tests/test_dual_ppo.py)
+    args = dict(n_steps=n_steps, batch_size=10, n_epochs=2, guidance="none", policy_kwargs=TINY, seed=1, her_updates=0,
+                train_precision="fp32")
     args.update(kw)
     return DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(n_envs, episode_steps=10), **args)
 
@@ -111,6 +114,24 @@ def test_gradient_steps_and_relabelled_samples_reach_train():
     # what the update reports (the speed benchmark's floor is computed from these)
     assert {k: m.timings[k] for k in ("gradient_steps_manipulator", "gradient_steps_base", "minibatch_manipulator")} == \
         {"gradient_steps_manipulator": 15, "gradient_steps_base": 9, "minibatch_manipulator": 8}
+
+
+def test_bf16_takes_the_same_gradient_steps_with_one_extra_pass_to_recompute_log_probs():
+    wide = HindsightRelabeller(workspace=(0.0, 5.0))
+    m = small(n_steps=10, her_updates=1, relabeller=wide, batch_size=8, n_epochs=3, her_minibatches="extra",
+              train_precision="bf16")
+    steps = count_optimizer_steps(m)
+    samples = {a: 0 for a in m.agents}
+    orig_eval = m.policy.evaluate_actions
+
+    def seen(agent, obs, actions):
+        if m.policy.training:
+            samples[agent] += len(actions)
+        return orig_eval(agent, obs, actions)
+    m.policy.evaluate_actions = seen
+    m.learn(20)
+    assert steps == {"manipulator": 3 * 5, "base": 3 * 3}  # as in fp32 above
+    assert samples == {"manipulator": 4 * 40, "base": 4 * 20}  # 3 epochs + the recompute over every sample
 
 
 def test_parameter_groups_hold_the_actor_and_the_critic():
