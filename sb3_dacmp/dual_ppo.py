@@ -459,8 +459,10 @@ class DualPPO(OnPolicyAlgorithm):
         """Resolve ``train_precision`` for this model's device, and say which was chosen."""
         chosen = resolve_train_precision(self.train_precision, self.device)
         self._train_dtype = th.bfloat16 if chosen == "bf16" else None
-        why = {"fp32": "as asked", "bf16": "as asked"}.get(self.train_precision) or (
-            "auto: this device runs bf16 matrix products natively" if chosen == "bf16" else "auto: no native bf16 on this device")
+        if self.train_precision != "auto":
+            why = "as asked"
+        else:
+            why = "auto: this device runs bf16 matrix products natively" if chosen == "bf16" else "auto: no native bf16 on this device"
         message = (f"DualPPO gradient steps in {chosen} ({why})"
                    + ("; master weights, optimiser state, losses, ratios, advantages and targets in fp32" if chosen == "bf16" else ""))
         logging.getLogger("sb3_dacmp").info(message)

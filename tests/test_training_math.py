@@ -37,6 +37,19 @@ def count_optimizer_steps(m):
     return steps
 
 
+def count_training_samples(m):
+    """{agent: samples evaluate_actions sees in training mode}, counted from now on."""
+    samples = {a: 0 for a in m.agents}
+    orig_eval = m.policy.evaluate_actions
+
+    def seen(agent, obs, actions):
+        if m.policy.training:
+            samples[agent] += len(actions)
+        return orig_eval(agent, obs, actions)
+    m.policy.evaluate_actions = seen
+    return samples
+
+
 class Record(BaseCallback):
     """Per step, from the rollout's locals: each agent's info reward, the dones, and the value
     of the terminal observation under the policy of that moment (computed here, independently)."""
@@ -98,14 +111,7 @@ def test_gradient_steps_and_relabelled_samples_reach_train():
     wide = HindsightRelabeller(workspace=(0.0, 5.0))  # every final pose accepted
     m = small(n_steps=10, her_updates=1, relabeller=wide, batch_size=8, n_epochs=3, her_minibatches="extra")
     steps = count_optimizer_steps(m)
-    samples = {a: 0 for a in m.agents}
-    orig_eval = m.policy.evaluate_actions
-
-    def seen(agent, obs, actions):
-        if m.policy.training:
-            samples[agent] += len(actions)
-        return orig_eval(agent, obs, actions)
-    m.policy.evaluate_actions = seen
+    samples = count_training_samples(m)
     m.learn(20)  # one update, C = 20; both 10-step episodes relabelled: the manipulator sees 40
     her = m._her_data
     assert her["episodes"] == 2 and len(her["actions"]) == 20
@@ -121,14 +127,7 @@ def test_bf16_takes_the_same_gradient_steps_with_one_extra_pass_to_recompute_log
     m = small(n_steps=10, her_updates=1, relabeller=wide, batch_size=8, n_epochs=3, her_minibatches="extra",
               train_precision="bf16")
     steps = count_optimizer_steps(m)
-    samples = {a: 0 for a in m.agents}
-    orig_eval = m.policy.evaluate_actions
-
-    def seen(agent, obs, actions):
-        if m.policy.training:
-            samples[agent] += len(actions)
-        return orig_eval(agent, obs, actions)
-    m.policy.evaluate_actions = seen
+    samples = count_training_samples(m)
     m.learn(20)
     assert steps == {"manipulator": 3 * 5, "base": 3 * 3}  # as in fp32 above
     assert samples == {"manipulator": 4 * 40, "base": 4 * 20}  # 3 epochs + the recompute over every sample
