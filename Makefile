@@ -15,7 +15,7 @@ $(STAMP): setup.cfg pyproject.toml
 	# A plain torch requirement pulls a multi-GB CUDA build: install the CPU build first,
 	# unless some torch is already importable.
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ".[test,docs,experiments,zoo,plots]"
+	$(PY) -m pip install --quiet -e ".[test,docs,experiments,zoo,plots,trajopt]"
 	touch $(STAMP)
 
 # The main job: train DACMP with the paper's configuration through rl-zoo3 (TensorBoard logs in

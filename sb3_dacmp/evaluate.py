@@ -223,7 +223,9 @@ def _metrics(i: int, info: Dict[str, Any]) -> Dict[str, Any]:
     return dict(info["episode_metrics"])
 
 
-EXPERT_KINDS = {"rrt": "RRT*+PID", "gjm": "GJM+PID", "rrt-closed": "RRT*+PID, closed loop"}
+EXPERT_KINDS = {"rrt": "RRT*+PID", "gjm": "GJM+PID", "rrt-closed": "RRT*+PID, closed loop",
+                "trajopt": "Trajectory optimisation, open loop", "trajopt-mpc": "Trajectory optimisation, receding horizon"}
+TRAJOPT_KINDS = ("trajopt", "trajopt-mpc")  # the kinds of sb3_dacmp.experts.trajopt (one expert for both agents)
 PLANNING_KINDS = ("rrt", "rrt-closed")  # the kinds whose arm plans with RRT* (a time budget and a seed)
 
 
@@ -279,7 +281,17 @@ def evaluate_expert(
         if "replan_frame" in (expert_kwargs or {}):
             raise ValueError("kind='rrt-closed' sets replan_frame='bus'; pass kind='rrt' to choose replan_frame yourself")
         expert_kwargs = {**dict(expert_kwargs or {}), "replan_frame": "bus"}
-    make_expert = gjm_prior if kind == "gjm" else paper_prior
+    if kind in TRAJOPT_KINDS:
+        from sb3_dacmp.experts.trajopt import trajopt_prior
+
+        if kind == "trajopt-mpc":
+            expert_kwargs = {"replan_every": 10, **dict(expert_kwargs or {})}
+        make_expert = trajopt_prior
+    else:
+        make_expert = gjm_prior if kind == "gjm" else paper_prior
+
+    def arm_status(expert, i):  # the arm's planner status (the trajectory optimiser plans for both agents)
+        return expert.status[i] if kind in TRAJOPT_KINDS else expert.parts["manipulator"].status[i]
 
     def setup(venv, n):
         expert = make_expert(n, **dict(expert_kwargs or {}))
@@ -287,7 +299,7 @@ def evaluate_expert(
 
         def on_reset(i, info):
             expert.reset(i, info)
-            status[i] = dict(expert.status[i]["manipulator"])
+            status[i] = dict(arm_status(expert, i))
 
         def act(obs, infos):
             proposal = expert.act(infos)
@@ -295,10 +307,14 @@ def evaluate_expert(
 
         def with_plan(i, info):  # at the episode's end, before the next reset
             record = _metrics(i, info)
-            final = expert.parts["manipulator"].status[i]  # the arm's own, after any re-plans of the episode
+            final = arm_status(expert, i)  # the arm's own, after any re-plans of the episode
             record["planning_status"] = status[i]["status"]  # the reset's plan
             record["planning_time"] = final["planning_time"]  # all of the episode's planning
             record["replans"] = int(final.get("replans", 0))
+            if kind in TRAJOPT_KINDS:  # the reset plan's check on the momentum model, and IPOPT's status
+                record["model_success"] = bool(status[i]["model_check"]["success"])
+                record["model_check"] = dict(status[i]["model_check"])
+                record["solver_status"] = status[i]["solver"]
             if kind == "gjm":
                 counts = dict(expert.parts["manipulator"].counts[i])
                 record.update({f"{k}_steps": v for k, v in counts.items() if k != "steps"})
@@ -317,6 +333,9 @@ def evaluate_expert(
         "p95_time_s": float(np.percentile(times, 95)),
         "mean_replans": float(np.mean([r["replans"] for r in records])),
     }
+    if kind in TRAJOPT_KINDS:  # the model's ceiling: plans that meet all three thresholds on the momentum model
+        result["model_success_rate"] = float(np.mean([r["model_success"] for r in records]))
+        result["planning"]["mean_time_s"] = float(times.mean())
     if kind == "gjm":
         causes = [r["failure_cause"] for r in records]
         result["failure_causes"] = {c: causes.count(c) for c in sorted(set(causes))}

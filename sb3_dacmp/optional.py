@@ -12,6 +12,7 @@ EXTRAS = {
     "zoo": ("rl_zoo3", "optuna"),
     "plots": ("matplotlib",),
     "docs": ("sphinx", "myst_parser", "sphinx_rtd_theme"),
+    "trajopt": ("casadi",),
 }
 
 
