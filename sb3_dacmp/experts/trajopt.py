@@ -474,11 +474,12 @@ def _symbolic_model(mass_scale: float) -> SymbolicModel:
 # The model check: the plan executed on the momentum backend, judged by the task's functions
 # ============================================================================================
 def check_plan(x0: np.ndarray, com0: np.ndarray, controls: np.ndarray, target_pos: np.ndarray, target_rot: np.ndarray,
-               steps_done: int = 0, cfg: task.RewardConfig = task.DEFAULT_REWARD, mass_scale: float = 1.0) -> Dict[str, Any]:
-    """Execute ``controls`` (n, 9) from state ``x0`` on ``MomentumBackend`` (contacts on) and
-    return the per-step errors, whether the final window holds all three thresholds (``success``,
-    the env's criterion on the episode's last ``SUCCESS_HOLD_STEPS`` steps) and whether any step
-    touched the bus, a panel or the arm itself (``collision``)."""
+               cfg: task.RewardConfig = task.DEFAULT_REWARD, mass_scale: float = 1.0) -> Dict[str, Any]:
+    """Execute ``controls`` (n, 9), which run to the episode's end, from state ``x0`` on
+    ``MomentumBackend`` (contacts on) and return the final errors, whether each of the last
+    ``SUCCESS_HOLD_STEPS`` steps holds all three thresholds (``within``, the env's success
+    criterion), whether any step touched the bus, a panel or the arm itself (``collision``), and
+    ``success``: within and no contact."""
     from envs.space_manipulator.momentum import MomentumBackend
 
     be = MomentumBackend(1)
@@ -494,10 +495,8 @@ def check_plan(x0: np.ndarray, com0: np.ndarray, controls: np.ndarray, target_po
         touched |= bool(be.contacts()[0])
     e_pos, e_ori, e_att = map(np.array, (e_pos, e_ori, e_att))
     hold = task.SUCCESS_HOLD_STEPS
-    window = slice(max(0, EPISODE_STEPS - hold - steps_done), None)
-    ok = task.within_thresholds(e_pos, e_ori, e_att, cfg)
-    return {"success": bool(len(ok[window]) >= min(hold, len(ok)) and ok[window].all() and not touched),
-            "within": bool(ok[window].all()), "collision": touched,
+    within = bool(task.within_thresholds(e_pos, e_ori, e_att, cfg)[-min(hold, len(e_pos)):].all())
+    return {"success": within and not touched, "within": within, "collision": touched,
             "e_pos": float(e_pos[-1]), "e_ori": float(e_ori[-1]), "e_att": float(e_att[-1]),
             "max_e_att": float(e_att.max())}
 
@@ -576,7 +575,7 @@ class TrajOptExpert(ExpertPolicy):
         best, tried, seconds = None, 0, 0.0
         for ref in self._warm_starts(info, x0[:6]):
             plan = self.optimizer.solve(x0, com0, t_pos, t_rot, n, warm_q=ref)
-            plan.check = check_plan(x0, com0, plan.controls, t_pos, t_rot, 0)
+            plan.check = check_plan(x0, com0, plan.controls, t_pos, t_rot)
             tried += 1
             seconds += plan.seconds
             if best is None or plan.model_success and not best.model_success or (
