@@ -381,8 +381,8 @@ class DualPPO(OnPolicyAlgorithm):
         if self.sigma_schedule is not None and "log_std_init" in (policy_kwargs or {}):
             raise ValueError("sigma_schedule sets every agent's σ from the first update on, so policy_kwargs['log_std_init'] "
                              "would have no effect: give one of them")
-        if self.shield is not None and self.env is not None and "manipulator" not in self.action_space.spaces:
-            raise ValueError(f"shield filters the 'manipulator' agent's joint rates; this env's agents are {list(self.action_space.spaces)}")
+        if self.shield is not None and self.env is not None and self.shield.agent not in self.action_space.spaces:
+            raise ValueError(f"shield filters the {self.shield.agent!r} agent's actions; this env's agents are {list(self.action_space.spaces)}")
         self.n_updates_done = 0  # k of Eq. (24): completed updates
         self.view_spec = view_spec_of(self.env)  # a single-agent view (baselines): evaluation rebuilds it
         if _init_setup_model:
@@ -728,13 +728,14 @@ class DualPPO(OnPolicyAlgorithm):
                 proposal = self.expert.act(self._expert_infos)
                 timer["expert"] += time.perf_counter() - t1
                 executed, share = self.guidance.mix(k, actions, proposal, self._guidance_rng)
-            if self.shield is not None:
-                space = self.action_space["manipulator"]
-                q = np.stack([np.asarray(info["joint_angles"], float) for info in self._expert_infos])
-                safe, acted = self.shield(q, np.clip(executed["manipulator"], space.low, space.high))
+            if self.shield is not None:  # the shield says which agent it filters, at which info entry
+                agent = self.shield.agent
+                space = self.action_space[agent]
+                state = np.stack([np.asarray(info[self.shield.state_key], float) for info in self._expert_infos])
+                safe, acted = self.shield(state, np.clip(executed[agent], space.low, space.high))
                 shield_acted += int(acted.sum())
                 if acted.any():
-                    executed = {**executed, "manipulator": np.where(acted[:, None], safe, executed["manipulator"]).astype(np.float32)}
+                    executed = {**executed, agent: np.where(acted[:, None], safe, executed[agent]).astype(np.float32)}
             if self.guidance_mode != "linear":  # TESG and the shield train on the executed action
                 with th.no_grad():  # its log-probability under the current policy
                     for a in executed:

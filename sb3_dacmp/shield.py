@@ -118,6 +118,11 @@ class ClearanceShield:
         envs driven at constant random full-speed rates touched it, none with 0.3 m)
     """
 
+    #: the agent whose actions it filters, and the info entry holding the state it filters them at:
+    #: what an algorithm holding a shield reads, so that it names neither
+    agent = "manipulator"
+    state_key = "joint_angles"
+
     def __init__(self, stop_distance: float = 0.01, watch_distance: float = 0.3):
         clearance_filter(np.zeros((0, 6)), np.zeros((0, 6)), stop_distance, watch_distance)  # validates
         self.stop_distance, self.watch_distance = float(stop_distance), float(watch_distance)

@@ -319,6 +319,7 @@ class TrajectoryOptimizer:
     :param max_iter: IPOPT's iteration limit
     :param hold: steps of the final window (the paper's 10)
     :param mass_scale: the bus mass scale the model assumes (1: nominal)
+    :param cfg: the task's thresholds (``RewardConfig``'s ``eps_pos``, ``eps_ori``, ``eps_att``)
     :param midpoints: also keep the clearance at the midpoint of every step (twice the
         constraints; without, a link moving fast could cut a thin panel between two nodes)
     """
@@ -524,6 +525,7 @@ class TrajOptExpert(ExpertPolicy):
     """The trajectory-optimisation plan as an expert for both agents (``manipulator``: joint
     velocities / 2 rad/s, ``base``: torques / 0.1 N m).
 
+    :param n_envs: envs it plans for, one plan each
     :param replan_every: 0: the reset's plan executed open loop; k > 0: re-solved from the
         measured state every k steps over the remaining horizon, warm-started from the previous
         plan's tail (receding horizon)
