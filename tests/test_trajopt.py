@@ -154,3 +154,32 @@ def test_receding_horizon_resolves_from_the_measured_state():
         errs.append((e_pos, e_ori, task.attitude_error(quat_to_matrix(s["bus_quat"][0]))[0]))
     assert expert.status[0]["replans"] == 2  # at steps 5 and 10
     assert task.within_thresholds(*np.array(errs)[-task.SUCCESS_HOLD_STEPS:].T).all()
+
+
+def test_dualppo_trains_with_the_trajectory_optimiser_as_its_prior():
+    """The teacher form: DualPPO's TESG executes the optimiser's plans (planned once per episode
+    at reset) for both agents; the stored actions are the plans'."""
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+
+    class Recording(T.TrajOptExpert):
+        def _reset(self, env_index, info):
+            super()._reset(env_index, info)
+            self.first.setdefault(env_index, self.plans[env_index].copy())  # the first episode's plan
+
+    venv = SpaceManipulatorVecEnv(2, episode_steps=SHORT)
+    expert = Recording(2, episode_steps=SHORT, goals=1)
+    expert.first = {}
+    model = DualPPO("DualAgentPolicy", venv, n_steps=SHORT, batch_size=2 * SHORT, n_epochs=1, expert=expert, k_g=4,
+                    guidance_p0=0.0, guidance_span=0.0, policy_kwargs=dict(net_arch=[16]), seed=0)  # p(k) = 0: the expert always
+    _, callback = model._setup_learn(2 * SHORT, callback=None)
+    assert model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=SHORT)
+    plans = np.stack([expert.first[0], expert.first[1]])  # (2 envs, SHORT steps, 9)
+    arm = model.rollout_buffer["manipulator"].actions  # (SHORT, 2 envs, 6)
+    np.testing.assert_allclose(arm, np.swapaxes(plans[:, :, :6], 0, 1) / model_limits()[0], atol=1e-6)
+    np.testing.assert_allclose(model.rollout_buffer["base"].actions, np.swapaxes(plans[:, :, 6:], 0, 1) / model_limits()[1], atol=1e-6)
+    assert all(s["planning_time"] > 0 for s in expert.status)
+
+
+def model_limits():
+    return model.JOINT_VELOCITY_LIMIT, model.BUS_TORQUE_LIMIT
