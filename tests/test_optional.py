@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-BLOCKED = ("ray", "optuna", "pandas", "matplotlib", "mpl_toolkits", "rl_zoo3")
+BLOCKED = ("ray", "optuna", "pandas", "matplotlib", "mpl_toolkits", "rl_zoo3", "casadi")
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2, episode_steps=10), 
 model.learn(40)
 res = evaluate_model(model, episodes=2, env_kwargs={"backend": "momentum", "episode_steps": 10})
 import sys
-assert not any(m.split(".")[0] in ("ray", "matplotlib", "rl_zoo3", "pandas", "optuna") for m in sys.modules)
+assert not any(m.split(".")[0] in ("ray", "matplotlib", "rl_zoo3", "pandas", "optuna", "casadi") for m in sys.modules)
 import importlib.util
 assert importlib.util.find_spec("ray") is None and importlib.util.find_spec("rl_zoo3") is None  # really absent
 print("ok", res["episodes"])
@@ -54,6 +54,7 @@ print("ok", res["episodes"])
 @pytest.mark.parametrize("code, extra", [
     ("from sb3_dacmp.experiments.runner import ray_session\nwith ray_session(num_cpus=1): pass", "experiments"),
     ("from sb3_dacmp.zoo import register\nregister()", "zoo"),
+    ("from sb3_dacmp.experts import TrajOptExpert\nTrajOptExpert(1)", "trajopt"),
 ])
 def test_a_command_that_needs_an_extra_names_it(code, extra, bare_site):
     proc = _run(code, bare_site)
