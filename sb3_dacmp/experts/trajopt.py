@@ -528,7 +528,7 @@ class TrajOptExpert(ExpertPolicy):
     :param n_envs: envs it plans for, one plan each
     :param replan_every: 0: the reset's plan executed open loop; k > 0: re-solved from the
         measured state every k steps over the remaining horizon, warm-started from the previous
-        plan's tail (receding horizon)
+        plan's tail, to the target as observed then (receding horizon)
     :param goals: IK goal configurations tried as warm starts at reset (nearest first); the first
         whose plan passes the model check is kept, else the one with the lowest objective
     :param margin: see :class:`TrajectoryOptimizer`
@@ -608,7 +608,10 @@ class TrajOptExpert(ExpertPolicy):
 
     def _replan(self, i: int, info: Mapping[str, Any], k: int) -> None:
         x0, com0 = state_from_info(info)
-        t_pos, t_rot = self.targets[i]
+        # the target as observed now (it may move: a spinning target, a fading observation error)
+        t_pos = np.asarray(info["observed_target_pos"], float)
+        t_rot = quat_to_matrix(np.asarray(info["observed_target_quat"], float))
+        self.targets[i] = (t_pos, t_rot)
         n = len(self.plans[i]) - k
         plan = self.optimizer.solve(x0, com0, t_pos, t_rot, n, warm_u=self.plans[i][k:])
         st = self.status[i]
