@@ -78,7 +78,7 @@ def row(name: str, recs: Sequence[Dict], seconds: float = float("nan")) -> Dict:
     classes = [failure_class(r) for r in recs]
     return {"name": name, "n": n, "ASR": k / n, "ci": (lo, hi), "SSR": np.mean([r["success"] and not r["collision"] for r in recs]), "collision": get("collision").mean(),
             "APE": get("ape").mean(), "AOE": get("aoe").mean(), "ABAE": get("abae").mean(), "seconds": seconds,
-            **{c: classes.count(c) / n for c in CLASSES}}
+            "planned": all("model_success" in r for r in recs), **{c: classes.count(c) / n for c in CLASSES}}
 
 
 def table(rows: Sequence[Dict]) -> str:
@@ -89,7 +89,8 @@ def table(rows: Sequence[Dict]) -> str:
         sec = "" if math.isnan(r["seconds"]) else f"{r['seconds']:.1f}"
         lines.append(f"| {r['name']} | {r['n']} | {r['ASR']:.3f} ({r['ci'][0]:.3f}–{r['ci'][1]:.3f}) | {r['SSR']:.3f} | "
                      f"{r['collision']:.3f} | {r['APE']:.4f} | {r['AOE']:.4f} | {r['ABAE']:.4f} | {sec} | "
-                     + " | ".join(f"{r[c]:.3f}" for c in CLASSES[1:]) + " |")
+                     + " | ".join("–" if c == "no feasible plan" and not r["planned"] else f"{r[c]:.3f}" for c in CLASSES[1:])
+                     + " |")
     return "\n".join(lines)
 
 

@@ -272,3 +272,20 @@ def test_seed_curves_plot_the_mean_and_sample_std_over_the_updates_every_seed_re
     with pytest.raises(SystemExit):
         plot_learning.main(["a", "--seeds", "cfg"])
     assert "at least 2 seeds" in capsys.readouterr().err
+
+
+def test_ceiling_table_compares_the_same_episodes_and_classifies_failures():
+    from benchmarks.ceiling import failure_class, subset, wilson
+
+    records = [{"i": i} for i in range(1000)]  # a 1000-episode run with 2 envs: env 0's 500, then env 1's
+    assert [r["i"] for r in subset(records, 200, 1000)] == list(range(100)) + list(range(500, 600))
+    assert [r["i"] for r in subset(records[:200], 200, 200)] == list(range(200))
+    base = {"success": 0.0, "collision": 0.0, "ape": 0.01, "aoe": 0.02, "abae": 0.02}
+    assert failure_class({**base, "success": 1.0}) == "success"
+    assert failure_class({**base, "abae": 0.08}) == "attitude alone"
+    assert failure_class({**base, "ape": 0.08, "abae": 0.08}) == "pose"
+    assert failure_class({**base, "collision": 1.0}) == "contact"
+    assert failure_class({**base, "model_success": False, "collision": 1.0}) == "no feasible plan"
+    assert failure_class(base) == "window"
+    lo, hi = wilson(200, 200)
+    assert 0.980 < lo < 0.982 and hi == pytest.approx(1.0)
