@@ -107,12 +107,14 @@ def test_every_argument_of_the_public_api_is_documented_one_per_param_line():
     from sb3_dacmp.dual_ppo import bf16_is_fast, resolve_train_precision
     from sb3_dacmp.evaluate import evaluate_model
     from sb3_dacmp.experts.trajopt import TrajectoryOptimizer, TrajOptExpert
+    from sb3_dacmp.pettingzoo import ParallelEnvAdapter
     from sb3_dacmp.reference import load_reference
     from sb3_dacmp.shield import ClearanceShield
 
     missing, crowded = [], []
     for obj in (DualPPO, DualAgentPolicy, SpaceManipulatorEnv, SpaceManipulatorVecEnv, ClearanceShield, evaluate_model,
-                load_reference, ObservationLayout, resolve_train_precision, bf16_is_fast, TrajOptExpert, TrajectoryOptimizer):
+                load_reference, ObservationLayout, resolve_train_precision, bf16_is_fast, TrajOptExpert, TrajectoryOptimizer,
+                ParallelEnvAdapter):
         func = obj.__init__ if inspect.isclass(obj) else obj
         doc = (obj.__doc__ or "") + ((func.__doc__ or "") if inspect.isclass(obj) else "")
         documented = set(re.findall(r"^\s*:param (\w+):", doc, flags=re.M))  # at the start of a line: Sphinx reads it

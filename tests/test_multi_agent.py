@@ -79,3 +79,72 @@ def test_the_env_must_pay_every_agent():
                     policy_kwargs={"net_arch": [8]})
     with pytest.raises(ValueError, match=r"each agent's reward in info\['rewards'\]"):
         model.learn(20)
+
+
+def _parallel_pendulums(fail_agent=None):
+    """The three pendulums as a PettingZoo ParallelEnv (pettingzoo: the test extra)."""
+    from pettingzoo import ParallelEnv
+
+    class Pendulums(ParallelEnv):
+        metadata = {"name": "pendulums_v0"}
+
+        def __init__(self):
+            self.possible_agents = list(AGENTS)
+            self.agents = list(AGENTS)
+            self.pendulums = {a: gym.make("Pendulum-v1") for a in AGENTS}
+            self.t = 0
+
+        def observation_space(self, agent):
+            return self.pendulums[agent].observation_space
+
+        def action_space(self, agent):
+            return self.pendulums[agent].action_space
+
+        def reset(self, seed=None, options=None):
+            self.agents, self.t = list(AGENTS), 0
+            obs = {a: self.pendulums[a].reset(seed=None if seed is None else seed + k)[0] for k, a in enumerate(AGENTS)}
+            return obs, {a: {} for a in AGENTS}
+
+        def step(self, actions):
+            self.t += 1
+            obs, rew, term, trunc = {}, {}, {}, {}
+            for a in self.agents:
+                obs[a], rew[a], term[a], trunc[a], _ = self.pendulums[a].step(actions[a])
+                term[a] = a == fail_agent and self.t == 3  # one agent leaves early: the adapter must refuse
+            if any(trunc.values()):
+                self.agents = []
+            return obs, rew, term, trunc, {a: {} for a in obs}
+
+    return Pendulums()
+
+
+def test_a_pettingzoo_parallel_env_trains_through_the_adapter():
+    from pettingzoo.test import parallel_api_test
+
+    from sb3_dacmp.pettingzoo import ParallelEnvAdapter
+
+    parallel_api_test(_parallel_pendulums(), num_cycles=20)  # PettingZoo's own check of the API
+    venv = DummyVecEnv([lambda: ParallelEnvAdapter(_parallel_pendulums()) for _ in range(2)])
+    model = DualPPO("DualAgentPolicy", venv, n_steps=100, batch_size=50, n_epochs=1, guidance="none", seed=0,
+                    policy_kwargs={"net_arch": [16]})
+    assert model.agents == AGENTS
+    model.learn(200)
+    rewards = {a: model.rollout_buffer[a].rewards for a in AGENTS}  # each agent paid its own pendulum's reward
+    assert not np.allclose(rewards["left"], rewards["right"])
+    obs, _ = ParallelEnvAdapter(_parallel_pendulums()).reset(seed=0)
+    assert set(obs) == set(AGENTS)
+
+
+def test_the_adapter_refuses_an_agent_leaving_early_and_a_partial_action():
+    from sb3_dacmp.pettingzoo import ParallelEnvAdapter
+
+    env = ParallelEnvAdapter(_parallel_pendulums(fail_agent="middle"))
+    env.reset(seed=0)
+    act = {a: env.action_space[a].sample() for a in AGENTS}
+    env.step(act), env.step(act)
+    with pytest.raises(ValueError, match=r"\['middle'\] left the episode"):
+        env.step(act)
+    with pytest.raises(ValueError, match="one entry per agent"):
+        env.step({"left": act["left"]})
+    with pytest.raises(ValueError, match="must be a PettingZoo ParallelEnv"):
+        ParallelEnvAdapter(object())
