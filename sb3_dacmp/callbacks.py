@@ -19,9 +19,9 @@ from typing import Any, Dict, List, Optional
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from .evaluate import evaluate_model
+from .evaluate import METRICS, evaluate_model
 
-KEYS = ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate")
+KEYS = tuple(METRICS)
 
 
 class PaperMetricsCallback(BaseCallback):

@@ -24,16 +24,11 @@ import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from envs.space_manipulator import SpaceManipulatorEnv, Scenario, aggregate_metrics
+from envs.space_manipulator.task import METRICS
 
-METRIC_ROWS = (
-    ("ASR", "ASR", ""),
-    ("safe success rate (SSR)", "SSR", ""),
-    ("APE", "APE", "m"),
-    ("AOE", "AOE", "rad"),
-    ("ABAE", "ABAE", "rad"),
-    ("collision rate", "collision_rate", ""),
-    ("mean first success step", "mean_first_success_step", "step"),
-)
+_LABELS = {"SSR": "safe success rate (SSR)", "collision_rate": "collision rate"}
+METRIC_ROWS = tuple((_LABELS.get(k, k), k, unit) for k, unit in METRICS.items()) + (
+    ("mean first success step", "mean_first_success_step", "step"),)
 
 
 def _make_env(env_kwargs: Dict[str, Any]):

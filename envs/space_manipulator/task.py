@@ -226,6 +226,12 @@ def episode_metrics(
     }
 
 
+#: The aggregate metrics every results table, curve and log reports (keys of ``aggregate_metrics``),
+#: in the paper's table order after the two success rates, with their units: the one place they are
+#: spelled out.
+METRICS: Dict[str, str] = {"ASR": "", "SSR": "", "ABAE": "rad", "APE": "m", "AOE": "rad", "collision_rate": ""}
+
+
 def aggregate_metrics(episodes: Sequence[Dict[str, float]]) -> Dict[str, float]:
     """Paper metrics over episodes (ASR, APE, AOE, ABAE) and the two a space engineer reads
     first: the safe success rate SSR (success without any contact with the spacecraft or the

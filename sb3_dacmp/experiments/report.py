@@ -11,6 +11,8 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from envs.space_manipulator.task import METRICS as TASK_METRICS
+
 from ..optional import require
 
 # The paper's Table 2 (ASR, ABAE, APE, AOE: mean +- std over its seeds), for the comparison column.
@@ -31,7 +33,7 @@ PAPER_ABLATIONS = {
     "linear blending": (0.4813, 0.0500, 0.0360, 0.0797),
 }
 PAPER = {**PAPER_TABLE2, **PAPER_ABLATIONS}
-METRICS = ("ASR", "SSR", "ABAE", "APE", "AOE", "collision_rate")
+METRICS = tuple(TASK_METRICS)
 CURVE_PANELS = (("ASR", ""), ("ABAE", "rad"), ("APE", "m"), ("AOE", "rad"))
 
 

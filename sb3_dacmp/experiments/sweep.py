@@ -19,6 +19,8 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from envs.space_manipulator.task import METRICS
+
 from ..evaluate import EXPERT_KINDS
 from ..optional import require
 from .runner import ray_session
@@ -100,7 +102,7 @@ def _sha256(path: Optional[str]) -> Optional[str]:
 
 
 def _report(label, scenario, values, extra, episodes, seed, backend, model, expert, results, sha=None) -> Dict[str, Any]:
-    rows = [{"value": v, **{k: r[k] for k in ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate")}} for v, r in zip(values, results)]
+    rows = [{"value": v, **{k: r[k] for k in METRICS}} for v, r in zip(values, results)]
     return {"label": label, "scenario": scenario, "extra": extra, "episodes": episodes, "seed": seed, "backend": backend,
             "model": model, "model_sha256": sha, "expert": expert, "points": rows}
 

@@ -29,10 +29,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.utils import configure_logger
 
+from envs.space_manipulator.task import METRICS
+
 from ..evaluate import EXPERT_KINDS, planner_kwargs
 from .config import algo_kwargs, algorithms, load_hyperparams, make_env
 
-CURVE_KEYS = ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate")
+CURVE_KEYS = tuple(METRICS)
 EXPERTS = tuple(EXPERT_KINDS)
 
 
