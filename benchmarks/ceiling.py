@@ -21,7 +21,8 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 
-from envs.space_manipulator.task import DEFAULT_REWARD as CFG
+from benchmarks.failures import THRESHOLDS
+from envs.space_manipulator.task import aggregate_metrics
 
 RESULTS = Path(__file__).resolve().parent / "results"
 # The 1000-episode PyBullet evaluations of the learned planner and the baselines (seed 0, 2 envs).
@@ -54,12 +55,8 @@ def failure_class(r: Dict) -> str:
         return "no feasible plan"
     if r["collision"]:
         return "contact"
-    pose_ok = r["ape"] <= CFG.eps_pos and r["aoe"] <= CFG.eps_ori
-    if pose_ok and r["abae"] > CFG.eps_att:
-        return "attitude alone"
-    if not pose_ok:
-        return "pose"
-    return "window"
+    over = {k for k, (field, eps) in THRESHOLDS.items() if r[field] > eps}  # final-window means above their thresholds
+    return "attitude alone" if over == {"att"} else "pose" if over else "window"
 
 
 def wilson(k: float, n: int, z: float = 1.96) -> tuple:
@@ -72,12 +69,10 @@ def wilson(k: float, n: int, z: float = 1.96) -> tuple:
 
 def row(name: str, recs: Sequence[Dict], seconds: float = float("nan")) -> Dict:
     n = len(recs)
-    get = lambda k: np.array([r[k] for r in recs], float)  # noqa: E731
-    k = get("success").sum()
-    lo, hi = wilson(k, n)
+    agg = aggregate_metrics(recs)
     classes = [failure_class(r) for r in recs]
-    return {"name": name, "n": n, "ASR": k / n, "ci": (lo, hi), "SSR": np.mean([r["success"] and not r["collision"] for r in recs]), "collision": get("collision").mean(),
-            "APE": get("ape").mean(), "AOE": get("aoe").mean(), "ABAE": get("abae").mean(), "seconds": seconds,
+    return {"name": name, "n": n, "ASR": agg["ASR"], "ci": wilson(agg["ASR"] * n, n), "SSR": agg["SSR"], "collision": agg["collision_rate"],
+            "APE": agg["APE"], "AOE": agg["AOE"], "ABAE": agg["ABAE"], "seconds": seconds,
             "planned": all("model_success" in r for r in recs), **{c: classes.count(c) / n for c in CLASSES}}
 
 

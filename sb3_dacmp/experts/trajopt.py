@@ -250,27 +250,19 @@ PRUNE_SAMPLES = 20000  # random joint configurations that decide which sphere pa
 PRUNE_DISTANCE = 0.05  # m: a pair is kept if some sample brings it this close
 
 
-def _clearance_terms(ca, m: "SymbolicModel", q, keep=None):
+def _clearance_terms(ca, m: "SymbolicModel", q) -> list:
     """Clearances (m, radii subtracted) of every arm sphere to every bus shape (smoothed box
-    distance), to the spheres of every non-adjacent link and to the UR5 base (links 2-6), as a
-    list; ``keep``: indices of the terms to return (default all)."""
+    distance), to the spheres of every non-adjacent link and to the UR5 base (links 2-6)."""
     c = m.spheres(q)
     body, rad = m.sphere_body, m.sphere_radius
     box_c, box_h = _boxes()
     fixed_c, fixed_r = _fixed_spheres()
-    terms = []
+    terms = [_box_distance(ca, c[a, :].T, bc, bh) - rad[a] for a in range(len(body)) for bc, bh in zip(box_c, box_h)]
     for a in range(len(body)):
-        for bc, bh in zip(box_c, box_h):
-            terms.append(lambda a=a, bc=bc, bh=bh: _box_distance(ca, c[a, :].T, bc, bh) - rad[a])
-    for a in range(len(body)):
-        for b in range(a + 1, len(body)):
-            if abs(body[a] - body[b]) >= 2:
-                terms.append(lambda a=a, b=b: ca.norm_2(c[a, :] - c[b, :]) - rad[a] - rad[b])
+        terms += [ca.norm_2(c[a, :] - c[b, :]) - rad[a] - rad[b] for b in range(a + 1, len(body)) if abs(body[a] - body[b]) >= 2]
         if body[a] >= 3:  # link 1 is the base's neighbour
-            for f in range(len(fixed_r)):
-                terms.append(lambda a=a, f=f: ca.norm_2(c[a, :].T - ca.DM(fixed_c[f])) - rad[a] - fixed_r[f])
-    idx = range(len(terms)) if keep is None else keep
-    return [terms[i]() for i in idx]
+            terms += [ca.norm_2(c[a, :].T - ca.DM(fixed_c[f])) - rad[a] - fixed_r[f] for f in range(len(fixed_r))]
+    return terms
 
 
 def _clearance_function(ca, m: "SymbolicModel"):
@@ -278,12 +270,13 @@ def _clearance_function(ca, m: "SymbolicModel"):
     bring within ``PRUNE_DISTANCE`` (the others cannot matter; the plan's exact capsule check,
     ``check_plan``, would report a contact they missed)."""
     q = ca.SX.sym("q", 6)
-    full = ca.Function("clear_all", [q], [ca.vertcat(*_clearance_terms(ca, m, q))])
+    terms = _clearance_terms(ca, m, q)
+    full = ca.Function("clear_all", [q], [ca.vertcat(*terms)])
     rng = np.random.default_rng(0)
     samples = rng.uniform(-1, 1, (PRUNE_SAMPLES, 6)) * np.asarray(model.JOINT_LIMITS)
     values = np.asarray(full.map(PRUNE_SAMPLES)(samples.T))  # (terms, samples)
     keep = np.flatnonzero(values.min(1) < PRUNE_DISTANCE).tolist()
-    return ca.Function("clear", [q], [ca.vertcat(*_clearance_terms(ca, m, q, keep))])
+    return ca.Function("clear", [q], [ca.vertcat(*[terms[i] for i in keep])])
 
 
 # ============================================================================================
@@ -329,8 +322,6 @@ class TrajectoryOptimizer:
         if not isinstance(midpoints, (bool, np.bool_)):
             raise ValueError(f"midpoints must be True or False, got {midpoints!r}")
         self.midpoints = bool(midpoints)
-        self.ipopt_options = {}
-        self.function_options = {}
         if not 0 < margin <= 1:
             raise ValueError(f"margin must be in (0, 1], got {margin!r}")
         if not 0 <= clearance < 0.2:
@@ -343,8 +334,7 @@ class TrajectoryOptimizer:
 
     # ---------------------------------------------------------------------------------------
     def _build(self, n: int):
-        key = (n, self.margin, self.clearance, self.max_iter, self.hold, self.mass_scale, self.cfg, self.midpoints,
-               tuple(sorted(self.ipopt_options.items())))
+        key = (n, self.margin, self.clearance, self.max_iter, self.hold, self.mass_scale, self.cfg, self.midpoints)
         if key in _SOLVERS:
             return _SOLVERS[key]
         ca = _casadi()
@@ -356,7 +346,7 @@ class TrajectoryOptimizer:
         P = ca.SX.sym("P", NX + 3 + 3 + 9)  # x0, com0, target position, target rotation (column-major)
         x0, com0, t_pos = P[:NX], P[NX:NX + 3], P[NX + 3:NX + 6]
         t_rot = ca.reshape(P[NX + 6:], 3, 3)
-        g, lbg, ubg, kinds = [X[:, 0] - x0], [0.0] * NX, [0.0] * NX, []
+        g, lbg, ubg = [X[:, 0] - x0], [0.0] * NX, [0.0] * NX
         for k in range(n):
             g.append(X[:, k + 1] - m.step(X[:, k], U[:, k]))
         lbg += [0.0] * (NX * n)
@@ -385,21 +375,18 @@ class TrajectoryOptimizer:
         qs = [X[:6, k] for k in range(1, n + 1)]
         if self.midpoints:
             qs += [X[:6, k] + 0.5 * CONTROL_DT * U[:6, k] for k in range(n)]
-        for qk in qs:
-            c = clear_fn(qk)
-            g.append(c)
-            kinds += [None] * c.shape[0]
-        n_clear = len(kinds)
+        g += [clear_fn(qk) for qk in qs]
+        n_clear = clear_fn.size1_out(0) * len(qs)
         lbg += [0.0] * n_clear  # set per solve
         ubg += [ca.inf] * n_clear
         w = ca.veccat(X, U, S)
         nlp = {"x": w, "p": P, "f": obj, "g": ca.vertcat(*g)}
-        opts = {**self.ipopt_options, **self.function_options, "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": self.max_iter,
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": self.max_iter,
                 # loose: a plan is judged by its model check, not by IPOPT's optimality measure
                 "ipopt.tol": 1e-4, "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": 3, "ipopt.mu_strategy": "adaptive",
                 "ipopt.sb": "yes"}
         solver = ca.nlpsol("trajopt", "ipopt", nlp, opts)
-        built = {"solver": solver, "lbg": np.array(lbg), "ubg": np.array(ubg), "n_clear": n_clear, "n": n, "nw": nw,
+        built = {"solver": solver, "lbg": np.array(lbg), "ubg": np.array(ubg), "n_clear": n_clear, "nw": nw,
                  "clear_fn": clear_fn, "n_pairs_per_q": n_clear // len(qs)}
         _SOLVERS[key] = built
         return built
@@ -538,7 +525,7 @@ class TrajOptExpert(ExpertPolicy):
     """
 
     agents = ("manipulator", "base")
-    state_attrs = ("plans", "steps", "targets")
+    state_attrs = ("plans", "steps")
 
     def __init__(self, n_envs: int = 1, replan_every: int = 0, goals: int = 2, margin: float = 0.5, clearance: float = 0.02,
                  max_iter: int = 300, episode_steps: int = EPISODE_STEPS):
@@ -556,7 +543,6 @@ class TrajOptExpert(ExpertPolicy):
         self._rrt = RRTStarArmExpert(1, checker="geometry")
         self.plans: List[Optional[np.ndarray]] = [None] * self.n_envs
         self.steps = [0] * self.n_envs
-        self.targets: List[Optional[Tuple[np.ndarray, np.ndarray]]] = [None] * self.n_envs
 
     def _warm_starts(self, info: Mapping[str, Any], q0: np.ndarray) -> List[np.ndarray]:
         from .rrt import time_parameterise
@@ -572,7 +558,6 @@ class TrajOptExpert(ExpertPolicy):
         x0, com0 = state_from_info(info)
         t_pos = np.asarray(info["observed_target_pos"], float)
         t_rot = quat_to_matrix(np.asarray(info["observed_target_quat"], float))
-        self.targets[env_index] = (t_pos, t_rot)
         n = self.episode_steps
         best, tried, seconds = None, 0, 0.0
         for ref in self._warm_starts(info, x0[:6]):
@@ -580,8 +565,7 @@ class TrajOptExpert(ExpertPolicy):
             plan.check = check_plan(x0, com0, plan.controls, t_pos, t_rot)
             tried += 1
             seconds += plan.seconds
-            if best is None or plan.model_success and not best.model_success or (
-                    plan.model_success == best.model_success and plan.objective < best.objective):
+            if best is None or plan.model_success or plan.objective < best.objective:  # none succeeded before
                 best = plan
             if plan.model_success:
                 break
@@ -611,7 +595,6 @@ class TrajOptExpert(ExpertPolicy):
         # the target as observed now (it may move: a spinning target, a fading observation error)
         t_pos = np.asarray(info["observed_target_pos"], float)
         t_rot = quat_to_matrix(np.asarray(info["observed_target_quat"], float))
-        self.targets[i] = (t_pos, t_rot)
         n = len(self.plans[i]) - k
         plan = self.optimizer.solve(x0, com0, t_pos, t_rot, n, warm_u=self.plans[i][k:])
         st = self.status[i]
