@@ -1,11 +1,10 @@
 """``PaperMetricsCallback``: periodic evaluation with the paper's metrics, logged to TensorBoard.
 
-SB3's ``EvalCallback`` reports the mean reward and ``is_success``; this callback evaluates the
-deterministic policy every ``eval_every`` updates over ``episodes`` fresh episodes (a batched
-momentum env of its own, fixed seed, so the points of one run are comparable) and records
-``eval/ASR``, ``eval/SSR`` (safe success: no contact), ``eval/APE``, ``eval/AOE``, ``eval/ABAE``
-and ``eval/collision_rate``. Usable from
-rl-zoo3 configs::
+The algorithm's :class:`sb3_dacmp.dual_ppo.callbacks.PeriodicEvalCallback` with the task's
+evaluation: the deterministic policy every ``eval_every`` updates over ``episodes`` fresh episodes
+(a batched momentum env of its own, fixed seed, so the points of one run are comparable),
+recording ``eval/ASR``, ``eval/SSR`` (safe success: no contact), ``eval/ABAE``, ``eval/APE``,
+``eval/AOE`` and ``eval/collision_rate``. Usable from rl-zoo3 configs::
 
     callback:
       - sb3_dacmp.callbacks.PaperMetricsCallback:
@@ -15,60 +14,47 @@ rl-zoo3 configs::
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, Optional
 
-from stable_baselines3.common.callbacks import BaseCallback
-
+from .dual_ppo.callbacks import PeriodicEvalCallback
 from .evaluate import METRICS, evaluate_model
 
 KEYS = tuple(METRICS)
+CURVE_SEED = 777  # the periodic evaluations' seed (every training command's curve uses it)
+CURVE_EPISODES = 256
 
 
-class PaperMetricsCallback(BaseCallback):
-    """:param eval_every: evaluate after every this many updates; :param episodes: episodes per
-    evaluation; :param seed: seed of the evaluation envs; :param env_kwargs: their keywords
-    (default: the momentum backend); :param best_model_path: save the model with the best ASR here"""
+def curve_evaluation(model, episodes: int = CURVE_EPISODES, seed: int = CURVE_SEED,
+                     env_kwargs: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    """One periodic evaluation: ``evaluate_model`` over ``episodes`` episodes of the momentum backend
+    (batched, up to 64 envs) unless ``env_kwargs`` says otherwise; the full result dict."""
+    env_kwargs = dict(env_kwargs or {"backend": "momentum"})
+    n_envs = min(64, episodes) if env_kwargs.get("backend") == "momentum" else 1
+    return evaluate_model(model, episodes, seed=seed, n_envs=n_envs, env_kwargs=env_kwargs)
 
-    def __init__(self, eval_every: int = 5, episodes: int = 256, seed: int = 777,
+
+class PaperMetricsCallback(PeriodicEvalCallback):
+    """The paper's metrics every ``eval_every`` updates.
+
+    :param eval_every: evaluate after every this many updates
+    :param episodes: episodes per evaluation
+    :param seed: seed of the evaluation envs
+    :param env_kwargs: their keywords (default: the momentum backend)
+    :param best_model_path: save the model with the best ASR here
+    """
+
+    def __init__(self, eval_every: int = 5, episodes: int = CURVE_EPISODES, seed: int = CURVE_SEED,
                  env_kwargs: Optional[Dict[str, Any]] = None, best_model_path: Optional[str] = None, verbose: int = 0):
-        super().__init__(verbose)
-        for name, v in (("eval_every", eval_every), ("episodes", episodes)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        self.eval_every, self.episodes, self.seed = eval_every, episodes, seed
+        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+            raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+        self.episodes, self.seed = episodes, seed
         self.env_kwargs = dict(env_kwargs or {"backend": "momentum"})
-        self.best_model_path = best_model_path
-        self.best_asr = -1.0
-        self.history: List[Dict[str, float]] = []
-        self._last = 0
+        super().__init__(self._evaluate, eval_every=eval_every, best_model_path=best_model_path, best_key="ASR", verbose=verbose)
 
-    def _init_callback(self) -> None:
-        if not hasattr(self.model, "n_updates_done"):  # it counts updates; others would never evaluate
-            raise ValueError(f"PaperMetricsCallback evaluates every eval_every DualPPO updates; {type(self.model).__name__} "
-                             "has no updates to count: evaluate it with sb3_dacmp.evaluate or the experiment runner's curve")
+    def _evaluate(self, model) -> Dict[str, float]:
+        res = curve_evaluation(model, self.episodes, self.seed, self.env_kwargs)
+        return {key: res[key] for key in KEYS}
 
-    def _on_step(self) -> bool:
-        return True
-
-    def _on_rollout_start(self) -> None:  # the previous update has just finished
-        self._maybe_evaluate()
-
-    def _on_training_end(self) -> None:
-        self._maybe_evaluate()
-
-    def _maybe_evaluate(self) -> None:
-        k = getattr(self.model, "n_updates_done", 0)
-        if k == self._last or k % self.eval_every:
-            return
-        self._last = k
-        n_envs = min(64, self.episodes) if self.env_kwargs.get("backend") == "momentum" else 1
-        res = evaluate_model(self.model, self.episodes, seed=self.seed, n_envs=n_envs, env_kwargs=self.env_kwargs)
-        row = {"update": k, "timesteps": self.model.num_timesteps, **{key: res[key] for key in KEYS}}
-        self.history.append(row)
-        for key in KEYS:
-            self.logger.record(f"eval/{key}", res[key])
-        if self.verbose:
-            print(f"eval after update {k}: " + ", ".join(f"{key} {res[key]:.4f}" for key in KEYS))
-        if self.best_model_path is not None and res["ASR"] > self.best_asr:
-            self.best_asr = res["ASR"]
-            self.model.save(self.best_model_path)
+    @property
+    def best_asr(self) -> float:
+        return self.best_value

@@ -12,7 +12,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_dacmp import DualAgentPolicy, DualPPO
 from sb3_dacmp.experts import ExpertPolicy
-from sb3_dacmp.guidance import Guidance, GuidanceSchedule
+from sb3_dacmp.dual_ppo.guidance import Guidance, GuidanceSchedule
 
 FAST_EXPERT = {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}}
 TINY = dict(net_arch=[16, 16])
@@ -507,7 +507,7 @@ def test_reward_scaling_divides_each_agents_rewards_by_its_running_return_std():
 
 
 def test_reward_scaling_applies_the_rollouts_scale_to_relabelled_episodes():
-    from sb3_dacmp.buffers import hindsight_samples
+    from sb3_dacmp.dual_ppo.buffers import hindsight_samples
 
     model = make_model(n_envs=2, guidance="none")
     rng = np.random.default_rng(0)
@@ -570,7 +570,7 @@ def test_squash_mean_keeps_the_mean_inside_uneven_bounds_by_the_tanh_formula():
 def test_squash_mean_survives_save_and_load_and_trains(tmp_path):
     model = make_model(policy_kwargs=dict(net_arch=[16, 16], squash_mean=True))
     model.learn(80)
-    from sb3_dacmp.policies import SquashedMean
+    from sb3_dacmp.dual_ppo.policies import SquashedMean
     assert all(isinstance(p.action_net, SquashedMean) for p in model.policy.policies.values())
     obs = model.env.reset()
     before, _ = model.predict(obs, deterministic=True)
@@ -645,7 +645,7 @@ def test_deterministic_fast_path_returns_exactly_sb3s_distribution_mode(squash, 
 def test_normalizer_statistics_cache_follows_every_change_of_the_buffers():
     """The normaliser caches mean and sqrt(var + eps) per dtype; after an update, a load, an in-place
     edit or a replaced buffer its output must still be the formula on the current statistics."""
-    from sb3_dacmp.policies import RunningNormalizer
+    from sb3_dacmp.dual_ppo.policies import RunningNormalizer
 
     rng = np.random.default_rng(0)
     norm = RunningNormalizer(3)

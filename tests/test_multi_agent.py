@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_dacmp import DualPPO
@@ -64,9 +65,41 @@ def test_three_agents_each_with_its_own_networks_optimiser_normaliser_and_reward
             np.testing.assert_allclose(x[a], y[a], atol=1e-6)
 
 
-def test_an_agent_without_a_chosen_network_gets_a_default_with_a_warning():
-    with pytest.warns(UserWarning, match="gets hidden layers"):
-        make(policy_kwargs={})
+def _hidden(model, agent):
+    return [m.out_features for m in model.policy.policies[agent].mlp_extractor.policy_net if isinstance(m, th.nn.Linear)]
+
+
+def test_sizes_come_from_the_env_ids_registry_and_are_saved_with_the_model(tmp_path, monkeypatch):
+    from sb3_dacmp.experts import registry
+
+    monkeypatch.setattr(registry, "_NET_ARCH", dict(registry._NET_ARCH))
+    unregistered = make(policy_kwargs={})  # no id: SB3's default for every agent
+    assert [_hidden(unregistered, a) for a in AGENTS] == [[64, 64]] * 3
+    registry.register_default_net_arch("ThreePendulums-v0", {"left": [12], "right": [5, 7]})
+    class Registered(ThreePendulums):
+        env_id = "ThreePendulums-v0"  # env_id_of reads the envs' spec id, or this attribute
+
+    venv = DummyVecEnv([Registered for _ in range(2)])
+    model = DualPPO("DualAgentPolicy", venv, n_steps=20, batch_size=10, guidance="none", seed=0,
+                    policy_kwargs={"agent_kwargs": {"right": {"net_arch": [9]}}})
+    assert [_hidden(model, a) for a in AGENTS] == [[12], [64, 64], [9]]  # the user's own size wins
+    model.save(tmp_path / "m.zip")
+    registry.register_default_net_arch("ThreePendulums-v0", {"left": [3]})  # a later registry change ...
+    loaded = DualPPO.load(tmp_path / "m.zip", env=venv)
+    assert [_hidden(loaded, a) for a in AGENTS] == [[12], [64, 64], [9]]  # ... does not change a saved model
+    assert loaded.policy_kwargs["agent_kwargs"]["left"]["net_arch"] == [12]
+    with pytest.raises(ValueError, match="net_arch must map agent names"):
+        registry.register_default_net_arch("ThreePendulums-v0", {"left": [0]})
+
+
+def test_a_model_saved_without_sizes_loads_with_the_sizes_its_parameters_have(tmp_path):
+    """Models saved before DualPPO wrote the sizes into policy_kwargs (the shipped reference, the
+    committed checkpoints) hold them only in their parameters."""
+    from sb3_dacmp.reference import reference_model_path
+
+    model = DualPPO.load(reference_model_path())
+    assert _hidden(model, "manipulator") == [256, 256, 128] and _hidden(model, "base") == [32, 128, 32]
+    assert model.policy_kwargs["agent_kwargs"]["manipulator"]["net_arch"] == [256, 256, 128]
 
 
 def test_the_env_must_pay_every_agent():
@@ -148,3 +181,104 @@ def test_the_adapter_refuses_an_agent_leaving_early_and_a_partial_action():
         env.step({"left": act["left"]})
     with pytest.raises(ValueError, match="must be a PettingZoo ParallelEnv"):
         ParallelEnvAdapter(object())
+
+
+class ConstantFilter:
+    """An action filter for the pendulums' middle agent: replaces its action by a constant."""
+
+    agent, state_key = "middle", "tick"
+
+    def __init__(self, value: float = 0.25):
+        self.value = value
+
+    def __call__(self, state, actions):
+        assert state.shape == (len(actions), 1)  # the info entry it named, one row per env
+        return np.full_like(actions, self.value), np.ones(len(actions), dtype=bool)
+
+
+def test_the_env_ids_action_filter_filters_its_agent_and_is_saved(tmp_path, monkeypatch):
+    """shield=True builds the filter registered for the env's id; the algorithm reads its agent and
+    its info entry from the filter, never a name of its own."""
+    from sb3_dacmp.experts import registry
+
+    monkeypatch.setattr(registry, "_ACTION_FILTERS", dict(registry._ACTION_FILTERS))
+
+    class Ticking(ThreePendulums):
+        env_id = "TickingPendulums-v0"
+
+        def reset(self, seed=None, options=None):
+            obs, _ = super().reset(seed, options)
+            return obs, {"tick": [0.0]}
+
+        def step(self, action):
+            obs, r, term, trunc, info = super().step(action)
+            return obs, r, term, trunc, {**info, "tick": [1.0]}
+
+    venv = DummyVecEnv([Ticking for _ in range(2)])
+    with pytest.raises(ValueError, match="none is registered for 'TickingPendulums-v0'"):
+        DualPPO("DualAgentPolicy", venv, n_steps=20, batch_size=10, guidance="none", shield=True)
+    registry.register_default_action_filter("TickingPendulums-v0", {"class": "tests.test_multi_agent.ConstantFilter",
+                                                                    "kwargs": {"value": 0.5}})
+    model = DualPPO("DualAgentPolicy", venv, n_steps=20, batch_size=10, n_epochs=1, guidance="none", seed=0, shield={"value": 0.75},
+                    policy_kwargs={"net_arch": [8]})
+    assert isinstance(model.shield, ConstantFilter) and model.shield.value == 0.75  # the registered class, these keywords
+    model.learn(40)
+    assert model.rollout_stats["shield_fraction"] == 1.0
+    np.testing.assert_array_equal(model.rollout_buffer["middle"].actions, 0.75)  # the filtered action is stored
+    assert not np.all(model.rollout_buffer["left"].actions == 0.75)  # the other agents are not filtered
+    model.save(tmp_path / "f.zip")
+    assert DualPPO.load(tmp_path / "f.zip").shield.value == 0.75
+    with pytest.raises(ValueError, match="shield must be None, True"):
+        DualPPO("DualAgentPolicy", venv, n_steps=20, batch_size=10, guidance="none", shield=3)
+
+
+def test_the_algorithm_imports_no_environment():
+    """DualPPO, its policies, buffers, guidance and callbacks import nothing from ``envs``: a run on
+    a non-spacecraft env leaves ``envs`` unimported."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from sb3_dacmp import DualPPO\n"
+            "import sb3_dacmp.dual_ppo.callbacks, sb3_dacmp.dual_ppo.buffers, sb3_dacmp.dual_ppo.guidance\n"
+            "from stable_baselines3.common.vec_env import DummyVecEnv\n"
+            "from tests.test_multi_agent import ThreePendulums\n"
+            "m = DualPPO('DualAgentPolicy', DummyVecEnv([ThreePendulums]), n_steps=20, batch_size=10, n_epochs=1, guidance='none',"
+            " policy_kwargs={'net_arch': [8]}).learn(40)\n"
+            "print(sorted(n for n in sys.modules if n == 'envs' or n.startswith('envs.')))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout + out.stderr
+
+
+def test_rollout_statistics_are_the_envs_episode_metrics():
+    """An env that reports ``info["episode_metrics"]`` at an episode's end gets their means as
+    ``rollout_stats`` (no aggregate of its own), named by the env, not by the algorithm."""
+
+    class Scored(ThreePendulums):
+        def reset(self, seed=None, options=None):
+            self.t = 0
+            return super().reset(seed, options)
+
+        def step(self, action):
+            obs, r, term, trunc, info = super().step(action)
+            self.t += 1
+            trunc = self.t == 10
+            if trunc:
+                info["episode_metrics"] = {"upright": float(self.pendulums["left"].unwrapped.state[0] ** 2), "steps": 10.0}
+            return obs, r, term, trunc, info
+
+    venv = DummyVecEnv([Scored for _ in range(2)])
+    model = DualPPO("DualAgentPolicy", venv, n_steps=20, batch_size=10, n_epochs=1, guidance="none", seed=0,
+                    policy_kwargs={"net_arch": [8]})
+    seen = []
+
+    class Record(BaseCallback):
+        def _on_step(self):
+            seen.extend(i["episode_metrics"]["upright"] for i in self.locals["infos"] if "episode_metrics" in i)
+            return True
+
+    model.learn(20, callback=Record())
+    assert model.rollout_stats["episodes"] == 4 and len(seen) == 4
+    assert model.rollout_stats["steps"] == 10.0
+    assert model.rollout_stats["upright"] == pytest.approx(np.mean(seen))
+    assert "ASR" not in model.rollout_stats

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
@@ -29,16 +30,16 @@ def test_norm_obs_with_relabelling_is_refused_unless_relabelling_is_off():
     assert DualPPO("DualAgentPolicy", venv(), guidance="none", her_updates=0, **SMALL).relabeller is not None
 
 
-def test_agent_outside_the_paper_warns_with_the_network_it_gets():
-    obs = spaces.Dict({"gripper": spaces.Box(-1, 1, (4,)), "base": spaces.Box(-1, 1, (3,))})
-    act = spaces.Dict({"gripper": spaces.Box(-1, 1, (2,)), "base": spaces.Box(-1, 1, (3,))})
-    with pytest.warns(UserWarning, match=r"'gripper' is not one of the paper's .* \[64, 64\]"):
-        DualAgentPolicy(obs, act, lambda _: 1e-3)
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # a chosen network: no warning
-        DualAgentPolicy(obs, act, lambda _: 1e-3, agent_kwargs={"gripper": {"net_arch": [8]}})
+def test_the_policy_knows_no_agent_by_name_and_dualppo_gives_the_envs_sizes():
+    """DualAgentPolicy alone gives every agent without a size SB3's (64, 64), the spacecraft's
+    "manipulator" too; DualPPO on the spacecraft's env writes the sizes registered for its id."""
+    obs = spaces.Dict({"manipulator": spaces.Box(-1, 1, (4,)), "base": spaces.Box(-1, 1, (3,))})
+    act = spaces.Dict({"manipulator": spaces.Box(-1, 1, (2,)), "base": spaces.Box(-1, 1, (3,))})
+    hidden = lambda pol, a: [m.out_features for m in pol.policies[a].mlp_extractor.policy_net if isinstance(m, th.nn.Linear)]  # noqa: E731
+    policy = DualAgentPolicy(obs, act, lambda _: 1e-3, agent_kwargs={"base": {"net_arch": [8]}})
+    assert hidden(policy, "manipulator") == [64, 64] and hidden(policy, "base") == [8]
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=16, guidance="none")
+    assert hidden(model.policy, "manipulator") == [256, 256, 128] and hidden(model.policy, "base") == [32, 128, 32]
 
 
 class Plus(ExpertPolicy):

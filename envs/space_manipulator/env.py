@@ -161,6 +161,12 @@ class SpaceManipulatorEnv(gym.Env):
     def episode_steps(self) -> int:
         return self.core.episode_steps
 
+    @staticmethod
+    def aggregate_metrics(episodes):
+        """The paper's metrics over episodes' ``info["episode_metrics"]`` records
+        (``task.aggregate_metrics``): what DualPPO reports as its rollouts' ``rollout/<metric>``."""
+        return task.aggregate_metrics(episodes)
+
     @property
     def relabeller(self):
         """Hindsight relabeller for this env's manipulator episodes (``relabel.HindsightRelabeller``)."""

@@ -23,6 +23,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from . import task
 from .core import ACTION_DIMS, AGENTS, SpaceManipulatorCore
 from .env import check_scenario_kwargs, make_backend, make_spaces
 from .robot import DEFAULT_PHYSICS_DT
@@ -217,6 +218,12 @@ class SpaceManipulatorVecEnv(VecEnv):
 
     def get_images(self) -> Sequence[Optional[np.ndarray]]:
         return [None] * self.num_envs
+
+    @staticmethod
+    def aggregate_metrics(episodes):
+        """The paper's metrics over episodes' ``info["episode_metrics"]`` records
+        (``task.aggregate_metrics``): what DualPPO reports as its rollouts' ``rollout/<metric>``."""
+        return task.aggregate_metrics(episodes)
 
     @property
     def relabeller(self):

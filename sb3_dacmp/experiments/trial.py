@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional
 
-import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.utils import configure_logger
@@ -157,8 +156,9 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
             agg = aggregate_metrics(metrics.episodes)
             row.update({k: agg[k] for k in CURVE_KEYS})
         if curve_every and (done_updates % curve_every == 0 or done_updates == updates):
-            n = min(64, curve_episodes)
-            ev = evaluate_model(model, curve_episodes, seed=777, n_envs=n, env_kwargs={**hp.get("env_kwargs", {}), "backend": "momentum"})
+            from ..callbacks import curve_evaluation
+
+            ev = curve_evaluation(model, curve_episodes, env_kwargs={**hp.get("env_kwargs", {}), "backend": "momentum"})
             row.update({f"eval_{k}": ev[k] for k in CURVE_KEYS})
         rows.append(row)
         model.save(out / "checkpoint.tmp.zip")

@@ -18,6 +18,8 @@ overrides per agent.
 from __future__ import annotations
 
 import contextlib
+import copy
+import importlib
 import inspect
 import json
 import logging
@@ -35,12 +37,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.type_aliases import GymEnv, RolloutBufferSamples, Schedule
-from stable_baselines3.common.utils import FloatSchedule, explained_variance, safe_mean
+from stable_baselines3.common.utils import FloatSchedule, explained_variance
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, is_vecenv_wrapped, unwrap_vec_normalize
 from torch.nn import functional as F
 
 from .buffers import HindsightRecorder, hindsight_samples
-from .experts.base import ExpertPolicy, make_expert
+from ..experts.base import ExpertPolicy, make_expert
 from .guidance import MODES as GUIDANCE_MODES
 from .guidance import Guidance, GuidanceSchedule
 from .policies import DualAgentPolicy
@@ -101,22 +103,61 @@ def resolve_train_precision(train_precision: str, device: Union[th.device, str])
     return train_precision
 
 
-METRIC_KEYS = (("ASR", "success"), ("APE", "ape"), ("AOE", "aoe"), ("ABAE", "abae"))
+def mean_episode_fields(episodes: Sequence[Dict[str, float]]) -> Dict[str, float]:
+    """The mean over episodes of every number the env reports in ``info["episode_metrics"]``,
+    under the field's own name: the rollout statistics of an env without ``aggregate_metrics``."""
+    fields = [k for k in episodes[0] if all(isinstance(e.get(k), (int, float, np.number)) and not isinstance(e.get(k), bool)
+                                            for e in episodes)]
+    out = {}
+    for key in fields:
+        values = np.array([e[key] for e in episodes], dtype=float)
+        out[key] = float(np.nanmean(values)) if np.any(~np.isnan(values)) else float("nan")
+    return out
 
 
-def _make_shield(shield):
-    """None, or the ClearanceShield that ``shield`` (True, a dict of its keywords, or one) names."""
+def _import_path(path: str, what: str):
+    module, _, name = path.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError) as e:
+        raise ValueError(f"{what} class {path!r} cannot be imported: {e}") from None
+
+
+def _is_action_filter(obj) -> bool:
+    """An action filter: says which agent it filters (``agent``), at which info entry it reads the
+    state (``state_key``), and maps ``(state, actions)`` to ``(safe_actions, acted)``."""
+    return callable(obj) and isinstance(getattr(obj, "agent", None), str) and isinstance(getattr(obj, "state_key", None), str)
+
+
+def _make_shield(shield, env=None):
+    """None, or the action filter that ``shield`` names: True (the one registered for the env's id,
+    :func:`sb3_dacmp.experts.registry.default_action_filter`), a config ``{"class": path, "kwargs":
+    {...}}``, a dict of keywords for the registered one, or a filter object (:func:`_is_action_filter`)."""
     if shield is None or shield is False:
         return None
-    from .shield import ClearanceShield
-
-    if shield is True:
-        return ClearanceShield()
-    if isinstance(shield, dict):
-        return ClearanceShield(**shield)
-    if isinstance(shield, ClearanceShield):
+    if _is_action_filter(shield):
         return shield
-    raise ValueError(f"shield must be None, True, a dict of ClearanceShield keywords or a ClearanceShield, got {shield!r}")
+    if shield is True or (isinstance(shield, dict) and "class" not in shield):
+        from ..experts.registry import default_action_filter, env_id_of
+
+        env_id = None if env is None else env_id_of(env)
+        config = default_action_filter(env_id)
+        if config is None:
+            raise ValueError(f"shield={shield!r} builds the action filter registered for the env's id, and none is registered "
+                             f"for {env_id!r} (sb3_dacmp.experts.registry.register_default_action_filter): pass a filter "
+                             "object or {'class': 'module.Class', 'kwargs': {...}}")
+        if isinstance(shield, dict):
+            config["kwargs"].update(shield)
+        shield = config
+    if isinstance(shield, dict):
+        if not isinstance(shield.get("class"), str) or not set(shield) <= {"class", "kwargs"}:
+            raise ValueError(f"shield config must be {{'class': 'module.Class', 'kwargs': {{...}}}}, got {shield!r}")
+        built = _import_path(shield["class"], "shield")(**dict(shield.get("kwargs", {})))
+        if not _is_action_filter(built):
+            raise ValueError(f"shield class {shield['class']!r} does not make an action filter (agent, state_key, __call__)")
+        return built
+    raise ValueError("shield must be None, True, a dict of the registered filter's keywords, {'class': ..., 'kwargs': ...} "
+                     f"or an action filter object (agent, state_key, __call__), got {shield!r}")
 
 
 def _check_sigma_schedule(schedule) -> Optional[Dict[str, Any]]:
@@ -154,6 +195,40 @@ def _saved_keys(path) -> set:
         name += ".zip"
     with zipfile.ZipFile(name) as z:
         return set(json.loads(z.read("data")))
+
+
+def _saved_net_arch(path) -> Dict[str, Any]:
+    """Each agent's hidden layers as a saved model's parameters hold them (``{agent: [..]}``, or
+    ``{agent: {"pi": [..], "vf": [..]}}`` where they differ): what a model saved before DualPPO
+    wrote the sizes into ``policy_kwargs`` was built with."""
+    if hasattr(path, "read"):
+        pos = path.tell()
+        try:
+            with zipfile.ZipFile(path) as z:
+                raw = z.read("policy.pth")
+        finally:
+            path.seek(pos)
+    else:
+        name = os.fspath(path)
+        if not os.path.exists(name) and os.path.exists(name + ".zip"):
+            name += ".zip"
+        with zipfile.ZipFile(name) as z:
+            if "policy.pth" not in z.namelist():
+                return {}
+            raw = z.read("policy.pth")
+    import io
+
+    state = th.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    layers: Dict[str, Dict[str, Dict[int, int]]] = {}
+    for key, value in state.items():
+        parts = key.split(".")  # policies.<agent>.mlp_extractor.<policy_net|value_net>.<i>.weight
+        if len(parts) == 6 and parts[0] == "policies" and parts[2] == "mlp_extractor" and parts[5] == "weight":
+            layers.setdefault(parts[1], {}).setdefault(parts[3], {})[int(parts[4])] = int(value.shape[0])
+    out: Dict[str, Any] = {}
+    for agent, nets in layers.items():
+        pi, vf = ([n for _, n in sorted(nets.get(k, {}).items())] for k in ("policy_net", "value_net"))
+        out[agent] = pi if pi == vf else {"pi": pi, "vf": vf}
+    return out
 
 
 class DualPPO(OnPolicyAlgorithm):
@@ -209,9 +284,12 @@ class DualPPO(OnPolicyAlgorithm):
     :param grad_clip: ``"joint"`` (SB3: one norm clip of ``max_grad_norm`` over actor and critic
         together) or ``"separate"`` (the actor's and the critic's gradients clipped each on its own,
         so the critic's larger gradient does not shrink the actor's step)
-    :param shield: None (default, the paper), True, ``{"stop_distance": ..., "watch_distance": ...}``
-        or a :class:`sb3_dacmp.shield.ClearanceShield`: every executed ``manipulator`` action (the
-        agent's or the expert's) passes through the clearance shield, and the filtered action is
+    :param shield: None (default, the paper), True (the action filter registered for the env's id;
+        for ``SpaceManipulator-v0`` the clearance shield, :class:`sb3_dacmp.shield.ClearanceShield`),
+        a dict of that filter's keywords (``{"stop_distance": ..., "watch_distance": ...}``), a config
+        ``{"class": "module.Class", "kwargs": {...}}``, or a filter object (``agent``, ``state_key``,
+        ``__call__(state, actions) -> (safe, acted)``): every executed action of the filter's agent (the
+        agent's or the expert's) passes through it, and the filtered action is
         what is stored and trained on (its log-probability recomputed, as for TESG's expert
         actions; linear blending keeps training on the agent's own output). Saved with the model;
         evaluation applies it too unless told not to.
@@ -220,7 +298,7 @@ class DualPPO(OnPolicyAlgorithm):
         N}``: σ is not learned; before update k (0-based) every agent's σ is set to
         s0 (s1/s0)^(min(k, N)/N) — log-linear from s0 to s1 over N updates, then constant. Beyond
         the paper: a learned σ falls about 0.01 per update, while a trained policy's episodes
-        meet the success thresholds only below σ ≈ 0.05 (``benchmarks/noise_success.py``)
+        meet the success thresholds only below σ ≈ 0.05 (research log, "How much noise an episode survives")
     :param train_precision: the numerics of the gradient steps: ``"auto"`` (default), ``"fp32"``, ``"bf16"``
         (mixed precision: the forward and backward passes of each minibatch under bfloat16
         autocast, while the master weights, Adam's state, the losses, log-probability ratios,
@@ -351,7 +429,7 @@ class DualPPO(OnPolicyAlgorithm):
             raise ValueError(f"gradient_steps must be an integer >= 1 or None (n_epochs passes), got {gradient_steps!r}")
         self.gradient_steps = None if gradient_steps is None else int(gradient_steps)
         if expert is None and guidance != "none" and self.env is not None:
-            from .experts.registry import default_expert, env_id_of
+            from ..experts.registry import default_expert, env_id_of
 
             expert = default_expert(env_id_of(self.env))
         if guidance is None:
@@ -368,7 +446,7 @@ class DualPPO(OnPolicyAlgorithm):
         else:
             self.expert_config = expert
             self._expert_instance = None
-        self.shield = _make_shield(shield)
+        self.shield = _make_shield(shield, self.env)
         if not isinstance(reward_scaling, (bool, np.bool_)):
             raise ValueError(f"reward_scaling must be True or False, got {reward_scaling!r}")
         self.reward_scaling = bool(reward_scaling)
@@ -403,6 +481,7 @@ class DualPPO(OnPolicyAlgorithm):
         self.critic_lr_schedule = FloatSchedule(self.critic_learning_rate)
         self.clip_range_schedule = FloatSchedule(self.clip_range)
         self.set_random_seed(self.seed)
+        self._fill_net_arch()
         self.policy = self.policy_class(
             self.observation_space,
             self.action_space,
@@ -506,6 +585,15 @@ class DualPPO(OnPolicyAlgorithm):
             self.reward_rms[a].update(ret)
             ret[dones] = 0.0
             self._running_returns[a] = ret
+
+    def _aggregate_episodes(self):
+        """The env's ``aggregate_metrics(episodes) -> {name: value}`` over its ``info["episode_metrics"]``
+        records, or :func:`mean_episode_fields` for an env that defines none."""
+        try:
+            fn = self.env.get_attr("aggregate_metrics", indices=[0])[0]
+        except AttributeError:
+            fn = None
+        return fn if callable(fn) else mean_episode_fields
 
     def _make_relabeller(self):
         arg = self._relabeller_arg
@@ -824,10 +912,10 @@ class DualPPO(OnPolicyAlgorithm):
             "episodes": len(episodes),
             "her_episodes": her["episodes"],
         }
-        if episodes:
-            self.rollout_stats.update({key: float(np.mean([e[field] for e in episodes])) for key, field in METRIC_KEYS})
-            self.rollout_stats["collision_rate"] = float(np.mean([e["collision"] for e in episodes]))
-            self.rollout_stats["SSR"] = float(np.mean([e["safe_success"] for e in episodes]))
+        episode_stats = {}
+        if episodes:  # the env's own aggregate of its episodes (the paper's metrics, for the spacecraft)
+            episode_stats = {k: v for k, v in self._aggregate_episodes()(episodes).items() if k != "episodes"}
+            self.rollout_stats.update(episode_stats)
         if record is not None:
             self.logger.record("her/episodes", her["episodes"])
             self.logger.record("her/transitions", len(her["actions"]))
@@ -839,9 +927,8 @@ class DualPPO(OnPolicyAlgorithm):
         self.timings = {f"rollout_{k}_s": v for k, v in timer.items()}
         for name, v in timer.items():
             self.logger.record(f"time/{name}_s", v)
-        if episodes:
-            for key in [key for key, _ in METRIC_KEYS] + ["SSR", "collision_rate"]:
-                self.logger.record(f"rollout/{key}", self.rollout_stats[key])
+        for key, value in episode_stats.items():
+            self.logger.record(f"rollout/{key}", value)
         for name, vals in terms.items():
             self.logger.record(f"reward/{name}", float(np.mean(vals)))
         callback.update_locals(locals())
@@ -942,6 +1029,33 @@ class DualPPO(OnPolicyAlgorithm):
             if vals:
                 self.logger.record(f"{p}/{name}_grad_norm", float(np.mean(vals)))
 
+    def _fill_net_arch(self) -> None:
+        """Each agent's hidden layers into ``policy_kwargs["agent_kwargs"]`` where ``policy_kwargs``
+        gives none, so that a saved model holds its sizes: those of a model saved before this
+        (read from its parameters), else those registered for the env's id
+        (:func:`sb3_dacmp.experts.registry.default_net_arch`); an agent neither names keeps the
+        policy's default."""
+        saved = self.__dict__.pop("_saved_net_arch", None)
+        kw = dict(self.policy_kwargs or {})
+        if kw.get("net_arch") is not None or "agent_kwargs" not in inspect.signature(self.policy_class.__init__).parameters:
+            return
+        agent_kwargs = {a: dict(v) for a, v in (kw.get("agent_kwargs") or {}).items()}
+        missing = [a for a in self.action_space.spaces if "net_arch" not in agent_kwargs.get(a, {})]
+        if not missing:
+            return
+        source = saved
+        if not source and self.env is not None:
+            from ..experts.registry import default_net_arch, env_id_of
+
+            source = default_net_arch(env_id_of(self.env))
+        found = [a for a in missing if a in (source or {})]
+        if not found:
+            return
+        for agent in found:
+            agent_kwargs.setdefault(agent, {})["net_arch"] = copy.deepcopy(source[agent])
+        kw["agent_kwargs"] = agent_kwargs
+        self.policy_kwargs = kw
+
     # ==========================================================================================
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
         """One action dict for one observation; a list of dicts for a batch."""
@@ -962,6 +1076,7 @@ class DualPPO(OnPolicyAlgorithm):
         if not isinstance(resume, bool):
             raise ValueError(f"resume must be True or False, got {resume!r}")
         kwargs["_lenient_expert"] = True
+        kwargs["_saved_net_arch"] = _saved_net_arch(path)
         saved = _saved_keys(path)
         older = {k: v for k, v in BEFORE_THE_OPTION.items() if k not in saved and k not in kwargs}
         defaults = inspect.signature(cls.__init__).parameters

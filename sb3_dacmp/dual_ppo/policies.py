@@ -1,0 +1,319 @@
+"""``DualAgentPolicy``: one SB3 ``ActorCriticPolicy`` per agent, keyed by agent name.
+
+The agents, and each agent's observation, come from the env's ``Dict`` spaces: every key of
+the action space is an agent, observed through the observation entry of the same key (so the
+policy is not hard-wired to two agents). Each agent has
+
+* its own actor and critic networks (``net_arch``, or per agent through ``agent_kwargs``; DualPPO
+  fills in the sizes registered for the env's id, for the paper's env manipulator (256, 256, 128)
+  and base (32, 128, 32), Tanh),
+* its own Adam optimiser with two parameter groups, actor and critic, so that they can have
+  different learning rates (paper: 2e-4 / 1e-4),
+* its own running observation normalisation (mean/variance buffers saved with the weights),
+* optionally a tanh-squashed action mean (``squash_mean``), as the predecessor's actor had.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Type, Union
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
+from stable_baselines3.common.distributions import DiagGaussianDistribution
+from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
+from stable_baselines3.common.type_aliases import Schedule
+from torch import nn
+from torch.nn import functional as F
+
+DEFAULT_NET_ARCH = [64, 64]  # SB3's ActorCriticPolicy default, for an agent given no sizes
+
+
+class RunningNormalizer(nn.Module):
+    """Running mean / variance of observations (parallel Welford update), clipped z-scores."""
+
+    def __init__(self, dim: int, clip: float = 10.0, epsilon: float = 1e-8):
+        super().__init__()
+        self.register_buffer("mean", th.zeros(dim, dtype=th.float64))
+        self.register_buffer("var", th.ones(dim, dtype=th.float64))
+        self.register_buffer("count", th.tensor(1e-4, dtype=th.float64))
+        self.clip, self.epsilon = clip, epsilon
+
+    @th.no_grad()
+    def update(self, x: np.ndarray) -> None:
+        x = th.as_tensor(np.asarray(x, dtype=np.float64).reshape(-1, self.mean.shape[0]))
+        b_mean, b_var, b_n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        delta = b_mean - self.mean
+        total = self.count + b_n
+        self.mean += delta * b_n / total
+        m2 = self.var * self.count + b_var * b_n + delta**2 * self.count * b_n / total
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        mean, std = self._stats(x.dtype)
+        return th.clamp((x - mean) / std, -self.clip, self.clip)
+
+    def _stats(self, dtype: th.dtype) -> Tuple[th.Tensor, th.Tensor]:
+        """``mean`` and ``sqrt(var + epsilon)`` in ``dtype``, computed as before but once per change of
+        the statistics (an evaluation step otherwise spends four tensor operations per agent on them).
+        The cache is keyed on the buffers themselves and their version counters, which every in-place
+        change (``update``, ``load_state_dict``, a user's ``fill_``) advances."""
+        key, versions = (dtype, self.mean, self.var), (self.mean._version, self.var._version)
+        cached = getattr(self, "_cached_stats", None)
+        if cached is None or cached[1] != versions or any(a is not b for a, b in zip(cached[0], key)):
+            cached = self._cached_stats = (key, versions, (self.mean.to(dtype), th.sqrt(self.var.to(dtype) + self.epsilon)))
+        return cached[2]
+
+
+class SquashedMean(nn.Module):
+    """The Gaussian's mean squashed into an agent's action bounds: ``c + h * tanh(W x + b)``
+    with ``c``, ``h`` the centre and half-width of the Box.
+
+    SB3's own ``squash_output`` squashes the *sampled* action and exists only with gSDE; this
+    squashes the mean, as the predecessor's actor did (its mean through tanh, scaled to the velocity
+    limit, the sample then clipped; RTPC's public code, Hu et al. 2025). With an unbounded mean PPO can
+    push the mean past the bound, where every sample near it is clipped to the same action; a
+    squashed mean cannot leave the bounds, so the deterministic action always lies within them.
+    """
+
+    def __init__(self, linear: nn.Linear, low: np.ndarray, high: np.ndarray):
+        super().__init__()
+        self.linear = linear
+        self.register_buffer("center", th.as_tensor((np.asarray(high, np.float64) + low) / 2, dtype=th.float32))
+        self.register_buffer("half_width", th.as_tensor((np.asarray(high, np.float64) - low) / 2, dtype=th.float32))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return self.center + self.half_width * th.tanh(self.linear(x))
+
+
+def _squashed_agents(squash_mean: Any, action_space: spaces.Dict) -> Tuple[str, ...]:
+    """The agents whose mean ``squash_mean`` squashes (a bool: all or none; or agent names)."""
+    agents = tuple(action_space.spaces)
+    if isinstance(squash_mean, (bool, np.bool_)):
+        chosen = agents if squash_mean else ()
+    elif isinstance(squash_mean, (list, tuple)) and all(isinstance(a, str) for a in squash_mean):
+        unknown = sorted(set(squash_mean) - set(agents))
+        if unknown:
+            raise ValueError(f"squash_mean names unknown agents {unknown}; agents are {list(agents)}")
+        chosen = tuple(a for a in agents if a in squash_mean)
+    else:
+        raise ValueError(f"squash_mean must be True, False or a list of agent names {list(agents)}, got {squash_mean!r}")
+    for a in chosen:
+        box = action_space[a]
+        if not isinstance(box, spaces.Box) or not (np.all(np.isfinite(box.low)) and np.all(np.isfinite(box.high))):
+            raise ValueError(f"squash_mean needs a bounded Box action space; agent {a!r} has {box}")
+    return chosen
+
+
+class DualAgentPolicy(BasePolicy):
+    """One actor-critic per agent.
+
+    :param observation_space: ``Dict`` with one entry per agent (at least)
+    :param action_space: ``Dict`` with one ``Box`` per agent
+    :param lr_schedule: actor learning-rate schedule
+    :param critic_lr_schedule: critic learning-rate schedule (default: the actor's)
+    :param net_arch: default hidden layers for actor and critic of every agent (list), or
+        ``dict(pi=[...], vf=[...])``; default (64, 64), SB3's, for an agent whose ``agent_kwargs``
+        give none (DualPPO writes the env's registered sizes there)
+    :param activation_fn: default activation (paper: Tanh)
+    :param agent_kwargs: per-agent overrides of any ``ActorCriticPolicy`` keyword,
+        e.g. ``{"base": {"net_arch": [32, 32]}}``
+    :param normalize_observations: keep running per-agent observation statistics
+    :param optimizer_class: each agent's optimiser (default Adam, as SB3 and the paper)
+    :param optimizer_kwargs: Adam keywords (default ``eps=1e-5``)
+    :param squash_mean: squash the action mean into the action bounds (``SquashedMean``): True for
+        every agent, or a list of agent names; default False (SB3's unbounded mean)
+    :param kwargs: further ``ActorCriticPolicy`` keywords for every agent (``log_std_init``, ...)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        action_space: spaces.Dict,
+        lr_schedule: Schedule,
+        critic_lr_schedule: Optional[Schedule] = None,
+        net_arch: Optional[Union[List[int], Dict[str, List[int]]]] = None,
+        activation_fn: Type[nn.Module] = nn.Tanh,
+        agent_kwargs: Optional[Dict[str, Dict[str, Any]]] = None,
+        normalize_observations: bool = True,
+        optimizer_class: Type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: Optional[Dict[str, Any]] = None,
+        squash_mean: Union[bool, Sequence[str]] = False,
+        **kwargs: Any,
+    ):
+        if not isinstance(action_space, spaces.Dict) or not isinstance(observation_space, spaces.Dict):
+            raise ValueError("DualAgentPolicy needs Dict observation and action spaces (one entry per agent)")
+        missing = [a for a in action_space.spaces if a not in observation_space.spaces]
+        if missing:
+            raise ValueError(f"agents {missing} have an action but no observation entry of the same name")
+        unknown = sorted(set(agent_kwargs or {}) - set(action_space.spaces))
+        if unknown:
+            raise ValueError(f"agent_kwargs names unknown agents {unknown}; agents are {list(action_space.spaces)}")
+        optimizer_kwargs = {"eps": 1e-5} if optimizer_kwargs is None else dict(optimizer_kwargs)
+        squashed = _squashed_agents(squash_mean, action_space)
+        super().__init__(observation_space, action_space, optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs)
+        self.agents: Tuple[str, ...] = tuple(action_space.spaces)
+        self.net_arch = net_arch
+        self.activation_fn = activation_fn
+        self.agent_kwargs = copy.deepcopy(agent_kwargs or {})
+        self.normalize_observations = normalize_observations
+        self.extra_kwargs = kwargs
+        self.squash_mean = bool(squash_mean) if isinstance(squash_mean, (bool, np.bool_)) else list(squash_mean)
+        self.lr_schedule = lr_schedule
+        self.critic_lr_schedule = critic_lr_schedule or lr_schedule
+
+        policies, normalizers = {}, {}
+        for agent in self.agents:
+            ob, ac = observation_space[agent], action_space[agent]
+            arch = net_arch if net_arch is not None else DEFAULT_NET_ARCH
+            kw = dict(net_arch=copy.deepcopy(arch), activation_fn=activation_fn, **kwargs)
+            kw.update(self.agent_kwargs.get(agent, {}))
+            policies[agent] = ActorCriticPolicy(ob, ac, lr_schedule, **kw)
+            if agent in squashed:
+                if not isinstance(policies[agent].action_net, nn.Linear):
+                    raise ValueError(f"squash_mean needs a Gaussian policy with a linear mean head (no gSDE); agent {agent!r} "
+                                     f"has {type(policies[agent].action_net).__name__}")
+                policies[agent].action_net = SquashedMean(policies[agent].action_net, ac.low, ac.high)
+            normalizers[agent] = RunningNormalizer(int(np.prod(ob.shape)))
+        self.policies = nn.ModuleDict(policies)
+        self.normalizers = nn.ModuleDict(normalizers)
+        for agent in self.agents:
+            self._make_optimizer(agent)
+
+    # ------------------------------------------------------------------------------------------
+    def _make_optimizer(self, agent: str) -> None:
+        """Adam with an actor and a critic parameter group (replacing SB3's single group)."""
+        p = self.policies[agent]
+        critic = list(p.mlp_extractor.value_net.parameters()) + list(p.value_net.parameters())
+        critic_ids = {id(x) for x in critic}
+        actor = [x for x in p.parameters() if id(x) not in critic_ids]
+        p.optimizer = self.optimizer_class(
+            [{"params": actor, "lr": self.lr_schedule(1), "name": "actor"}, {"params": critic, "lr": self.critic_lr_schedule(1), "name": "critic"}],
+            **self.optimizer_kwargs,
+        )
+
+    def optimizers(self) -> Dict[str, th.optim.Optimizer]:
+        return {a: self.policies[a].optimizer for a in self.agents}
+
+    def _get_constructor_parameters(self) -> Dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            lr_schedule=self.lr_schedule,
+            critic_lr_schedule=self.critic_lr_schedule,
+            net_arch=self.net_arch,
+            activation_fn=self.activation_fn,
+            agent_kwargs=self.agent_kwargs,
+            normalize_observations=self.normalize_observations,
+            squash_mean=self.squash_mean,
+            **self.extra_kwargs,
+        )
+        return data
+
+    # ------------------------------------------------------------------------------------------
+    def normalize(self, agent: str, obs: th.Tensor) -> th.Tensor:
+        return self.normalizers[agent](obs) if self.normalize_observations else obs
+
+    def update_normalizers(self, obs: Dict[str, np.ndarray]) -> None:
+        if self.normalize_observations:
+            for agent in self.agents:
+                self.normalizers[agent].update(obs[agent])
+
+    def agent_obs(self, obs: Dict[str, np.ndarray]) -> Dict[str, th.Tensor]:
+        """Normalised per-agent observation tensors from raw observations (numpy or tensors)."""
+        out = {}
+        for agent in (a for a in self.agents if a in obs):  # any subset of the agents
+            x = th.as_tensor(np.asarray(obs[agent]) if not isinstance(obs[agent], th.Tensor) else obs[agent], device=self.device).float()
+            out[agent] = self.normalize(agent, x)
+        return out
+
+    def forward(self, obs: Dict[str, th.Tensor], deterministic: bool = False):
+        """Per agent: actions, values (B, 1), log-probabilities, from *normalised* observations."""
+        actions, values, log_probs = {}, {}, {}
+        for agent in self.agents:
+            actions[agent], values[agent], log_probs[agent] = self.policies[agent](obs[agent], deterministic)
+        return actions, values, log_probs
+
+    def _predict(self, observation: Dict[str, th.Tensor], deterministic: bool = False) -> Dict[str, th.Tensor]:
+        out = {}
+        for a in self.agents:
+            p, x = self.policies[a], self.normalize(a, observation[a])
+            if deterministic and type(p.action_dist) is DiagGaussianDistribution:
+                # the Gaussian's mode is its mean, the action head's output: the same tensor SB3's
+                # path returns, without building the distribution (a third of predict's time)
+                mean = self._actor_mean(a, x)
+                if mean is None:
+                    mean = p.action_net(p.mlp_extractor.forward_actor(BasePolicy.extract_features(p, x, p.pi_features_extractor)))
+                out[a] = mean
+            else:
+                out[a] = p._predict(x, deterministic)
+        return out
+
+    def _actor_mean(self, agent: str, x: th.Tensor) -> Optional[th.Tensor]:
+        """The agent's actor mean from a normalised observation, bitwise SB3's
+        ``action_net(mlp_extractor.forward_actor(extract_features(x)))``, without the module calls
+        (half of a batch-1 evaluation's inference): ``F.linear`` on each ``nn.Linear``'s current weight
+        and bias and ``th.tanh`` / ``th.relu`` for those activations, which is exactly what each
+        module's ``forward`` calls; any other layer runs as itself. ``None`` where the policy is not
+        SB3's flat MLP on a 1-D observation (a custom extractor), which then takes SB3's own path."""
+        p = self.policies[agent]
+        mlp = p.mlp_extractor
+        if type(mlp) is not MlpExtractor or type(p.pi_features_extractor) is not FlattenExtractor or x.ndim != 2:
+            return None
+        z = x.float()  # SB3's preprocessing of a Box observation; the flatten is the identity on (B, d)
+        for m in (*mlp.policy_net, p.action_net):
+            kind = type(m)
+            if kind is nn.Linear:
+                z = F.linear(z, m.weight, m.bias)
+            elif kind is nn.Tanh:
+                z = th.tanh(z)
+            elif kind is nn.ReLU and not m.inplace:
+                z = th.relu(z)
+            else:
+                z = m(z)
+        return z
+
+    def predict(
+        self,
+        observation: Dict[str, np.ndarray],
+        state: Optional[Tuple[np.ndarray, ...]] = None,
+        episode_start: Optional[np.ndarray] = None,
+        deterministic: bool = False,
+    ):
+        """One action dict for one observation, a list of dicts for a batch (the form SB3
+        vector envs take), each clipped to its agent's action bounds."""
+        if not isinstance(observation, dict) or any(a not in observation for a in self.agents):
+            raise ValueError(f"observation must be a dict with keys {list(self.agents)}")
+        first = np.asarray(observation[self.agents[0]])
+        batched = first.ndim == len(self.observation_space[self.agents[0]].shape) + 1
+        if self.training or any(p.training for p in self.policies.values()):  # the walk over every module costs ~1 ms
+            self.set_training_mode(False)
+        device = self.device  # SB3's property walks the parameters: once per call, not per agent
+        with th.no_grad():
+            obs = {}
+            for a in self.agents:
+                x = np.asarray(observation[a], dtype=np.float32)
+                obs[a] = th.as_tensor(x if batched else x[None], device=device)
+            acts = self._predict(obs, deterministic)
+        out = {}
+        for a in self.agents:
+            space = self.action_space[a]
+            out[a] = np.clip(acts[a].cpu().numpy().reshape((-1,) + space.shape), space.low, space.high)
+        if not batched:
+            return {a: v[0] for a, v in out.items()}, state
+        n = len(out[self.agents[0]])
+        return [{a: out[a][i] for a in self.agents} for i in range(n)], state
+
+    def evaluate_actions(self, agent: str, obs: th.Tensor, actions: th.Tensor):
+        """Values, log-probabilities and entropy of ``actions`` for one agent (normalised obs)."""
+        return self.policies[agent].evaluate_actions(obs, actions)
+
+    def predict_values(self, agent: str, obs: th.Tensor) -> th.Tensor:
+        return self.policies[agent].predict_values(obs)
+
+    def set_training_mode(self, mode: bool) -> None:
+        for p in self.policies.values():
+            p.set_training_mode(mode)
+        self.training = mode
