@@ -25,7 +25,7 @@ $(STAMP): setup.cfg pyproject.toml
 DACMP_TIMESTEPS ?=
 DACMP_EVAL_EPISODES ?= 1000
 run: $(STAMP)
-	$(PY) -m sb3_dacmp.train --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml \
+	$(PY) -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml \
 		-f logs -tb logs/tensorboard --eval-freq -1 --progress $(if $(DACMP_TIMESTEPS),-n $(DACMP_TIMESTEPS))
 	$(PY) -m sb3_dacmp.evaluate --folder logs --episodes $(DACMP_EVAL_EPISODES) --n-envs 2 --json logs/dacmp_eval.json
 	$(PY) -m sb3_dacmp.enjoy --folder logs --gif dacmp.gif

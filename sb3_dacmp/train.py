@@ -1,23 +1,320 @@
-"""Train through rl-zoo3: ``python -m sb3_dacmp.train --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml``.
+"""Train DualPPO on ``SpaceManipulator-v0`` as the project's results were trained:
+``python -m sb3_dacmp.train --name NAME [--iterations 150] [options] [--resume]``.
 
-Every rl-zoo3 ``train`` flag works (``-n`` budget, ``--seed``, ``-tb`` TensorBoard folder,
-``--eval-freq``, ``--save-freq``, ``-i`` to continue from a model, ``-P`` progress bar, ``-f`` log
-folder, ``-params`` overrides, ``--env-kwargs``); see ``python -m sb3_dacmp.train --help``.
+The paper's hyperparameters (C = 80 000 transitions from 64 momentum-backend envs, minibatch
+8 000, 9 epochs, gamma 0.96, lambda 0.95, clip 0.1, the paper's networks and learning rates, TESG
+with k_g = 15 and the RRT*+PID prior) for ``--iterations`` updates, with the options beyond the
+paper as flags (``--help``). A run lives in ``runs/NAME/`` (``--runs-dir``): a checkpoint after
+every update (``--resume`` continues exactly — ``DualPPO.load(..., resume=True)`` — with the options
+the run was started with, kept in ``run_config.json``) and its TensorBoard logs (``tb/``). The
+learning curve (the rollout episodes' ASR, ABAE, APE, AOE per update, and every ``--eval-every``
+updates a deterministic evaluation over ``--curve-episodes`` momentum episodes, seed 777) goes to
+``RESULTS/NAME_curve.csv``, and the final deterministic evaluation over ``--eval-episodes``
+PyBullet episodes (seed 0, 2 envs, with the per-episode records) to ``RESULTS/NAME_eval.json``;
+``RESULTS`` is ``--results-dir`` (default: the run's folder). ``--from-model M`` fine-tunes a saved
+model instead (``--k-collision 0.5``: with the opt-in collision penalty; ``--shield``: with the
+clearance shield on the arm's executed actions, which every evaluation of the model then applies).
+
+Through rl-zoo3 instead (hyperparameters from a YAML file, the zoo's flags):
+``python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml``.
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
+import csv
+import json
+import math
+import time
+from pathlib import Path
 
-from .zoo import register
+from stable_baselines3.common.callbacks import BaseCallback
+
+from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+from .callbacks import CURVE_EPISODES, curve_evaluation
+from .dual_ppo import DualPPO
+from .dual_ppo.dual_ppo import _make_shield
+from .evaluate import evaluate_model
 
 
-def main() -> None:
-    register()
-    from rl_zoo3.train import train
+class CurveCallback(BaseCallback):
+    """Per update: the rollout episodes' metrics (at the end of each rollout), then — once the
+    update is done, i.e. at the start of the next rollout and at the end — a checkpoint, the
+    periodic deterministic evaluation and the CSV."""
 
-    train()
+    def __init__(self, rows, args, ckpt: Path, curve_path: Path, t0: float):
+        super().__init__()
+        self.rows, self.args, self.ckpt, self.curve_path, self.t0 = rows, args, ckpt, curve_path, t0
+        self.pending = None
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        stats = self.model.rollout_stats
+        if stats["episodes"]:
+            self.pending = {"update": self.model.n_updates_done, "timesteps": self.model.num_timesteps,
+                            **{key: stats[key] for key in ("ASR", "ABAE", "APE", "AOE", "expert_fraction", "her_episodes")},
+                            **{key: stats[key] for key in ("SSR", "collision_rate", "shield_fraction") if key in stats},
+                            # exploration: each agent's mean action sigma during this rollout
+                            **{f"std_{a}": float(self.model.policy.policies[a].log_std.detach().exp().mean()) for a in self.model.agents}}
+
+    def _on_rollout_start(self) -> None:
+        self._finish_update()
+
+    def _on_training_end(self) -> None:
+        self._finish_update()
+
+    def _finish_update(self) -> None:
+        row, self.pending = self.pending, None
+        if row is None:
+            return
+        args, model = self.args, self.model
+        if args.eval_every and model.n_updates_done % args.eval_every == 0:
+            ev = curve_evaluation(model, args.curve_episodes)
+            for key in ("ASR", "ABAE", "APE", "AOE", "joint_stop_end_rate"):
+                if key in ev:  # the stop rate since the joint-stop diagnostic exists
+                    row[f"eval_{key}"] = ev[key]
+                    model.logger.record(f"eval/{key}", ev[key])
+        self.rows.append(row)
+        model.save(self.ckpt)  # after the evaluation: a resumed run does not repeat it
+        with self.curve_path.open("w", newline="") as f:
+            fields = list(dict.fromkeys(k for r in self.rows for k in r))
+            w = csv.DictWriter(f, fieldnames=fields, restval="")
+            w.writeheader()
+            w.writerows(self.rows)
+        ev = f" | eval ASR {row['eval_ASR']:.3f} APE {row['eval_APE']:.4f} AOE {row['eval_AOE']:.4f}" if "eval_ASR" in row else ""
+        print(f"update {model.n_updates_done}: ASR {row['ASR']:.3f} ABAE {row['ABAE']:.4f} APE {row['APE']:.4f} "
+              f"AOE {row['AOE']:.4f}{ev} ({time.time() - self.t0:.0f} s)", flush=True)
+
+
+def reset_sigma(model: DualPPO, sigma: float) -> None:
+    """Set every agent's action σ of ``model`` to ``sigma`` (it stays a learned parameter).
+
+    Adam's moment estimates of log σ belong to the old value, so they are dropped for that
+    parameter alone; every other parameter keeps its optimiser state.
+    """
+    model.set_sigma(sigma)
+    for policy in model.policy.policies.values():
+        policy.optimizer.state.pop(policy.log_std, None)
+
+
+def _log_std_init(text: str):
+    """``--log-std-init``: one number for every agent, or ``agent=number`` pairs."""
+    if "=" not in text:
+        value = float(text)
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        return value
+    out = {}
+    for part in text.split(","):
+        agent, _, value = part.partition("=")
+        if not agent or agent in out:
+            raise argparse.ArgumentTypeError(f"give each agent at most once, as AGENT=X; got {text!r}")
+        try:
+            out[agent] = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{agent}'s value must be a number, got {value!r}") from None
+        if not math.isfinite(out[agent]):
+            raise argparse.ArgumentTypeError(f"{agent}'s value must be finite, got {value!r}")
+    return out
+
+
+def _sigma_policy_kwargs(log_std_init) -> dict:
+    """DualAgentPolicy keywords for ``--log-std-init`` (None: SB3's 0 for every agent)."""
+    if isinstance(log_std_init, dict):
+        return {"agent_kwargs": {a: {"log_std_init": v} for a, v in log_std_init.items()}}
+    return {"log_std_init": log_std_init or 0.0}
+
+
+# options that configure a new model (refused with --from-model, whose model keeps its own)
+FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
+                     "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision")
+# options that shape the training env (its reward and observation); a checkpoint does not hold them
+ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints", "bus_obs")
+RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
+
+
+def _adopt_run_config(parser: argparse.ArgumentParser, args, run_dir: Path) -> None:
+    """``--resume`` of a run with a checkpoint: take the options of ``runs/<name>/run_config.json``.
+
+    An option left at its default takes the run's own value (so ``--resume`` alone continues the
+    run as it was started); one given with another value than the run's is refused, since the
+    loaded model (or its env) would not follow it. A run started before this file existed keeps
+    the command's options as given.
+    """
+    path = run_dir / RUN_CONFIG
+    if not (args.resume and (run_dir / "model.zip").exists() and path.exists()):
+        return
+    saved = json.loads(path.read_text())
+    for dest in FROM_SCRATCH_ONLY + ENV_OPTIONS:
+        if dest not in saved:
+            continue
+        given, default = getattr(args, dest), parser.get_default(dest)
+        if given != default and given != saved[dest]:
+            parser.error(f"--{dest.replace('_', '-')} {given!r} contradicts the run being resumed ({path}: {saved[dest]!r}); "
+                         "drop it, or start a run of another --name")
+        setattr(args, dest, saved[dest])
+
+
+def main(argv=None, results_dir: Path = None) -> int:
+    """The command; ``results_dir`` is ``--results-dir``'s default (None: the run's folder)."""
+    parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.train", description=__doc__.split("\n\n")[0].replace("\n", " "))
+    parser.add_argument("--name", required=True, help="the run's name: runs/NAME/, NAME_curve.csv, NAME_eval.json")
+    parser.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where the run's folder is (default runs/)")
+    parser.add_argument("--results-dir", type=Path, default=results_dir,
+                        help="where NAME_curve.csv and NAME_eval.json go (default: the run's folder)")
+    parser.add_argument("--iterations", type=int, default=40, help="updates (each C = 80 000 transitions)")
+    parser.add_argument("--guidance", choices=("tesg", "linear", "none"), default="tesg")
+    parser.add_argument("--k-g", type=int, default=15, help="DualPPO k_g: the guidance updates (paper 15)")
+    parser.add_argument("--her-updates", type=int, default=70, help="updates with hindsight relabelling (paper 70)")
+    parser.add_argument("--k-collision", type=float, default=0.0, help="collision penalty of the manipulator reward (0: the paper's reward)")
+    parser.add_argument("--k-joint-stop", type=float, default=0.0,
+                        help="penalty of the manipulator reward on the commanded speed a joint stop cuts off (0: the paper's reward)")
+    parser.add_argument("--k-arm-attitude", type=float, default=0.0,
+                        help="reward_config k_arm_attitude (not in the paper): the arm's reward also penalises the bus attitude error")
+    parser.add_argument("--from-model", type=Path, default=None, help="start from this saved model (fine-tuning) instead of from scratch")
+    parser.add_argument("--n-envs", type=int, default=64)
+    parser.add_argument("--n-steps", type=int, default=None, help="steps per env per update (default 80 000 / n-envs)")
+    parser.add_argument("--batch-size", type=int, default=8000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-episodes", type=int, default=1000)
+    parser.add_argument("--eval-every", type=int, default=5, help="deterministic evaluation every N updates (0: never)")
+    parser.add_argument("--curve-episodes", type=int, default=CURVE_EPISODES, help="episodes of each periodic evaluation (momentum backend)")
+    parser.add_argument("--log-std-init", type=_log_std_init, default=None, metavar="X | AGENT=X,...",
+                        help="initial log sigma of both agents' actions, or per agent (manipulator=-1,base=0; an agent "
+                             "not named keeps SB3's 0); default: SB3's 0")
+    parser.add_argument("--her-minibatches", choices=("extra", "fixed"), default="fixed", help="DualPPO her_minibatches (default fixed: K = 90)")
+    parser.add_argument("--grad-clip", choices=("joint", "separate"), default="joint", help="DualPPO grad_clip")
+    parser.add_argument("--expert", choices=("rrt", "gjm", "rrt-closed"), default="rrt",
+                        help="the prior TESG executes: RRT*+PID (the paper's), the generalized-Jacobian servo + PID, or "
+                             "RRT*+PID re-planning as the bus turns under the arm (replan_frame='bus'; beyond the paper)")
+    parser.add_argument("--shield", action="store_true",
+                        help="train (and evaluate) with the clearance shield on the arm's executed actions (DualPPO shield=True); "
+                             "with --from-model the fine-tuning turns it on for the loaded model")
+    parser.add_argument("--reset-sigma", type=float, default=None,
+                        help="with --from-model: set every agent's action σ to this value (> 0) before fine-tuning "
+                             "(it stays learned from there); default: keep the model's own σ")
+    parser.add_argument("--sigma-schedule", default=None, metavar="START,END,UPDATES",
+                        help="DualPPO sigma_schedule: σ not learned but set log-linearly from START to END over UPDATES "
+                             "updates (then constant); default: learned σ")
+    parser.add_argument("--reward-scaling", action="store_true",
+                        help="DualPPO reward_scaling=True: each agent's rewards divided by its running return std")
+    parser.add_argument("--squash-mean", action="store_true",
+                        help="DualAgentPolicy squash_mean=True: each agent's action mean through tanh into its bounds "
+                             "(the predecessor's actor); default: SB3's unbounded mean")
+    parser.add_argument("--goal-joints", action="store_true",
+                        help="env goal_joint_obs=True (beyond the paper): the arm also observes q_goal - q, the offset to the "
+                             "target's IK solution picked at reset (47-D); --resume takes it from the run, --from-model needs it given")
+    parser.add_argument("--train-precision", choices=("fp32", "bf16", "auto"), default="auto",
+                        help="DualPPO train_precision: the numerics of the gradient steps (bf16: mixed precision)")
+    parser.add_argument("--bus-obs", action="store_true",
+                        help="env bus_obs=True (beyond the paper): the arm also observes the bus attitude error, its "
+                             "angular velocity and e_att (7 more entries)")
+    parser.add_argument("--resume", action="store_true")
+    args = parser.parse_args(argv)
+    if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
+        for dest in FROM_SCRATCH_ONLY:
+            if getattr(args, dest) != parser.get_default(dest):
+                parser.error(f"--{dest.replace('_', '-')} applies to a run from scratch; a fine-tuning run (--from-model) "
+                             "keeps its model's setting")
+    if args.k_g != 15 and args.guidance == "none":
+        parser.error("--k-g applies to a guided run; --guidance none executes no prior")
+    if args.k_g < 1:
+        parser.error(f"--k-g must be >= 1 update, got {args.k_g}")
+    sigma_schedule = None
+    if args.sigma_schedule is not None:
+        try:
+            start, end, updates = args.sigma_schedule.split(",")
+            sigma_schedule = {"start": float(start), "end": float(end), "updates": int(updates)}
+        except ValueError:
+            parser.error(f"--sigma-schedule must be START,END,UPDATES (two numbers and an integer), got {args.sigma_schedule!r}")
+        if args.log_std_init is not None:
+            parser.error("--sigma-schedule sets σ from the first update on; drop --log-std-init")
+    if args.reset_sigma is not None:
+        if args.from_model is None:
+            parser.error("--reset-sigma applies to a fine-tuning run: give --from-model too")
+        if not (args.reset_sigma > 0 and math.isfinite(args.reset_sigma)):
+            parser.error(f"--reset-sigma must be a finite value > 0, got {args.reset_sigma}")
+    if not args.name or "/" in args.name or args.name in (".", ".."):
+        parser.error(f"--name must be a plain folder name, got {args.name!r}")
+    run_dir = args.runs_dir / args.name
+    results = args.results_dir if args.results_dir is not None else run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    results.mkdir(parents=True, exist_ok=True)
+    _adopt_run_config(parser, args, run_dir)
+    n_steps = args.n_steps or 80_000 // args.n_envs
+    venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
+                                                              "k_arm_attitude": args.k_arm_attitude},
+                                  goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs)
+    if isinstance(args.log_std_init, dict) and not set(args.log_std_init) <= set(venv.action_space.spaces):
+        parser.error(f"--log-std-init names {sorted(args.log_std_init)}; this env's agents are {list(venv.action_space.spaces)}")
+    ckpt = run_dir / "model.zip"
+    curve_path = results / f"{args.name}_curve.csv"
+    rows = []
+    resuming = args.resume and ckpt.exists()
+    if resuming:
+        try:  # exact continuation: the env's episodes in flight and the random streams too
+            model = DualPPO.load(ckpt, env=venv, device="cpu", resume=True)
+        except ValueError as e:  # a checkpoint written before resumable checkpoints existed
+            print(f"resuming with fresh episodes ({e})", flush=True)
+            model = DualPPO.load(ckpt, env=venv, device="cpu")
+        if curve_path.exists():
+            rows = list(csv.DictReader(curve_path.open()))
+    elif args.from_model is not None:
+        model = DualPPO.load(args.from_model, env=venv, device="cpu")
+        if args.reset_sigma is not None:
+            reset_sigma(model, args.reset_sigma)
+        if args.shield:  # fine-tune (and evaluate) with the shield from here on; without the flag the model keeps its own
+            model.shield = _make_shield(True, venv)
+        args.resume = True
+        if curve_path.exists():
+            rows = list(csv.DictReader(curve_path.open()))
+    else:
+        priors = {"rrt": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}},
+                  "gjm": {"class": "sb3_dacmp.experts.gjm_prior"},
+                  "rrt-closed": {"class": "sb3_dacmp.experts.paper_prior",
+                                 "kwargs": {"checker": "geometry", "replan_frame": "bus"}}}
+        if args.guidance == "none" and args.expert != "rrt":
+            parser.error("--expert needs guidance (tesg or linear); --guidance none executes no prior")
+        expert = priors[args.expert] if args.guidance != "none" else None
+        model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance, k_g=args.k_g,
+                        expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
+                        her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
+                        policy_kwargs=({} if sigma_schedule else _sigma_policy_kwargs(args.log_std_init))
+                        | ({"squash_mean": True} if args.squash_mean else {}), shield=True if args.shield else None,
+                        sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling,
+                        train_precision=args.train_precision)
+    print(f"gradient steps in {'bf16' if model._train_dtype is not None else 'fp32'} (train_precision={model.train_precision!r})",
+          flush=True)
+    if not resuming:  # a new run (from scratch or fine-tuning) records its options
+        (run_dir / RUN_CONFIG).write_text(json.dumps({d: getattr(args, d) for d in FROM_SCRATCH_ONLY + ENV_OPTIONS}, indent=2))
+    t0 = time.time()
+    cb = CurveCallback(rows, args, ckpt, curve_path, t0)
+    remaining = (args.iterations - model.n_updates_done) * model.n_steps * model.n_envs  # a loaded model's own n_steps
+    if remaining > 0:  # one learn() call: SB3's logger and progress bookkeeping stay whole
+        model.learn(remaining, callback=cb, reset_num_timesteps=not args.resume, tb_log_name="dualppo")
+    if args.eval_episodes:
+        t_eval = time.time()
+        res = evaluate_model(model, args.eval_episodes, seed=0, n_envs=2, env_kwargs={"backend": "pybullet"})
+        fine_tuned = args.from_model is not None  # then the settings are the loaded model's, not this command's defaults
+        expert = model.expert_config.get("class") if fine_tuned and isinstance(model.expert_config, dict) else args.expert
+        res["config"].update(eval_wall_s=round(time.time() - t_eval, 1), name=args.name, guidance=model.guidance_mode,
+                             updates=model.n_updates_done, timesteps=int(model.num_timesteps), expert=expert,
+                             log_std_init=None if fine_tuned or sigma_schedule else (args.log_std_init or 0.0),
+                             her_minibatches=model.her_minibatches, grad_clip=model.grad_clip,
+                             sigma_schedule=getattr(model, "sigma_schedule", None),
+                             reward_scaling=getattr(model, "reward_scaling", False),
+                             train_precision=model.train_precision,
+                             squash_mean=getattr(model.policy, "squash_mean", False),
+                             k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_g=model.k_g,
+                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs,
+                             from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
+        (results / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
+        print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))
+    return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -1,4 +1,11 @@
-"""rl-zoo3 integration: ``python -m sb3_dacmp.train`` / ``python -m sb3_dacmp.enjoy``.
+"""rl-zoo3 integration: ``python -m sb3_dacmp.zoo`` (the zoo's ``train`` with every one of its flags)
+and ``python -m sb3_dacmp.enjoy``.
+
+``python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml``
+trains from a YAML file: ``-n`` budget, ``--seed``, ``-tb`` TensorBoard folder, ``--eval-freq``,
+``--save-freq``, ``-i`` to continue from a model, ``-P`` progress bar, ``-f`` log folder,
+``-params`` overrides, ``--env-kwargs``; see ``python -m sb3_dacmp.zoo --help``. The project's own
+training command, with its run folders, exact resume and evaluations, is ``python -m sb3_dacmp.train``.
 
 rl-zoo3 rejects an unknown ``--algo`` before it imports any ``--gym-packages``, so the package
 adds its algorithm to the zoo's table itself and then hands over to the zoo's own entry point
@@ -9,6 +16,8 @@ the single env (``DummyVecEnv``), which is what makes zoo training fast.
 """
 
 from __future__ import annotations
+
+import sys
 
 import envs  # noqa: F401  (registers SpaceManipulator-v0)
 from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
@@ -83,3 +92,15 @@ def sample_dualppo_params(trial, n_actions: int, n_envs: int, additional_args: d
     return {"learning_rate": lr, "critic_learning_rate": critic_lr, "gamma": 1 - one_minus_gamma,
             "gae_lambda": 1 - one_minus_lambda, "clip_range": clip_range, "n_epochs": n_epochs, "k_g": k_g,
             "policy_kwargs": {"log_std_init": log_std_init}}
+
+
+def main() -> None:
+    """rl-zoo3's ``train`` with this package's algorithms registered."""
+    register()
+    from rl_zoo3.train import train
+
+    train()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

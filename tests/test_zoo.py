@@ -33,7 +33,7 @@ def test_default_zoo_config_departs_from_the_paper_only_in_the_goal_configuratio
 
 def test_zoo_train_entry_point_trains_and_saves(tmp_path):
     cmd = [
-        sys.executable, "-m", "sb3_dacmp.train", "--algo", "dualppo", "--env", "SpaceManipulator-v0",
+        sys.executable, "-m", "sb3_dacmp.zoo", "--algo", "dualppo", "--env", "SpaceManipulator-v0",
         "-conf", str(ROOT / "zoo_configs" / "dualppo.yml"), "-n", "400", "--seed", "3", "--eval-freq", "-1",
         "-f", str(tmp_path / "logs"), "-tb", str(tmp_path / "tb"),
         "-params", "n_envs:4", "n_steps:50", "batch_size:100", "n_epochs:1", "policy_kwargs:\"dict(net_arch=[16])\"",
@@ -67,7 +67,7 @@ def test_zoo_trains_a_baseline_and_tunes_dualppo_with_optuna(tmp_path):
     tiny Optuna trials of DualPPO into a shared storage with the package's sampler."""
     import optuna
 
-    base = [sys.executable, "-m", "sb3_dacmp.train", "--env", "SpaceManipulator-v0", "-f", str(tmp_path / "logs"),
+    base = [sys.executable, "-m", "sb3_dacmp.zoo", "--env", "SpaceManipulator-v0", "-f", str(tmp_path / "logs"),
             "--eval-freq", "-1", "-n", "400"]
     small = ["n_envs:4", "n_steps:50", "batch_size:100", "callback:None"]
     subprocess.run(base + ["--algo", "rtpc", "-conf", str(ROOT / "zoo_configs/rtpc.yml"), "-params", *small, "gradient_steps:2"],

@@ -2,7 +2,7 @@
 # (Appendix A, Table A.1) and one departure the experiments support, goal_joint_obs: the arm also
 # observes q_goal - q, the offset to the target's IK configuration (47-D state; README, "Measured
 # results", the goal-configuration A/B). The paper's literal setting: zoo_configs/dualppo_paper.yml.
-# Train: python -m sb3_dacmp.train --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml
+# Train: python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml
 SpaceManipulator-v0:
   # 2.4e5 training episodes x 50 steps (Table A.1: M = 2.4e5)
   n_timesteps: !!float 1.2e7

@@ -2,7 +2,7 @@
 # and the paper's 41-D manipulator state. The experiment grids that reproduce the paper's tables
 # (experiments/table2*.yml, table3.yml) train this; zoo_configs/dualppo.yml is the package's
 # default, which adds the goal-configuration observation (README, "Observations, actions, rewards").
-# Train: python -m sb3_dacmp.train --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo_paper.yml
+# Train: python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo_paper.yml
 SpaceManipulator-v0:
   # 2.4e5 training episodes x 50 steps (Table A.1: M = 2.4e5)
   n_timesteps: !!float 1.2e7

@@ -1,7 +1,7 @@
 # RTPC (the predecessor method, Hu et al. 2025; the values of its public code) as the paper's
 # baseline (section 4.2): one PPO agent for the manipulator, the bus held by the attitude PID.
 # Values: the paper's Appendix A, Table A.1 (RTPC column). Train:
-#   python -m sb3_dacmp.train --algo rtpc --env SpaceManipulator-v0 -conf zoo_configs/rtpc.yml
+#   python -m sb3_dacmp.zoo --algo rtpc --env SpaceManipulator-v0 -conf zoo_configs/rtpc.yml
 SpaceManipulator-v0:
   n_timesteps: !!float 2e7  # M = 4e5 training episodes x 50 steps
   policy: DualAgentPolicy

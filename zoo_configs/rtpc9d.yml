@@ -1,7 +1,7 @@
 # RTPC-9D (section 4.2): RTPC extended to one agent for the 9-D action (6 joint velocities and
 # the 3 bus torques), observing both agents' states (50-D), rewarded with r_m + r_b.
 # Values: Appendix A, Table A.1 (RTPC-9D column). Train:
-#   python -m sb3_dacmp.train --algo rtpc9d --env SpaceManipulator-v0 -conf zoo_configs/rtpc9d.yml
+#   python -m sb3_dacmp.zoo --algo rtpc9d --env SpaceManipulator-v0 -conf zoo_configs/rtpc9d.yml
 SpaceManipulator-v0:
   n_timesteps: !!float 2e7  # M = 4e5 training episodes x 50 steps
   policy: DualAgentPolicy

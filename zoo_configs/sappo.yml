@@ -3,7 +3,7 @@
 # Chosen where the paper is silent (README, Baselines): the reward is this env's r_m + r_b (the
 # reference's own reward is not given in the paper), the 50-D joint observation (which holds the
 # relative target pose), no HER and no guidance. Train:
-#   python -m sb3_dacmp.train --algo sappo --env SpaceManipulator-v0 -conf zoo_configs/sappo.yml
+#   python -m sb3_dacmp.zoo --algo sappo --env SpaceManipulator-v0 -conf zoo_configs/sappo.yml
 SpaceManipulator-v0:
   n_timesteps: !!float 2e7  # M = 4e5 training episodes x 50 steps
   policy: DualAgentPolicy

@@ -3,7 +3,7 @@
 # actor 2e-4, critic 1e-4, (256, 256, 128) Tanh. Chosen where the paper is silent: one gradient
 # step per transition (64 per vector step of 64 envs), 10 000 random steps first, Gaussian
 # exploration noise sigma 0.1 (SB3's TD3 defaults otherwise). Train:
-#   python -m sb3_dacmp.train --algo td3split --env SpaceManipulator-v0 -conf zoo_configs/td3split.yml
+#   python -m sb3_dacmp.zoo --algo td3split --env SpaceManipulator-v0 -conf zoo_configs/td3split.yml
 SpaceManipulator-v0:
   n_timesteps: !!float 2e7  # M = 4e5 training episodes x 50 steps
   policy: MlpPolicy

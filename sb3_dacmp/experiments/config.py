@@ -1,5 +1,5 @@
 """Build a method from its rl-zoo3 YAML (``zoo_configs/*.yml``) without the zoo's experiment
-manager, so that the runner trains exactly what ``python -m sb3_dacmp.train --algo ... -conf ...``
+manager, so that the runner trains exactly what ``python -m sb3_dacmp.zoo --algo ... -conf ...``
 trains, in chunks it can checkpoint and resume.
 
 Understood keys: every algorithm keyword, plus the zoo's ``n_timesteps``, ``policy``, ``n_envs``,
@@ -24,7 +24,7 @@ UNSUPPORTED = ("normalize", "frame_stack", "env_wrapper", "monitor_kwargs", "vec
 
 
 def algorithms() -> Dict[str, type]:
-    """The runner's algorithm names: those ``sb3_dacmp.train --algo`` accepts for this package."""
+    """The runner's algorithm names: those ``sb3_dacmp.zoo --algo`` accepts for this package."""
     from ..baselines import SplitTD3
     from ..dual_ppo import DualPPO
     from ..zoo import ALGO_NAME, BASELINE_ALGOS
@@ -50,7 +50,7 @@ def load_hyperparams(path, overrides: Optional[Mapping[str, Any]] = None, env_id
             hp[k] = copy.deepcopy(v)
     bad = [k for k in UNSUPPORTED if k in hp and hp[k] not in (None, False)]
     if bad:
-        raise ValueError(f"config {path}: the experiment runner does not implement {bad}; train such a method with sb3_dacmp.train")
+        raise ValueError(f"config {path}: the experiment runner does not implement {bad}; train such a method with sb3_dacmp.zoo")
     return hp
 
 

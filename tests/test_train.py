@@ -1,0 +1,133 @@
+"""The training command (``python -m sb3_dacmp.train``): its fine-tuning options, argument checks,
+run configuration and resume."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch as th
+
+from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+from sb3_dacmp import DualPPO, train
+
+
+def _trained_once():
+    venv = SpaceManipulatorVecEnv(2)
+    model = DualPPO("DualAgentPolicy", venv, n_steps=8, batch_size=8, n_epochs=1, guidance="none", her_updates=0, seed=0)
+    model.learn(16)
+    return model
+
+
+def test_reset_sigma_sets_every_agent_and_drops_only_log_std_optimizer_state():
+    model = _trained_once()
+    kept = {}
+    for agent, policy in model.policy.policies.items():
+        assert policy.log_std in policy.optimizer.state  # a step was taken: Adam holds moments for it
+        kept[agent] = [p for p in policy.parameters() if p is not policy.log_std and p in policy.optimizer.state]
+        assert kept[agent]
+    before = {a: [p.detach().clone() for p in pol.mlp_extractor.parameters()] for a, pol in model.policy.policies.items()}
+    train.reset_sigma(model, 0.05)
+    for agent, policy in model.policy.policies.items():
+        assert th.allclose(policy.log_std.exp(), th.full_like(policy.log_std, 0.05))
+        assert policy.log_std not in policy.optimizer.state
+        assert all(p in policy.optimizer.state for p in kept[agent])
+        for a, b in zip(before[agent], policy.mlp_extractor.parameters()):
+            assert th.equal(a, b)
+    model.learn(16, reset_num_timesteps=False)  # training goes on from the new value
+    for policy in model.policy.policies.values():
+        assert abs(float(policy.log_std.exp().mean()) - 0.05) < 0.01
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, math.inf, math.nan])
+def test_reset_sigma_refuses_non_positive_or_non_finite(bad):
+    with pytest.raises(ValueError, match="sigma must be a finite value > 0"):
+        train.reset_sigma(_trained_once(), bad)
+
+
+def test_train_cli_refuses_reset_sigma_without_a_model_to_fine_tune(capsys):
+    with pytest.raises(SystemExit):
+        train.main(["--name", "x", "--reset-sigma", "0.05"])
+    assert "--from-model" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--sigma-schedule", "1,0.05"], "START,END,UPDATES"),
+    (["--sigma-schedule", "1,0.05,x"], "START,END,UPDATES"),
+    (["--sigma-schedule", "1,0.05,150", "--log-std-init", "-1"], "drop --log-std-init"),
+    (["--sigma-schedule", "1,0.05,150", "--from-model", "m.zip"], "--sigma-schedule applies to a run from scratch"),
+    (["--reward-scaling", "--from-model", "m.zip"], "--reward-scaling applies to a run from scratch"),
+    (["--squash-mean", "--from-model", "m.zip"], "--squash-mean applies to a run from scratch"),
+    (["--k-g", "30", "--from-model", "m.zip"], "--k-g applies to a run from scratch"),
+    (["--log-std-init", "-1", "--from-model", "m.zip"], "--log-std-init applies to a run from scratch"),
+    (["--grad-clip", "separate", "--from-model", "m.zip"], "--grad-clip applies to a run from scratch"),
+    (["--k-g", "30", "--guidance", "none"], "--k-g applies to a guided run"),
+    (["--k-g", "0"], "--k-g must be >= 1"),
+])
+def test_train_cli_refuses_bad_sigma_schedules_and_fine_tuning_options(argv, match, capsys):
+    with pytest.raises(SystemExit):
+        train.main(["--name", "x", *argv])
+    assert match in capsys.readouterr().err
+
+
+def test_fine_tuning_with_shield_turns_the_shield_on_for_the_loaded_model(tmp_path, monkeypatch):
+    # whole 50-step episodes per update: the training command checkpoints after updates that end episodes
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=50, batch_size=50, n_epochs=1, guidance="none",
+                    her_updates=0, seed=0, policy_kwargs={"net_arch": [8]})
+    model.learn(100)
+    assert model.shield is None
+    model.save(tmp_path / "m.zip")
+    monkeypatch.chdir(tmp_path)  # runs/<name>/ (and the results in it) stay out of the repository
+    train.main(["--name", "ft", "--from-model", str(tmp_path / "m.zip"), "--iterations", str(model.n_updates_done + 1),
+                   "--n-envs", "2", "--eval-episodes", "0", "--eval-every", "0", "--shield"])
+    tuned = DualPPO.load(tmp_path / "runs" / "ft" / "model.zip", device="cpu")
+    assert tuned.n_updates_done == model.n_updates_done + 1
+    assert tuned.shield is not None
+    import csv
+    rows = list(csv.DictReader((tmp_path / "runs" / "ft" / "ft_curve.csv").open()))
+    assert rows[-1]["shield_fraction"] != ""  # the fine-tuning rollout ran through the shield
+
+
+def test_log_std_init_per_agent_sets_each_agents_initial_sigma(capsys):
+    kw = train._sigma_policy_kwargs(train._log_std_init("manipulator=-1"))
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, guidance="none", her_updates=0,
+                    policy_kwargs={**kw, "net_arch": [8]})
+    sigma = {a: p.log_std.exp().detach().numpy() for a, p in model.policy.policies.items()}
+    np.testing.assert_allclose(sigma["manipulator"], np.exp(-1.0), rtol=1e-6)
+    np.testing.assert_allclose(sigma["base"], 1.0)  # not named: SB3's 0
+    assert train._sigma_policy_kwargs(train._log_std_init("-0.5")) == {"log_std_init": -0.5}
+    for bad in ("arm=-1", "manipulator=x", "manipulator=-1,manipulator=0", "nan"):
+        with pytest.raises(SystemExit):
+            train.main(["--name", "x", "--log-std-init", bad])
+        assert "--log-std-init" in capsys.readouterr().err
+
+
+def test_resume_takes_the_runs_own_env_options_and_refuses_contradicting_ones(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # runs/<name>/ (and the results in it) stay out of the repository
+    common = ["--name", "r", "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--guidance", "none",
+              "--her-updates", "0", "--eval-episodes", "0", "--eval-every", "0"]
+    train.main(common + ["--iterations", "1", "--goal-joints", "--k-arm-attitude", "0.5"])
+    saved = json.loads((tmp_path / "runs" / "r" / train.RUN_CONFIG).read_text())
+    assert saved["goal_joints"] is True and saved["k_arm_attitude"] == 0.5 and saved["guidance"] == "none"
+    # a contradicting option is refused before anything trains
+    with pytest.raises(SystemExit):
+        train.main(["--name", "r", "--n-envs", "2", "--resume", "--iterations", "2", "--k-arm-attitude", "1"])
+    err = capsys.readouterr().err
+    assert "--k-arm-attitude" in err and "0.5" in err
+    assert DualPPO.load(tmp_path / "runs" / "r" / "model.zip", device="cpu").n_updates_done == 1
+    # --resume alone continues the run as it was started: the 47-D observation (without it SB3's
+    # space check refuses the checkpoint) and the reward term
+    seen = {}
+    real = train.SpaceManipulatorVecEnv
+
+    def spy(*a, **kw):
+        seen.update(kw)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(train, "SpaceManipulatorVecEnv", spy)
+    train.main(["--name", "r", "--n-envs", "2", "--resume", "--iterations", "2", "--eval-episodes", "0", "--eval-every", "0"])
+    assert seen["goal_joint_obs"] is True and seen["reward_config"]["k_arm_attitude"] == 0.5
+    resumed = DualPPO.load(tmp_path / "runs" / "r" / "model.zip", device="cpu")
+    assert resumed.n_updates_done == 2 and resumed.observation_space["manipulator"].shape == (47,)
+
+
