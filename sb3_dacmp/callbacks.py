@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from typing import Any, Dict, Optional
 
+from .checks import check_int
 from .dual_ppo.callbacks import PeriodicEvalCallback
 from .evaluate import METRICS, evaluate_model
 
@@ -45,9 +46,7 @@ class PaperMetricsCallback(PeriodicEvalCallback):
 
     def __init__(self, eval_every: int = 5, episodes: int = CURVE_EPISODES, seed: int = CURVE_SEED,
                  env_kwargs: Optional[Dict[str, Any]] = None, best_model_path: Optional[str] = None, verbose: int = 0):
-        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-            raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-        self.episodes, self.seed = episodes, seed
+        self.episodes, self.seed = check_int("episodes", episodes, minimum=1), seed
         self.env_kwargs = dict(env_kwargs or {"backend": "momentum"})
         super().__init__(self._evaluate, eval_every=eval_every, best_model_path=best_model_path, best_key="ASR", verbose=verbose)
 

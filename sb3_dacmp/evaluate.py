@@ -26,6 +26,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from envs.space_manipulator import SpaceManipulatorEnv, Scenario, aggregate_metrics
 from envs.space_manipulator.task import METRICS
 
+from .checks import check_int
+
 _LABELS = {"SSR": "safe success rate (SSR)", "collision_rate": "collision rate"}
 METRIC_ROWS = tuple((_LABELS.get(k, k), k, unit) for k, unit in METRICS.items()) + (
     ("mean first success step", "mean_first_success_step", "step"),)
@@ -434,8 +436,7 @@ def evaluate_model(
     env_kwargs = model_env_kwargs(model, env_kwargs)
     if threads is None:
         threads = 1 if n_envs > 1 and env_kwargs.get("backend", "pybullet") != "momentum" else 0
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
-        raise ValueError(f"threads must be an integer >= 0 (0: leave torch's setting), got {threads!r}")
+    check_int("threads", threads, minimum=0, note="0: leave torch's setting")
     before = th.get_num_threads()
     spec = getattr(model, "view_spec", None)  # a baseline trained on a single-agent view: the same view here
     if shield is None:

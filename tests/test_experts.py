@@ -167,7 +167,7 @@ def test_rrt_prior_plans_on_the_observed_target_and_replans_as_its_error_fades()
     assert expert.planned_for == [None]
     expert.act([info])
     assert expert.status[0]["replans"] == 0
-    with pytest.raises(ValueError, match="replan_ori_tol must be a number > 0"):
+    with pytest.raises(ValueError, match="replan_ori_tol must be a finite number > 0"):
         RRTStarArmExpert(n_envs=1, replan_ori_tol=0)
     nominal.close()
     expert.close()

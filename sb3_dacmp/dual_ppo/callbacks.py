@@ -15,6 +15,8 @@ from typing import Any, Callable, Dict, List, Mapping, Optional
 
 from stable_baselines3.common.callbacks import BaseCallback
 
+from ..checks import check_int
+
 Evaluate = Callable[[Any], Mapping[str, float]]
 
 
@@ -32,9 +34,7 @@ class PeriodicEvalCallback(BaseCallback):
         super().__init__(verbose)
         if not callable(evaluate):
             raise ValueError(f"evaluate must be a function model -> {{metric: value}}, got {evaluate!r}")
-        if isinstance(eval_every, bool) or not isinstance(eval_every, int) or eval_every < 1:
-            raise ValueError(f"eval_every must be an integer >= 1, got {eval_every!r}")
-        self.evaluate, self.eval_every = evaluate, eval_every
+        self.evaluate, self.eval_every = evaluate, check_int("eval_every", eval_every, minimum=1)
         self.best_model_path, self.best_key = best_model_path, best_key
         self.best_value = float("-inf")
         self.history: List[Dict[str, float]] = []

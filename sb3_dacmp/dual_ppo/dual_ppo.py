@@ -42,6 +42,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, 
 from torch.nn import functional as F
 
 from .buffers import HindsightRecorder, hindsight_samples
+from ..checks import check_int, check_positive
 from ..experts.base import ExpertPolicy, make_expert
 from .guidance import MODES as GUIDANCE_MODES
 from .guidance import Guidance, GuidanceSchedule
@@ -167,12 +168,8 @@ def _check_sigma_schedule(schedule) -> Optional[Dict[str, Any]]:
     if not isinstance(schedule, dict) or set(schedule) != {"start", "end", "updates"}:
         raise ValueError(f"sigma_schedule must be None or a dict with exactly the keys start, end, updates, got {schedule!r}")
     start, end, updates = schedule["start"], schedule["end"], schedule["updates"]
-    for name, v in (("start", start), ("end", end)):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (np.isfinite(v) and v > 0):
-            raise ValueError(f"sigma_schedule[{name!r}] must be a finite number > 0, got {v!r}")
-    if isinstance(updates, bool) or not isinstance(updates, (int, np.integer)) or updates < 1:
-        raise ValueError(f"sigma_schedule['updates'] must be an integer >= 1, got {updates!r}")
-    return {"start": float(start), "end": float(end), "updates": int(updates)}
+    return {"start": check_positive("sigma_schedule['start']", start), "end": check_positive("sigma_schedule['end']", end),
+            "updates": check_int("sigma_schedule['updates']", updates, minimum=1)}
 
 
 # What DualPPO did before each of these options existed: a model saved then loads with that value,
@@ -370,8 +367,7 @@ class DualPPO(OnPolicyAlgorithm):
     ):
         if guidance is not None and guidance not in GUIDANCE_MODES:
             raise ValueError(f"guidance must be one of {GUIDANCE_MODES} (or None: TESG where an expert is known), got {guidance!r}")
-        if isinstance(buffer_size, bool) or not isinstance(buffer_size, (int, np.integer)) or buffer_size < 1:
-            raise ValueError(f"buffer_size must be an integer >= 1 (the rollout buffer C), got {buffer_size!r}")
+        check_int("buffer_size", buffer_size, minimum=1, note="the rollout buffer C")
         if isinstance(env, VecEnv):
             self._check_env(env)
         if env is not None and isinstance(env, VecEnv) and not is_vecenv_wrapped(env, VecMonitor):
@@ -413,9 +409,7 @@ class DualPPO(OnPolicyAlgorithm):
         self.guidance_mode = guidance
         self.k_g, self.guidance_p0, self.guidance_span = k_g, guidance_p0, guidance_span
         self.guidance_agents = list(guidance_agents) if guidance_agents is not None else None
-        if isinstance(her_updates, bool) or not isinstance(her_updates, (int, np.integer)) or her_updates < 0:
-            raise ValueError(f"her_updates must be an integer >= 0 (0 disables relabelling), got {her_updates!r}")
-        self.her_updates = int(her_updates)
+        self.her_updates = check_int("her_updates", her_updates, minimum=0, note="0 disables relabelling")
         if not (relabeller is None or relabeller == "auto" or hasattr(relabeller, "relabel")):
             raise ValueError(f"relabeller must be 'auto', None or an object with a relabel() method, got {relabeller!r}")
         self._relabeller_arg = relabeller
@@ -424,10 +418,8 @@ class DualPPO(OnPolicyAlgorithm):
         if grad_clip not in ("joint", "separate"):
             raise ValueError(f"grad_clip must be 'joint' or 'separate', got {grad_clip!r}")
         self.her_minibatches, self.grad_clip = her_minibatches, grad_clip
-        if gradient_steps is not None and (isinstance(gradient_steps, bool) or not isinstance(gradient_steps, (int, np.integer))
-                                           or gradient_steps < 1):
-            raise ValueError(f"gradient_steps must be an integer >= 1 or None (n_epochs passes), got {gradient_steps!r}")
-        self.gradient_steps = None if gradient_steps is None else int(gradient_steps)
+        self.gradient_steps = None if gradient_steps is None else check_int(
+            "gradient_steps", gradient_steps, minimum=1, note="or None: n_epochs passes")
         if expert is None and guidance != "none" and self.env is not None:
             from ..experts.registry import default_expert, env_id_of
 
@@ -471,8 +463,7 @@ class DualPPO(OnPolicyAlgorithm):
         sizes = (("n_steps", self.n_steps), ("batch_size", self.batch_size))
         sizes += (("n_epochs", self.n_epochs),) if self.gradient_steps is None else ()
         for name, v in sizes:
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+            check_int(name, v, minimum=1)
         if self.env is not None and self.batch_size > self.n_steps * self.n_envs:
             raise ValueError(
                 f"batch_size ({self.batch_size}) must not exceed the buffer n_steps * n_envs ({self.n_steps * self.n_envs})"

@@ -30,6 +30,7 @@ from stable_baselines3.common.utils import configure_logger
 
 from envs.space_manipulator.task import METRICS
 
+from ..checks import check_int
 from ..evaluate import EXPERT_KINDS, planner_kwargs
 from .config import algo_kwargs, algorithms, load_hyperparams, make_env
 
@@ -107,8 +108,7 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
     if name not in algos:
         raise ValueError(f"algo must be one of {sorted(algos)} (or give 'expert'), got {name!r}")
     updates = method.get("updates")
-    if isinstance(updates, bool) or not isinstance(updates, int) or updates < 1:
-        raise ValueError(f"updates must be an integer >= 1 (the budget in updates of C transitions), got {updates!r}")
+    updates = check_int("updates", updates, minimum=1, note="the budget in updates of C transitions")
     cls = algos[name]
     hp = load_hyperparams(method["config"], method.get("hyperparams"))
     venv = make_env(hp)

@@ -22,6 +22,8 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from ..checks import check_int
+
 
 class ExpertPolicy:
     """Base class of experts. Subclasses set ``agents`` and implement ``_reset`` and ``_act``."""
@@ -29,9 +31,7 @@ class ExpertPolicy:
     agents: Tuple[str, ...] = ()
 
     def __init__(self, n_envs: int = 1, **kwargs: Any):
-        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
-            raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
-        self.n_envs = int(n_envs)
+        self.n_envs = check_int("n_envs", n_envs, minimum=1)
         self._kwargs = dict(kwargs)
         # Per-env status of the latest plan/step, for logging (e.g. planning failures).
         self.status: list = [{} for _ in range(self.n_envs)]

@@ -44,6 +44,7 @@ from envs.space_manipulator import model
 from envs.space_manipulator.kinematics import analytic_ik, ik_candidates, quat_to_matrix
 from envs.space_manipulator.robot import SpaceRobotSim
 
+from ..checks import check_positive
 from .base import ExpertPolicy
 
 CONTROL_DT = 0.1
@@ -190,10 +191,8 @@ class RRTStarArmExpert(ExpertPolicy):
         if replan_frame not in REPLAN_FRAMES:
             raise ValueError(f"replan_frame must be one of {REPLAN_FRAMES}, got {replan_frame!r}")
         self.replan_frame = replan_frame
-        for name, v in (("replan_pos_tol", replan_pos_tol), ("replan_ori_tol", replan_ori_tol)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-                raise ValueError(f"{name} must be a number > 0, got {v!r}")
-        self.replan_pos_tol, self.replan_ori_tol = float(replan_pos_tol), float(replan_ori_tol)
+        self.replan_pos_tol = check_positive("replan_pos_tol", replan_pos_tol)
+        self.replan_ori_tol = check_positive("replan_ori_tol", replan_ori_tol)
         if checker not in ("pybullet", "geometry"):
             raise ValueError(f"checker must be 'pybullet' or 'geometry', got {checker!r}")
         if not max_motion > 0:

@@ -45,6 +45,7 @@ import numpy as np
 from envs.space_manipulator import model, task
 from envs.space_manipulator.kinematics import quat_to_matrix
 
+from ..checks import check_int
 from .base import ExpertPolicy
 
 CONTROL_DT = 0.1
@@ -326,8 +327,7 @@ class TrajectoryOptimizer:
             raise ValueError(f"margin must be in (0, 1], got {margin!r}")
         if not 0 <= clearance < 0.2:
             raise ValueError(f"clearance must be in [0, 0.2) m, got {clearance!r}")
-        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-            raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+        check_int("max_iter", max_iter, minimum=1)
         self.margin, self.clearance, self.max_iter, self.hold = float(margin), float(clearance), int(max_iter), int(hold)
         self.mass_scale, self.cfg = float(mass_scale), cfg
         self.model = _symbolic_model(self.mass_scale)
@@ -398,8 +398,7 @@ class TrajectoryOptimizer:
         to the target (inertial frame). ``warm_q``: (n+1, 6) joint references to start from, or
         ``warm_u``: (n, 9) controls (e.g. the previous plan's tail). Never raises on a failed
         solve: the plan's ``solver_status`` says what IPOPT returned."""
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= EPISODE_STEPS:
-            raise ValueError(f"n must be an integer in [1, {EPISODE_STEPS}], got {n!r}")
+        check_int("n", n, minimum=1, maximum=EPISODE_STEPS)
         built = self._build(int(n))
         t0 = time.perf_counter()
         x0 = np.asarray(x0, float)
@@ -532,8 +531,7 @@ class TrajOptExpert(ExpertPolicy):
         super().__init__(n_envs, replan_every=replan_every, goals=goals, margin=margin, clearance=clearance,
                          max_iter=max_iter, episode_steps=episode_steps)
         for name, v, lo in (("replan_every", replan_every, 0), ("goals", goals, 1), ("episode_steps", episode_steps, 1)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+            check_int(name, v, minimum=lo)
         if episode_steps > EPISODE_STEPS:
             raise ValueError(f"episode_steps must be <= {EPISODE_STEPS}, got {episode_steps!r}")
         self.replan_every, self.goals, self.episode_steps = int(replan_every), int(goals), int(episode_steps)
