@@ -130,7 +130,7 @@ def _sigma_policy_kwargs(log_std_init) -> dict:
 
 # options that configure a new model (refused with --from-model, whose model keeps its own)
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
-                     "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision")
+                     "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
 ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints", "bus_obs")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
@@ -212,6 +212,9 @@ def main(argv=None, results_dir: Path = None) -> int:
     parser.add_argument("--bus-obs", action="store_true",
                         help="env bus_obs=True (beyond the paper): the arm also observes the bus attitude error, its "
                              "angular velocity and e_att (7 more entries)")
+    parser.add_argument("--central-critic", default=None, metavar="all | AGENT,...",
+                        help="DualAgentPolicy central_critic (beyond the paper; MAPPO's centralised value function): these "
+                             "agents' critics see every agent's observation, their actors their own; default: none")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
@@ -248,6 +251,11 @@ def main(argv=None, results_dir: Path = None) -> int:
     venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
                                                               "k_arm_attitude": args.k_arm_attitude},
                                   goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs)
+    central = None
+    if args.central_critic is not None:
+        central = True if args.central_critic == "all" else [a for a in args.central_critic.split(",") if a]
+        if central is not True and (not central or not set(central) <= set(venv.action_space.spaces)):
+            parser.error(f"--central-critic takes 'all' or agents of this env {list(venv.action_space.spaces)}, got {args.central_critic!r}")
     if isinstance(args.log_std_init, dict) and not set(args.log_std_init) <= set(venv.action_space.spaces):
         parser.error(f"--log-std-init names {sorted(args.log_std_init)}; this env's agents are {list(venv.action_space.spaces)}")
     ckpt = run_dir / "model.zip"
@@ -283,7 +291,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
                         policy_kwargs=({} if sigma_schedule else _sigma_policy_kwargs(args.log_std_init))
-                        | ({"squash_mean": True} if args.squash_mean else {}), shield=True if args.shield else None,
+                        | ({"squash_mean": True} if args.squash_mean else {}) | ({"central_critic": central} if central else {}),
+                        shield=True if args.shield else None,
                         sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling,
                         train_precision=args.train_precision)
     print(f"gradient steps in {'bf16' if model._train_dtype is not None else 'fp32'} (train_precision={model.train_precision!r})",
@@ -308,6 +317,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                              reward_scaling=getattr(model, "reward_scaling", False),
                              train_precision=model.train_precision,
                              squash_mean=getattr(model.policy, "squash_mean", False),
+                             central_critic=list(getattr(model.policy, "central_agents", ())),
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)

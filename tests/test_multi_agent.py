@@ -282,3 +282,73 @@ def test_rollout_statistics_are_the_envs_episode_metrics():
     assert model.rollout_stats["steps"] == 10.0
     assert model.rollout_stats["upright"] == pytest.approx(np.mean(seen))
     assert "ASR" not in model.rollout_stats
+
+
+def test_a_central_critic_sees_every_agents_observation_and_its_actor_only_its_own(tmp_path):
+    model = make(policy_kwargs={"net_arch": [16, 16], "central_critic": ["middle"]})
+    policy = model.policy
+    assert policy.input_space("middle").shape == (9,) and policy.input_space("left").shape == (3,)
+    rng = np.random.default_rng(0)
+    obs = {a: rng.normal(size=(5, 3)).astype(np.float32) for a in AGENTS}
+    moved = {**obs, "left": obs["left"] + 1.0}  # another agent's observation changes ...
+    with th.no_grad():
+        x, y = policy.agent_obs(obs), policy.agent_obs(moved)
+        assert x["middle"].shape == (5, 9)
+        v_x, v_y = policy.predict_values("middle", x["middle"]), policy.predict_values("middle", y["middle"])
+        assert not th.allclose(v_x, v_y)  # ... the central critic's value moves with it
+        th.testing.assert_close(policy.predict_values("right", x["right"]), policy.predict_values("right", y["right"]))
+    a_x, _ = model.predict(obs, deterministic=True)
+    a_y, _ = model.predict(moved, deterministic=True)
+    for i in range(5):  # the central agent's action is its own observation's alone
+        np.testing.assert_array_equal(a_x[i]["middle"], a_y[i]["middle"])
+    model.learn(400)
+    assert model.rollout_buffer["middle"].observations.shape[-1] == 9  # the joint observation is what it trains on
+    model.save(tmp_path / "c.zip")
+    loaded = DualPPO.load(tmp_path / "c.zip")
+    assert loaded.policy.central_agents == ("middle",)
+    for p, q in zip(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0]):
+        for a in AGENTS:
+            np.testing.assert_array_equal(p[a], q[a])
+    with th.no_grad():
+        th.testing.assert_close(policy.predict_values("middle", policy.agent_obs(obs)["middle"]),
+                                loaded.policy.predict_values("middle", loaded.policy.agent_obs(obs)["middle"]))
+    with pytest.raises(ValueError, match="give the observations of every agent"):
+        policy.agent_obs({"middle": obs["middle"]})
+    with pytest.raises(ValueError, match="central_critic names unknown agents"):
+        make(policy_kwargs={"central_critic": ["top"]})
+
+
+def test_relabelled_episodes_carry_the_other_agents_observations_as_recorded():
+    from sb3_dacmp.dual_ppo.buffers import HindsightRecorder
+
+    class Keep:  # a relabeller that changes nothing: the replay is the episode
+        agent, info_keys = "arm", ()
+
+        def relabel(self, obs, infos):
+            return obs, np.zeros(len(obs) - 1)
+
+    rec = HindsightRecorder(Keep(), n_steps=4, n_envs=1, obs_dim=2, others={"bus": 3})
+    arm = [np.full((1, 2), t, np.float32) for t in range(5)]
+    bus = [np.full((1, 3), 10 + t, np.float32) for t in range(5)]
+    for t in range(4):
+        done = np.array([t == 3])
+        infos = [{"terminal_observation": {"arm": arm[4][0], "bus": bus[4][0]}, "TimeLimit.truncated": True} if t == 3 else {}]
+        rec.record(t, {"arm": arm[t], "bus": bus[t]}, np.array([t == 0]), infos, done)
+    (obs, rewards, actions, truncated, others), = rec.relabelled_episodes(np.zeros((4, 1, 1)))
+    np.testing.assert_array_equal(others["bus"], np.concatenate(bus)[:, :])  # the 4 steps and the terminal observation
+    np.testing.assert_array_equal(obs, np.concatenate(arm))
+    assert truncated
+
+
+def test_central_critics_train_on_the_spacecraft_with_relabelling():
+    """Both agents' critics on the joint observation, hindsight relabelling on: the relabelled arm
+    samples carry the bus observation recorded beside them."""
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=50, batch_size=50, n_epochs=1, guidance="none",
+                    her_updates=2, seed=0, policy_kwargs={"net_arch": [8], "central_critic": True})
+    model.learn(100)
+    joint = model.observation_space["manipulator"].shape[0] + model.observation_space["base"].shape[0]
+    episodes = model.rollout_stats["her_episodes"]
+    assert episodes >= 1 and model._her_data["observations"].shape == (50 * episodes, joint)
+    assert model.rollout_buffer["base"].observations.shape[-1] == joint

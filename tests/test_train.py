@@ -131,3 +131,16 @@ def test_resume_takes_the_runs_own_env_options_and_refuses_contradicting_ones(tm
     assert resumed.n_updates_done == 2 and resumed.observation_space["manipulator"].shape == (47,)
 
 
+
+
+def test_central_critic_option_builds_central_critics_and_refuses_unknown_agents(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    common = ["--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--guidance", "none", "--her-updates", "0",
+              "--eval-episodes", "0", "--eval-every", "0", "--iterations", "1"]
+    with pytest.raises(SystemExit):
+        train.main(["--name", "bad", "--central-critic", "arm", *common])
+    assert "--central-critic takes 'all' or agents" in capsys.readouterr().err
+    train.main(["--name", "c", "--central-critic", "manipulator", *common])
+    model = DualPPO.load(tmp_path / "runs" / "c" / "model.zip", device="cpu")
+    assert model.policy.central_agents == ("manipulator",)
+    assert json.loads((tmp_path / "runs" / "c" / train.RUN_CONFIG).read_text())["central_critic"] == "manipulator"

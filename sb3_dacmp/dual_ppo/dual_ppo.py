@@ -488,8 +488,9 @@ class DualPPO(OnPolicyAlgorithm):
                 policy.log_std.requires_grad_(False)  # set by the schedule, not learned (Adam skips it)
             self._apply_sigma_schedule(self.n_updates_done)
         self.rollout_buffer = {
-            a: RolloutBuffer(
-                self.n_steps, self.observation_space[a], self.action_space[a], device=self.device,
+            a: RolloutBuffer(  # what the agent's networks read: its observation, or the joint one for a central critic
+                self.n_steps, self.policy.input_space(a) if hasattr(self.policy, "input_space") else self.observation_space[a],
+                self.action_space[a], device=self.device,
                 gamma=self.gamma, gae_lambda=self.gae_lambda, n_envs=self.n_envs,
             )
             for a in self.agents
@@ -781,7 +782,9 @@ class DualPPO(OnPolicyAlgorithm):
         record = None
         if self.relabeller is not None and k < self.her_updates:
             agent = self.relabeller.agent
-            record = HindsightRecorder(self.relabeller, n_rollout_steps, self.n_envs, self.observation_space[agent].shape[0])
+            central = agent in getattr(self.policy, "central_agents", ())  # its critic reads the others' observations too
+            others = {a: self.observation_space[a].shape[0] for a in self.agents if a != agent} if central else None
+            record = HindsightRecorder(self.relabeller, n_rollout_steps, self.n_envs, self.observation_space[agent].shape[0], others)
         self._her_data = None
         expert_share, episodes, terms = [], [], {}
         shield_acted = 0

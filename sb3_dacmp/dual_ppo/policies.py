@@ -89,23 +89,71 @@ class SquashedMean(nn.Module):
         return self.center + self.half_width * th.tanh(self.linear(x))
 
 
+def _agents_named(option: str, value: Any, action_space: spaces.Dict) -> Tuple[str, ...]:
+    """The agents a per-agent switch ``option`` names: a bool (all or none) or a list of names."""
+    agents = tuple(action_space.spaces)
+    if isinstance(value, (bool, np.bool_)):
+        return agents if value else ()
+    if isinstance(value, (list, tuple)) and all(isinstance(a, str) for a in value):
+        unknown = sorted(set(value) - set(agents))
+        if unknown:
+            raise ValueError(f"{option} names unknown agents {unknown}; agents are {list(agents)}")
+        return tuple(a for a in agents if a in value)
+    raise ValueError(f"{option} must be True, False or a list of agent names {list(agents)}, got {value!r}")
+
+
 def _squashed_agents(squash_mean: Any, action_space: spaces.Dict) -> Tuple[str, ...]:
     """The agents whose mean ``squash_mean`` squashes (a bool: all or none; or agent names)."""
-    agents = tuple(action_space.spaces)
-    if isinstance(squash_mean, (bool, np.bool_)):
-        chosen = agents if squash_mean else ()
-    elif isinstance(squash_mean, (list, tuple)) and all(isinstance(a, str) for a in squash_mean):
-        unknown = sorted(set(squash_mean) - set(agents))
-        if unknown:
-            raise ValueError(f"squash_mean names unknown agents {unknown}; agents are {list(agents)}")
-        chosen = tuple(a for a in agents if a in squash_mean)
-    else:
-        raise ValueError(f"squash_mean must be True, False or a list of agent names {list(agents)}, got {squash_mean!r}")
+    chosen = _agents_named("squash_mean", squash_mean, action_space)
     for a in chosen:
         box = action_space[a]
         if not isinstance(box, spaces.Box) or not (np.all(np.isfinite(box.low)) and np.all(np.isfinite(box.high))):
             raise ValueError(f"squash_mean needs a bounded Box action space; agent {a!r} has {box}")
     return chosen
+
+
+class _SplitMlpExtractor(nn.Module):
+    """SB3's ``MlpExtractor`` with an actor that reads one slice of its input: the actor's layers
+    take ``features[..., lo:hi]`` (the agent's own observation), the critic's the whole (the joint
+    observation of every agent). Parameter names are ``MlpExtractor``'s."""
+
+    def __init__(self, lo: int, hi: int, feature_dim: int, net_arch, activation_fn, device):
+        super().__init__()
+        actor, critic = MlpExtractor(hi - lo, net_arch, activation_fn, device), MlpExtractor(feature_dim, net_arch, activation_fn, device)
+        self.lo, self.hi = lo, hi
+        self.policy_net, self.value_net = actor.policy_net, critic.value_net
+        self.latent_dim_pi, self.latent_dim_vf = actor.latent_dim_pi, critic.latent_dim_vf
+
+    def forward(self, features: th.Tensor) -> Tuple[th.Tensor, th.Tensor]:
+        return self.forward_actor(features), self.forward_critic(features)
+
+    def forward_actor(self, features: th.Tensor) -> th.Tensor:
+        return self.policy_net(features[..., self.lo:self.hi])
+
+    def forward_critic(self, features: th.Tensor) -> th.Tensor:
+        return self.value_net(features)
+
+
+class CentralCriticPolicy(ActorCriticPolicy):
+    """An ``ActorCriticPolicy`` on the joint observation of all agents whose actor sees only its
+    agent's slice ``actor_slice = (lo, hi)`` and whose critic sees it all (MAPPO's centralised
+    value function, Yu et al. 2022, "The Surprising Effectiveness of PPO in Cooperative
+    Multi-Agent Games"): the actions depend on the agent's own observation alone, as without it."""
+
+    def __init__(self, observation_space, action_space, lr_schedule, actor_slice: Tuple[int, int] = (0, 0), **kwargs):
+        lo, hi = (int(v) for v in actor_slice)
+        if not 0 <= lo < hi <= int(np.prod(observation_space.shape)):
+            raise ValueError(f"actor_slice must be (lo, hi) with 0 <= lo < hi <= {int(np.prod(observation_space.shape))}, got {actor_slice!r}")
+        self.actor_slice = (lo, hi)
+        kwargs["share_features_extractor"] = False
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+    def _build_mlp_extractor(self) -> None:
+        lo, hi = self.actor_slice
+        self.mlp_extractor = _SplitMlpExtractor(lo, hi, self.features_dim, self.net_arch, self.activation_fn, self.device)
+
+    def _get_constructor_parameters(self) -> Dict[str, Any]:
+        return {**super()._get_constructor_parameters(), "actor_slice": self.actor_slice}
 
 
 class DualAgentPolicy(BasePolicy):
@@ -126,6 +174,10 @@ class DualAgentPolicy(BasePolicy):
     :param optimizer_kwargs: Adam keywords (default ``eps=1e-5``)
     :param squash_mean: squash the action mean into the action bounds (``SquashedMean``): True for
         every agent, or a list of agent names; default False (SB3's unbounded mean)
+    :param central_critic: False (default), True for every agent, or a list of agents whose
+        critic sees the joint observation of all agents (their normalised observations,
+        concatenated in the agents' order) while their actor sees their own
+        (:class:`CentralCriticPolicy`); needs two agents or more with flat (1-D) observations
     :param kwargs: further ``ActorCriticPolicy`` keywords for every agent (``log_std_init``, ...)
     """
 
@@ -142,6 +194,7 @@ class DualAgentPolicy(BasePolicy):
         optimizer_class: Type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: Optional[Dict[str, Any]] = None,
         squash_mean: Union[bool, Sequence[str]] = False,
+        central_critic: Union[bool, Sequence[str]] = False,
         **kwargs: Any,
     ):
         if not isinstance(action_space, spaces.Dict) or not isinstance(observation_space, spaces.Dict):
@@ -154,6 +207,10 @@ class DualAgentPolicy(BasePolicy):
             raise ValueError(f"agent_kwargs names unknown agents {unknown}; agents are {list(action_space.spaces)}")
         optimizer_kwargs = {"eps": 1e-5} if optimizer_kwargs is None else dict(optimizer_kwargs)
         squashed = _squashed_agents(squash_mean, action_space)
+        central = _agents_named("central_critic", central_critic, action_space)
+        if central and (len(action_space.spaces) < 2 or any(len(observation_space[a].shape) != 1 for a in action_space.spaces)):
+            raise ValueError("central_critic needs two agents or more, each with a flat (1-D) observation; got "
+                             f"{ {a: observation_space[a].shape for a in action_space.spaces} }")
         super().__init__(observation_space, action_space, optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs)
         self.agents: Tuple[str, ...] = tuple(action_space.spaces)
         self.net_arch = net_arch
@@ -162,6 +219,11 @@ class DualAgentPolicy(BasePolicy):
         self.normalize_observations = normalize_observations
         self.extra_kwargs = kwargs
         self.squash_mean = bool(squash_mean) if isinstance(squash_mean, (bool, np.bool_)) else list(squash_mean)
+        self.central_critic = bool(central_critic) if isinstance(central_critic, (bool, np.bool_)) else list(central_critic)
+        self.central_agents = central
+        # where each agent's observation sits in the joint observation a central critic reads
+        offsets = np.cumsum([0] + [int(observation_space[a].shape[0]) if central else 0 for a in self.agents])
+        self.joint_slices = {a: (int(offsets[i]), int(offsets[i + 1])) for i, a in enumerate(self.agents)} if central else {}
         self.lr_schedule = lr_schedule
         self.critic_lr_schedule = critic_lr_schedule or lr_schedule
 
@@ -171,7 +233,11 @@ class DualAgentPolicy(BasePolicy):
             arch = net_arch if net_arch is not None else DEFAULT_NET_ARCH
             kw = dict(net_arch=copy.deepcopy(arch), activation_fn=activation_fn, **kwargs)
             kw.update(self.agent_kwargs.get(agent, {}))
-            policies[agent] = ActorCriticPolicy(ob, ac, lr_schedule, **kw)
+            if agent in central:
+                joint = spaces.Box(-np.inf, np.inf, (int(offsets[-1]),), np.float32)
+                policies[agent] = CentralCriticPolicy(joint, ac, lr_schedule, actor_slice=self.joint_slices[agent], **kw)
+            else:
+                policies[agent] = ActorCriticPolicy(ob, ac, lr_schedule, **kw)
             if agent in squashed:
                 if not isinstance(policies[agent].action_net, nn.Linear):
                     raise ValueError(f"squash_mean needs a Gaussian policy with a linear mean head (no gSDE); agent {agent!r} "
@@ -208,6 +274,7 @@ class DualAgentPolicy(BasePolicy):
             agent_kwargs=self.agent_kwargs,
             normalize_observations=self.normalize_observations,
             squash_mean=self.squash_mean,
+            **({"central_critic": self.central_critic} if self.central_agents else {}),
             **self.extra_kwargs,
         )
         return data
@@ -221,13 +288,31 @@ class DualAgentPolicy(BasePolicy):
             for agent in self.agents:
                 self.normalizers[agent].update(obs[agent])
 
+    def input_space(self, agent: str) -> spaces.Space:
+        """The space of what ``agent``'s networks read (and its rollout buffer stores): its own
+        observation, or for a central critic the joint observation of all agents."""
+        return self.policies[agent].observation_space if agent in self.central_agents else self.observation_space[agent]
+
     def agent_obs(self, obs: Dict[str, np.ndarray]) -> Dict[str, th.Tensor]:
-        """Normalised per-agent observation tensors from raw observations (numpy or tensors)."""
-        out = {}
+        """Each agent's network input from raw observations (numpy or tensors): its normalised
+        observation, or for a central-critic agent all agents' normalised observations
+        concatenated (then every agent's observation must be given)."""
+        own = {}
         for agent in (a for a in self.agents if a in obs):  # any subset of the agents
             x = th.as_tensor(np.asarray(obs[agent]) if not isinstance(obs[agent], th.Tensor) else obs[agent], device=self.device).float()
-            out[agent] = self.normalize(agent, x)
-        return out
+            own[agent] = self.normalize(agent, x)
+        return self._inputs(own)
+
+    def _inputs(self, own: Dict[str, th.Tensor]) -> Dict[str, th.Tensor]:
+        """Network inputs from normalised per-agent observations."""
+        if not self.central_agents:
+            return own
+        wanted = [a for a in self.central_agents if a in own]
+        if wanted and any(a not in own for a in self.agents):
+            raise ValueError(f"agents {wanted} have a central critic: give the observations of every agent {list(self.agents)}, "
+                             f"got {sorted(own)}")
+        joint = th.cat([own[a] for a in self.agents], dim=-1) if wanted else None
+        return {a: joint if a in self.central_agents else x for a, x in own.items()}
 
     def forward(self, obs: Dict[str, th.Tensor], deterministic: bool = False):
         """Per agent: actions, values (B, 1), log-probabilities, from *normalised* observations."""
@@ -238,8 +323,9 @@ class DualAgentPolicy(BasePolicy):
 
     def _predict(self, observation: Dict[str, th.Tensor], deterministic: bool = False) -> Dict[str, th.Tensor]:
         out = {}
+        inputs = self._inputs({a: self.normalize(a, observation[a]) for a in self.agents})
         for a in self.agents:
-            p, x = self.policies[a], self.normalize(a, observation[a])
+            p, x = self.policies[a], inputs[a]
             if deterministic and type(p.action_dist) is DiagGaussianDistribution:
                 # the Gaussian's mode is its mean, the action head's output: the same tensor SB3's
                 # path returns, without building the distribution (a third of predict's time)
