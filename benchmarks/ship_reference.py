@@ -16,7 +16,7 @@ import json
 import shutil
 from pathlib import Path
 
-from sb3_dacmp.evaluate import load_model
+from sb3_dacmp.evaluation import load_model
 from sb3_dacmp.reference import MODELS_DIR, REFERENCE_NAME
 
 SUMMARY = ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate", "episodes")

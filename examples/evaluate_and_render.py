@@ -8,7 +8,7 @@ import argparse
 from envs.space_manipulator import SpaceManipulatorEnv
 from envs.space_manipulator.rendering import record_episode
 from sb3_dacmp import DualPPO
-from sb3_dacmp.evaluate import evaluate_model, format_table
+from sb3_dacmp.evaluation import evaluate_model, format_table
 
 parser = argparse.ArgumentParser()
 parser.add_argument("model")

@@ -9,7 +9,7 @@ import argparse
 
 from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 from sb3_dacmp import DualPPO
-from sb3_dacmp.evaluate import evaluate_model, format_table
+from sb3_dacmp.evaluation import evaluate_model, format_table
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--timesteps", type=int, default=160_000)

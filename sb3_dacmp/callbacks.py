@@ -18,7 +18,7 @@ from typing import Any, Dict, Optional
 
 from .checks import check_int
 from .dual_ppo.callbacks import PeriodicEvalCallback
-from .evaluate import METRICS, evaluate_model
+from .evaluation import METRICS, evaluate_model
 
 KEYS = tuple(METRICS)
 CURVE_SEED = 777  # the periodic evaluations' seed (every training command's curve uses it)

@@ -16,7 +16,7 @@ from envs.space_manipulator import SpaceManipulatorEnv
 from envs.space_manipulator.rendering import record_episode
 
 from .demo import print_episode
-from .evaluate import find_zoo_model, load_model, model_env_kwargs
+from .evaluation import find_zoo_model, load_model, model_env_kwargs
 
 
 def _with_view(env, model, deterministic: bool):

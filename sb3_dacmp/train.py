@@ -35,7 +35,7 @@ from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 from .callbacks import CURVE_EPISODES, curve_evaluation
 from .dual_ppo import DualPPO
 from .dual_ppo.dual_ppo import _make_shield
-from .evaluate import evaluate_model
+from .evaluation import evaluate_model
 
 
 class CurveCallback(BaseCallback):

@@ -177,7 +177,7 @@ class DualAgentPolicy(BasePolicy):
     :param central_critic: False (default), True for every agent, or a list of agents whose
         critic sees the joint observation of all agents (their normalised observations,
         concatenated in the agents' order) while their actor sees their own
-        (:class:`CentralCriticPolicy`); needs two agents or more with flat (1-D) observations
+        (:class:`sb3_dacmp.dual_ppo.policies.CentralCriticPolicy`); needs two agents or more with flat (1-D) observations
     :param kwargs: further ``ActorCriticPolicy`` keywords for every agent (``log_std_init``, ...)
     """
 

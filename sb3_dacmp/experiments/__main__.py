@@ -11,7 +11,7 @@ import sys
 
 
 def main(argv=None) -> int:
-    from ..evaluate import EXPERT_KINDS
+    from ..evaluation import EXPERT_KINDS
 
     EXPERTS = tuple(EXPERT_KINDS)
     parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.experiments", description="Grids of methods x seeds on Ray, and their reports")

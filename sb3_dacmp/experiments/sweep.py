@@ -21,7 +21,7 @@ import numpy as np
 
 from envs.space_manipulator.task import METRICS
 
-from ..evaluate import EXPERT_KINDS
+from ..evaluation import EXPERT_KINDS
 from ..optional import require
 from .runner import ray_session
 
@@ -38,7 +38,7 @@ def _point(model_path: Optional[str], expert: Optional[str], env_kwargs: Dict[st
            n_envs: int) -> Dict[str, Any]:
     import torch as th
 
-    from ..evaluate import evaluate_expert, evaluate_model, load_model, planner_kwargs
+    from ..evaluation import evaluate_expert, evaluate_model, load_model, planner_kwargs
 
     th.set_num_threads(1)
     if expert is not None:

@@ -31,7 +31,7 @@ from stable_baselines3.common.utils import configure_logger
 from envs.space_manipulator.task import METRICS
 
 from ..checks import check_int
-from ..evaluate import EXPERT_KINDS, planner_kwargs
+from ..evaluation import EXPERT_KINDS, planner_kwargs
 from .config import algo_kwargs, algorithms, load_hyperparams, make_env
 
 CURVE_KEYS = tuple(METRICS)
@@ -84,7 +84,7 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
     """
     import torch as th
 
-    from ..evaluate import evaluate_expert, evaluate_model
+    from ..evaluation import evaluate_expert, evaluate_model
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,501 @@
+"""Evaluation's core: run a policy or a model-based baseline over episodes of
+``SpaceManipulator-v0`` and compute the paper's metrics (section 4.1) — the functions the
+``evaluate`` command, the periodic-evaluation callback, the training command and the experiment
+runner share.
+
+``evaluate_model`` and ``evaluate_expert`` are deterministic for a given seed and number of envs
+(environment i is seeded with seed + i; each env runs a fixed share of the episodes; with more
+than one PyBullet env each runs in a forked worker with its own copy of the policy), up to RRT*
+paths planned under a time budget. ``load_model`` / ``find_zoo_model`` / ``model_env_kwargs`` find a
+saved model and the env options it was trained with; ``format_table`` prints a result.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from envs.space_manipulator import SpaceManipulatorEnv, aggregate_metrics
+from envs.space_manipulator.task import METRICS
+
+from .checks import check_int
+
+_LABELS = {"SSR": "safe success rate (SSR)", "collision_rate": "collision rate"}
+METRIC_ROWS = tuple((_LABELS.get(k, k), k, unit) for k, unit in METRICS.items()) + (
+    ("mean first success step", "mean_first_success_step", "step"),)
+
+
+def _make_env(env_kwargs: Dict[str, Any]):
+    return lambda: SpaceManipulatorEnv(**env_kwargs)
+
+
+class OneEnvVecEnv(DummyVecEnv):
+    """SB3's ``DummyVecEnv`` of one env, without its per-step deep copy of the infos.
+
+    ``DummyVecEnv`` deep-copies every step's info dicts so that a caller keeping them cannot see
+    them change; ``SpaceManipulatorEnv`` returns new dicts of new arrays each step, so the copy
+    protects nothing and cost ~5 % of an evaluation worker's time.
+    """
+
+    def __init__(self, env_fn):
+        super().__init__([env_fn])
+
+    def step_wait(self):
+        env = self.envs[0]
+        obs, reward, terminated, truncated, info = env.step(self.actions[0])
+        info["TimeLimit.truncated"] = truncated and not terminated
+        done = terminated or truncated
+        if done:
+            info["terminal_observation"] = obs
+            obs, self.reset_infos[0] = env.reset()
+        self.buf_rews[0], self.buf_dones[0], self.buf_infos[0] = reward, done, info
+        self._save_obs(0, obs)
+        return self._obs_from_buf(), self.buf_rews.copy(), self.buf_dones.copy(), [info]
+
+
+def make_vec_env(n_envs: int, env_kwargs: Dict[str, Any]):
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    if env_kwargs.get("backend") == "momentum":  # one batched env; env i seeded like SpaceManipulatorEnv(seed + i)
+        from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+        return SpaceManipulatorVecEnv(n_envs, **env_kwargs)
+    fns = [_make_env(env_kwargs) for _ in range(n_envs)]
+    return OneEnvVecEnv(fns[0]) if n_envs == 1 else SubprocVecEnv(fns, start_method="fork")
+
+
+def _use_workers(workers: Optional[bool], n_envs: int, env_kwargs: Dict[str, Any]) -> bool:
+    pybullet = env_kwargs.get("backend", "pybullet") != "momentum"
+    if workers is None:
+        return pybullet and n_envs > 1
+    if not isinstance(workers, bool):
+        raise ValueError(f"workers must be True, False or None (auto), got {workers!r}")
+    if workers and not pybullet:
+        raise ValueError("workers=True needs the PyBullet backend; the momentum backend batches its envs in one process")
+    return workers
+
+
+def _episodes(setup, episodes: int, seed: int, n_envs: int, env_kwargs: Dict[str, Any], progress: bool,
+              workers: Optional[bool]) -> List[Dict[str, Any]]:
+    """Per-episode records of ``episodes`` episodes over ``n_envs`` envs; env i is seeded with
+    ``seed + i`` and runs a fixed share of the episodes (records ordered by env, then episode).
+
+    ``setup(venv, n)`` builds the policy for a vector env of ``n`` envs and returns
+    ``(venv, act, on_reset, on_done, close)`` (``venv`` possibly wrapped). With ``workers``
+    (default for PyBullet with several envs) each env runs in its own forked process with its own
+    copy of the policy (torch on one thread there), so that no env waits for the policy's
+    inference or planning for another env; else one vector env in this process.
+    """
+    if episodes < 1 or n_envs < 1:
+        raise ValueError(f"episodes and n_envs must be >= 1, got {episodes}, {n_envs}")
+    if _use_workers(workers, n_envs, env_kwargs):
+        return _episodes_in_workers(setup, episodes, seed, n_envs, env_kwargs, progress)
+    venv, act, on_reset, on_done, close = setup(make_vec_env(n_envs, env_kwargs), n_envs)
+    try:
+        venv.seed(seed)
+        return _run_episodes(venv, episodes, n_envs, act, on_reset, on_done, progress)
+    finally:
+        venv.close()
+        close()
+
+
+def _quota(episodes: int, n_envs: int) -> List[int]:
+    return [episodes // n_envs + (i < episodes % n_envs) for i in range(n_envs)]
+
+
+def _worker(setup, i: int, quota: int, seed: int, env_kwargs: Dict[str, Any], conn, done_counter) -> None:
+    import torch as th
+
+    try:
+        th.set_num_threads(1)
+        venv, act, on_reset, on_done, close = setup(make_vec_env(1, env_kwargs), 1)
+
+        def counted(j, info):
+            record = on_done(j, info)
+            with done_counter.get_lock():
+                done_counter.value += 1
+            return record
+
+        try:
+            venv.seed(seed + i)
+            records = _run_episodes(venv, quota, 1, act, on_reset, counted, False)
+        finally:
+            venv.close()
+            close()
+        conn.send(("ok", records))
+    except BaseException:  # report to the parent, which raises it
+        import traceback
+
+        conn.send(("error", traceback.format_exc()))
+    finally:
+        conn.close()
+
+
+def _episodes_in_workers(setup, episodes: int, seed: int, n_envs: int, env_kwargs: Dict[str, Any],
+                         progress: bool) -> List[Dict[str, Any]]:
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")  # the children inherit the policy: nothing to pickle or reload
+    counter = ctx.Value("i", 0)
+    quota = _quota(episodes, n_envs)
+    jobs = []
+    for i in range(n_envs):
+        recv, send = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=_worker, args=(setup, i, quota[i], seed, env_kwargs, send, counter), daemon=True)
+        proc.start()
+        send.close()
+        jobs.append((proc, recv))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, unit="ep", file=sys.stderr)
+    results: Dict[int, Any] = {}
+    try:
+        while len(results) < n_envs:
+            for i, (proc, recv) in enumerate(jobs):
+                if i not in results and recv.poll(0.2 / n_envs):
+                    try:
+                        results[i] = recv.recv()
+                    except EOFError:
+                        results[i] = ("error", f"evaluation worker {i} died (exit code {proc.exitcode})")
+                elif i not in results and not proc.is_alive() and not recv.poll():
+                    results[i] = ("error", f"evaluation worker {i} died (exit code {proc.exitcode})")
+            if bar is not None:
+                bar.n = counter.value
+                bar.refresh()
+    finally:
+        if bar is not None:
+            bar.close()
+        for proc, recv in jobs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+            recv.close()
+    errors = [msg for kind, msg in results.values() if kind == "error"]
+    if errors:
+        raise RuntimeError("evaluation worker failed:\n" + errors[0])
+    return [r for i in range(n_envs) for r in results[i][1]]
+
+
+def _run_episodes(venv, episodes: int, n_envs: int, act, on_reset, on_done, progress: bool) -> List[Dict[str, Any]]:
+    """Step ``venv`` until each env has finished its share of ``episodes``; per-episode metrics."""
+    quota = _quota(episodes, n_envs)
+    per_env: List[List[Dict[str, Any]]] = [[] for _ in range(n_envs)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, unit="ep", file=sys.stderr)
+    try:
+        obs = venv.reset()
+        infos = list(venv.reset_infos)
+        for i in range(n_envs):
+            on_reset(i, infos[i])
+        while any(len(per_env[i]) < quota[i] for i in range(n_envs)):
+            obs, _, dones, step_infos = venv.step(act(obs, infos))
+            infos = list(step_infos)
+            for i in np.flatnonzero(dones):
+                if len(per_env[i]) < quota[i]:
+                    per_env[i].append(on_done(i, step_infos[i]))
+                    if bar is not None:
+                        bar.update(1)
+                infos[i] = venv.reset_infos[i]
+                on_reset(i, infos[i])
+    finally:
+        if bar is not None:
+            bar.close()
+    return [r for rows in per_env for r in rows]
+
+
+def _metrics(i: int, info: Dict[str, Any]) -> Dict[str, Any]:
+    return dict(info["episode_metrics"])
+
+
+EXPERT_KINDS = {"rrt": "RRT*+PID", "gjm": "GJM+PID", "rrt-closed": "RRT*+PID, closed loop",
+                "trajopt": "Trajectory optimisation, open loop", "trajopt-mpc": "Trajectory optimisation, receding horizon"}
+TRAJOPT_KINDS = ("trajopt", "trajopt-mpc")  # the kinds of sb3_dacmp.experts.trajopt (one expert for both agents)
+PLANNING_KINDS = ("rrt", "rrt-closed")  # the kinds whose arm plans with RRT* (a time budget and a seed)
+
+
+def planner_kwargs(kind: str, seed: int, planning_time: float = 0.5) -> Dict[str, Any]:
+    """The expert keywords of an evaluation of ``kind``: RRT*'s time budget and seed where it plans."""
+    if kind not in EXPERT_KINDS:
+        raise ValueError(f"expert must be one of {tuple(EXPERT_KINDS)}, got {kind!r}")
+    return {"planning_time": planning_time, "seed": seed} if kind in PLANNING_KINDS else {}
+
+
+def gjm_failure_cause(record: Dict[str, Any], info: Dict[str, Any], counts: Dict[str, int]) -> str:
+    """Why a generalized-Jacobian episode failed, from its final step and the limits that acted:
+    ``success``; ``collision`` (a contact happened); ``bus_drift`` (the flange ended within the pose
+    thresholds but the bus attitude did not); else the first limit that acted — ``collision_avoid``,
+    ``joint_limit``, ``singular`` (damping on) — or ``slow`` (none did: not converged in time)."""
+    from envs.space_manipulator.task import DEFAULT_REWARD as cfg
+
+    if record["success"]:
+        return "success"
+    if record["collision"]:
+        return "collision"
+    if info["e_pos"] <= cfg.eps_pos and info["e_ori"] <= cfg.eps_ori:
+        return "bus_drift"
+    for k in ("collision_avoid", "joint_limit", "singular"):
+        if counts[k]:
+            return k
+    return "slow"
+
+
+def evaluate_expert(
+    episodes: int = 1000,
+    seed: int = 0,
+    n_envs: int = 1,
+    env_kwargs: Optional[Dict[str, Any]] = None,
+    expert_kwargs: Optional[Dict[str, Any]] = None,
+    progress: bool = False,
+    kind: str = "rrt",
+    workers: Optional[bool] = None,
+) -> Dict[str, Any]:
+    """Run a model-based baseline for ``episodes`` episodes; return aggregate and per-episode
+    metrics. ``kind``: ``"rrt"`` — the paper's RRT*+PID prior; ``"gjm"`` — the generalized-
+    Jacobian servo with the PID (``sb3_dacmp/experts/gjm.py``), each episode with its failure
+    cause (``failure_causes`` counts them); ``"rrt-closed"`` — RRT*+PID re-planning whenever the
+    target has moved in the bus frame (``replan_frame="bus"``, beyond the paper). ``workers``: see :func:`_episodes` (default: one
+    process per env on PyBullet with several envs, each planning its own episodes)."""
+    from sb3_dacmp.experts import paper_prior
+    from sb3_dacmp.experts.gjm import gjm_prior
+
+    if kind not in EXPERT_KINDS:
+        raise ValueError(f"kind must be one of {tuple(EXPERT_KINDS)}, got {kind!r}")
+    env_kwargs = dict(env_kwargs or {})
+    if kind == "rrt-closed":
+        if "replan_frame" in (expert_kwargs or {}):
+            raise ValueError("kind='rrt-closed' sets replan_frame='bus'; pass kind='rrt' to choose replan_frame yourself")
+        expert_kwargs = {**dict(expert_kwargs or {}), "replan_frame": "bus"}
+    if kind in TRAJOPT_KINDS:
+        from sb3_dacmp.experts.trajopt import trajopt_prior
+
+        if kind == "trajopt-mpc":
+            expert_kwargs = {"replan_every": 10, **dict(expert_kwargs or {})}
+        make_expert = trajopt_prior
+    else:
+        make_expert = gjm_prior if kind == "gjm" else paper_prior
+
+    def arm_status(expert, i):  # the arm's planner status (the trajectory optimiser plans for both agents)
+        return expert.status[i] if kind in TRAJOPT_KINDS else expert.parts["manipulator"].status[i]
+
+    def setup(venv, n):
+        expert = make_expert(n, **dict(expert_kwargs or {}))
+        status: List[Dict[str, Any]] = [{} for _ in range(n)]
+
+        def on_reset(i, info):
+            expert.reset(i, info)
+            status[i] = dict(arm_status(expert, i))
+
+        def act(obs, infos):
+            proposal = expert.act(infos)
+            return [{k: v[i] for k, v in proposal.items()} for i in range(n)]
+
+        def with_plan(i, info):  # at the episode's end, before the next reset
+            record = _metrics(i, info)
+            final = arm_status(expert, i)  # the arm's own, after any re-plans of the episode
+            record["planning_status"] = status[i]["status"]  # the reset's plan
+            record["planning_time"] = final["planning_time"]  # all of the episode's planning
+            record["replans"] = int(final.get("replans", 0))
+            if kind in TRAJOPT_KINDS:  # the reset plan's check on the momentum model, and IPOPT's status
+                record["model_success"] = bool(status[i]["model_check"]["success"])
+                record["model_check"] = dict(status[i]["model_check"])
+                record["solver_status"] = status[i]["solver"]
+            if kind == "gjm":
+                counts = dict(expert.parts["manipulator"].counts[i])
+                record.update({f"{k}_steps": v for k, v in counts.items() if k != "steps"})
+                record["failure_cause"] = gjm_failure_cause(record, info, counts)
+            return record
+
+        return venv, act, on_reset, with_plan, expert.close
+
+    records = _episodes(setup, episodes, seed, n_envs, env_kwargs, progress, workers)
+    result = aggregate_metrics(records)
+    times = np.array([r["planning_time"] for r in records])
+    statuses = [r["planning_status"] for r in records]
+    result["planning"] = {
+        "status_counts": {s: statuses.count(s) for s in sorted(set(statuses))},
+        "median_time_s": float(np.median(times)),
+        "p95_time_s": float(np.percentile(times, 95)),
+        "mean_replans": float(np.mean([r["replans"] for r in records])),
+    }
+    if kind in TRAJOPT_KINDS:  # the model's ceiling: plans that meet all three thresholds on the momentum model
+        result["model_success_rate"] = float(np.mean([r["model_success"] for r in records]))
+        result["planning"]["mean_time_s"] = float(times.mean())
+    if kind == "gjm":
+        causes = [r["failure_cause"] for r in records]
+        result["failure_causes"] = {c: causes.count(c) for c in sorted(set(causes))}
+    result["config"] = {"policy": EXPERT_KINDS[kind], "episodes": episodes, "seed": seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
+                        "expert_kwargs": dict(expert_kwargs or {}), "workers": _use_workers(workers, n_envs, env_kwargs)}
+    result["per_episode"] = records
+    return result
+
+
+def load_model(path: Path):
+    """A saved model of an algorithm this package provides (DualPPO and the baselines on it, or
+    SplitTD3), with a clear error; ``"reference"`` is the shipped reference model
+    (:mod:`sb3_dacmp.reference`)."""
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.baselines import SplitTD3
+    from sb3_dacmp.reference import resolve_model_argument
+
+    try:
+        path = resolve_model_argument(path)
+    except FileNotFoundError as e:
+        raise ValueError(f"--model reference: {e}") from None
+    if not path.exists():
+        raise ValueError(f"--model {path}: no such file")
+    errors = []
+    for cls in (DualPPO, SplitTD3):
+        try:
+            return cls.load(path, device="cpu")
+        except Exception as e:  # SB3 raises many kinds for a foreign or damaged zip
+            errors.append(f"{cls.__name__}: {type(e).__name__}: {e}")
+    raise ValueError(f"--model {path}: not a model saved by this package ({'; '.join(errors)})")
+
+
+def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] = None) -> Path:
+    """``folder/algo/env_id_<exp_id>/env_id.zip`` as rl-zoo3 writes it; the latest experiment if
+    ``exp_id`` is None."""
+    base = Path(folder) / algo
+    pattern = re.compile(rf"^{re.escape(env_id)}_(\d+)$")
+    runs = sorted((int(m.group(1)), p) for p in base.glob(f"{env_id}_*") if (m := pattern.match(p.name)))
+    if exp_id is not None:
+        runs = [r for r in runs if r[0] == exp_id]
+    if not runs:
+        what = f"experiment {exp_id}" if exp_id is not None else "experiment"
+        raise ValueError(f"--folder {folder}: no {what} of {algo} on {env_id} under {base}")
+    path = runs[-1][1] / f"{env_id}.zip"
+    if not path.exists():
+        raise ValueError(f"--folder {folder}: {path} does not exist (did the run finish?)")
+    return path
+
+
+def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    """``env_kwargs`` completed with what the model's observation layout implies: a model whose
+    manipulator observation is 47-D was trained with ``goal_joint_obs=True`` and is evaluated with
+    it (likewise ``bus_obs``, ``envs.space_manipulator.layout.observation_options``); a
+    contradicting option is refused (its observation would not fit the model)."""
+    env_kwargs = dict(env_kwargs or {})
+    space = getattr(model, "observation_space", None)
+    if getattr(model, "view_spec", None) is not None or not hasattr(space, "spaces") or "manipulator" not in space.spaces:
+        return env_kwargs
+    from envs.space_manipulator.layout import observation_options
+
+    dim = space["manipulator"].shape[0]
+    for key, wanted in observation_options(dim).items():
+        if env_kwargs.get(key, wanted) != wanted:
+            raise ValueError(f"env_kwargs[{key!r}]={env_kwargs[key]!r} does not fit the model, whose "
+                             f"manipulator observation is {dim}-D ({key}={wanted})")
+        if wanted:
+            env_kwargs[key] = True
+    return env_kwargs
+
+
+def evaluate_model(
+    model, episodes: int = 1000, seed: int = 0, n_envs: int = 1, env_kwargs: Optional[Dict[str, Any]] = None,
+    deterministic: bool = True, progress: bool = False, threads: Optional[int] = None,
+    workers: Optional[bool] = None, shield=None,
+) -> Dict[str, Any]:
+    """Evaluate a trained dual-agent model (its ``predict``) with the paper's metrics.
+
+    :param model: a trained model with ``predict`` (a DualPPO, a baseline on its view)
+    :param episodes: number of episodes (the paper's tables: 1000)
+    :param seed: evaluation seed: the same seed gives the same targets for every model
+    :param n_envs: envs run side by side
+    :param env_kwargs: keywords of the evaluation env (default: PyBullet, with the observation
+        options the model was trained with)
+    :param deterministic: the policy's mean action (True, the paper's evaluation) or samples
+    :param progress: show a progress bar
+    :param shield: a :class:`sb3_dacmp.shield.ClearanceShield` between the policy and the
+        joints (``True``: one with its default distances); None (default): the model's own
+        (``DualPPO(shield=...)``), if it was trained with one; False: none. Each record then
+        holds ``shield_steps`` and the result ``shield`` (its distances, the share of episodes
+        and of steps on which it acted)
+    :param threads: torch threads of this process while it evaluates (restored after); None:
+        1 when the envs run in subprocesses (PyBullet, ``n_envs`` > 1), whose cores torch's
+        own threads would otherwise compete for, else unchanged; 0: unchanged
+    :param workers: None (default): on PyBullet with ``n_envs`` > 1 each env runs in a forked
+        worker with its own copy of the policy (one torch thread each), so the envs never wait
+        for inference; False: one vector env in this process (subprocess envs, inference here);
+        True is refused with the momentum backend, which batches its envs in one process
+    """
+    import torch as th
+
+    env_kwargs = model_env_kwargs(model, env_kwargs)
+    if threads is None:
+        threads = 1 if n_envs > 1 and env_kwargs.get("backend", "pybullet") != "momentum" else 0
+    check_int("threads", threads, minimum=0, note="0: leave torch's setting")
+    before = th.get_num_threads()
+    spec = getattr(model, "view_spec", None)  # a baseline trained on a single-agent view: the same view here
+    if shield is None:
+        shield = getattr(model, "shield", None)
+    if shield is not None and shield is not False:
+        from sb3_dacmp.shield import ClearanceShield, ShieldVecEnv
+
+        shield = ClearanceShield() if shield is True else shield
+        if not isinstance(shield, ClearanceShield):
+            raise ValueError(f"shield must be None, True or a ClearanceShield, got {shield!r}")
+    else:
+        shield = None
+
+    def on_done(i, info):
+        record = _metrics(i, info)
+        if shield is not None:
+            record["shield_steps"] = info["shield_steps"]
+        return record
+
+    def setup(venv, n):
+        if shield is not None:
+            venv = ShieldVecEnv(venv, shield)
+        if spec is not None:
+            from envs.wrappers import AgentView
+
+            venv = AgentView(venv, **spec)
+        return (venv, lambda obs, infos: model.predict(obs, deterministic=deterministic)[0],
+                lambda i, info: None, on_done, lambda: None)
+
+    try:
+        if threads:
+            th.set_num_threads(threads)
+        records = _episodes(setup, episodes, seed, n_envs, env_kwargs, progress, workers)
+    finally:
+        th.set_num_threads(before)
+    result = aggregate_metrics(records)
+    result["config"] = {"policy": type(model).__name__, "episodes": episodes, "seed": seed, "n_envs": n_envs,
+                        "env_kwargs": env_kwargs, "deterministic": deterministic, "view": spec,
+                        "workers": _use_workers(workers, n_envs, env_kwargs),
+                        "shield": shield.config() if shield is not None else None}
+    if shield is not None:
+        steps = np.array([r["shield_steps"] for r in records], float)
+        result["shield"] = {**shield.config(), "episodes_acted": float(np.mean(steps > 0)),
+                            "steps_acted": float(steps.sum() / (len(steps) * env_kwargs.get("episode_steps", 50)))}
+    result["per_episode"] = records
+    return result
+
+
+def format_table(result: Dict[str, Any], title: str) -> str:
+    lines = [title, f"{'metric':<26}{'value':>12}  unit"]
+    for label, key, unit in METRIC_ROWS:
+        lines.append(f"{label:<26}{result[key]:>12.4f}  {unit}")
+    if "planning" in result:
+        p = result["planning"]
+        lines.append(f"{'planning median / p95':<26}{p['median_time_s']:>7.3f} / {p['p95_time_s']:.3f}  s")
+        lines.append(f"{'planning outcomes':<26}{json.dumps(p['status_counts'])}  (the reset's plans)")
+        if "mean_replans" in p:
+            lines.append(f"{'re-plans per episode':<26}{p['mean_replans']:>12.2f}")
+    if "failure_causes" in result:
+        lines.append(f"{'episodes by outcome':<26}{json.dumps(result['failure_causes'])}")
+    if "shield" in result:
+        sh = result["shield"]
+        lines.append(f"{'shield acted':<26}{sh['episodes_acted']:>12.4f}  of episodes ({sh['steps_acted']:.4f} of steps)")
+    return "\n".join(lines)
