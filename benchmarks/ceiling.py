@@ -21,7 +21,7 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 
-from benchmarks.failures import THRESHOLDS
+from sb3_dacmp.analysis.failures import THRESHOLDS
 from envs.space_manipulator.task import aggregate_metrics
 
 RESULTS = Path(__file__).resolve().parent / "results"

@@ -8,7 +8,7 @@ import pytest
 
 
 def test_failures_are_classed_by_the_final_window_means_over_their_thresholds():
-    from benchmarks.failures import classify
+    from sb3_dacmp.analysis.failures import classify
 
     ok = {"success": 1.0, "ape": 0.01, "aoe": 0.02, "abae": 0.01, "collision": 0.0}
     recs = [ok,
@@ -23,7 +23,7 @@ def test_failures_are_classed_by_the_final_window_means_over_their_thresholds():
     flagged = [{**r, "joint_stop_at_end": float(i in (0, 2, 4))} for i, r in enumerate(recs)]
     assert classify(flagged)["at stop"] == 2  # episodes 2 and 4 failed at a stop; episode 0 succeeded
     assert c["ASR"] == 0.2
-    from benchmarks.failures import split
+    from sb3_dacmp.analysis.failures import split
     groups = split(flagged, ["joint_stop_at_end", "collision"])
     assert {k: len(v) for k, v in groups.items()} == {(False, False): 2, (True, False): 2, (True, True): 1}
 
@@ -38,7 +38,7 @@ def _eval_json(path, seed_env=0, **metrics):
 
 
 def test_seed_summary_gives_the_sample_std_and_refuses_evaluations_over_other_episodes(tmp_path, capsys):
-    from benchmarks import seeds
+    from sb3_dacmp.analysis import seeds
 
     files = [_eval_json(tmp_path / f"s{k}.json", ASR=a, APE=e)
              for k, (a, e) in enumerate([(0.6, 0.01), (0.7, 0.02), (0.8, 0.03)])]

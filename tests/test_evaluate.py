@@ -141,7 +141,7 @@ def test_worker_evaluation_of_a_model_and_its_errors():
 
 
 def test_paired_comparison_matches_episodes_by_env_and_index():
-    from benchmarks.paired import compare, sign_test
+    from sb3_dacmp.analysis.paired import compare, sign_test
     from sb3_dacmp.evaluate import evaluate_expert
 
     kw = {"backend": "momentum", "episode_steps": 15}

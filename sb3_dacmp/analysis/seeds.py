@@ -1,8 +1,8 @@
 """Mean and spread of one configuration over its seeds:
-``python -m benchmarks.seeds A_eval.json B_eval.json [...] [--label NAME] [--markdown]``.
+``python -m sb3_dacmp.analysis.seeds A_eval.json B_eval.json [...] [--label NAME] [--markdown]``.
 
 Each file is an evaluation JSON (``python -m sb3_dacmp.evaluate ... --json`` or the
-``*_eval.json`` of ``benchmarks.learning``), one per seed of the same configuration. The
+``*_eval.json`` of ``python -m sb3_dacmp.train``), one per seed of the same configuration. The
 evaluations must be comparable — the same episodes (seed, number, env count) and scenario —
 or the spread would mix tasks with seeds, so that is checked. Prints each metric's mean, its
 sample standard deviation over the seeds (ddof = 1, as ``experiments report``) and the
@@ -17,7 +17,7 @@ import math
 from pathlib import Path
 from typing import Any, Dict, List, Sequence
 
-from sb3_dacmp.experiments.report import _mean_std
+from ..experiments.report import _mean_std
 
 METRICS = ("ASR", "SSR", "collision_rate", "APE", "AOE", "ABAE")
 # what must agree for the evaluations to be over the same episodes

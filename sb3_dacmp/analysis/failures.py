@@ -1,4 +1,4 @@
-"""Why the episodes of an evaluation failed: ``python -m benchmarks.failures EVAL.json [EVAL.json ...]``.
+"""Why the episodes of an evaluation failed: ``python -m sb3_dacmp.analysis.failures EVAL.json [EVAL.json ...]``.
 
 An episode succeeds when the position, orientation and bus-attitude thresholds (0.05 m, 0.1 rad,
 0.05 rad; section 4.1) hold on each of its final 10 steps. The per-episode APE, AOE and ABAE of an
@@ -57,7 +57,7 @@ def table(results: Dict[str, Dict[str, int]]) -> str:
 
 
 def main(argv: List[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.failures", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.analysis.failures", description=__doc__.splitlines()[0])
     parser.add_argument("evaluations", nargs="+", type=Path, help="evaluation JSONs with per-episode records")
     parser.add_argument("--by", nargs="+", default=[], metavar="KEY",
                         help="also split each evaluation's episodes by these per-episode flags (e.g. collision "

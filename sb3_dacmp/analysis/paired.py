@@ -1,4 +1,4 @@
-"""Two evaluations compared on the episodes they share: ``python -m benchmarks.paired BASE.json VARIANT.json``.
+"""Two evaluations compared on the episodes they share: ``python -m sb3_dacmp.analysis.paired BASE.json VARIANT.json``.
 
 Evaluation JSONs (``python -m sb3_dacmp.evaluate ... --json``) hold per-episode records ordered by
 env, then episode; env i is seeded with ``seed + i``, so episode j of env i is the same task in
