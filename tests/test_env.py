@@ -378,3 +378,24 @@ def test_bus_obs_appends_the_bus_state_and_evaluation_infers_the_options():
     assert observation_options(41) == {"goal_joint_obs": False, "bus_obs": False}
     with pytest.raises(ValueError, match="no observation layout"):
         observation_options(50)
+
+
+def test_bus_obs_changes_what_the_arm_observes_not_the_episode():
+    """The same seed and actions give the same episode with and without bus_obs: the paper's 41
+    entries, the base's observation, the rewards and the errors (so evaluations of the two pair
+    episode by episode, sb3_dacmp.analysis.paired)."""
+    plain = SpaceManipulatorEnv(backend="momentum", episode_steps=6)
+    env = SpaceManipulatorEnv(backend="momentum", episode_steps=6, bus_obs=True)
+    obs, info = env.reset(seed=5)
+    ref, ref_info = plain.reset(seed=5)
+    rng = np.random.default_rng(2)
+    for _ in range(6):
+        np.testing.assert_array_equal(obs["manipulator"][:41], ref["manipulator"])
+        np.testing.assert_array_equal(obs["base"], ref["base"])
+        assert info["e_pos"] == ref_info["e_pos"] and info["e_att"] == ref_info["e_att"]
+        a = {"manipulator": rng.uniform(-1, 1, 6), "base": rng.uniform(-1, 1, 3)}
+        obs, r, *_, info = env.step(a)
+        ref, r_ref, *_, ref_info = plain.step(a)
+        assert r == r_ref and info["rewards"] == ref_info["rewards"]
+    env.close()
+    plain.close()

@@ -41,8 +41,8 @@ def sign_test(won: int, lost: int) -> float:
 
 
 # keywords that change what an agent observes, not the episodes' tasks or physics (the env tests
-# hold a goal_joint_obs env's episodes, its first 41 entries included, to the plain env's)
-OBSERVATION_ONLY = ("goal_joint_obs",)
+# hold a goal_joint_obs or bus_obs env's episodes, its first 41 entries included, to the plain env's)
+OBSERVATION_ONLY = ("goal_joint_obs", "bus_obs")
 
 
 def _env(result: dict) -> dict:
