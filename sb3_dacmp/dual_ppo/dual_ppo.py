@@ -21,6 +21,7 @@ import contextlib
 import copy
 import importlib
 import inspect
+import io
 import json
 import logging
 import os
@@ -178,42 +179,35 @@ BEFORE_THE_OPTION = {"her_minibatches": "extra", "grad_clip": "joint", "gradient
                      "reward_scaling": False, "train_precision": "fp32", "shield": None}
 
 
-def _saved_keys(path) -> set:
-    """The attribute names a saved model's ``data`` holds (cheap: its JSON only, no parameters)."""
-    if hasattr(path, "read"):  # a file object: read it, then rewind for SB3's own load
+def _zip_member(path, member: str) -> Optional[bytes]:
+    """One member of a saved model's zip (a path, SB3's suffix-less form, or a file object, which
+    is rewound for SB3's own load), or None where the zip has no such member."""
+    if hasattr(path, "read"):
         pos = path.tell()
         try:
             with zipfile.ZipFile(path) as z:
-                return set(json.loads(z.read("data")))
+                return z.read(member) if member in z.namelist() else None
         finally:
             path.seek(pos)
     name = os.fspath(path)
     if not os.path.exists(name) and os.path.exists(name + ".zip"):  # SB3 adds the suffix too
         name += ".zip"
     with zipfile.ZipFile(name) as z:
-        return set(json.loads(z.read("data")))
+        return z.read(member) if member in z.namelist() else None
+
+
+def _saved_keys(path) -> set:
+    """The attribute names a saved model's ``data`` holds (cheap: its JSON only, no parameters)."""
+    return set(json.loads(_zip_member(path, "data")))
 
 
 def _saved_net_arch(path) -> Dict[str, Any]:
     """Each agent's hidden layers as a saved model's parameters hold them (``{agent: [..]}``, or
     ``{agent: {"pi": [..], "vf": [..]}}`` where they differ): what a model saved before DualPPO
     wrote the sizes into ``policy_kwargs`` was built with."""
-    if hasattr(path, "read"):
-        pos = path.tell()
-        try:
-            with zipfile.ZipFile(path) as z:
-                raw = z.read("policy.pth")
-        finally:
-            path.seek(pos)
-    else:
-        name = os.fspath(path)
-        if not os.path.exists(name) and os.path.exists(name + ".zip"):
-            name += ".zip"
-        with zipfile.ZipFile(name) as z:
-            if "policy.pth" not in z.namelist():
-                return {}
-            raw = z.read("policy.pth")
-    import io
+    raw = _zip_member(path, "policy.pth")
+    if raw is None:
+        return {}
 
     state = th.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     layers: Dict[str, Dict[str, Dict[int, int]]] = {}

@@ -55,10 +55,14 @@ def register_default_action_filter(env_id: str, config: Dict[str, Any]) -> None:
     _ACTION_FILTERS[env_id] = _check_config(config, "config")
 
 
+def _config_copy(table: Dict[str, Dict[str, Any]], env_id: Optional[str]) -> Optional[Dict[str, Any]]:
+    cfg = table.get(_key(env_id))
+    return None if cfg is None else {"class": cfg["class"], "kwargs": dict(cfg["kwargs"])}
+
+
 def default_action_filter(env_id: Optional[str]) -> Optional[Dict[str, Any]]:
     """The registered action-filter config for ``env_id`` (a copy), or None."""
-    cfg = _ACTION_FILTERS.get(_key(env_id))
-    return None if cfg is None else {"class": cfg["class"], "kwargs": dict(cfg["kwargs"])}
+    return _config_copy(_ACTION_FILTERS, env_id)
 
 
 def register_default_net_arch(env_id: str, net_arch: Dict[str, List[int]]) -> None:
@@ -86,8 +90,7 @@ def register_default_expert(env_id: str, config: Dict[str, Any]) -> None:
 
 def default_expert(env_id: Optional[str]) -> Optional[Dict[str, Any]]:
     """The registered expert config for ``env_id`` (a copy), or None."""
-    cfg = _DEFAULTS.get(_key(env_id))
-    return None if cfg is None else {"class": cfg["class"], "kwargs": dict(cfg["kwargs"])}
+    return _config_copy(_DEFAULTS, env_id)
 
 
 def env_id_of(env) -> Optional[str]:
