@@ -121,6 +121,33 @@ def _log_std_init(text: str):
     return out
 
 
+def parse_sigma_schedule(items) -> dict:
+    """``--sigma-schedule``'s values (a list, or one string as older run configs hold it) as
+    DualPPO's ``sigma_schedule``: ``["1,0.05,150"]`` for every agent, ``["base=1,0.05,150", ...]``
+    per agent."""
+    items = [items] if isinstance(items, str) else list(items)
+    form = "START,END,UPDATES (two numbers and an integer) or AGENT=START,END,UPDATES per agent"
+
+    def one(text: str) -> dict:
+        try:
+            start, end, updates = text.split(",")
+            return {"start": float(start), "end": float(end), "updates": int(updates)}
+        except ValueError:
+            raise ValueError(f"--sigma-schedule must be {form}, got {text!r}") from None
+
+    if len(items) == 1 and "=" not in items[0]:
+        return one(items[0])
+    out = {}
+    for item in items:
+        agent, sep, rest = item.partition("=")
+        if not sep or not agent:
+            raise ValueError(f"--sigma-schedule with several values takes AGENT=START,END,UPDATES each, got {item!r}")
+        if agent in out:
+            raise ValueError(f"--sigma-schedule names {agent!r} twice")
+        out[agent] = one(rest)
+    return out
+
+
 def _sigma_policy_kwargs(log_std_init) -> dict:
     """DualAgentPolicy keywords for ``--log-std-init`` (None: SB3's 0 for every agent)."""
     if isinstance(log_std_init, dict):
@@ -196,9 +223,10 @@ def main(argv=None, results_dir: Path = None) -> int:
     parser.add_argument("--reset-sigma", type=float, default=None,
                         help="with --from-model: set every agent's action σ to this value (> 0) before fine-tuning "
                              "(it stays learned from there); default: keep the model's own σ")
-    parser.add_argument("--sigma-schedule", default=None, metavar="START,END,UPDATES",
+    parser.add_argument("--sigma-schedule", default=None, nargs="+", metavar="[AGENT=]START,END,UPDATES",
                         help="DualPPO sigma_schedule: σ not learned but set log-linearly from START to END over UPDATES "
-                             "updates (then constant); default: learned σ")
+                             "updates (then constant); START,END,UPDATES for every agent, or AGENT=START,END,UPDATES for "
+                             "each agent to schedule (the others' σ stays learned); default: learned σ")
     parser.add_argument("--reward-scaling", action="store_true",
                         help="DualPPO reward_scaling=True: each agent's rewards divided by its running return std")
     parser.add_argument("--squash-mean", action="store_true",
@@ -229,10 +257,9 @@ def main(argv=None, results_dir: Path = None) -> int:
     sigma_schedule = None
     if args.sigma_schedule is not None:
         try:
-            start, end, updates = args.sigma_schedule.split(",")
-            sigma_schedule = {"start": float(start), "end": float(end), "updates": int(updates)}
-        except ValueError:
-            parser.error(f"--sigma-schedule must be START,END,UPDATES (two numbers and an integer), got {args.sigma_schedule!r}")
+            sigma_schedule = parse_sigma_schedule(args.sigma_schedule)
+        except ValueError as e:
+            parser.error(str(e))
         if args.log_std_init is not None:
             parser.error("--sigma-schedule sets σ from the first update on; drop --log-std-init")
     if args.reset_sigma is not None:

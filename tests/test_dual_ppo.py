@@ -455,6 +455,43 @@ def test_sigma_schedule_refuses_bad_values(bad, match):
         DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, guidance="none", sigma_schedule=bad)
 
 
+def test_per_agent_sigma_schedule_sets_the_named_agents_sigma_and_leaves_the_others_learned(tmp_path):
+    sched = {"base": {"start": 0.5, "end": 0.02, "updates": 2}}
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, n_epochs=2, guidance="none", her_updates=0,
+                    seed=0, sigma_schedule=sched, policy_kwargs={"log_std_init": -1.0})  # the manipulator's learned σ starts at e^-1
+    assert model.sigma_at(1, "base") == pytest.approx(0.1) and model.sigma_at(1, "manipulator") is None
+    with pytest.raises(ValueError, match="name the agent"):
+        model.sigma_at(1)
+    arm_start = model.policy.policies["manipulator"].log_std.detach().clone()
+    assert th.allclose(arm_start, th.full_like(arm_start, -1.0))
+    log = _SigmaLog()
+    model.learn(3 * 16, callback=log)
+    for k, sig in enumerate(log.sigmas):
+        assert th.allclose(sig["base"], th.full_like(sig["base"], model.sigma_at(k, "base")), rtol=1e-6), k
+    arm = model.policy.policies["manipulator"].log_std
+    assert arm.requires_grad and not th.equal(arm.detach(), arm_start)  # learned: PPO's steps moved it
+    assert not model.policy.policies["base"].log_std.requires_grad
+    model.save(tmp_path / "m.zip")
+    loaded = DualPPO.load(tmp_path / "m.zip", env=SpaceManipulatorVecEnv(2), device="cpu")
+    assert loaded.sigma_schedule == sched
+    assert not loaded.policy.policies["base"].log_std.requires_grad and loaded.policy.policies["manipulator"].log_std.requires_grad
+    assert th.equal(loaded.policy.policies["manipulator"].log_std, arm.detach())
+
+
+@pytest.mark.parametrize("bad, kwargs, match", [
+    ({"bus": {"start": 0.5, "end": 0.02, "updates": 2}}, {}, r"names agents \['bus'\] this env does not have"),
+    ({"base": {"start": 0.5, "end": 0.02}}, {}, r"sigma_schedule\['base'\] must be a dict with exactly the keys"),
+    ({"base": {"start": 0.5, "end": -1.0, "updates": 2}}, {}, r"sigma_schedule\['base'\]\['end'\] must be a finite number > 0"),
+    ({"base": {"start": 0.5, "end": 0.02, "updates": 2}}, {"agent_kwargs": {"base": {"log_std_init": -1.0}}}, "log_std_init"),
+    ({"base": {"start": 0.5, "end": 0.02, "updates": 2}, "manipulator": {"start": 1.0, "end": 0.1, "updates": 2}},
+     {"log_std_init": -1.0}, "log_std_init"),
+])
+def test_per_agent_sigma_schedule_refuses_unknown_agents_bad_values_and_overridden_inits(bad, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, guidance="none", sigma_schedule=bad,
+                policy_kwargs=kwargs)
+
+
 def test_sigma_schedule_refuses_log_std_init_it_would_override():
     with pytest.raises(ValueError, match="log_std_init"):
         DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, guidance="none",

@@ -55,6 +55,9 @@ def test_train_cli_refuses_reset_sigma_without_a_model_to_fine_tune(capsys):
     (["--sigma-schedule", "1,0.05"], "START,END,UPDATES"),
     (["--sigma-schedule", "1,0.05,x"], "START,END,UPDATES"),
     (["--sigma-schedule", "1,0.05,150", "--log-std-init", "-1"], "drop --log-std-init"),
+    (["--sigma-schedule", "base=1,0.05,150", "1,0.05,150"], "AGENT=START,END,UPDATES each"),
+    (["--sigma-schedule", "base=1,0.05,150", "base=1,0.1,150"], "names 'base' twice"),
+    (["--sigma-schedule", "base=1,0.05"], "START,END,UPDATES"),
     (["--sigma-schedule", "1,0.05,150", "--from-model", "m.zip"], "--sigma-schedule applies to a run from scratch"),
     (["--reward-scaling", "--from-model", "m.zip"], "--reward-scaling applies to a run from scratch"),
     (["--squash-mean", "--from-model", "m.zip"], "--squash-mean applies to a run from scratch"),
@@ -68,6 +71,13 @@ def test_train_cli_refuses_bad_sigma_schedules_and_fine_tuning_options(argv, mat
     with pytest.raises(SystemExit):
         train.main(["--name", "x", *argv])
     assert match in capsys.readouterr().err
+
+
+def test_sigma_schedule_values_parse_to_one_schedule_or_one_per_agent():
+    assert train.parse_sigma_schedule(["1,0.05,150"]) == {"start": 1.0, "end": 0.05, "updates": 150}
+    assert train.parse_sigma_schedule("1,0.05,150") == {"start": 1.0, "end": 0.05, "updates": 150}  # an older run config's string
+    assert train.parse_sigma_schedule(["base=1,0.05,150", "manipulator=0.5,0.1,100"]) == {
+        "base": {"start": 1.0, "end": 0.05, "updates": 150}, "manipulator": {"start": 0.5, "end": 0.1, "updates": 100}}
 
 
 def test_fine_tuning_with_shield_turns_the_shield_on_for_the_loaded_model(tmp_path, monkeypatch):

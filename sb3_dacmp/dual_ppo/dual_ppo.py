@@ -162,15 +162,41 @@ def _make_shield(shield, env=None):
                      f"or an action filter object (agent, state_key, __call__), got {shield!r}")
 
 
+SIGMA_SCHEDULE_KEYS = ("start", "end", "updates")
+
+
+def _one_sigma_schedule(name: str, schedule) -> Dict[str, Any]:
+    if not isinstance(schedule, dict) or set(schedule) != set(SIGMA_SCHEDULE_KEYS):
+        raise ValueError(f"{name} must be a dict with exactly the keys start, end, updates, got {schedule!r}")
+    return {"start": check_positive(f"{name}['start']", schedule["start"]), "end": check_positive(f"{name}['end']", schedule["end"]),
+            "updates": check_int(f"{name}['updates']", schedule["updates"], minimum=1)}
+
+
 def _check_sigma_schedule(schedule) -> Optional[Dict[str, Any]]:
-    """None, or ``schedule`` as ``{"start": float, "end": float, "updates": int}`` after checking it."""
+    """None; one schedule ``{"start": float, "end": float, "updates": int}`` (every agent); or such
+    schedules by agent name (``{"base": {...}}``: the agents named, the others' σ stays learned) —
+    after checking it."""
     if schedule is None:
         return None
-    if not isinstance(schedule, dict) or set(schedule) != {"start", "end", "updates"}:
-        raise ValueError(f"sigma_schedule must be None or a dict with exactly the keys start, end, updates, got {schedule!r}")
-    start, end, updates = schedule["start"], schedule["end"], schedule["updates"]
-    return {"start": check_positive("sigma_schedule['start']", start), "end": check_positive("sigma_schedule['end']", end),
-            "updates": check_int("sigma_schedule['updates']", updates, minimum=1)}
+    if isinstance(schedule, dict) and schedule and set(schedule) != set(SIGMA_SCHEDULE_KEYS) and all(
+            isinstance(k, str) and isinstance(v, dict) for k, v in schedule.items()):
+        return {agent: _one_sigma_schedule(f"sigma_schedule[{agent!r}]", s) for agent, s in schedule.items()}
+    if not isinstance(schedule, dict) or set(schedule) != set(SIGMA_SCHEDULE_KEYS):
+        raise ValueError("sigma_schedule must be None, a dict with exactly the keys start, end, updates (every agent's σ), "
+                         f"or such dicts by agent name (those agents' σ), got {schedule!r}")
+    return _one_sigma_schedule("sigma_schedule", schedule)
+
+
+def _sigma_plans(schedule: Optional[Dict[str, Any]], agents: Sequence[str]) -> Dict[str, Dict[str, Any]]:
+    """The checked ``sigma_schedule`` as one schedule per scheduled agent."""
+    if schedule is None:
+        return {}
+    if set(schedule) == set(SIGMA_SCHEDULE_KEYS):
+        return {a: schedule for a in agents}
+    unknown = sorted(set(schedule) - set(agents))
+    if unknown:
+        raise ValueError(f"sigma_schedule names agents {unknown} this env does not have; its agents are {list(agents)}")
+    return {a: schedule[a] for a in agents if a in schedule}
 
 
 # What DualPPO did before each of these options existed: a model saved then loads with that value,
@@ -287,7 +313,9 @@ class DualPPO(OnPolicyAlgorithm):
     :param sigma_schedule: None (default, SB3 and the paper): each agent's action σ (SB3's
         state-independent log-std) is a learned parameter. ``{"start": s0, "end": s1, "updates":
         N}``: σ is not learned; before update k (0-based) every agent's σ is set to
-        s0 (s1/s0)^(min(k, N)/N) — log-linear from s0 to s1 over N updates, then constant. Beyond
+        s0 (s1/s0)^(min(k, N)/N) — log-linear from s0 to s1 over N updates, then constant.
+        ``{agent: {"start": ..., "end": ..., "updates": ...}, ...}``: the same per agent, for the
+        agents named; the others' σ stays learned (their ``log_std_init`` applies). Beyond
         the paper: a learned σ falls about 0.01 per update, while a trained policy's episodes
         meet the success thresholds only below σ ≈ 0.05 (research log, "How much noise an episode survives")
     :param train_precision: the numerics of the gradient steps: ``"auto"`` (default), ``"fp32"``, ``"bf16"``
@@ -442,7 +470,7 @@ class DualPPO(OnPolicyAlgorithm):
             raise ValueError(f"train_precision must be one of {TRAIN_PRECISIONS}, got {train_precision!r}")
         self.train_precision = train_precision
         self.sigma_schedule = _check_sigma_schedule(sigma_schedule)
-        if self.sigma_schedule is not None and "log_std_init" in (policy_kwargs or {}):
+        if self.sigma_schedule is not None and set(self.sigma_schedule) == set(SIGMA_SCHEDULE_KEYS) and "log_std_init" in (policy_kwargs or {}):
             raise ValueError("sigma_schedule sets every agent's σ from the first update on, so policy_kwargs['log_std_init'] "
                              "would have no effect: give one of them")
         if self.shield is not None and self.env is not None and self.shield.agent not in self.action_space.spaces:
@@ -475,10 +503,18 @@ class DualPPO(OnPolicyAlgorithm):
             **self.policy_kwargs,
         ).to(self.device)
         self.agents = self.policy.agents
-        if self.sigma_schedule is not None:
-            for policy in self.policy.policies.values():
+        self._sigma_plan = _sigma_plans(self.sigma_schedule, self.agents)
+        if self._sigma_plan:
+            kwargs = self.policy_kwargs or {}
+            own = {a for a in self._sigma_plan if "log_std_init" in (kwargs.get("agent_kwargs") or {}).get(a, {})}
+            if own or ("log_std_init" in kwargs and set(self._sigma_plan) == set(self.agents)):
+                raise ValueError(f"sigma_schedule sets the σ of {sorted(own or self._sigma_plan)} from the first update on, so "
+                                 "their log_std_init would have no effect: give one of them")
+            for agent in self._sigma_plan:
+                policy = self.policy.policies[agent]
                 if not hasattr(policy, "log_std"):
-                    raise ValueError("sigma_schedule needs agents with a state-independent Gaussian log-std (SB3's DiagGaussian)")
+                    raise ValueError("sigma_schedule needs agents with a state-independent Gaussian log-std (SB3's DiagGaussian), "
+                                     f"{agent!r} has none")
                 policy.log_std.requires_grad_(False)  # set by the schedule, not learned (Adam skips it)
             self._apply_sigma_schedule(self.n_updates_done)
         self.rollout_buffer = {
@@ -704,7 +740,7 @@ class DualPPO(OnPolicyAlgorithm):
         # (None stays None, a custom relabeller is pickled), _resume_state (``save``).
         return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "timings", "_reward_checked",
                                                       "relabeller", "_her_data", "_lenient_expert", "rollout_stats",
-                                                      "_train_dtype", "_legacy_options"]
+                                                      "_train_dtype", "_legacy_options", "_sigma_plan"]
 
     def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
         return ["policy"] + [f"policy.policies.{a}.optimizer" for a in self.policy.agents], []
@@ -735,9 +771,19 @@ class DualPPO(OnPolicyAlgorithm):
         for i in indices:
             self.expert.reset(int(i), infos[i])
 
-    def sigma_at(self, k: int) -> Optional[float]:
-        """The scheduled σ before update ``k`` (None without a ``sigma_schedule``)."""
-        sched = self.sigma_schedule
+    def sigma_at(self, k: int, agent: Optional[str] = None) -> Optional[float]:
+        """The scheduled σ of ``agent`` before update ``k``; None where its σ is learned (no
+        ``sigma_schedule``, or one that does not name it). ``agent`` may be left out when one
+        schedule sets every agent's σ."""
+        plan = self._sigma_plan
+        if agent is None:
+            if self.sigma_schedule is not None and set(self.sigma_schedule) != set(SIGMA_SCHEDULE_KEYS):
+                raise ValueError(f"sigma_schedule is per agent ({sorted(self.sigma_schedule)}): name the agent")
+            sched = next(iter(plan.values()), None)
+        else:
+            if agent not in self.agents:
+                raise ValueError(f"agent must be one of {list(self.agents)}, got {agent!r}")
+            sched = plan.get(agent)
         if sched is None:
             return None
         frac = min(k, sched["updates"]) / sched["updates"]
@@ -752,9 +798,8 @@ class DualPPO(OnPolicyAlgorithm):
                 self.policy.policies[agent].log_std.fill_(float(np.log(sigma)))
 
     def _apply_sigma_schedule(self, k: int) -> None:
-        sigma = self.sigma_at(k)
-        if sigma is not None:
-            self.set_sigma(sigma)
+        for agent in self._sigma_plan:
+            self.set_sigma(self.sigma_at(k, agent), [agent])
 
     def collect_rollouts(self, env: VecEnv, callback: BaseCallback, rollout_buffer, n_rollout_steps: int) -> bool:
         assert self._last_obs is not None, "No previous observation was provided"
