@@ -69,6 +69,8 @@ def main(argv=None) -> int:
     parser.add_argument("--episode-steps", type=int, default=50)
     parser.add_argument("--planning-time", type=float, default=0.5, help="RRT* time budget per episode (s)")
     parser.add_argument("--backend", choices=("pybullet", "momentum"), default="pybullet", help="physics of the evaluation env")
+    parser.add_argument("--goal-choice", choices=("nearest", "attitude"), default="nearest",
+                        help="env goal_choice: give the one the model was trained with (the training command's run_config.json)")
     parser.add_argument("--stochastic", action="store_true", help="sample model actions instead of the mean")
     on_off = parser.add_mutually_exclusive_group()
     on_off.add_argument("--shield", action="store_true",
@@ -80,7 +82,7 @@ def main(argv=None) -> int:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _scenario_flags(parser)
     args = parser.parse_args(argv)
-    env_kwargs: Dict[str, Any] = {"episode_steps": args.episode_steps, "backend": args.backend}
+    env_kwargs: Dict[str, Any] = {"episode_steps": args.episode_steps, "backend": args.backend, "goal_choice": args.goal_choice}
     env_kwargs.update({f.name: getattr(args, f.name) for f in fields(Scenario) if getattr(args, f.name) is not None})
     try:
         SpaceManipulatorEnv(**env_kwargs).close()  # validate flags before starting workers
@@ -97,6 +99,11 @@ def main(argv=None) -> int:
             if args.expert not in PLANNING_KINDS and args.planning_time != 0.5:
                 raise ValueError(f"--planning-time is RRT*'s time budget; --expert {args.expert} does not plan")
             kwargs = planner_kwargs(args.expert, args.seed, args.planning_time)
+            if args.goal_choice != "nearest":
+                if args.expert not in PLANNING_KINDS:
+                    raise ValueError(f"--goal-choice {args.goal_choice} picks the goal an RRT* expert plans to; --expert {args.expert} "
+                                     "plans to none")
+                kwargs["goal_choice"] = args.goal_choice
             result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs, kwargs,
                                      progress=not args.no_progress, kind=args.expert)
             title = EXPERT_KINDS[args.expert]
@@ -104,6 +111,9 @@ def main(argv=None) -> int:
             if args.folder is not None:
                 args.model = find_zoo_model(args.folder, args.algo, args.env, args.exp_id)
             model = load_model(args.model)
+            if args.goal_choice != "nearest" and not model_env_kwargs(model).get("goal_joint_obs"):
+                raise ValueError(f"--goal-choice {args.goal_choice} changes the goal configuration a model observes with "
+                                 f"goal_joint_obs; {args.model} does not observe one")
             result = evaluate_model(model, args.episodes, args.seed, args.n_envs, env_kwargs,
                                     deterministic=not args.stochastic, progress=not args.no_progress, shield=shield)
             title = f"{args.model}" + (" + clearance shield" if result["config"]["shield"] else "")

@@ -159,7 +159,7 @@ def _sigma_policy_kwargs(log_std_init) -> dict:
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
-ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints", "bus_obs")
+ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints", "bus_obs", "goal_choice")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
 
 
@@ -237,6 +237,10 @@ def main(argv=None, results_dir: Path = None) -> int:
                              "target's IK solution picked at reset (47-D); --resume takes it from the run, --from-model needs it given")
     parser.add_argument("--train-precision", choices=("fp32", "bf16", "auto"), default="auto",
                         help="DualPPO train_precision: the numerics of the gradient steps (bf16: mixed precision)")
+    parser.add_argument("--goal-choice", choices=("nearest", "attitude"), default="nearest",
+                        help="env goal_choice (beyond the paper): the goal configuration (the prior's goal, the --goal-joints "
+                             "offset) is the target's nearest collision-free IK solution, or the one whose straight joint path "
+                             "turns the bus least; the prior tries the solutions in the same order")
     parser.add_argument("--bus-obs", action="store_true",
                         help="env bus_obs=True (beyond the paper): the arm also observes the bus attitude error, its "
                              "angular velocity and e_att (7 more entries)")
@@ -277,7 +281,7 @@ def main(argv=None, results_dir: Path = None) -> int:
     n_steps = args.n_steps or 80_000 // args.n_envs
     venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
                                                               "k_arm_attitude": args.k_arm_attitude},
-                                  goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs)
+                                  goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice)
     central = None
     if args.central_critic is not None:
         central = True if args.central_critic == "all" else [a for a in args.central_critic.split(",") if a]
@@ -314,6 +318,10 @@ def main(argv=None, results_dir: Path = None) -> int:
         if args.guidance == "none" and args.expert != "rrt":
             parser.error("--expert needs guidance (tesg or linear); --guidance none executes no prior")
         expert = priors[args.expert] if args.guidance != "none" else None
+        if expert is not None and args.goal_choice != "nearest" and "kwargs" in expert and "checker" in expert["kwargs"]:
+            expert = {**expert, "kwargs": {**expert["kwargs"], "goal_choice": args.goal_choice}}  # the RRT* priors plan to the env's goal
+        elif expert is not None and args.goal_choice != "nearest":
+            parser.error(f"--goal-choice {args.goal_choice} applies to the RRT* priors (rrt, rrt-closed); --expert {args.expert} picks no goal")
         model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance, k_g=args.k_g,
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
@@ -333,7 +341,7 @@ def main(argv=None, results_dir: Path = None) -> int:
         model.learn(remaining, callback=cb, reset_num_timesteps=not args.resume, tb_log_name="dualppo")
     if args.eval_episodes:
         t_eval = time.time()
-        res = evaluate_model(model, args.eval_episodes, seed=0, n_envs=2, env_kwargs={"backend": "pybullet"})
+        res = evaluate_model(model, args.eval_episodes, seed=0, n_envs=2, env_kwargs={"backend": "pybullet", "goal_choice": args.goal_choice})
         fine_tuned = args.from_model is not None  # then the settings are the loaded model's, not this command's defaults
         expert = model.expert_config.get("class") if fine_tuned and isinstance(model.expert_config, dict) else args.expert
         res["config"].update(eval_wall_s=round(time.time() - t_eval, 1), name=args.name, guidance=model.guidance_mode,
@@ -346,7 +354,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                              squash_mean=getattr(model.policy, "squash_mean", False),
                              central_critic=list(getattr(model.policy, "central_agents", ())),
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_g=model.k_g,
-                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs,
+                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (results / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))

@@ -27,6 +27,7 @@ from . import model, task
 from .kinematics import analytic_ik, ik_candidates_batch, matrix_to_quat, quat_to_matrix, rot6
 from .infos import InfoBatch
 from .layout import GOAL_JOINTS, layouts
+from .momentum import check_goal_choice, pick_goal
 from .relabel import HindsightRelabeller
 from .scenario import Scenario, ScenarioState
 
@@ -110,6 +111,7 @@ class SpaceManipulatorCore:
         scenario: Optional[Scenario] = None,
         goal_joint_obs: bool = False,
         bus_obs: bool = False,
+        goal_choice: str = "nearest",
     ):
         if isinstance(episode_steps, bool) or not isinstance(episode_steps, (int, np.integer)) or episode_steps < 1:
             raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
@@ -156,6 +158,7 @@ class SpaceManipulatorCore:
         if not isinstance(bus_obs, bool):
             raise ValueError(f"bus_obs must be True or False, got {bus_obs!r}")
         self.bus_obs = bus_obs
+        self.goal_choice = check_goal_choice(goal_choice)
         self.obs_dims = obs_dims(goal_joint_obs, bus_obs)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
         self.origin = np.array(model.MOUNT_POS)  # arm mount at reset, in the inertial frame
@@ -292,8 +295,10 @@ class SpaceManipulatorCore:
             self.obs_goal[idx] = self.goal[idx]
 
     def _reachable(self, draws: Dict[int, tuple], q0s: Dict[int, np.ndarray]) -> Dict[int, Optional[np.ndarray]]:
-        """Per env: the nearest collision-free fixed-base IK solution of its drawn target (by the
-        largest joint displacement), or None.
+        """Per env: the goal configuration of its drawn target, or None — of its collision-free
+        fixed-base IK solutions the nearest (by the largest joint displacement), or with
+        ``goal_choice="attitude"`` the one whose straight joint path turns the bus least
+        (``momentum.pick_goal``).
 
         At reset the bus frame is the inertial frame, so the arm base frame is the inertial
         frame shifted by the mount offset.
@@ -303,21 +308,22 @@ class SpaceManipulatorCore:
         rot = np.stack([draws[i][1] for i in keys])
         q, ok = analytic_ik(pos, rot)
         per_env = dict(zip(keys, ik_candidates_batch(q, ok, np.stack([q0s[i] for i in keys]))))
-        result: Dict[int, Optional[np.ndarray]] = {i: None for i in keys}
+        free: Dict[int, list] = {i: [] for i in keys}
         if self.backend.vectorized:  # one call for every candidate of every env
             owners = [i for i in keys for _ in per_env[i]]
             if owners:
                 hit = self.backend.in_collision(np.array(owners), np.stack([c for i in keys for c in per_env[i]]))
                 for i, c, h in zip(owners, [c for i in keys for c in per_env[i]], hit):
-                    if result[i] is None and not h:
-                        result[i] = c
-        else:  # one query at a time, stopping at the first free candidate
+                    if not h:
+                        free[i].append(c)
+        else:  # one query at a time; the nearest rule stops at the first free candidate
             for i in keys:
                 for c in per_env[i]:
                     if not self.backend.in_collision(np.array([i]), c[None])[0]:
-                        result[i] = c
-                        break
-        return result
+                        free[i].append(c)
+                        if self.goal_choice == "nearest":
+                            break
+        return {i: pick_goal(q0s[i], free[i], self.goal_choice) for i in keys}
 
     def _track_goal(self, s: Dict[str, np.ndarray]) -> None:
         """Re-solve the observed goal configuration for the target as perceived now.
@@ -485,7 +491,8 @@ class SpaceManipulatorCore:
 
     def make_relabeller(self):
         """A :class:`~envs.space_manipulator.relabel.HindsightRelabeller` with this task's reward and workspace."""
-        return HindsightRelabeller(self.reward_config, self.workspace, goal_joint_obs=self.goal_joint_obs, bus_obs=self.bus_obs)
+        return HindsightRelabeller(self.reward_config, self.workspace, goal_joint_obs=self.goal_joint_obs, bus_obs=self.bus_obs,
+                                   goal_choice=self.goal_choice)
 
     def observation(self, i: int) -> Dict[str, np.ndarray]:
         return {k: self.obs[k][i].copy() for k in AGENTS}

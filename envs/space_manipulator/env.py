@@ -107,6 +107,11 @@ class SpaceManipulatorEnv(gym.Env):
         Z-Y-X Euler angles, bus angular velocity in the bus frame, e_att; 7 entries,
         ``layout.BUS_STATE``) to the manipulator observation, so the arm sees what its path does
         to the bus
+    :param goal_choice: beyond the paper: how the goal configuration (``info["goal_joint_angles"]``,
+        the ``goal_joint_obs`` offset) is picked among the target's collision-free IK solutions:
+        ``"nearest"`` (default: the smallest largest-joint displacement from the start) or
+        ``"attitude"`` (the one whose straight joint-space path from the start turns the bus
+        least with zero momentum and no torque, ``momentum.straight_path_attitude``, nominal mass)
     :param scenario_kwargs: robustness scenarios, see :class:`~envs.space_manipulator.scenario.Scenario`
     """
 
@@ -126,6 +131,7 @@ class SpaceManipulatorEnv(gym.Env):
         render_size: Tuple[int, int] = (320, 240),
         goal_joint_obs: bool = False,
         bus_obs: bool = False,
+        goal_choice: str = "nearest",
         **scenario_kwargs: Any,
     ):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorEnv")
@@ -137,7 +143,7 @@ class SpaceManipulatorEnv(gym.Env):
         self._backend = make_backend(backend, 1, physics_dt, actuation)
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
-            goal_joint_obs, bus_obs,
+            goal_joint_obs, bus_obs, goal_choice,
         )
         self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs)
         self._marker = None

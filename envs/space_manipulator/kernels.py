@@ -169,6 +169,41 @@ def momentum_matrices(q, scale, i_sys, h, com, ee_pos, ee_rot):
             ee_rot[a, b] = f[6, a, b]
 
 
+@njit(**_JIT)
+def straight_path_attitude(q0, q1, n, out):
+    """``momentum.straight_path_attitude`` for the rows of ``q1`` (C, 6), written into ``out`` (C,)."""
+    i_sys = np.empty((3, 3))
+    h = np.empty((3, 6))
+    com, ee_pos, ee_rot = np.empty(3), np.empty(3), np.empty((3, 3))
+    q, dq, b, w = np.empty(6), np.empty(6), np.empty(3), np.empty(3)
+    for c in range(q1.shape[0]):
+        for j in range(6):
+            dq[j] = q1[c, j] - q0[j]
+        x, y, z, qw = 0.0, 0.0, 0.0, 1.0
+        for k in range(n):
+            s = (k + 0.5) / n
+            for j in range(6):
+                q[j] = q0[j] + s * dq[j]
+            momentum_matrices(q, 1.0, i_sys, h, com, ee_pos, ee_rot)
+            for a in range(3):
+                acc = 0.0
+                for j in range(6):
+                    acc += h[a, j] * dq[j]
+                b[a] = -acc / n
+            solve3(i_sys, b, w)
+            ang = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+            if ang > 0.0:
+                sh = np.sin(ang / 2) / ang
+                bx, by, bz, bw = w[0] * sh, w[1] * sh, w[2] * sh, np.cos(ang / 2)
+            else:
+                bx, by, bz, bw = 0.0, 0.0, 0.0, 1.0
+            # (x, y, z, qw) <- (x, y, z, qw) * (bx, by, bz, bw), the Hamilton product of momentum._quat_mul
+            x, y, z, qw = (qw * bx + x * bw + y * bz - z * by, qw * by - x * bz + y * bw + z * bx,
+                           qw * bz + x * by - y * bx + z * bw, qw * bw - x * bx - y * by - z * bz)
+        norm = np.sqrt(x * x + y * y + z * z + qw * qw)
+        out[c] = 2.0 * np.arccos(min(1.0, abs(qw) / norm))
+
+
 # ----------------------------------------------------------------------------- geometry
 @njit(**_JIT)
 def capsule_segments(f, a, b):

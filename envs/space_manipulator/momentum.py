@@ -114,6 +114,61 @@ def momentum_matrices(q: np.ndarray, bus_mass_scale: np.ndarray) -> Tuple[np.nda
     return i_sys, np.swapaxes(h, 1, 2), extra
 
 
+def straight_path_attitude(q0: np.ndarray, q1: np.ndarray, n: int = 10) -> np.ndarray:
+    """The bus rotation angle (rad) a straight joint-space motion from ``q0`` (6,) to each row of
+    ``q1`` (C, 6) leaves behind, with zero angular momentum and no bus torque, nominal bus mass.
+
+    With L = 0 the bus turns by w = -I^-1 H dq (bus frame) per joint displacement dq, whatever the
+    speed (the attitude a free-floating arm leaves is a property of the path, not of its timing);
+    the path is cut into ``n`` equal segments, each turning the bus by the rotation vector of its
+    midpoint's w (composed in the bus frame). ``kernels.straight_path_attitude`` is the compiled
+    twin the env uses to pick an attitude-friendly goal configuration (``goal_choice="attitude"``).
+    """
+    q0 = np.asarray(q0, float)
+    q1 = np.atleast_2d(np.asarray(q1, float))
+    dq = q1 - q0[None]
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (len(q1), 1))
+    one = np.ones(len(q1))
+    for k in range(n):
+        i_sys, h, _ = momentum_matrices(q0[None] + (k + 0.5) / n * dq, one)
+        w = -np.linalg.solve(i_sys, np.einsum("bij,bj->bi", h, dq)[..., None])[..., 0] / n
+        ang = np.linalg.norm(w, axis=1, keepdims=True)
+        axis = np.divide(w, ang, out=np.zeros_like(w), where=ang > 0)
+        quat = _quat_mul(quat, np.concatenate([axis * np.sin(ang / 2), np.cos(ang / 2)], 1))
+    return 2 * np.arccos(np.clip(np.abs(quat[:, 3]) / np.linalg.norm(quat, axis=1), 0.0, 1.0))
+
+
+GOAL_CHOICES = ("nearest", "attitude")
+
+
+def check_goal_choice(goal_choice) -> str:
+    if goal_choice not in GOAL_CHOICES:
+        raise ValueError(f"goal_choice must be one of {list(GOAL_CHOICES)}, got {goal_choice!r}")
+    return goal_choice
+
+
+def pick_goal(q0: np.ndarray, candidates: Sequence[np.ndarray], goal_choice: str = "nearest"):
+    """The goal configuration among collision-free IK ``candidates`` (nearest first, as
+    ``kinematics.ik_candidates`` orders them) of a start ``q0``, or None if there are none:
+    ``"nearest"`` the first; ``"attitude"`` the one whose straight joint-space path from ``q0``
+    turns the bus least (``straight_path_attitude``, compiled; ties to the nearer)."""
+    if not len(candidates):
+        return None
+    if goal_choice == "nearest":
+        return candidates[0]
+    return candidates[int(np.argmin(attitude_costs(q0, candidates)))]
+
+
+def attitude_costs(q0: np.ndarray, candidates) -> np.ndarray:
+    """``straight_path_attitude(q0, candidates, n=10)``, compiled (``kernels.straight_path_attitude``)."""
+    from . import kernels
+
+    cands = np.ascontiguousarray(np.atleast_2d(np.asarray(candidates, dtype=np.float64)))
+    cost = np.empty(len(cands))
+    kernels.straight_path_attitude(np.ascontiguousarray(q0, dtype=np.float64), cands, 10, cost)
+    return cost
+
+
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ax, ay, az, aw = np.moveaxis(a, -1, 0)
     bx, by, bz, bw = np.moveaxis(b, -1, 0)

@@ -35,6 +35,7 @@ import numpy as np
 from . import collision, task
 from .kinematics import analytic_ik, ik_candidates, rot6
 from .layout import MANIPULATOR, manipulator_layout
+from .momentum import check_goal_choice, pick_goal
 
 # positions in the manipulator's observation, from its one layout (``layout.MANIPULATOR``)
 SLICES = {k: MANIPULATOR.slices[k] for k in ("ee_pos", "ee_rot6", "target_pos", "target_rot6", "delta_pos", "delta_rot6",
@@ -69,7 +70,7 @@ class HindsightRelabeller:
     agent = "manipulator"
 
     def __init__(self, reward_config: task.RewardConfig = task.DEFAULT_REWARD, workspace: Tuple[float, float] = (0.25, 0.65),
-                 goal_joint_obs: bool = False, bus_obs: bool = False):
+                 goal_joint_obs: bool = False, bus_obs: bool = False, goal_choice: str = "nearest"):
         if not isinstance(goal_joint_obs, bool):
             raise ValueError(f"goal_joint_obs must be True or False, got {goal_joint_obs!r}")
         self.reward_config = reward_config
@@ -78,6 +79,7 @@ class HindsightRelabeller:
         if not isinstance(bus_obs, bool):
             raise ValueError(f"bus_obs must be True or False, got {bus_obs!r}")
         self.bus_obs = bus_obs  # the bus state does not depend on the goal: kept as recorded
+        self.goal_choice = check_goal_choice(goal_choice)  # the env's rule for the goal configuration
         self.obs_dim = manipulator_layout(goal_joint_obs, bus_obs).dim
         # the collision flags and the stops' cuts too when the reward has those terms (they do not
         # depend on the goal)
@@ -90,16 +92,16 @@ class HindsightRelabeller:
         r = float(np.linalg.norm(pos_rel))
         return self.workspace[0] <= r <= self.workspace[1] and float(pos_rel[2]) >= 0.0
 
-    @staticmethod
-    def goal_configuration(pos_rel: np.ndarray, rot: np.ndarray, q0: np.ndarray) -> Optional[np.ndarray]:
-        """The nearest collision-free fixed-base IK solution of a flange pose relative to the
-        mount (the env's rule at reset), or None."""
+    def goal_configuration(self, pos_rel: np.ndarray, rot: np.ndarray, q0: np.ndarray) -> Optional[np.ndarray]:
+        """The goal configuration of a flange pose relative to the mount by the env's rule at
+        reset (``goal_choice``: the nearest collision-free fixed-base IK solution, or the one
+        whose straight path from ``q0`` turns the bus least), or None."""
         q, ok = analytic_ik(np.asarray(pos_rel, float)[None], np.asarray(rot, float)[None])
         cands = ik_candidates(q[0], ok[0], q0)
         if not cands:
             return None
         free = ~collision.in_collision(np.stack(cands))
-        return cands[int(np.argmax(free))] if free.any() else None
+        return pick_goal(q0, [c for c, f in zip(cands, free) if f], self.goal_choice)
 
     def relabel(self, obs: np.ndarray, infos: Mapping[str, np.ndarray]) -> Optional[Tuple[np.ndarray, np.ndarray]]:
         """Replay one episode with its final flange pose as the goal.

@@ -46,6 +46,8 @@ class SpaceManipulatorVecEnv(VecEnv):
     :param max_target_tries: draws per reset to find a target with a collision-free IK solution
     :param goal_joint_obs: append q_goal − q to the manipulator's observation (beyond the paper)
     :param bus_obs: append the bus state to the manipulator's observation (beyond the paper)
+    :param goal_choice: ``"nearest"`` or ``"attitude"``: how the goal configuration is picked (beyond
+        the paper), as for :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     :param scenario_kwargs: the robustness scenario keywords (all off by default), as for
         :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     """
@@ -68,6 +70,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         max_target_tries: int = 200,
         goal_joint_obs: bool = False,
         bus_obs: bool = False,
+        goal_choice: str = "nearest",
         **scenario_kwargs: Any,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -77,7 +80,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         self._backend = make_backend(backend, int(num_envs), physics_dt, actuation)
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
-            goal_joint_obs, bus_obs,
+            goal_joint_obs, bus_obs, goal_choice,
         )
         obs_space, act_space = make_spaces(goal_joint_obs, bus_obs)
         self.render_mode = None  # no renderer here: render with the PyBullet env

@@ -42,6 +42,7 @@ import numpy as np
 
 from envs.space_manipulator import model
 from envs.space_manipulator.kinematics import analytic_ik, ik_candidates, quat_to_matrix
+from envs.space_manipulator.momentum import attitude_costs, check_goal_choice
 from envs.space_manipulator.robot import SpaceRobotSim
 
 from ..checks import check_positive
@@ -164,6 +165,9 @@ class RRTStarArmExpert(ExpertPolicy):
     :param replan_ori_tol: ... or turned this far (rad)
     :param replan_frame: ``"inertial"`` (the target as observed moves: spin, fading observation
         errors) or ``"bus"`` (beyond the paper: also when the bus turns under the arm)
+    :param goal_choice: the order in which the goal's IK solutions are tried: ``"nearest"`` (the
+        paper's prior: nearest first) or ``"attitude"`` (beyond the paper, the env option of the
+        same name: the one whose straight joint path turns the bus least first)
     :param seed: seed, once per process, of OMPL's sampler. Planning
         stops on a time budget, so an RRT* path (not a straight one) can differ between runs.
     """
@@ -183,11 +187,14 @@ class RRTStarArmExpert(ExpertPolicy):
         replan_pos_tol: float = 0.005,
         replan_ori_tol: float = 0.01,
         replan_frame: str = "inertial",
+        goal_choice: str = "nearest",
     ):
         super().__init__(
             n_envs, planning_time=planning_time, resolution=resolution, max_motion=max_motion, horizon=horizon, seed=seed,
             checker=checker, replan_pos_tol=replan_pos_tol, replan_ori_tol=replan_ori_tol, replan_frame=replan_frame,
+            goal_choice=goal_choice,
         )
+        self.goal_choice = check_goal_choice(goal_choice)
         if replan_frame not in REPLAN_FRAMES:
             raise ValueError(f"replan_frame must be one of {REPLAN_FRAMES}, got {replan_frame!r}")
         self.replan_frame = replan_frame
@@ -214,7 +221,8 @@ class RRTStarArmExpert(ExpertPolicy):
 
     # ---------------------------------------------------------------------------------------
     def goal_candidates(self, info: Mapping[str, Any], q0: np.ndarray) -> list:
-        """Collision-free fixed-base IK solutions of the observed target (bus frame), nearest first."""
+        """Collision-free fixed-base IK solutions of the observed target (bus frame), nearest first
+        (with ``goal_choice="attitude"``: the least bus-turning straight path from ``q0`` first)."""
         pos = np.asarray(info["observed_target_pos_base"]) - np.array(model.MOUNT_POS)
         rot = quat_to_matrix(np.asarray(info["observed_target_quat_base"]))
         sols, reached = analytic_ik(pos[None], rot[None])
@@ -222,10 +230,15 @@ class RRTStarArmExpert(ExpertPolicy):
         if not cands:
             return []
         ok = self.checker.valid_many(np.stack(cands))
-        return [c for c, v in zip(cands, ok) if v]
+        free = [c for c, v in zip(cands, ok) if v]
+        if self.goal_choice == "attitude" and len(free) > 1:
+            cost = attitude_costs(q0, np.stack(free))
+            free = [free[k] for k in np.argsort(cost, kind="stable")]
+        return free
 
     def goal_configuration(self, info: Mapping[str, Any], q0: np.ndarray) -> Optional[np.ndarray]:
-        """The nearest collision-free IK solution (by the largest joint displacement), or None."""
+        """The first of ``goal_candidates`` (the nearest collision-free IK solution by the largest
+        joint displacement, or the least bus-turning one), or None."""
         cands = self.goal_candidates(info, q0)
         return cands[0] if cands else None
 

@@ -1,0 +1,123 @@
+"""The attitude-aware goal configuration (``goal_choice="attitude"``, beyond the paper): the
+straight-path attitude measure, its compiled twin, and the env, relabeller, prior and commands
+that pick by it."""
+
+import numpy as np
+import pytest
+
+from envs.space_manipulator import kernels, model
+from envs.space_manipulator.env import SpaceManipulatorEnv
+from envs.space_manipulator.kinematics import analytic_ik, ik_candidates
+from envs.space_manipulator.momentum import MomentumBackend, attitude_costs, pick_goal, straight_path_attitude
+from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+from sb3_dacmp.experts.rrt import RRTStarArmExpert
+
+HOME = np.asarray(model.HOME_JOINT_ANGLES, float)
+
+
+def _rotation_angle(quat):
+    return 2 * np.arccos(min(1.0, abs(float(quat[3])) / float(np.linalg.norm(quat))))
+
+
+def test_the_compiled_measure_equals_the_numpy_one():
+    rng = np.random.default_rng(3)
+    q1 = HOME + rng.uniform(-3, 3, (40, 6))
+    out = np.empty(40)
+    kernels.straight_path_attitude(HOME, q1, 10, out)
+    np.testing.assert_allclose(out, straight_path_attitude(HOME, q1, 10), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(attitude_costs(HOME, q1), out, rtol=0, atol=0)
+    assert out.min() > 0.005  # a real motion: the bus turns
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_measure_is_the_bus_rotation_the_momentum_backend_simulates(seed):
+    # the backend integrates L = I w + H qdot (L = 0 from rest, no torque) by RK4 over 100
+    # substeps per control step; moving straight at constant speed it must leave the bus turned
+    # by the path integral the measure computes, whatever the speed
+    rng = np.random.default_rng(seed)
+    q1 = HOME + rng.uniform(-1.4, 1.4, 6)
+    for steps in (15, 30):
+        backend = MomentumBackend(1, contacts=False)
+        backend.reset(0, HOME)
+        qdot = ((q1 - HOME) / (steps * backend.control_dt))[None]
+        for _ in range(steps):
+            backend.step(qdot, np.zeros((1, 3)))
+        np.testing.assert_allclose(backend.state()["q"][0], q1, atol=1e-9)
+        simulated = _rotation_angle(backend.state()["bus_quat"][0])
+        assert simulated > 0.01
+        assert straight_path_attitude(HOME, q1[None], 80)[0] == pytest.approx(simulated, rel=2e-3)
+        assert straight_path_attitude(HOME, q1[None], 10)[0] == pytest.approx(simulated, rel=2e-2)
+
+
+def _free_candidates(pos_rel, rot, q0):
+    from envs.space_manipulator import collision
+
+    q, ok = analytic_ik(pos_rel[None], rot[None])
+    cands = ik_candidates(q[0], ok[0], q0)
+    free = ~collision.in_collision(np.stack(cands))
+    return [c for c, f in zip(cands, free) if f]
+
+
+def test_the_env_picks_the_least_turning_free_solution_and_the_relabeller_and_prior_pick_the_same():
+    n = 24
+    near = SpaceManipulatorVecEnv(n, goal_joint_obs=True)
+    att = SpaceManipulatorVecEnv(n, goal_joint_obs=True, goal_choice="attitude")
+    near.seed(5), att.seed(5)
+    obs_near, obs_att = near.reset(), att.reset()
+    np.testing.assert_array_equal(near.core.target_pos0, att.core.target_pos0)  # the same targets: only the choice differs
+    relabeller = att.relabeller
+    prior = RRTStarArmExpert(1, checker="geometry", goal_choice="attitude")
+    origin = np.array(model.MOUNT_POS)
+    differ = 0
+    for i in range(n):
+        cands = _free_candidates(att.core.target_pos0[i] - origin, att.core.target_rot0[i], HOME)
+        cost = straight_path_attitude(HOME, np.stack(cands), 10)
+        np.testing.assert_array_equal(near.core.goal[i], cands[0])  # the default: nearest, as before
+        np.testing.assert_array_equal(att.core.goal[i], cands[int(np.argmin(cost))])
+        np.testing.assert_allclose(obs_att["manipulator"][i, -6:], att.core.goal[i] - HOME, atol=1e-6)  # what the arm observes
+        np.testing.assert_array_equal(
+            relabeller.goal_configuration(att.core.target_pos0[i] - origin, att.core.target_rot0[i], HOME), att.core.goal[i])
+        # the prior reads the target from its info (bus frame, as a quaternion): the same solution to round-off
+        np.testing.assert_allclose(prior.goal_configuration(att.reset_infos[i], HOME), att.core.goal[i], rtol=0, atol=1e-9)
+        differ += not np.array_equal(near.core.goal[i], att.core.goal[i])
+        assert cost.min() <= cost[0]
+    assert differ >= 3, "the two rules should disagree on some of 24 targets"
+
+
+def test_the_pybullet_env_applies_the_same_rule():
+    env = SpaceManipulatorEnv(backend="pybullet", goal_joint_obs=True, goal_choice="attitude")
+    vec = SpaceManipulatorVecEnv(1, goal_joint_obs=True, goal_choice="attitude")
+    _, info = env.reset(seed=2)
+    vec.seed(2)
+    vec.reset()
+    np.testing.assert_allclose(info["goal_joint_angles"], vec.core.goal[0], atol=1e-12)
+    env.close()
+
+
+def test_pick_goal_rules():
+    cands = [HOME + 1.0, HOME - 0.2, HOME + np.array([0, 0, 0, 0, 0, 0.3])]
+    assert pick_goal(HOME, [], "attitude") is None
+    assert pick_goal(HOME, cands, "nearest") is cands[0]
+    cost = straight_path_attitude(HOME, np.stack(cands))
+    assert pick_goal(HOME, cands, "attitude") is cands[int(np.argmin(cost))]
+
+
+@pytest.mark.parametrize("make", [
+    lambda: SpaceManipulatorVecEnv(1, goal_choice="least"),
+    lambda: SpaceManipulatorEnv(backend="momentum", goal_choice=None),
+    lambda: RRTStarArmExpert(1, checker="geometry", goal_choice="Attitude"),
+])
+def test_bad_goal_choice_is_refused_by_name(make):
+    with pytest.raises(ValueError, match=r"goal_choice must be one of \['nearest', 'attitude'\]"):
+        make()
+
+
+def test_commands_refuse_a_goal_choice_that_would_change_nothing(capsys):
+    from sb3_dacmp import evaluate, train
+
+    with pytest.raises(SystemExit):
+        train.main(["--name", "x", "--goal-choice", "attitude", "--expert", "gjm"])
+    assert "applies to the RRT* priors" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main(["--expert", "gjm", "--goal-choice", "attitude", "--episodes", "1"])
+    assert "plans to none" in capsys.readouterr().err
