@@ -121,3 +121,30 @@ def test_commands_refuse_a_goal_choice_that_would_change_nothing(capsys):
     with pytest.raises(SystemExit):
         evaluate.main(["--expert", "gjm", "--goal-choice", "attitude", "--episodes", "1"])
     assert "plans to none" in capsys.readouterr().err
+
+
+def test_the_analysis_regenerates_an_evaluations_targets_and_bins_its_episodes():
+    from sb3_dacmp.analysis.goal_attitude import binned, episode_goals
+
+    goals = episode_goals(6, seed=4, n_envs=2, backend="pybullet")
+    # what an evaluation's env 1 (seed 4 + 1) meets: whole episodes of random actions between resets
+    env = SpaceManipulatorEnv(backend="pybullet")
+    rng = np.random.default_rng(0)
+    seen = []
+    env.reset(seed=5)
+    for _ in range(3):
+        seen.append(env.unwrapped.core.target_pos0[0].copy())
+        done = False
+        while not done:
+            _, _, term, trunc, _ = env.step({k: rng.uniform(s.low, s.high).astype(np.float32) for k, s in env.action_space.items()})
+            done = term or trunc
+        env.reset()
+    env.close()
+    np.testing.assert_array_equal(goals["target_pos"][3:], np.stack(seen))
+    assert (goals["best_attitude"] <= goals["goal_attitude"] + 1e-12).all()
+    records = [{"success": 1.0, "collision": 0.0, "ape": 0.01, "aoe": 0.01, "abae": 0.01}] * 5 + [
+        {"success": 0.0, "collision": 0.0, "ape": 0.01, "aoe": 0.01, "abae": 0.09}]
+    rows = binned(np.array([0.01, 0.02, 0.04, 0.06, 0.06, 0.09]), np.array([0.01, 0.01, 0.02, 0.04, 0.06, 0.06]), records)
+    assert [r["episodes"] for r in rows] == [2, 1, 2, 1]
+    assert [r["least_turning_episodes"] for r in rows] == [3, 1, 2, 0]
+    assert rows[3]["success"] == 0.0 and rows[3]["attitude_alone"] == 1.0 and rows[0]["success"] == 1.0
