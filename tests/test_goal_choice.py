@@ -148,3 +148,31 @@ def test_the_analysis_regenerates_an_evaluations_targets_and_bins_its_episodes()
     assert [r["episodes"] for r in rows] == [2, 1, 2, 1]
     assert [r["least_turning_episodes"] for r in rows] == [3, 1, 2, 0]
     assert rows[3]["success"] == 0.0 and rows[3]["attitude_alone"] == 1.0 and rows[0]["success"] == 1.0
+
+
+def test_goal_choice_changes_the_goal_shown_not_the_episode():
+    """The same seed and actions give the same episode with either rule (the targets, the paper's
+    41 entries, the base's observation, rewards and errors), so evaluations pair episode by episode
+    (sb3_dacmp.analysis.paired)."""
+    near = SpaceManipulatorEnv(backend="momentum", episode_steps=6, goal_joint_obs=True)
+    att = SpaceManipulatorEnv(backend="momentum", episode_steps=6, goal_joint_obs=True, goal_choice="attitude")
+    rng = np.random.default_rng(2)
+    shown_differ = False
+    for seed in range(4):
+        obs, info = att.reset(seed=seed)
+        ref, ref_info = near.reset(seed=seed)
+        shown_differ |= not np.allclose(obs["manipulator"][41:], ref["manipulator"][41:])
+        for _ in range(6):
+            np.testing.assert_array_equal(obs["manipulator"][:41], ref["manipulator"][:41])
+            np.testing.assert_array_equal(obs["base"], ref["base"])
+            assert info["e_pos"] == ref_info["e_pos"] and info["e_att"] == ref_info["e_att"]
+            a = {"manipulator": rng.uniform(-1, 1, 6), "base": rng.uniform(-1, 1, 3)}
+            obs, r, *_, info = att.step(a)
+            ref, r_ref, *_, ref_info = near.step(a)
+            assert r == r_ref and info["rewards"] == ref_info["rewards"]
+    assert shown_differ, "on some of these targets the two rules should show different goals"
+    from sb3_dacmp.analysis.paired import _env
+
+    base = {"config": {"env_kwargs": {"backend": "pybullet", "goal_joint_obs": True}}}
+    variant = {"config": {"env_kwargs": {"backend": "pybullet", "goal_joint_obs": True, "goal_choice": "attitude"}}}
+    assert _env(base) == _env(variant)

@@ -40,9 +40,10 @@ def sign_test(won: int, lost: int) -> float:
     return min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n)
 
 
-# keywords that change what an agent observes, not the episodes' tasks or physics (the env tests
-# hold a goal_joint_obs or bus_obs env's episodes, its first 41 entries included, to the plain env's)
-OBSERVATION_ONLY = ("goal_joint_obs", "bus_obs")
+# keywords that change what an agent observes (and goal_choice, which goal configuration it and the
+# prior are shown), not the episodes' targets or physics (the env tests hold such an env's
+# episodes, its first 41 entries included, to the plain env's)
+OBSERVATION_ONLY = ("goal_joint_obs", "bus_obs", "goal_choice")
 
 
 def _env(result: dict) -> dict:
