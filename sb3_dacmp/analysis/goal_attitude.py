@@ -38,11 +38,11 @@ def episode_goals(episodes: int, seed: int, n_envs: int, goal_choice: str = "nea
     """The targets and goal configurations of an evaluation's episodes, in its record order
     (by env, then episode): ``start`` (E, 6), ``goal`` (E, 6; NaN where none), ``target_pos`` (E, 3),
     ``target_rot`` (E, 3, 3), and the straight-path rotation of the goal (``goal_attitude``) and of the
-    least-turning collision-free solution (``best_attitude``)."""
+    least-turning collision-free solution (``best`` (E, 6), ``best_attitude``)."""
     from envs.space_manipulator.env import SpaceManipulatorEnv
     from envs.space_manipulator.momentum import attitude_costs
 
-    out: Dict[str, list] = {k: [] for k in ("start", "goal", "target_pos", "target_rot", "goal_attitude", "best_attitude")}
+    out: Dict[str, list] = {k: [] for k in ("start", "goal", "best", "target_pos", "target_rot", "goal_attitude", "best_attitude")}
     for i, quota in enumerate(_quota(episodes, n_envs)):
         env = SpaceManipulatorEnv(backend=backend, goal_choice=goal_choice)  # the evaluation's collision checks
         att = SpaceManipulatorEnv(backend=backend, goal_choice="attitude")  # the same draws, the least-turning goal
@@ -59,6 +59,7 @@ def episode_goals(episodes: int, seed: int, n_envs: int, goal_choice: str = "nea
                 has = not np.isnan(core.goal[0]).any()
                 out["goal_attitude"].append(attitude_costs(q0, core.goal[0])[0] if has else np.nan)
                 best = att.unwrapped.core.goal[0]
+                out["best"].append(best.copy())
                 out["best_attitude"].append(attitude_costs(q0, best)[0] if has else np.nan)
         finally:
             env.close()
@@ -119,6 +120,9 @@ def main(argv: List[str] | None = None) -> int:
             cache[key] = episode_goals(*key)
         goals = cache[key]
         print(table(path.stem, binned(goals["goal_attitude"], goals["best_attitude"], data["per_episode"]), float(data["ASR"])))
+        reach = {k: np.nanmedian(np.abs(goals[k] - goals["start"]).max(1)) for k in ("goal", "best")}
+        print(f"median largest joint displacement from the start: the goal {reach['goal']:.2f} rad, "
+              f"the least-turning solution {reach['best']:.2f} rad")
         print()
     return 0
 
