@@ -27,6 +27,17 @@ THRESHOLDS = {"pos": ("ape", DEFAULT_REWARD.eps_pos), "ori": ("aoe", DEFAULT_REW
 CLASSES = ["+".join(c) for k in (1, 2, 3) for c in itertools.combinations(("pos", "ori", "att"), k)] + ["window"]
 
 
+def read_evaluation(path: Path) -> dict:
+    """An evaluation JSON (``python -m sb3_dacmp.evaluate ... --json``) that holds per-episode
+    records; ValueError naming the file otherwise."""
+    if not path.exists():
+        raise ValueError(f"{path}: no such file")
+    data = json.loads(path.read_text())
+    if "per_episode" not in data:
+        raise ValueError(f"{path}: no per-episode records (write them with `python -m sb3_dacmp.evaluate ... --json`)")
+    return data
+
+
 def classify(records: Sequence[dict], near: float = 1.2) -> Dict[str, int]:
     """Counts of the failures of ``records`` (per-episode dicts) by class; also ``episodes``,
     ``failures``, ``near`` and ``collided`` (failures that touched the bus)."""
@@ -65,11 +76,10 @@ def main(argv: List[str] | None = None) -> int:
     args = parser.parse_args(argv)
     results = {}
     for path in args.evaluations:
-        if not path.exists():
-            parser.error(f"{path}: no such file")
-        data = json.loads(path.read_text())
-        if "per_episode" not in data:
-            parser.error(f"{path}: no per-episode records (write them with `python -m sb3_dacmp.evaluate ... --json`)")
+        try:
+            data = read_evaluation(path)
+        except ValueError as e:
+            parser.error(str(e))
         records = data["per_episode"]
         results[path.stem] = classify(records)
         missing = [k for k in args.by if not all(k in r for r in records)]

@@ -18,20 +18,16 @@ bins with the least-turning goal.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any, Dict, List, Sequence
 
 import numpy as np
 
-from .failures import THRESHOLDS
+from ..evaluation import _quota  # the evaluation's own split of episodes over envs
+from .failures import THRESHOLDS, read_evaluation
 
 BINS = (0.0, 0.03, 0.05, 0.08, np.inf)  # rad: below the torque's reach, the threshold, and beyond
 NOMINAL_KEYS = {"backend", "episode_steps", "goal_choice", "goal_joint_obs", "bus_obs"}  # options that do not change the draws
-
-
-def _quota(episodes: int, n_envs: int) -> List[int]:
-    return [episodes // n_envs + (i < episodes % n_envs) for i in range(n_envs)]
 
 
 def episode_goals(episodes: int, seed: int, n_envs: int, goal_choice: str = "nearest", backend: str = "pybullet") -> Dict[str, np.ndarray]:
@@ -104,11 +100,10 @@ def main(argv: List[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cache: Dict[tuple, Dict[str, np.ndarray]] = {}
     for path in args.evaluations:
-        if not path.exists():
-            parser.error(f"{path}: no such file")
-        data = json.loads(path.read_text())
-        if "per_episode" not in data:
-            parser.error(f"{path}: no per-episode records (write them with `python -m sb3_dacmp.evaluate ... --json`)")
+        try:
+            data = read_evaluation(path)
+        except ValueError as e:
+            parser.error(str(e))
         cfg = data["config"]
         env_kwargs = cfg.get("env_kwargs") or {}
         other = sorted(k for k, v in env_kwargs.items() if k not in NOMINAL_KEYS and v not in (None, False, 0, 0.0))
