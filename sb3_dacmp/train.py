@@ -159,7 +159,8 @@ def _sigma_policy_kwargs(log_std_init) -> dict:
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
-ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints", "bus_obs", "goal_choice")
+ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints", "bus_obs", "goal_choice", "target_pool",
+               "target_pool_episodes")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
 
 
@@ -214,9 +215,17 @@ def main(argv=None, results_dir: Path = None) -> int:
                              "not named keeps SB3's 0); default: SB3's 0")
     parser.add_argument("--her-minibatches", choices=("extra", "fixed"), default="fixed", help="DualPPO her_minibatches (default fixed: K = 90)")
     parser.add_argument("--grad-clip", choices=("joint", "separate"), default="joint", help="DualPPO grad_clip")
-    parser.add_argument("--expert", choices=("rrt", "gjm", "rrt-closed"), default="rrt",
-                        help="the prior TESG executes: RRT*+PID (the paper's), the generalized-Jacobian servo + PID, or "
-                             "RRT*+PID re-planning as the bus turns under the arm (replan_frame='bus'; beyond the paper)")
+    parser.add_argument("--expert", choices=("rrt", "gjm", "rrt-closed", "trajopt"), default="rrt",
+                        help="the prior TESG executes: RRT*+PID (the paper's), the generalized-Jacobian servo + PID, "
+                             "RRT*+PID re-planning as the bus turns under the arm (replan_frame='bus'; beyond the paper), or "
+                             "the trajectory optimiser's open-loop plans (TrajOptExpert; with --target-pool, its plans are "
+                             "the pool's, else each guided episode is solved at reset, ~8 s each)")
+    parser.add_argument("--target-pool", default=None, metavar="POOL.npz",
+                        help="env target_pool (beyond the paper): the guided episodes draw their targets from this pool "
+                             "(a plan pool of python -m sb3_dacmp.experts.plan_pool); --expert trajopt reads its plans from it")
+    parser.add_argument("--target-pool-episodes", type=int, default=None, metavar="N",
+                        help="env target_pool_episodes: each env's first N episodes draw from --target-pool (default: the "
+                             "guided updates' episodes, (k_g + 1) x n_steps / 50)")
     parser.add_argument("--shield", action="store_true",
                         help="train (and evaluate) with the clearance shield on the arm's executed actions (DualPPO shield=True); "
                              "with --from-model the fine-tuning turns it on for the loaded model")
@@ -279,9 +288,22 @@ def main(argv=None, results_dir: Path = None) -> int:
     results.mkdir(parents=True, exist_ok=True)
     _adopt_run_config(parser, args, run_dir)
     n_steps = args.n_steps or 80_000 // args.n_envs
-    venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
-                                                              "k_arm_attitude": args.k_arm_attitude},
-                                  goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice)
+    pool_episodes = args.target_pool_episodes
+    if pool_episodes is not None and args.target_pool is None:
+        parser.error("--target-pool-episodes needs --target-pool")
+    if args.target_pool is not None and pool_episodes is None:
+        if args.guidance == "none":
+            parser.error("--target-pool without guidance: give --target-pool-episodes (its default is the guided episodes)")
+        pool_episodes = (args.k_g + 1) * n_steps // 50  # updates 0..k_g are guided (p(k) < 1)
+    if args.expert == "trajopt" and args.target_pool is None:
+        print("--expert trajopt without --target-pool: every guided episode is solved at reset (~8 s per plan)", flush=True)
+    try:
+        venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
+                                                                  "k_arm_attitude": args.k_arm_attitude},
+                                      goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
+                                      target_pool=args.target_pool, target_pool_episodes=pool_episodes)
+    except ValueError as e:
+        parser.error(str(e))
     central = None
     if args.central_critic is not None:
         central = True if args.central_critic == "all" else [a for a in args.central_critic.split(",") if a]
@@ -314,7 +336,9 @@ def main(argv=None, results_dir: Path = None) -> int:
         priors = {"rrt": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}},
                   "gjm": {"class": "sb3_dacmp.experts.gjm_prior"},
                   "rrt-closed": {"class": "sb3_dacmp.experts.paper_prior",
-                                 "kwargs": {"checker": "geometry", "replan_frame": "bus"}}}
+                                 "kwargs": {"checker": "geometry", "replan_frame": "bus"}},
+                  "trajopt": {"class": "sb3_dacmp.experts.trajopt_prior",
+                              "kwargs": {} if args.target_pool is None else {"plan_pool": args.target_pool}}}
         if args.guidance == "none" and args.expert != "rrt":
             parser.error("--expert needs guidance (tesg or linear); --guidance none executes no prior")
         expert = priors[args.expert] if args.guidance != "none" else None
@@ -355,6 +379,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                              central_critic=list(getattr(model.policy, "central_agents", ())),
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
+                             target_pool=args.target_pool, target_pool_episodes=pool_episodes,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (results / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))

@@ -112,6 +112,8 @@ class SpaceManipulatorCore:
         goal_joint_obs: bool = False,
         bus_obs: bool = False,
         goal_choice: str = "nearest",
+        target_pool=None,
+        target_pool_episodes: Optional[int] = None,
     ):
         if isinstance(episode_steps, bool) or not isinstance(episode_steps, (int, np.integer)) or episode_steps < 1:
             raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
@@ -168,6 +170,8 @@ class SpaceManipulatorCore:
         # run the same targets as its nominal point (see _side_stream)
         self.delay_rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
 
+        self.episodes = np.zeros(n, int)  # episodes started per env (the target pool counts them)
+        self._load_target_pool(target_pool, target_pool_episodes)
         self.t = np.zeros(n, int)
         self.target_pos0 = np.zeros((n, 3))
         self.target_rot0 = np.tile(np.eye(3), (n, 1, 1))
@@ -200,6 +204,62 @@ class SpaceManipulatorCore:
     # =========================================================================================
     # reset
     # =========================================================================================
+    def _check_target(self, pos, quat, pos_name: str, quat_name: str) -> Tuple[np.ndarray, np.ndarray]:
+        """A given target (position, unit quaternion x, y, z, w) checked against the workspace, as
+        (position, rotation matrix)."""
+        pos = check_vector(pos, 3, pos_name)
+        quat = check_vector(quat, 4, quat_name)
+        if abs(np.linalg.norm(quat) - 1.0) > 1e-3:
+            raise ValueError(f"{quat_name} must be a unit quaternion (x, y, z, w), got {quat.tolist()}")
+        rel = pos - self.origin
+        dist = float(np.linalg.norm(rel))
+        lo, hi = self.workspace
+        if not (lo - 1e-9 <= dist <= hi + 1e-9 and rel[2] >= -1e-9):
+            raise ValueError(
+                f"{pos_name} {np.round(pos, 4).tolist()} lies outside the workspace: targets must be "
+                f"{lo}-{hi} m from the arm mount {self.origin.tolist()} (it is {dist:.3f} m) and not below it "
+                f"(z >= {self.origin[2]}); build the env with another workspace=(inner, outer) to widen it")
+        return pos, quat_to_matrix(quat)
+
+    def _load_target_pool(self, pool, episodes) -> None:
+        """``target_pool`` / ``target_pool_episodes`` (see the env's docstring): the pool's targets
+        as ``(P, 3)`` positions and ``(P, 3, 3)`` rotations, each checked like a reset option."""
+        self.target_pool: Optional[Tuple[np.ndarray, np.ndarray]] = None
+        self.target_pool_episodes: Optional[int] = None
+        if pool is None:
+            if episodes is not None:
+                raise ValueError(f"target_pool_episodes={episodes!r} needs a target_pool")
+            return
+        if episodes is not None and (isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1):
+            raise ValueError(f"target_pool_episodes must be None (every episode) or an integer >= 1, got {episodes!r}")
+        source = pool
+        if isinstance(pool, (str, bytes)) or hasattr(pool, "__fspath__"):
+            try:
+                with np.load(pool) as data:
+                    pool = {k: data[k] for k in ("target_pos", "target_quat") if k in data.files}
+            except (OSError, ValueError) as e:
+                raise ValueError(f"target_pool {str(source)!r} is not a readable .npz file ({e})") from None
+        if not isinstance(pool, Mapping) or not {"target_pos", "target_quat"} <= set(pool):
+            raise ValueError(f"target_pool must be a path to an .npz file or a mapping with arrays 'target_pos' (P, 3) and "
+                             f"'target_quat' (P, 4); got {type(source).__name__}"
+                             + (f" with keys {sorted(pool)}" if isinstance(pool, Mapping) else ""))
+        pos, quat = np.asarray(pool["target_pos"], float), np.asarray(pool["target_quat"], float)
+        if pos.ndim != 2 or pos.shape[1:] != (3,) or len(pos) < 1 or quat.shape != (len(pos), 4):
+            raise ValueError(f"target_pool needs target_pos of shape (P, 3) and target_quat (P, 4) with P >= 1, got "
+                             f"{pos.shape} and {quat.shape}")
+        checked = [self._check_target(p, q, f"target_pool target_pos[{j}]", f"target_pool target_quat[{j}]")
+                   for j, (p, q) in enumerate(zip(pos, quat))]
+        self.target_pool = (np.stack([c[0] for c in checked]), np.stack([c[1] for c in checked]))
+        self.target_pool_episodes = None if episodes is None else int(episodes)
+
+    def _pool_draw(self, i: int) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+        """Env ``i``'s next target from the pool (one draw from its episode generator), or None
+        when there is no pool or its first ``target_pool_episodes`` episodes are over."""
+        if self.target_pool is None or (self.target_pool_episodes is not None and self.episodes[i] >= self.target_pool_episodes):
+            return None
+        j = int(self.rngs[i].integers(len(self.target_pool[0])))
+        return self.target_pool[0][j].copy(), self.target_pool[1][j].copy()
+
     def reset_env(self, i: int, rng: np.random.Generator, options: Optional[Mapping[str, Any]] = None) -> None:
         """Start a new episode in env ``i`` with generator ``rng`` (kept for the episode)."""
         self.reset_envs([i], [rng], [options])
@@ -224,19 +284,8 @@ class SpaceManipulatorCore:
             if "joint_angles" in options:
                 q0 = check_joint_angles(options["joint_angles"], "options['joint_angles']")
             if "target_pos" in options:
-                pos = check_vector(options["target_pos"], 3, "options['target_pos']")
-                quat = check_vector(options["target_quat"], 4, "options['target_quat']")
-                if abs(np.linalg.norm(quat) - 1.0) > 1e-3:
-                    raise ValueError(f"options['target_quat'] must be a unit quaternion (x, y, z, w), got {quat.tolist()}")
-                rel = pos - self.origin
-                dist = float(np.linalg.norm(rel))
-                lo, hi = self.workspace
-                if not (lo - 1e-9 <= dist <= hi + 1e-9 and rel[2] >= -1e-9):
-                    raise ValueError(
-                        f"options['target_pos'] {np.round(pos, 4).tolist()} lies outside the workspace: targets must be "
-                        f"{lo}-{hi} m from the arm mount {self.origin.tolist()} (it is {dist:.3f} m) and not below it "
-                        f"(z >= {self.origin[2]}); build the env with another workspace=(inner, outer) to widen it")
-                fixed[i] = (pos, quat_to_matrix(quat))
+                fixed[i] = self._check_target(options["target_pos"], options["target_quat"], "options['target_pos']",
+                                              "options['target_quat']")
             self.rngs[i] = rng
             if self.scenario.obs_delay or self.scenario.action_delay:
                 self.delay_rngs[i] = _side_stream(rng)
@@ -251,6 +300,11 @@ class SpaceManipulatorCore:
 
         targets: Dict[int, tuple] = {}
         goals: Dict[int, Optional[np.ndarray]] = {}
+        for i in idx:  # a target pool's episodes: their target drawn from the pool (kept as a given one)
+            if i not in fixed:
+                drawn = self._pool_draw(i)
+                if drawn is not None:
+                    fixed[i] = drawn
         if fixed:  # given targets: solved once, kept whether reachable or not
             keys = list(fixed)
             draws = {i: fixed[i] for i in keys}
@@ -286,6 +340,7 @@ class SpaceManipulatorCore:
             for h in self.history.values():
                 h[i] = 0.0
             self.started[i] = True
+            self.episodes[i] += 1
         if self.goal_moves:  # the goal configuration of the target as perceived at step 0
             tpos, trot = self.sc.perceived_target(self.t, self.target_pos0, self.sc.target_rotation(self.t, self.target_rot0))
             seen = self._reachable({i: (tpos[i], trot[i]) for i in idx}, q0s)

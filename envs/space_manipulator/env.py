@@ -112,6 +112,16 @@ class SpaceManipulatorEnv(gym.Env):
         ``"nearest"`` (default: the smallest largest-joint displacement from the start) or
         ``"attitude"`` (the one whose straight joint-space path from the start turns the bus
         least with zero momentum and no torque, ``momentum.straight_path_attitude``, nominal mass)
+    :param target_pool: beyond the paper, off by default: draw each episode's target uniformly from
+        a fixed set instead of the workspace — a path to an ``.npz`` file (a plan pool of
+        :mod:`sb3_dacmp.experts.plan_pool`, or any file with arrays ``target_pos`` (P, 3) and
+        ``target_quat`` (P, 4), x-y-z-w) or a mapping of those arrays; every target is checked
+        against the workspace. One draw from the episode's generator picks it, so a seed gives the
+        same targets. Used to guide training with a teacher whose plans are computed once per
+        pool target (``TrajOptExpert(plan_pool=...)``)
+    :param target_pool_episodes: with a pool, only each env's first this many episodes draw from
+        it (None: all); later ones sample the workspace as usual. Reset options
+        ``target_pos``/``target_quat`` take precedence over the pool
     :param scenario_kwargs: robustness scenarios, see :class:`~envs.space_manipulator.scenario.Scenario`
     """
 
@@ -132,6 +142,8 @@ class SpaceManipulatorEnv(gym.Env):
         goal_joint_obs: bool = False,
         bus_obs: bool = False,
         goal_choice: str = "nearest",
+        target_pool=None,
+        target_pool_episodes: Optional[int] = None,
         **scenario_kwargs: Any,
     ):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorEnv")
@@ -143,7 +155,7 @@ class SpaceManipulatorEnv(gym.Env):
         self._backend = make_backend(backend, 1, physics_dt, actuation)
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
-            goal_joint_obs, bus_obs, goal_choice,
+            goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes,
         )
         self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs)
         self._marker = None

@@ -48,6 +48,9 @@ class SpaceManipulatorVecEnv(VecEnv):
     :param bus_obs: append the bus state to the manipulator's observation (beyond the paper)
     :param goal_choice: ``"nearest"`` or ``"attitude"``: how the goal configuration is picked (beyond
         the paper), as for :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
+    :param target_pool: beyond the paper, off by default: draw targets from this pool, as for
+        :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
+    :param target_pool_episodes: the pool's episodes per env (None: all), as there
     :param scenario_kwargs: the robustness scenario keywords (all off by default), as for
         :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     """
@@ -71,6 +74,8 @@ class SpaceManipulatorVecEnv(VecEnv):
         goal_joint_obs: bool = False,
         bus_obs: bool = False,
         goal_choice: str = "nearest",
+        target_pool=None,
+        target_pool_episodes: Optional[int] = None,
         **scenario_kwargs: Any,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -80,7 +85,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         self._backend = make_backend(backend, int(num_envs), physics_dt, actuation)
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
-            goal_joint_obs, bus_obs, goal_choice,
+            goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes,
         )
         obs_space, act_space = make_spaces(goal_joint_obs, bus_obs)
         self.render_mode = None  # no renderer here: render with the PyBullet env

@@ -817,7 +817,8 @@ class DualPPO(OnPolicyAlgorithm):
             )
         if self._expert_infos is None:  # first rollout after reset(): episodes just started
             self._expert_infos = [dict(i) for i in self._base_env().reset_infos]
-            self._reset_expert(range(self.n_envs), self._expert_infos)
+            if guided:  # an expert that plans at reset (RRT*, an optimiser) plans only where it will act
+                self._reset_expert(range(self.n_envs), self._expert_infos)
         record = None
         if self.relabeller is not None and k < self.her_updates:
             agent = self.relabeller.agent

@@ -521,15 +521,20 @@ class TrajOptExpert(ExpertPolicy):
     :param clearance: see :class:`TrajectoryOptimizer`
     :param max_iter: see :class:`TrajectoryOptimizer`
     :param episode_steps: the env's episode length (the horizon of the reset's plan)
+    :param plan_pool: path of a plan pool (:mod:`.plan_pool`): at reset, a target the pool holds
+        from the same start state takes the pool's plan instead of a solve (``status["source"]``
+        says which: ``"pool"`` or ``"solved"``); with ``replan_every`` the re-solves still run.
+        Its plans must have been made with this expert's settings (checked)
     """
 
     agents = ("manipulator", "base")
     state_attrs = ("plans", "steps")
 
     def __init__(self, n_envs: int = 1, replan_every: int = 0, goals: int = 2, margin: float = 0.5, clearance: float = 0.02,
-                 max_iter: int = 300, episode_steps: int = EPISODE_STEPS):
+                 max_iter: int = 300, episode_steps: int = EPISODE_STEPS, plan_pool: Optional[str] = None):
         super().__init__(n_envs, replan_every=replan_every, goals=goals, margin=margin, clearance=clearance,
-                         max_iter=max_iter, episode_steps=episode_steps)
+                         max_iter=max_iter, episode_steps=episode_steps,
+                         **({} if plan_pool is None else {"plan_pool": str(plan_pool)}))
         for name, v, lo in (("replan_every", replan_every, 0), ("goals", goals, 1), ("episode_steps", episode_steps, 1)):
             check_int(name, v, minimum=lo)
         if episode_steps > EPISODE_STEPS:
@@ -541,6 +546,18 @@ class TrajOptExpert(ExpertPolicy):
         self._rrt = RRTStarArmExpert(1, checker="geometry")
         self.plans: List[Optional[np.ndarray]] = [None] * self.n_envs
         self.steps = [0] * self.n_envs
+        self.pool = None
+        if plan_pool is not None:
+            from .plan_pool import PlanPool
+
+            self.pool = PlanPool.load(plan_pool)
+            mine = {"goals": goals, "margin": margin, "clearance": clearance, "max_iter": max_iter, "episode_steps": episode_steps}
+            defaults = {"goals": 2, "margin": 0.5, "clearance": 0.02, "max_iter": 300, "episode_steps": EPISODE_STEPS}
+            theirs = {**defaults, **self.pool.expert_kwargs}
+            differ = {k: (theirs[k], mine[k]) for k in mine if theirs[k] != mine[k]}
+            if differ:
+                raise ValueError(f"plan_pool {str(plan_pool)!r} was solved with other settings than this expert's "
+                                 f"(pool, expert): {differ}")
 
     def _warm_starts(self, info: Mapping[str, Any], q0: np.ndarray) -> List[np.ndarray]:
         from .rrt import time_parameterise
@@ -557,6 +574,14 @@ class TrajOptExpert(ExpertPolicy):
         t_pos = np.asarray(info["observed_target_pos"], float)
         t_rot = quat_to_matrix(np.asarray(info["observed_target_quat"], float))
         n = self.episode_steps
+        row = None if self.pool is None else self.pool.lookup(t_pos, t_rot, x0, com0)
+        if row is not None:
+            self.plans[env_index] = self.pool.controls[row].copy()
+            self.steps[env_index] = 0
+            self.status[env_index] = {"status": "feasible" if self.pool.feasible[row] else "infeasible", "source": "pool",
+                                      "pool_row": row, "solver": "pool", "planning_time": 0.0, "solves": 0, "replans": 0,
+                                      "model_check": {"success": bool(self.pool.feasible[row])}}
+            return
         best, tried, seconds = None, 0, 0.0
         for ref in self._warm_starts(info, x0[:6]):
             plan = self.optimizer.solve(x0, com0, t_pos, t_rot, n, warm_q=ref)
@@ -569,7 +594,8 @@ class TrajOptExpert(ExpertPolicy):
                 break
         self.plans[env_index] = best.controls
         self.steps[env_index] = 0
-        self.status[env_index] = {"status": "feasible" if best.model_success else "infeasible", "solver": best.solver_status,
+        self.status[env_index] = {"status": "feasible" if best.model_success else "infeasible", "source": "solved",
+                                  "solver": best.solver_status,
                                   "planning_time": seconds, "solves": tried, "replans": 0,
                                   "model_check": dict(best.check)}
 
