@@ -176,3 +176,23 @@ def test_goal_choice_changes_the_goal_shown_not_the_episode():
     base = {"config": {"env_kwargs": {"backend": "pybullet", "goal_joint_obs": True}}}
     variant = {"config": {"env_kwargs": {"backend": "pybullet", "goal_joint_obs": True, "goal_choice": "attitude"}}}
     assert _env(base) == _env(variant)
+
+
+def test_paired_rules_split_episodes_by_whether_the_rules_agree_and_mix_by_threshold():
+    from sb3_dacmp.analysis.goal_attitude import paired_rules
+
+    q = np.zeros((4, 6))
+    best = q.copy()
+    best[2:] += 0.5  # episodes 2 and 3: the least-turning goal is another solution
+    goals = {"goal": q, "best": best, "goal_attitude": np.array([0.01, 0.09, 0.04, 0.07])}
+    nearest = [{"success": s} for s in (True, False, False, False)]
+    attitude = [{"success": s} for s in (False, True, True, True)]
+    res = paired_rules(goals, nearest, attitude, thresholds=(0.05,))
+    assert res["same_goal"] == {"episodes": 2, "nearest": 0.5, "attitude": 0.5}
+    assert res["other_goal"] == {"episodes": 2, "nearest": 0.0, "attitude": 1.0}
+    # T = 0.05 switches episode 3 only (episode 1 has one goal, episode 2 turns the bus 0.04):
+    # mixed = nearest's (True, False, False) + attitude's (True) over 4
+    assert res["rules"] == [{"threshold": 0.05, "switched": 1, "nearest_on_switched": 0.0, "attitude_on_switched": 1.0,
+                             "mixed": 0.5}]
+    with pytest.raises(ValueError, match="episodes"):
+        paired_rules(goals, nearest[:3], attitude)

@@ -13,6 +13,14 @@ collision-free IK solution of the target. It prints, per bin of the goal's strai
 rotation, the episodes, their success rate and the rate of failures on the bus attitude alone
 (pose within its thresholds, attitude not, no contact), and how the episodes would spread over the
 bins with the least-turning goal.
+
+``--pair NEAREST.json ATTITUDE.json`` compares two evaluations of the same episodes, one of a
+model trained and evaluated with ``goal_choice="nearest"``, one with ``"attitude"``: their
+success where the two rules pick the same goal and where they differ, and, for a rule "the nearest
+goal unless its straight path turns the bus by at least T", the episodes it would switch and a
+*mixed* success rate (the nearest-rule model's outcome where the rule keeps the nearest goal, the
+attitude-rule model's where it switches) — an estimate from two models trained on different goal
+distributions, a guide to which T to train, not a result.
 """
 
 from __future__ import annotations
@@ -94,11 +102,68 @@ def table(name: str, rows: List[Dict[str, Any]], asr: float) -> str:
     return "\n".join(lines)
 
 
+PAIR_THRESHOLDS = (0.03, 0.05, 0.06, 0.08)  # rad
+
+
+def paired_rules(goals: Dict[str, np.ndarray], nearest: Sequence[dict], attitude: Sequence[dict],
+                 thresholds: Sequence[float] = PAIR_THRESHOLDS) -> Dict[str, Any]:
+    """``--pair``'s numbers (see the module docstring) from ``episode_goals`` of the nearest rule
+    and the two evaluations' per-episode records, in the same order."""
+    if len(nearest) != len(attitude) or len(nearest) != len(goals["goal"]):
+        raise ValueError(f"the evaluations hold {len(nearest)} and {len(attitude)} episodes, the goals {len(goals['goal'])}")
+    s_n = np.array([bool(r["success"]) for r in nearest])
+    s_a = np.array([bool(r["success"]) for r in attitude])
+    same = np.all(np.abs(goals["goal"] - goals["best"]) <= 1e-9, axis=1)
+    out: Dict[str, Any] = {"same_goal": {"episodes": int(same.sum()), "nearest": float(s_n[same].mean()), "attitude": float(s_a[same].mean())},
+                           "other_goal": {"episodes": int((~same).sum()), "nearest": float(s_n[~same].mean()),
+                                          "attitude": float(s_a[~same].mean())}, "rules": []}
+    for t in thresholds:
+        switch = ~same & (goals["goal_attitude"] >= t)
+        out["rules"].append({"threshold": float(t), "switched": int(switch.sum()),
+                             "nearest_on_switched": float(s_n[switch].mean()) if switch.any() else float("nan"),
+                             "attitude_on_switched": float(s_a[switch].mean()) if switch.any() else float("nan"),
+                             "mixed": float(np.where(switch, s_a, s_n).mean())})
+    return out
+
+
+def _print_pair(names: Sequence[str], res: Dict[str, Any]) -> None:
+    print(f"nearest rule: {names[0]}; attitude rule: {names[1]}")
+    print("| episodes | count | success, nearest rule | success, attitude rule |\n|---|---|---|---|")
+    for key, label in (("same_goal", "both rules pick the same goal"), ("other_goal", "the rules differ")):
+        r = res[key]
+        print(f"| {label} | {r['episodes']} | {r['nearest']:.3f} | {r['attitude']:.3f} |")
+    print("\n| switch where the nearest goal turns the bus ≥ [rad] | switched | success there, nearest | … attitude "
+          "| mixed (estimate) |\n|---|---|---|---|---|")
+    for r in res["rules"]:
+        print(f"| {r['threshold']:g} | {r['switched']} | {r['nearest_on_switched']:.3f} | {r['attitude_on_switched']:.3f} | {r['mixed']:.3f} |")
+
+
 def main(argv: List[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.analysis.goal_attitude", description=__doc__.splitlines()[0])
-    parser.add_argument("evaluations", nargs="+", type=Path, help="evaluation JSONs with per-episode records")
+    parser.add_argument("evaluations", nargs="*", type=Path, help="evaluation JSONs with per-episode records")
+    parser.add_argument("--pair", nargs=2, type=Path, metavar=("NEAREST.json", "ATTITUDE.json"), default=None,
+                        help="two evaluations of the same episodes, goal_choice nearest and attitude: see the module docstring")
     args = parser.parse_args(argv)
+    if not args.evaluations and args.pair is None:
+        parser.error("give evaluation JSONs, or --pair NEAREST.json ATTITUDE.json")
     cache: Dict[tuple, Dict[str, np.ndarray]] = {}
+    if args.pair is not None:
+        pair = []
+        for path, rule in zip(args.pair, ("nearest", "attitude")):
+            try:
+                data = read_evaluation(path)
+            except ValueError as e:
+                parser.error(str(e))
+            got = (data["config"].get("env_kwargs") or {}).get("goal_choice", "nearest")
+            if got != rule:
+                parser.error(f"--pair: {path} was evaluated with goal_choice={got!r}; its place takes {rule!r}")
+            pair.append(data)
+        cfgs = [(len(d["per_episode"]), int(d["config"]["seed"]), int(d["config"]["n_envs"])) for d in pair]
+        if cfgs[0] != cfgs[1]:
+            parser.error(f"--pair: the evaluations ran other episodes (episodes, seed, n_envs): {cfgs[0]} and {cfgs[1]}")
+        goals = episode_goals(*cfgs[0])
+        _print_pair([p.stem for p in args.pair], paired_rules(goals, pair[0]["per_episode"], pair[1]["per_episode"]))
+        print()
     for path in args.evaluations:
         try:
             data = read_evaluation(path)
