@@ -37,3 +37,16 @@ def check_positive(name: str, value, note: str = "") -> float:
     if not ok:
         raise ValueError(f"{name} must be a finite number > 0{f' ({note})' if note else ''}, got {value!r}")
     return float(value)
+
+
+def goal_choice_arg(text: str) -> str:
+    """argparse type of the commands' ``--goal-choice``: the env's ``goal_choice`` values
+    (``envs.space_manipulator.momentum.goal_rule``), refused with the env's own message."""
+    import argparse
+
+    from envs.space_manipulator.momentum import check_goal_choice  # the commands' side; the algorithm never calls this
+
+    try:
+        return check_goal_choice(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None

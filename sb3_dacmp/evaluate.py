@@ -20,6 +20,8 @@ from typing import Any, Dict
 
 from envs.space_manipulator import Scenario, SpaceManipulatorEnv
 
+from .checks import goal_choice_arg
+
 # the core's public names, so that ``from sb3_dacmp.evaluate import evaluate_model`` keeps working
 from .evaluation import (  # noqa: F401
     EXPERT_KINDS,
@@ -69,7 +71,7 @@ def main(argv=None) -> int:
     parser.add_argument("--episode-steps", type=int, default=50)
     parser.add_argument("--planning-time", type=float, default=0.5, help="RRT* time budget per episode (s)")
     parser.add_argument("--backend", choices=("pybullet", "momentum"), default="pybullet", help="physics of the evaluation env")
-    parser.add_argument("--goal-choice", choices=("nearest", "attitude"), default="nearest",
+    parser.add_argument("--goal-choice", type=goal_choice_arg, default="nearest", metavar="nearest | attitude | attitude:T",
                         help="env goal_choice: give the one the model was trained with (the training command's run_config.json)")
     parser.add_argument("--stochastic", action="store_true", help="sample model actions instead of the mean")
     on_off = parser.add_mutually_exclusive_group()

@@ -32,6 +32,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 
+from .checks import goal_choice_arg
 from .callbacks import CURVE_EPISODES, curve_evaluation
 from .dual_ppo import DualPPO
 from .dual_ppo.dual_ppo import _make_shield
@@ -246,10 +247,11 @@ def main(argv=None, results_dir: Path = None) -> int:
                              "target's IK solution picked at reset (47-D); --resume takes it from the run, --from-model needs it given")
     parser.add_argument("--train-precision", choices=("fp32", "bf16", "auto"), default="auto",
                         help="DualPPO train_precision: the numerics of the gradient steps (bf16: mixed precision)")
-    parser.add_argument("--goal-choice", choices=("nearest", "attitude"), default="nearest",
+    parser.add_argument("--goal-choice", type=goal_choice_arg, default="nearest", metavar="nearest | attitude | attitude:T",
                         help="env goal_choice (beyond the paper): the goal configuration (the prior's goal, the --goal-joints "
                              "offset) is the target's nearest collision-free IK solution, or the one whose straight joint path "
-                             "turns the bus least; the prior tries the solutions in the same order")
+                             "turns the bus least, or (attitude:T) the nearest unless its straight path turns the bus by T rad or "
+                             "more; the prior tries the solutions in the same order")
     parser.add_argument("--bus-obs", action="store_true",
                         help="env bus_obs=True (beyond the paper): the arm also observes the bus attitude error, its "
                              "angular velocity and e_att (7 more entries)")

@@ -106,10 +106,52 @@ def test_pick_goal_rules():
     lambda: SpaceManipulatorVecEnv(1, goal_choice="least"),
     lambda: SpaceManipulatorEnv(backend="momentum", goal_choice=None),
     lambda: RRTStarArmExpert(1, checker="geometry", goal_choice="Attitude"),
+    lambda: SpaceManipulatorVecEnv(1, goal_choice="attitude:"),
+    lambda: SpaceManipulatorVecEnv(1, goal_choice="attitude:-0.1"),
+    lambda: SpaceManipulatorVecEnv(1, goal_choice="attitude:nan"),
+    lambda: SpaceManipulatorVecEnv(1, goal_choice="attitude:x"),
 ])
 def test_bad_goal_choice_is_refused_by_name(make):
-    with pytest.raises(ValueError, match=r"goal_choice must be one of \['nearest', 'attitude'\]"):
+    with pytest.raises(ValueError, match=r"goal_choice must be 'nearest', 'attitude' or 'attitude:T' with T >= 0"):
         make()
+
+
+def test_the_threshold_rule_keeps_the_nearest_goal_below_t_and_the_least_turning_above():
+    """``attitude:T``: per target, the nearest free solution where its straight path turns the bus
+    by less than T, else the least-turning one — in the env, the relabeller and the prior alike."""
+    n, t = 24, 0.05
+    near = SpaceManipulatorVecEnv(n)
+    att = SpaceManipulatorVecEnv(n, goal_choice="attitude")
+    mid = SpaceManipulatorVecEnv(n, goal_choice=f"attitude:{t}")
+    for env in (near, att, mid):
+        env.seed(5)
+        env.reset()
+    prior = RRTStarArmExpert(1, checker="geometry", goal_choice=f"attitude:{t}")
+    relabeller = mid.relabeller
+    origin = np.array(model.MOUNT_POS)
+    kept = switched = 0
+    for i in range(n):
+        turn = straight_path_attitude(HOME, near.core.goal[i][None], 10)[0]
+        expect = near.core.goal[i] if turn < t else att.core.goal[i]
+        np.testing.assert_array_equal(mid.core.goal[i], expect)
+        np.testing.assert_array_equal(
+            relabeller.goal_configuration(mid.core.target_pos0[i] - origin, mid.core.target_rot0[i], HOME), expect)
+        np.testing.assert_allclose(prior.goal_configuration(mid.reset_infos[i], HOME), expect, rtol=0, atol=1e-9)
+        differ = not np.array_equal(near.core.goal[i], att.core.goal[i])
+        kept += differ and turn < t
+        switched += differ and turn >= t
+    assert kept >= 1 and switched >= 1, "24 targets should hold both cases of the rule"
+    # T = 0 is the least-turning rule itself
+    cands = [HOME + 1.0, HOME - 0.2]
+    assert pick_goal(HOME, cands, "attitude:0") is pick_goal(HOME, cands, "attitude") is cands[1]
+
+
+def test_the_commands_take_the_threshold_rule_and_refuse_bad_ones(capsys):
+    from sb3_dacmp import train
+
+    with pytest.raises(SystemExit):
+        train.main(["--name", "x", "--goal-choice", "attitude:-1"])
+    assert "'attitude:T' with T >= 0" in capsys.readouterr().err
 
 
 def test_commands_refuse_a_goal_choice_that_would_change_nothing(capsys):

@@ -112,6 +112,8 @@ class SpaceManipulatorEnv(gym.Env):
         ``"nearest"`` (default: the smallest largest-joint displacement from the start) or
         ``"attitude"`` (the one whose straight joint-space path from the start turns the bus
         least with zero momentum and no torque, ``momentum.straight_path_attitude``, nominal mass)
+        or ``"attitude:T"`` (the nearest unless its straight path turns the bus by T rad or more,
+        then the least-turning; ``momentum.goal_rule``)
     :param target_pool: beyond the paper, off by default: draw each episode's target uniformly from
         a fixed set instead of the workspace — a path to an ``.npz`` file (a plan pool of
         :mod:`sb3_dacmp.experts.plan_pool`, or any file with arrays ``target_pos`` (P, 3) and

@@ -138,12 +138,30 @@ def straight_path_attitude(q0: np.ndarray, q1: np.ndarray, n: int = 10) -> np.nd
     return 2 * np.arccos(np.clip(np.abs(quat[:, 3]) / np.linalg.norm(quat, axis=1), 0.0, 1.0))
 
 
-GOAL_CHOICES = ("nearest", "attitude")
+GOAL_CHOICES = ("nearest", "attitude", "attitude:T")
+
+
+def goal_rule(goal_choice) -> tuple:
+    """``goal_choice`` as (kind, threshold): ``"nearest"`` -> ("nearest", None), ``"attitude"`` ->
+    ("attitude", 0.0), ``"attitude:T"`` (T in rad, >= 0) -> ("attitude", T): the nearest solution
+    unless its straight path turns the bus by T or more, then the least-turning one."""
+    if goal_choice == "nearest":
+        return "nearest", None
+    if goal_choice == "attitude":
+        return "attitude", 0.0
+    if isinstance(goal_choice, str) and goal_choice.startswith("attitude:"):
+        try:
+            t = float(goal_choice.split(":", 1)[1])
+        except ValueError:
+            t = float("nan")
+        if np.isfinite(t) and t >= 0:
+            return "attitude", t
+    raise ValueError(f"goal_choice must be 'nearest', 'attitude' or 'attitude:T' with T >= 0 in rad (the nearest goal "
+                     f"unless its straight path turns the bus by T or more), got {goal_choice!r}")
 
 
 def check_goal_choice(goal_choice) -> str:
-    if goal_choice not in GOAL_CHOICES:
-        raise ValueError(f"goal_choice must be one of {list(GOAL_CHOICES)}, got {goal_choice!r}")
+    goal_rule(goal_choice)
     return goal_choice
 
 
@@ -151,12 +169,25 @@ def pick_goal(q0: np.ndarray, candidates: Sequence[np.ndarray], goal_choice: str
     """The goal configuration among collision-free IK ``candidates`` (nearest first, as
     ``kinematics.ik_candidates`` orders them) of a start ``q0``, or None if there are none:
     ``"nearest"`` the first; ``"attitude"`` the one whose straight joint-space path from ``q0``
-    turns the bus least (``straight_path_attitude``, compiled; ties to the nearer)."""
+    turns the bus least (``straight_path_attitude``, compiled; ties to the nearer);
+    ``"attitude:T"`` the first unless its path turns the bus by T rad or more, then as ``"attitude"``."""
     if not len(candidates):
         return None
-    if goal_choice == "nearest":
-        return candidates[0]
-    return candidates[int(np.argmin(attitude_costs(q0, candidates)))]
+    return candidates[int(goal_order(q0, candidates, goal_choice)[0])]
+
+
+def goal_order(q0: np.ndarray, candidates, goal_choice: str = "nearest") -> np.ndarray:
+    """The order in which a planner tries the ``candidates`` (indices; nearest first as given):
+    the given order under ``"nearest"`` and under ``"attitude:T"`` when the nearest turns the bus
+    by less than T, else by straight-path bus rotation (stable). Its first index is ``pick_goal``'s."""
+    kind, threshold = goal_rule(goal_choice)
+    n = len(candidates)
+    if kind == "nearest" or n < 2:
+        return np.arange(n)
+    cost = attitude_costs(q0, candidates)
+    if cost[0] < threshold:
+        return np.arange(n)
+    return np.argsort(cost, kind="stable")
 
 
 def attitude_costs(q0: np.ndarray, candidates) -> np.ndarray:

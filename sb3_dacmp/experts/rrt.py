@@ -42,7 +42,7 @@ import numpy as np
 
 from envs.space_manipulator import model
 from envs.space_manipulator.kinematics import analytic_ik, ik_candidates, quat_to_matrix
-from envs.space_manipulator.momentum import attitude_costs, check_goal_choice
+from envs.space_manipulator.momentum import check_goal_choice, goal_order
 from envs.space_manipulator.robot import SpaceRobotSim
 
 from ..checks import check_positive
@@ -167,7 +167,8 @@ class RRTStarArmExpert(ExpertPolicy):
         errors) or ``"bus"`` (beyond the paper: also when the bus turns under the arm)
     :param goal_choice: the order in which the goal's IK solutions are tried: ``"nearest"`` (the
         paper's prior: nearest first) or ``"attitude"`` (beyond the paper, the env option of the
-        same name: the one whose straight joint path turns the bus least first)
+        same name: the one whose straight joint path turns the bus least first) or ``"attitude:T"``
+        (the nearest first unless its path turns the bus by T rad or more); the first tried is the env's goal
     :param seed: seed, once per process, of OMPL's sampler. Planning
         stops on a time budget, so an RRT* path (not a straight one) can differ between runs.
     """
@@ -231,9 +232,8 @@ class RRTStarArmExpert(ExpertPolicy):
             return []
         ok = self.checker.valid_many(np.stack(cands))
         free = [c for c, v in zip(cands, ok) if v]
-        if self.goal_choice == "attitude" and len(free) > 1:
-            cost = attitude_costs(q0, np.stack(free))
-            free = [free[k] for k in np.argsort(cost, kind="stable")]
+        if len(free) > 1:  # the env's rule (momentum.goal_order): its first is the env's goal
+            free = [free[k] for k in goal_order(q0, np.stack(free), self.goal_choice)]
         return free
 
     def goal_configuration(self, info: Mapping[str, Any], q0: np.ndarray) -> Optional[np.ndarray]:
