@@ -35,7 +35,7 @@ from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 from .checks import goal_choice_arg
 from .callbacks import CURVE_EPISODES, curve_evaluation
 from .dual_ppo import DualPPO
-from .dual_ppo.dual_ppo import _make_shield
+from .dual_ppo.dual_ppo import _check_cost_constraints, _make_shield
 from .evaluation import evaluate_model
 
 
@@ -59,7 +59,10 @@ class CurveCallback(BaseCallback):
                             **{key: stats[key] for key in ("ASR", "ABAE", "APE", "AOE", "expert_fraction", "her_episodes")},
                             **{key: stats[key] for key in ("SSR", "collision_rate", "shield_fraction") if key in stats},
                             # exploration: each agent's mean action sigma during this rollout
-                            **{f"std_{a}": float(self.model.policy.policies[a].log_std.detach().exp().mean()) for a in self.model.agents}}
+                            **{f"std_{a}": float(self.model.policy.policies[a].log_std.detach().exp().mean()) for a in self.model.agents},
+                            # constrained runs: each cost's mean per step and the price it paid in this rollout
+                            **{f"cost_{c}": v for c, v in stats.get("costs", {}).items()},
+                            **{f"lambda_{c}": v for c, v in (stats.get("lambdas") or {}).items()}}
 
     def _on_rollout_start(self) -> None:
         self._finish_update()
@@ -149,6 +152,28 @@ def parse_sigma_schedule(items) -> dict:
     return out
 
 
+def parse_cost_constraints(items) -> dict:
+    """``--cost-constraint``'s values as DualPPO's ``cost_constraints``: each
+    ``COST=LIMIT[,LR[,AGENTS]]``, AGENTS ``all`` (default) or agents joined by ``+``."""
+    form = "COST=LIMIT[,LR[,AGENTS]] (AGENTS: all, or agents joined by +), e.g. attitude=0.05,0.05,manipulator"
+    out = {}
+    for item in [items] if isinstance(items, str) else list(items):
+        name, sep, rest = item.partition("=")
+        parts = rest.split(",") if sep else []
+        if not name or not 1 <= len(parts) <= 3 or name in out:
+            raise ValueError(f"--cost-constraint takes {form}, each cost once; got {item!r}")
+        try:
+            spec = {"limit": float(parts[0])}
+            if len(parts) > 1:
+                spec["lr"] = float(parts[1])
+        except ValueError:
+            raise ValueError(f"--cost-constraint: LIMIT and LR must be numbers, got {item!r} ({form})") from None
+        if len(parts) > 2:
+            spec["agents"] = "all" if parts[2] == "all" else parts[2].split("+")
+        out[name] = spec
+    return out
+
+
 def _sigma_policy_kwargs(log_std_init) -> dict:
     """DualAgentPolicy keywords for ``--log-std-init`` (None: SB3's 0 for every agent)."""
     if isinstance(log_std_init, dict):
@@ -158,7 +183,8 @@ def _sigma_policy_kwargs(log_std_init) -> dict:
 
 # options that configure a new model (refused with --from-model, whose model keeps its own)
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
-                     "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic")
+                     "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic",
+                     "cost_constraint")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
 ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints", "bus_obs", "goal_choice", "target_pool",
                "target_pool_episodes")
@@ -258,6 +284,10 @@ def main(argv=None, results_dir: Path = None) -> int:
     parser.add_argument("--central-critic", default=None, metavar="all | AGENT,...",
                         help="DualAgentPolicy central_critic (beyond the paper; MAPPO's centralised value function): these "
                              "agents' critics see every agent's observation, their actors their own; default: none")
+    parser.add_argument("--cost-constraint", default=None, nargs="+", metavar="COST=LIMIT[,LR[,AGENTS]]",
+                        help="DualPPO cost_constraints (beyond the paper; PPO-Lagrangian): the env's per-step cost COST "
+                             "(attitude: bus attitude above its threshold; contact) kept at a mean of LIMIT per step by a "
+                             "learned price (dual step size LR, default 0.05) on the rewards of AGENTS (all, or a+b)")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
@@ -277,6 +307,12 @@ def main(argv=None, results_dir: Path = None) -> int:
             parser.error(str(e))
         if args.log_std_init is not None:
             parser.error("--sigma-schedule sets σ from the first update on; drop --log-std-init")
+    cost_constraints = None
+    if args.cost_constraint is not None:
+        try:
+            cost_constraints = parse_cost_constraints(args.cost_constraint)
+        except ValueError as e:
+            parser.error(str(e))
     if args.reset_sigma is not None:
         if args.from_model is None:
             parser.error("--reset-sigma applies to a fine-tuning run: give --from-model too")
@@ -311,6 +347,11 @@ def main(argv=None, results_dir: Path = None) -> int:
         central = True if args.central_critic == "all" else [a for a in args.central_critic.split(",") if a]
         if central is not True and (not central or not set(central) <= set(venv.action_space.spaces)):
             parser.error(f"--central-critic takes 'all' or agents of this env {list(venv.action_space.spaces)}, got {args.central_critic!r}")
+    if cost_constraints is not None:
+        try:
+            _check_cost_constraints(cost_constraints, list(venv.action_space.spaces))
+        except ValueError as e:
+            parser.error(f"--cost-constraint: {e}")
     if isinstance(args.log_std_init, dict) and not set(args.log_std_init) <= set(venv.action_space.spaces):
         parser.error(f"--log-std-init names {sorted(args.log_std_init)}; this env's agents are {list(venv.action_space.spaces)}")
     ckpt = run_dir / "model.zip"
@@ -355,7 +396,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                         | ({"squash_mean": True} if args.squash_mean else {}) | ({"central_critic": central} if central else {}),
                         shield=True if args.shield else None,
                         sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling,
-                        train_precision=args.train_precision)
+                        train_precision=args.train_precision, cost_constraints=cost_constraints)
     print(f"gradient steps in {'bf16' if model._train_dtype is not None else 'fp32'} (train_precision={model.train_precision!r})",
           flush=True)
     if not resuming:  # a new run (from scratch or fine-tuning) records its options
@@ -379,6 +420,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                              train_precision=model.train_precision,
                              squash_mean=getattr(model.policy, "squash_mean", False),
                              central_critic=list(getattr(model.policy, "central_agents", ())),
+                             cost_constraints=getattr(model, "cost_constraints", None),
+                             lagrange_multipliers=getattr(model, "lagrange_multipliers", None),
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
                              target_pool=args.target_pool, target_pool_episodes=pool_episodes,

@@ -495,8 +495,13 @@ class SpaceManipulatorCore:
         r_m_l, r_b_l = np.asarray(r_m, float).tolist(), np.asarray(r_b, float).tolist()
         tm = {k: np.asarray(v, float).tolist() for k, v in terms_m.items()}
         tb = {k: np.asarray(v, float).tolist() for k, v in terms_b.items()}
+        # per-step costs (constrained RL, e.g. DualPPO's cost_constraints): the bus attitude above
+        # its threshold, and a contact with the spacecraft or between links
+        att_cost = (state["e_att"] > cfg.eps_att).astype(float).tolist()
+        contact_cost = collision.astype(float).tolist()
         infos = self.infos({
             "rewards": lambda i: {"manipulator": r_m_l[i], "base": r_b_l[i]},
+            "costs": lambda i: {"attitude": att_cost[i], "contact": contact_cost[i]},
             "reward_terms": lambda i: {"manipulator": {k: v[i] for k, v in tm.items()}, "base": {k: v[i] for k, v in tb.items()}},
         })
         for i in np.flatnonzero(truncated):

@@ -48,12 +48,15 @@ class HindsightRecorder:
                 self.ends[(t, int(i))] = (np.asarray(term[self.agent], np.float32), bool(infos[i].get("TimeLimit.truncated", False)),
                                           {a: np.asarray(term[a], np.float32) for a in self.others})
 
-    def relabelled_episodes(self, actions: np.ndarray) -> List[Tuple[np.ndarray, np.ndarray, np.ndarray, bool, Dict[str, np.ndarray]]]:
+    def relabelled_episodes(self, actions: np.ndarray, reward_offset: Optional[np.ndarray] = None,
+                            ) -> List[Tuple[np.ndarray, np.ndarray, np.ndarray, bool, Dict[str, np.ndarray]]]:
         """Replays of every episode that began and ended inside the rollout and that the
         relabeller accepts: ``(obs' (L + 1, D), rewards' (L,), actions (L, A), truncated, others)``,
         ``others`` the other recorded agents' observations ``{agent: (L + 1, D_a)}`` as they were.
 
         :param actions: the executed actions as stored, ``(n_steps, n_envs, A)``
+        :param reward_offset: ``(n_steps, n_envs)`` added to the relabelled rewards (a goal-independent
+            term the algorithm adds to the env's rewards, e.g. the Lagrangian cost penalty), or None
         """
         infos = {key: np.stack(rows) for key, rows in self.infos.items()}
         out = []
@@ -71,7 +74,8 @@ class HindsightRecorder:
                     replay = self.relabeller.relabel(obs, {key: v[start : t + 1, i] for key, v in infos.items()})
                     if replay is not None:
                         others = {a: np.concatenate([rows[start : t + 1, i], end[2][a][None]]) for a, rows in self.others.items()}
-                        out.append((replay[0], replay[1], actions[start : t + 1, i], end[1], others))
+                        rew = replay[1] if reward_offset is None else replay[1] + reward_offset[start : t + 1, i]
+                        out.append((replay[0], rew, actions[start : t + 1, i], end[1], others))
                 start = None
         return out
 

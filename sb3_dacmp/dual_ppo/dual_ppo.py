@@ -28,7 +28,7 @@ import os
 import time
 import warnings
 import zipfile
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Type, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Type, Union
 
 import numpy as np
 import torch as th
@@ -199,10 +199,45 @@ def _sigma_plans(schedule: Optional[Dict[str, Any]], agents: Sequence[str]) -> D
     return {a: schedule[a] for a in agents if a in schedule}
 
 
+COST_CONSTRAINT_KEYS = ("agents", "limit", "lr", "init")
+
+
+def _check_cost_constraints(constraints, agents: Sequence[str]) -> Optional[Dict[str, Dict[str, Any]]]:
+    """``cost_constraints`` checked and completed: ``{cost: {"agents": [...], "limit", "lr", "init"}}``."""
+    if constraints is None:
+        return None
+    if not isinstance(constraints, Mapping) or not constraints:
+        raise ValueError(f"cost_constraints must be None or a non-empty dict {{cost name: {{agents, limit, lr, init}}}}, got {constraints!r}")
+    out = {}
+    for name, spec in constraints.items():
+        where = f"cost_constraints[{name!r}]"
+        if not isinstance(name, str) or not isinstance(spec, Mapping):
+            raise ValueError(f"{where} must map a cost name to a dict with keys {list(COST_CONSTRAINT_KEYS)}, got {spec!r}")
+        unknown = sorted(set(spec) - set(COST_CONSTRAINT_KEYS))
+        if unknown or "limit" not in spec:
+            raise ValueError(f"{where} takes the keys {list(COST_CONSTRAINT_KEYS)} ('limit' required), got {sorted(spec)}")
+        who = spec.get("agents", "all")
+        who = list(agents) if who == "all" else ([who] if isinstance(who, str) else list(who))
+        bad = [a for a in who if a not in agents]
+        if bad or not who:
+            raise ValueError(f"{where}['agents'] must be 'all' or agents of this env {list(agents)}, got {spec.get('agents')!r}")
+        vals = {}
+        for key, default, lo in (("limit", None, 0.0), ("lr", 0.05, None), ("init", 0.0, 0.0)):
+            v = spec.get(key, default)
+            ok = isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool) and np.isfinite(v)
+            if not ok or (lo is not None and v < lo) or (key == "lr" and v <= 0):
+                rule = "> 0" if key == "lr" else ">= 0"
+                raise ValueError(f"{where}[{key!r}] must be a finite number {rule}, got {v!r}")
+            vals[key] = float(v)
+        out[name] = {"agents": who, **vals}
+    return out
+
+
 # What DualPPO did before each of these options existed: a model saved then loads with that value,
 # so it goes on training as it was trained (never silently with today's default)
 BEFORE_THE_OPTION = {"her_minibatches": "extra", "grad_clip": "joint", "gradient_steps": None, "sigma_schedule": None,
-                     "reward_scaling": False, "train_precision": "fp32", "shield": None}
+                     "reward_scaling": False, "train_precision": "fp32", "shield": None, "cost_constraints": None,
+                     "cost_info_key": "costs"}
 
 
 def _zip_member(path, member: str) -> Optional[bytes]:
@@ -335,6 +370,17 @@ class DualPPO(OnPolicyAlgorithm):
         unit scale whatever its reward's magnitude. The statistic is updated with the raw
         rewards of each rollout, then that rollout's rewards — real and relabelled alike — are
         divided by the one scale it gives, before GAE; saved and resumed with the model
+    :param cost_constraints: None (default, the paper) or ``{cost: {"limit": d, "agents": "all" |
+        [agents], "lr": 0.05, "init": 0.0}}``: constrained RL in the PPO-Lagrangian form (Ray,
+        Achiam & Amodei 2019, *Benchmarking Safe Exploration in Deep RL*). The env publishes per-step
+        costs in ``info[cost_info_key][cost]``; each named agent trains on ``r - λ_c c`` (its
+        relabelled episodes too), and after each rollout ``λ_c ← max(0, λ_c + lr (J_c - d))``, J_c
+        the rollout's mean cost per step: the price of a cost rises while the constraint
+        ``J_c <= d`` is violated and falls back to 0 once it holds. ``lagrange_multipliers`` holds
+        the λ (saved and resumed with the model); logged as ``constraints/<cost>_cost`` and
+        ``constraints/<cost>_lambda``
+    :param cost_info_key: the info entry holding the per-step costs (a dict by cost name;
+        ``SpaceManipulator-v0``: ``"costs"`` with ``attitude`` and ``contact``)
     :param stats_window_size: episodes over which the rollout/ statistics are averaged (SB3)
     :param tensorboard_log: TensorBoard log folder, or None (SB3)
     :param policy_kwargs: keywords of :class:`sb3_dacmp.DualAgentPolicy` (``agent_kwargs``: per
@@ -379,6 +425,8 @@ class DualPPO(OnPolicyAlgorithm):
         sigma_schedule: Optional[Dict[str, Any]] = None,
         reward_scaling: bool = False,
         train_precision: str = "auto",
+        cost_constraints: Optional[Dict[str, Dict[str, Any]]] = None,
+        cost_info_key: str = "costs",
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -475,6 +523,11 @@ class DualPPO(OnPolicyAlgorithm):
                              "would have no effect: give one of them")
         if self.shield is not None and self.env is not None and self.shield.agent not in self.action_space.spaces:
             raise ValueError(f"shield filters the {self.shield.agent!r} agent's actions; this env's agents are {list(self.action_space.spaces)}")
+        if not isinstance(cost_info_key, str) or not cost_info_key:
+            raise ValueError(f"cost_info_key must be a non-empty string (an info entry), got {cost_info_key!r}")
+        self.cost_info_key = cost_info_key
+        self.cost_constraints = cost_constraints  # checked against the env's agents in _setup_model
+        self.lagrange_multipliers: Optional[Dict[str, float]] = None  # set in _setup_model; load() brings the saved ones
         self.n_updates_done = 0  # k of Eq. (24): completed updates
         self.view_spec = view_spec_of(self.env)  # a single-agent view (baselines): evaluation rebuilds it
         if _init_setup_model:
@@ -503,6 +556,14 @@ class DualPPO(OnPolicyAlgorithm):
             **self.policy_kwargs,
         ).to(self.device)
         self.agents = self.policy.agents
+        self.cost_constraints = _check_cost_constraints(self.cost_constraints, self.agents)
+        if self.cost_constraints is None:
+            self.lagrange_multipliers = None
+        elif getattr(self, "lagrange_multipliers", None) is None:
+            self.lagrange_multipliers = {c: spec["init"] for c, spec in self.cost_constraints.items()}
+        elif set(self.lagrange_multipliers) != set(self.cost_constraints):
+            raise ValueError(f"lagrange_multipliers {sorted(self.lagrange_multipliers)} do not match cost_constraints "
+                             f"{sorted(self.cost_constraints)}")
         self._sigma_plan = _sigma_plans(self.sigma_schedule, self.agents)
         if self._sigma_plan:
             kwargs = self.policy_kwargs or {}
@@ -829,6 +890,9 @@ class DualPPO(OnPolicyAlgorithm):
         expert_share, episodes, terms = [], [], {}
         shield_acted = 0
         scaling = self.reward_scaling
+        constraints = self.cost_constraints
+        cost_sums = {c: 0.0 for c in constraints or ()}
+        penalties = {a: np.zeros((n_rollout_steps, self.n_envs), np.float32) for a in self.agents} if constraints else None
         # timeout bootstraps, in the critic's units: added to the rewards once they are scaled
         boot = {a: np.zeros((n_rollout_steps, self.n_envs), np.float32) for a in self.agents}
         timer = {"inference": 0.0, "expert": 0.0, "env": 0.0}
@@ -886,6 +950,8 @@ class DualPPO(OnPolicyAlgorithm):
             n_steps += 1
 
             rewards = {a: np.array([info["rewards"][a] for info in infos], dtype=np.float32) for a in self.agents}
+            if constraints:
+                self._price_costs(infos, rewards, cost_sums, penalties, n_steps - 1)
             if scaling:
                 self._track_returns(rewards, dones)
             for info in infos:
@@ -933,7 +999,8 @@ class DualPPO(OnPolicyAlgorithm):
         if record is not None:
             t4 = time.perf_counter()
             agent = self.relabeller.agent
-            replays = record.relabelled_episodes(rollout_buffer[agent].actions)
+            replays = record.relabelled_episodes(rollout_buffer[agent].actions,
+                                                 reward_offset=None if penalties is None else -penalties[agent])
             self._her_data = hindsight_samples(replays, self.policy, agent, self.gamma, self.gae_lambda, self.device,
                                                reward_scale=scales[agent])
             timer["relabel"] = time.perf_counter() - t4
@@ -956,6 +1023,8 @@ class DualPPO(OnPolicyAlgorithm):
         if self.shield is not None:
             self.rollout_stats["shield_fraction"] = shield_acted / (n_steps * self.n_envs)
             self.logger.record("rollout/shield_fraction", self.rollout_stats["shield_fraction"])
+        if constraints:
+            self._update_multipliers({c: v / (n_steps * self.n_envs) for c, v in cost_sums.items()})
         self.logger.record("guidance/p", self.rollout_stats["p"])
         self.logger.record("guidance/expert_fraction", self.rollout_stats["expert_fraction"])
         self.timings = {f"rollout_{k}_s": v for k, v in timer.items()}
@@ -968,6 +1037,33 @@ class DualPPO(OnPolicyAlgorithm):
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
+
+    def _price_costs(self, infos, rewards: Dict[str, np.ndarray], cost_sums: Dict[str, float],
+                     penalties: Dict[str, np.ndarray], t: int) -> None:
+        """Step ``t``: read each constrained cost from the infos, subtract λ c from the named
+        agents' rewards (in place), keep the penalty (for relabelled episodes) and the cost sum."""
+        key = self.cost_info_key
+        for c, spec in self.cost_constraints.items():
+            try:
+                cost = np.array([float(info[key][c]) for info in infos], dtype=np.float32)
+            except (KeyError, TypeError):
+                raise ValueError(f"cost_constraints names the cost {c!r}, but the env's infos have no info[{key!r}][{c!r}] "
+                                 f"(a dict of per-step costs); set cost_info_key to the entry that holds them") from None
+            cost_sums[c] += float(cost.sum())
+            lam = np.float32(self.lagrange_multipliers[c])
+            for a in spec["agents"]:
+                rewards[a] -= lam * cost
+                penalties[a][t] += lam * cost
+
+    def _update_multipliers(self, mean_costs: Dict[str, float]) -> None:
+        """The dual step after a rollout: λ_c ← max(0, λ_c + lr (J_c − limit))."""
+        self.rollout_stats["lambdas"] = dict(self.lagrange_multipliers)  # the prices this rollout paid
+        for c, j in mean_costs.items():
+            spec = self.cost_constraints[c]
+            self.logger.record(f"constraints/{c}_cost", j)
+            self.logger.record(f"constraints/{c}_lambda", self.lagrange_multipliers[c])  # the price this rollout paid
+            self.lagrange_multipliers[c] = max(0.0, self.lagrange_multipliers[c] + spec["lr"] * (j - spec["limit"]))
+        self.rollout_stats["costs"] = dict(mean_costs)
 
     # ==========================================================================================
     def train(self) -> None:
