@@ -521,7 +521,7 @@ class TrajOptExpert(ExpertPolicy):
     :param clearance: see :class:`TrajectoryOptimizer`
     :param max_iter: see :class:`TrajectoryOptimizer`
     :param episode_steps: the env's episode length (the horizon of the reset's plan)
-    :param plan_pool: path of a plan pool (:mod:`.plan_pool`): at reset, a target the pool holds
+    :param plan_pool: path of a plan pool (:mod:`sb3_dacmp.experts.plan_pool`): at reset, a target the pool holds
         from the same start state takes the pool's plan instead of a solve (``status["source"]``
         says which: ``"pool"`` or ``"solved"``); with ``replan_every`` the re-solves still run.
         Its plans must have been made with this expert's settings (checked)
