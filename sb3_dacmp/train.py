@@ -186,7 +186,7 @@ FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", 
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic",
                      "cost_constraint")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
-ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "goal_joints", "bus_obs", "goal_choice", "target_pool",
+ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "goal_joints", "bus_obs", "goal_choice", "target_pool",
                "target_pool_episodes")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
 
@@ -229,6 +229,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                         help="penalty of the manipulator reward on the commanded speed a joint stop cuts off (0: the paper's reward)")
     parser.add_argument("--k-arm-attitude", type=float, default=0.0,
                         help="reward_config k_arm_attitude (not in the paper): the arm's reward also penalises the bus attitude error")
+    parser.add_argument("--k-team", type=float, default=0.0,
+                        help="team reward of both agents on each step that meets all three thresholds (0: the paper's reward)")
     parser.add_argument("--from-model", type=Path, default=None, help="start from this saved model (fine-tuning) instead of from scratch")
     parser.add_argument("--n-envs", type=int, default=64)
     parser.add_argument("--n-steps", type=int, default=None, help="steps per env per update (default 80 000 / n-envs)")
@@ -337,7 +339,7 @@ def main(argv=None, results_dir: Path = None) -> int:
         print("--expert trajopt without --target-pool: every guided episode is solved at reset (~8 s per plan)", flush=True)
     try:
         venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
-                                                                  "k_arm_attitude": args.k_arm_attitude},
+                                                                  "k_arm_attitude": args.k_arm_attitude, "k_team": args.k_team},
                                       goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
                                       target_pool=args.target_pool, target_pool_episodes=pool_episodes)
     except ValueError as e:
@@ -422,7 +424,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                              central_critic=list(getattr(model.policy, "central_agents", ())),
                              cost_constraints=getattr(model, "cost_constraints", None),
                              lagrange_multipliers=getattr(model, "lagrange_multipliers", None),
-                             k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_g=model.k_g,
+                             k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_team=args.k_team, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
                              target_pool=args.target_pool, target_pool_episodes=pool_episodes,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)

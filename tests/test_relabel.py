@@ -208,3 +208,32 @@ def test_arm_attitude_term_is_the_bus_attitude_error_and_relabelling_keeps_it(ba
     z = np.zeros(6)
     with pytest.raises(ValueError, match="k_arm_attitude is set: pass the per-step bus attitude error"):
         task.manipulator_reward_terms(0.1, 0.2, 0.3, z, z, task.RewardConfig(k_arm_attitude=1.0))
+
+
+def test_team_reward_pays_both_agents_on_successful_steps_and_relabelling_keeps_it():
+    """reward_config k_team adds +k to both agents' rewards on each step that meets all three
+    thresholds; a replay relabelled to the episode's final pose pays it where the re-run with that
+    pose as the target does."""
+    from envs.space_manipulator import task
+
+    def drive(env, options=None):  # a slow shoulder swing: the bus turns a little
+        return _drive(env, {"manipulator": 0.3 * (np.arange(6) == 0), "base": np.zeros(3)}, 8, 5, "e_att", options)
+
+    kw = dict(backend="momentum", episode_steps=8, workspace=(0.0, 5.0))
+    env = SpaceManipulatorEnv(**kw, reward_config={"k_team": 0.7})
+    obs, cmds, att, rewards, terms = drive(env)
+    relabeller = _assert_relabelling_replays(env, obs, {"joint_velocity_command": cmds, "e_att": att}, drive)
+    assert relabeller.info_keys == ("joint_velocity_command", "e_att")
+    # the re-run with the final pose as the target: the last steps succeed, and both agents are paid for them
+    goal = {"target_pos": env.origin + obs[-1, 0:3].astype(float), "target_quat": matrix_to_quat(rotation_from_rot6(obs[-1, 3:9]))}
+    env.reset(seed=5, options=goal)
+    paid = []
+    for _ in range(8):
+        _, _, _, _, info = env.step({"manipulator": 0.3 * (np.arange(6) == 0), "base": np.zeros(3)})
+        ok = task.within_thresholds(info["e_pos"], info["e_ori"], info["e_att"])
+        assert info["reward_terms"]["manipulator"]["team"] == info["reward_terms"]["base"]["team"] == 0.7 * float(ok)
+        paid.append(bool(ok))
+    assert paid[-1] and not paid[0]  # both cases occur
+    env.close()
+    with pytest.raises(ValueError, match="k_team is set: pass the per-step flange errors"):
+        task.base_reward_terms(0.01, 0.01, np.zeros(3), np.zeros(3), task.RewardConfig(k_team=1.0))

@@ -464,7 +464,7 @@ class SpaceManipulatorCore:
         cfg, prev = self.reward_config, self.prev
         terms_m = task.manipulator_reward_terms(state["e_pos"], state["e_ori"], prev["e_ori"], qdot, prev_qdot_cmd, cfg, collision,
                                                 self.joint_stop_cut, state["e_att"])
-        terms_b = task.base_reward_terms(state["e_att"], prev["e_att"], state["euler"], prev["euler"], cfg)
+        terms_b = task.base_reward_terms(state["e_att"], prev["e_att"], state["euler"], prev["euler"], cfg, state["e_pos"], state["e_ori"])
         r_m, r_b = sum(terms_m.values()), sum(terms_b.values())
         ok = task.within_thresholds(state["e_pos"], state["e_ori"], state["e_att"], cfg)
         self.success_run = np.where(ok, self.success_run + 1, 0)

@@ -85,7 +85,7 @@ class HindsightRelabeller:
         # depend on the goal)
         self.info_keys = (("joint_velocity_command",) + (("collision",) if reward_config.k_collision else ())
                           + (("joint_stop_cut",) if reward_config.k_joint_stop else ())
-                          + (("e_att",) if reward_config.k_arm_attitude else ()))
+                          + (("e_att",) if reward_config.k_arm_attitude or reward_config.k_team else ()))
 
     def in_workspace(self, pos_rel: np.ndarray) -> bool:
         """Whether a position relative to the mount lies in the upper hemisphere shell targets are drawn from."""

@@ -47,6 +47,10 @@ class RewardConfig:
     # about tau T^2 / (2 I) ~ 0.03 rad per axis in an episode, so the attitude at the end is set
     # mostly by the arm's path, which the paper's arm reward does not see. 0 keeps the paper's reward.
     k_arm_attitude: float = 0.0
+    # Not in the paper (each agent is rewarded for its own threshold only): a team reward +k_team
+    # to *both* agents on every step that meets the success condition (all three thresholds), so
+    # the arm is paid for what the episode is judged on. 0 keeps the paper's reward.
+    k_team: float = 0.0
     # The predecessor's (RTPC's) alignment term is the *signed* decrease k_aln * (e[t-1] - e[t]),
     # which also penalises a growing error (RTPC's public code, Hu et al. 2025); False: the paper's
     # Eq. (14) as implemented here, the decrease only.
@@ -122,10 +126,14 @@ def manipulator_reward_terms(
         if joint_stop_cut is None:
             raise ValueError("reward_config.k_joint_stop is set: pass the per-step joint_stop_cut")
         terms["joint_stop"] = -cfg.k_joint_stop * np.asarray(joint_stop_cut, dtype=float)
-    if cfg.k_arm_attitude:
+    if cfg.k_arm_attitude or cfg.k_team:
         if e_att is None:
-            raise ValueError("reward_config.k_arm_attitude is set: pass the per-step bus attitude error e_att")
+            which = "k_arm_attitude" if cfg.k_arm_attitude else "k_team"
+            raise ValueError(f"reward_config.{which} is set: pass the per-step bus attitude error e_att")
+    if cfg.k_arm_attitude:
         terms["bus_attitude"] = -cfg.k_arm_attitude * np.asarray(e_att, dtype=float)
+    if cfg.k_team:
+        terms["team"] = cfg.k_team * within_thresholds(e_pos, e_ori, e_att, cfg).astype(float)
     return terms
 
 
@@ -153,14 +161,21 @@ def compute_manipulator_reward(
     return sum(terms.values()), terms
 
 
-def base_reward_terms(e_att, prev_e_att, euler, prev_euler, cfg: RewardConfig = DEFAULT_REWARD) -> Dict[str, np.ndarray]:
-    """The three terms of r^b: attitude penalty (Eq. 17), variation (Eqs. 18-19), completion (Eq. 20)."""
+def base_reward_terms(e_att, prev_e_att, euler, prev_euler, cfg: RewardConfig = DEFAULT_REWARD, e_pos=None,
+                      e_ori=None) -> Dict[str, np.ndarray]:
+    """The three terms of r^b: attitude penalty (Eq. 17), variation (Eqs. 18-19), completion
+    (Eq. 20); and the ``team`` term when ``cfg.k_team`` is not 0 (needs the flange errors)."""
     l1_decrease = np.abs(np.asarray(prev_euler)).sum(-1) - np.abs(np.asarray(euler)).sum(-1)
-    return {
+    terms = {
         "attitude": -cfg.k_att * np.asarray(e_att),
         "variation": cfg.k_var * ((np.asarray(prev_e_att) - e_att) + l1_decrease),
         "done": cfg.k_done_b * np.maximum((cfg.eps_att - np.asarray(e_att)) / cfg.eps_att, 0.0),
     }
+    if cfg.k_team:
+        if e_pos is None or e_ori is None:
+            raise ValueError("reward_config.k_team is set: pass the per-step flange errors e_pos and e_ori")
+        terms["team"] = cfg.k_team * within_thresholds(e_pos, e_ori, e_att, cfg).astype(float)
+    return terms
 
 
 # --------------------------------------------------------------------------------------------
