@@ -247,8 +247,9 @@ def main(argv=None, results_dir: Path = None) -> int:
     parser.add_argument("--expert", choices=("rrt", "gjm", "rrt-closed", "trajopt"), default="rrt",
                         help="the prior TESG executes: RRT*+PID (the paper's), the generalized-Jacobian servo + PID, "
                              "RRT*+PID re-planning as the bus turns under the arm (replan_frame='bus'; beyond the paper), or "
-                             "the trajectory optimiser's open-loop plans (TrajOptExpert; with --target-pool, its plans are "
-                             "the pool's, else each guided episode is solved at reset, ~8 s each)")
+                             "the trajectory optimiser's plans (TrajOptExpert, its joint path tracked from the measured angles "
+                             "as the RRT* prior tracks its path; with --target-pool the plans are the pool's, else each guided "
+                             "episode is solved at reset, ~8 s each)")
     parser.add_argument("--target-pool", default=None, metavar="POOL.npz",
                         help="env target_pool (beyond the paper): the guided episodes draw their targets from this pool "
                              "(a plan pool of python -m sb3_dacmp.experts.plan_pool); --expert trajopt reads its plans from it")
@@ -382,8 +383,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                   "gjm": {"class": "sb3_dacmp.experts.gjm_prior"},
                   "rrt-closed": {"class": "sb3_dacmp.experts.paper_prior",
                                  "kwargs": {"checker": "geometry", "replan_frame": "bus"}},
-                  "trajopt": {"class": "sb3_dacmp.experts.trajopt_prior",
-                              "kwargs": {} if args.target_pool is None else {"plan_pool": args.target_pool}}}
+                  "trajopt": {"class": "sb3_dacmp.experts.trajopt_prior",  # tracks its joint path, as the RRT* prior does
+                              "kwargs": {"track_joints": True} | ({} if args.target_pool is None else {"plan_pool": args.target_pool})}}
         if args.guidance == "none" and args.expert != "rrt":
             parser.error("--expert needs guidance (tesg or linear); --guidance none executes no prior")
         expert = priors[args.expert] if args.guidance != "none" else None

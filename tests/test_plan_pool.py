@@ -269,3 +269,40 @@ def test_train_cli_pool_options(tmp_path, monkeypatch, capsys):
     assert seen["target_pool"] == str(path) and seen["target_pool_episodes"] == 4 * 50 // 50  # (k_g + 1) updates of 1 episode
     saved = json.loads((tmp_path / "runs" / "d" / train.RUN_CONFIG).read_text())
     assert saved["target_pool"] == str(path) and saved["target_pool_episodes"] is None
+
+
+def test_tracking_the_planned_joint_path_equals_the_plan_on_it_and_returns_to_it_off_it(tmp_path, monkeypatch):
+    """``track_joints``: where the arm is on its plan the command is the plan's; where other
+    actions (the agents' steps in a TESG episode) moved it, the command leads back to the planned
+    path, so the episode ends nearer the plan's final configuration than open-loop execution does."""
+    from sb3_dacmp.experts import trajopt as T
+
+    pool, path = _fake_pool(tmp_path)
+    pool.controls[:] = 0.4 * np.sin(np.arange(50)[None, :, None] * 0.1 + np.arange(9)[None, None, :])  # smooth
+    pool.controls[:, :, 6:] *= 0.1  # bus torque within its 0.1 N m, joint speeds within 2 rad/s
+    pool.save(path)
+    ends = {}
+    for track in (False, True):
+        expert = T.TrajOptExpert(1, plan_pool=str(path), track_joints=track)
+        env = SpaceManipulatorVecEnv(1, target_pool=str(path))
+        env.seed(1)
+        env.reset()
+        info = env.reset_infos[0]
+        expert.reset(0, info)
+        row = expert.status[0]["pool_row"]
+        q_plan = info["joint_angles"] + 0.1 * np.cumsum(pool.controls[row, :, :6], axis=0)
+        rng = np.random.default_rng(0)
+        for k in range(49):
+            a = expert.act([info])
+            if k == 0 or not track:  # on the plan: the plan's own command, in either form
+                np.testing.assert_allclose(a["manipulator"][0], pool.controls[row, k, :6] / T.VMAX, atol=1e-9)
+            if rng.uniform() < 0.3:  # an agent's step instead of the expert's
+                a = {"manipulator": rng.uniform(-1, 1, (1, 6)), "base": np.zeros((1, 3))}
+            _, _, _, infos = env.step(a)
+            info = infos[0]
+        ends[track] = np.abs(np.asarray(info["joint_angles"]) - q_plan[48]).max()
+        env.close()
+    assert ends[True] < 0.05 < ends[False]
+    assert T.TrajOptExpert(1, track_joints=True).to_config()["kwargs"]["track_joints"] is True
+    with pytest.raises(ValueError, match="track_joints must be True or False"):
+        T.TrajOptExpert(1, track_joints="yes")

@@ -525,16 +525,27 @@ class TrajOptExpert(ExpertPolicy):
         from the same start state takes the pool's plan instead of a solve (``status["source"]``
         says which: ``"pool"`` or ``"solved"``); with ``replan_every`` the re-solves still run.
         Its plans must have been made with this expert's settings (checked)
+    :param track_joints: False (default): the plan's joint velocities executed as planned (open
+        loop); True: each step's joint command is ``(q_plan[k + 1] - q) / dt`` (clipped to the
+        limit), the planned joint path tracked from the measured angles as the RRT* prior tracks its
+        path — the same command where the arm is on its plan (the joints realise their commands),
+        and back towards it where other actions moved it (the TESG teacher form: the agents act
+        on some steps of the expert's episodes). The bus torque stays the plan's
     """
 
     agents = ("manipulator", "base")
-    state_attrs = ("plans", "steps")
+    state_attrs = ("plans", "steps", "q_refs")
 
     def __init__(self, n_envs: int = 1, replan_every: int = 0, goals: int = 2, margin: float = 0.5, clearance: float = 0.02,
-                 max_iter: int = 300, episode_steps: int = EPISODE_STEPS, plan_pool: Optional[str] = None):
+                 max_iter: int = 300, episode_steps: int = EPISODE_STEPS, plan_pool: Optional[str] = None,
+                 track_joints: bool = False):
         super().__init__(n_envs, replan_every=replan_every, goals=goals, margin=margin, clearance=clearance,
                          max_iter=max_iter, episode_steps=episode_steps,
-                         **({} if plan_pool is None else {"plan_pool": str(plan_pool)}))
+                         **({} if plan_pool is None else {"plan_pool": str(plan_pool)}),
+                         **({"track_joints": True} if track_joints else {}))
+        if not isinstance(track_joints, (bool, np.bool_)):
+            raise ValueError(f"track_joints must be True or False, got {track_joints!r}")
+        self.track_joints = bool(track_joints)
         for name, v, lo in (("replan_every", replan_every, 0), ("goals", goals, 1), ("episode_steps", episode_steps, 1)):
             check_int(name, v, minimum=lo)
         if episode_steps > EPISODE_STEPS:
@@ -546,6 +557,7 @@ class TrajOptExpert(ExpertPolicy):
         self._rrt = RRTStarArmExpert(1, checker="geometry")
         self.plans: List[Optional[np.ndarray]] = [None] * self.n_envs
         self.steps = [0] * self.n_envs
+        self.q_refs: List[Optional[np.ndarray]] = [None] * self.n_envs  # planned joint path (n + 1, 6), track_joints
         self.pool = None
         if plan_pool is not None:
             from .plan_pool import PlanPool
@@ -578,6 +590,7 @@ class TrajOptExpert(ExpertPolicy):
         if row is not None:
             self.plans[env_index] = self.pool.controls[row].copy()
             self.steps[env_index] = 0
+            self.q_refs[env_index] = _joint_path(x0[:6], self.plans[env_index])
             self.status[env_index] = {"status": "feasible" if self.pool.feasible[row] else "infeasible", "source": "pool",
                                       "pool_row": row, "solver": "pool", "planning_time": 0.0, "solves": 0, "replans": 0,
                                       "model_check": {"success": bool(self.pool.feasible[row])}}
@@ -594,6 +607,7 @@ class TrajOptExpert(ExpertPolicy):
                 break
         self.plans[env_index] = best.controls
         self.steps[env_index] = 0
+        self.q_refs[env_index] = _joint_path(x0[:6], best.controls)
         self.status[env_index] = {"status": "feasible" if best.model_success else "infeasible", "source": "solved",
                                   "solver": best.solver_status,
                                   "planning_time": seconds, "solves": tried, "replans": 0,
@@ -611,6 +625,9 @@ class TrajOptExpert(ExpertPolicy):
                 plan = self.plans[i]
             if k < len(plan):
                 arm[i], bus[i] = plan[k, :6] / VMAX, plan[k, 6:] / TAU_MAX
+                if self.track_joints:
+                    q = np.asarray(info["joint_angles"], float)
+                    arm[i] = np.clip((self.q_refs[i][k + 1] - q) / CONTROL_DT, -VMAX, VMAX) / VMAX
             self.steps[i] += 1
         return {"manipulator": arm, "base": bus}
 
@@ -628,6 +645,13 @@ class TrajOptExpert(ExpertPolicy):
             st["replan_failures"] = st.get("replan_failures", 0) + 1
             return  # keep the previous plan's tail
         self.plans[i] = np.concatenate([self.plans[i][:k], plan.controls])
+        self.q_refs[i] = np.concatenate([self.q_refs[i][:k], _joint_path(x0[:6], plan.controls)])
+
+
+def _joint_path(q0: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """The joint angles a plan passes through, (n + 1, 6): the joints realise their commanded
+    velocities over each control step (the env's kinematic actuation)."""
+    return np.concatenate([np.asarray(q0, float)[None], q0 + CONTROL_DT * np.cumsum(controls[:, :6], axis=0)])
 
 
 def trajopt_prior(n_envs: int = 1, **kwargs) -> TrajOptExpert:
