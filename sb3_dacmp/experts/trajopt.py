@@ -35,6 +35,7 @@ Needs the ``trajopt`` extra (``pip install sb3_dacmp[trajopt]``: CasADi, with IP
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from dataclasses import dataclass, field
@@ -564,7 +565,8 @@ class TrajOptExpert(ExpertPolicy):
 
             self.pool = PlanPool.load(plan_pool)
             mine = {"goals": goals, "margin": margin, "clearance": clearance, "max_iter": max_iter, "episode_steps": episode_steps}
-            defaults = {"goals": 2, "margin": 0.5, "clearance": 0.02, "max_iter": 300, "episode_steps": EPISODE_STEPS}
+            sig = inspect.signature(TrajOptExpert.__init__).parameters  # a pool file names only what it changed
+            defaults = {k: sig[k].default for k in mine}
             theirs = {**defaults, **self.pool.expert_kwargs}
             differ = {k: (theirs[k], mine[k]) for k in mine if theirs[k] != mine[k]}
             if differ:
