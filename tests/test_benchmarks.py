@@ -53,6 +53,14 @@ def test_seed_summary_gives_the_sample_std_and_refuses_evaluations_over_other_ep
         seeds.load(files[:1] + [other])
     with pytest.raises(ValueError, match="at least 2 seeds"):
         seeds.load(files[:1])
+    explicit = json.loads(open(files[1]).read())  # the default goal rule written down: the same episodes
+    explicit["config"]["env_kwargs"]["goal_choice"] = "nearest"
+    (tmp_path / "explicit.json").write_text(json.dumps(explicit))
+    assert len(seeds.load(files[:1] + [str(tmp_path / "explicit.json")])) == 2
+    explicit["config"]["env_kwargs"]["goal_choice"] = "attitude"
+    (tmp_path / "attitude.json").write_text(json.dumps(explicit))
+    with pytest.raises(ValueError, match="goal_choice"):
+        seeds.load(files[:1] + [str(tmp_path / "attitude.json")])
 
 
 def test_seed_curves_plot_the_mean_and_sample_std_over_the_updates_every_seed_reached(tmp_path, monkeypatch, capsys):

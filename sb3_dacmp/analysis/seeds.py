@@ -24,6 +24,15 @@ METRICS = ("ASR", "SSR", "collision_rate", "APE", "AOE", "ABAE")
 SAME_EPISODES = ("episodes", "seed", "n_envs", "backend", "env_kwargs")
 
 
+ENV_DEFAULTS = {"goal_choice": "nearest"}  # keywords an evaluation may or may not write down at their default
+
+
+def _filled(cfg: Dict[str, Any]) -> Dict[str, Any]:
+    """An evaluation's config with the env keywords' defaults filled in (a later version of the
+    training command records ``goal_choice`` where an earlier one left it out)."""
+    return {**cfg, "env_kwargs": {**ENV_DEFAULTS, **(cfg.get("env_kwargs") or {})}}
+
+
 def load(paths: Sequence[str]) -> List[Dict[str, Any]]:
     if len(paths) < 2:
         raise ValueError(f"need the evaluations of at least 2 seeds, got {len(paths)} file(s)")
@@ -37,9 +46,9 @@ def load(paths: Sequence[str]) -> List[Dict[str, Any]]:
         if missing:
             raise ValueError(f"{p}: not an evaluation JSON (no {missing})")
         results.append(r)
-    first = results[0].get("config", {})
+    first = _filled(results[0].get("config", {}))
     for p, r in zip(paths[1:], results[1:]):
-        cfg = r.get("config", {})
+        cfg = _filled(r.get("config", {}))
         for k in SAME_EPISODES:
             if cfg.get(k) != first.get(k):
                 raise ValueError(f"{p}: config[{k!r}] = {cfg.get(k)!r}, but {paths[0]} has {first.get(k)!r}: "
