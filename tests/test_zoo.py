@@ -24,10 +24,13 @@ def test_zoo_configs_hold_the_paper_hyperparameters(name):
     assert cfg["n_timesteps"] == 2.4e5 * 50 and cfg["k_g"] == 15 and cfg["her_updates"] == 70
 
 
-def test_default_zoo_config_departs_from_the_paper_only_in_the_goal_configuration_observation():
+def test_default_zoo_config_departs_from_the_paper_only_in_the_coordination_options():
     default, paper = (yaml.safe_load((ROOT / "zoo_configs" / n).read_text())["SpaceManipulator-v0"]
                       for n in ("dualppo.yml", "dualppo_paper.yml"))
-    assert default.pop("env_kwargs") == {**paper.pop("env_kwargs"), "goal_joint_obs": True}
+    assert default.pop("env_kwargs") == {**paper.pop("env_kwargs"), "goal_joint_obs": True, "bus_obs": True,
+                                         "reward_config": {"k_arm_attitude": 0.5, "k_collision": 0.5}}
+    assert (default.pop("policy_kwargs"), paper.pop("policy_kwargs")) == ("dict(central_critic=True)", "dict()")
+    assert default.pop("train_precision") == "auto" and paper.pop("train_precision", "auto") == "auto"  # DualPPO's default
     assert default == paper
 
 
@@ -36,7 +39,8 @@ def test_zoo_train_entry_point_trains_and_saves(tmp_path):
         sys.executable, "-m", "sb3_dacmp.zoo", "--algo", "dualppo", "--env", "SpaceManipulator-v0",
         "-conf", str(ROOT / "zoo_configs" / "dualppo.yml"), "-n", "400", "--seed", "3", "--eval-freq", "-1",
         "-f", str(tmp_path / "logs"), "-tb", str(tmp_path / "tb"),
-        "-params", "n_envs:4", "n_steps:50", "batch_size:100", "n_epochs:1", "policy_kwargs:\"dict(net_arch=[16])\"",
+        "-params", "n_envs:4", "n_steps:50", "batch_size:100", "n_epochs:1",
+        "policy_kwargs:\"dict(net_arch=[16], central_critic=True)\"",
     ]
     out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -44,7 +48,8 @@ def test_zoo_train_entry_point_trains_and_saves(tmp_path):
     model = DualPPO.load(path)
     assert model.num_timesteps == 400 and model.n_updates_done == 2 and model.guidance_mode == "tesg"
     assert model.n_envs == 4 and model.n_steps == 50
-    assert model.observation_space["manipulator"].shape == (47,)  # the config's goal_joint_obs reached the env
+    assert model.observation_space["manipulator"].shape == (54,)  # the config's goal_joint_obs and bus_obs reached the env
+    assert model.policy.central_agents == ("base", "manipulator")
     assert list((tmp_path / "tb").rglob("events.out.tfevents*"))
 
     gif = tmp_path / "replay.gif"

@@ -1,7 +1,11 @@
 # DACMP as this package trains it by default, in rl-zoo3 format: the paper's hyperparameters
-# (Appendix A, Table A.1) and one departure the experiments support, goal_joint_obs: the arm also
-# observes q_goal - q, the offset to the target's IK configuration (47-D state; README, "Measured
-# results", the goal-configuration A/B). The paper's literal setting: zoo_configs/dualppo_paper.yml.
+# (Appendix A, Table A.1) and the departures the experiments support (docs/results/learning.md):
+# the arm also observes q_goal - q, the offset to the target's IK configuration (goal_joint_obs),
+# and the bus state (bus_obs); it pays for the bus attitude error (k_arm_attitude) and for
+# contacts (k_collision); both agents' critics read both agents' observations (central_critic,
+# MAPPO's centralised value function). ASR 0.732 and 0.709 on seeds 0 and 1 (1000 PyBullet
+# episodes) against 0.663 +- 0.006 over 3 seeds for goal_joint_obs alone. The paper's literal
+# setting: zoo_configs/dualppo_paper.yml.
 # Train: python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml
 SpaceManipulator-v0:
   # 2.4e5 training episodes x 50 steps (Table A.1: M = 2.4e5)
@@ -25,11 +29,16 @@ SpaceManipulator-v0:
     kwargs:
       checker: geometry
   her_updates: 70           # HER epochs
+  train_precision: auto     # bf16 gradient steps where the CPU runs them natively
   # manipulator (256, 256, 128), base (32, 128, 32), Tanh: the policy's defaults
-  policy_kwargs: "dict()"
+  policy_kwargs: "dict(central_critic=True)"   # not in the paper (see the header)
   env_kwargs:
     backend: momentum       # the batched, validated momentum model (see README, Speed)
-    goal_joint_obs: true    # not in the paper (see the header)
+    goal_joint_obs: true    # not in the paper (see the header), nor are the three below
+    bus_obs: true
+    reward_config:
+      k_arm_attitude: 0.5
+      k_collision: 0.5
   # eval/ASR, eval/APE, eval/AOE, eval/ABAE in TensorBoard every 5 updates (256 episodes)
   callback:
     - sb3_dacmp.callbacks.PaperMetricsCallback:
