@@ -257,14 +257,9 @@ def test_train_cli_pool_options(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit):
         train.main(["--name", "c", "--target-pool", str(tmp_path / "missing.npz"), *common])
     assert "not a readable .npz file" in capsys.readouterr().err
-    seen = {}
-    real = train.SpaceManipulatorVecEnv
+    from .test_train import spy_env_kwargs
 
-    def spy(*a, **kw):
-        seen.update(kw)
-        return real(*a, **kw)
-
-    monkeypatch.setattr(train, "SpaceManipulatorVecEnv", spy)
+    seen = spy_env_kwargs(monkeypatch)
     train.main(["--name", "d", "--target-pool", str(path), "--k-g", "3", "--guidance", "tesg", *common])
     assert seen["target_pool"] == str(path) and seen["target_pool_episodes"] == 4 * 50 // 50  # (k_g + 1) updates of 1 episode
     saved = json.loads((tmp_path / "runs" / "d" / train.RUN_CONFIG).read_text())

@@ -12,6 +12,19 @@ from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 from sb3_dacmp import DualPPO, train
 
 
+def spy_env_kwargs(monkeypatch) -> dict:
+    """The keywords the training command builds its env with, filled in as it runs."""
+    seen = {}
+    real = train.SpaceManipulatorVecEnv
+
+    def spy(*a, **kw):
+        seen.update(kw)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(train, "SpaceManipulatorVecEnv", spy)
+    return seen
+
+
 def _trained_once():
     venv = SpaceManipulatorVecEnv(2)
     model = DualPPO("DualAgentPolicy", venv, n_steps=8, batch_size=8, n_epochs=1, guidance="none", her_updates=0, seed=0)
@@ -127,14 +140,7 @@ def test_resume_takes_the_runs_own_env_options_and_refuses_contradicting_ones(tm
     assert DualPPO.load(tmp_path / "runs" / "r" / "model.zip", device="cpu").n_updates_done == 1
     # --resume alone continues the run as it was started: the 47-D observation (without it SB3's
     # space check refuses the checkpoint) and the reward term
-    seen = {}
-    real = train.SpaceManipulatorVecEnv
-
-    def spy(*a, **kw):
-        seen.update(kw)
-        return real(*a, **kw)
-
-    monkeypatch.setattr(train, "SpaceManipulatorVecEnv", spy)
+    seen = spy_env_kwargs(monkeypatch)
     train.main(["--name", "r", "--n-envs", "2", "--resume", "--iterations", "2", "--eval-episodes", "0", "--eval-every", "0"])
     assert seen["goal_joint_obs"] is True and seen["reward_config"]["k_arm_attitude"] == 0.5
     resumed = DualPPO.load(tmp_path / "runs" / "r" / "model.zip", device="cpu")
