@@ -3,8 +3,8 @@
 # the arm also observes q_goal - q, the offset to the target's IK configuration (goal_joint_obs),
 # and the bus state (bus_obs); it pays for the bus attitude error (k_arm_attitude) and for
 # contacts (k_collision); both agents' critics read both agents' observations (central_critic,
-# MAPPO's centralised value function). ASR 0.732 and 0.709 on seeds 0 and 1 (1000 PyBullet
-# episodes) against 0.663 +- 0.006 over 3 seeds for goal_joint_obs alone. The paper's literal
+# MAPPO's centralised value function). ASR 0.720 +- 0.012 over seeds 0-2 (1000 PyBullet
+# episodes each) against 0.663 +- 0.006 over 3 seeds for goal_joint_obs alone. The paper's literal
 # setting: zoo_configs/dualppo_paper.yml.
 # Train: python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml
 SpaceManipulator-v0:
