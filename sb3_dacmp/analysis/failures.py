@@ -38,6 +38,15 @@ def read_evaluation(path: Path) -> dict:
     return data
 
 
+def failure_class(record: dict) -> str:
+    """``"success"``, or the failure's class: the criteria whose final-window mean lies over its
+    threshold joined by ``+`` (``"att"``, ``"pos+ori"``, ...), ``"window"`` if none does."""
+    if record["success"]:
+        return "success"
+    over = [name for name, (key, eps) in THRESHOLDS.items() if record[key] > eps]
+    return "+".join(over) if over else "window"
+
+
 def classify(records: Sequence[dict], near: float = 1.2) -> Dict[str, int]:
     """Counts of the failures of ``records`` (per-episode dicts) by class; also ``episodes``,
     ``failures``, ``near`` and ``collided`` (failures that touched the bus)."""
@@ -52,8 +61,9 @@ def classify(records: Sequence[dict], near: float = 1.2) -> Dict[str, int]:
         out["collided"] += int(bool(r.get("collision", 0.0)))
         if has_stop:
             out["at stop"] += int(bool(r["joint_stop_at_end"]))
-        over = [name for name, (key, eps) in THRESHOLDS.items() if r[key] > eps]
-        out["+".join(over) if over else "window"] += 1
+        cls = failure_class(r)
+        out[cls] += 1
+        over = [] if cls == "window" else cls.split("+")
         if over and all(r[THRESHOLDS[n][0]] <= near * THRESHOLDS[n][1] for n in over):
             out["near"] += 1
     return out
