@@ -13,7 +13,7 @@ def test_profiles_give_back_the_envs_episode_metrics():
     model = load_model("reference")
     kw = {k: v for k, v in model_env_kwargs(model).items() if k != "backend"}
     prof = ap.attitude_profiles(model, 5, seed=3, n_envs=2, env_kwargs=kw)
-    assert prof["e_att"].shape == (5, 50) and len(prof["records"]) == 5
+    assert prof["e_att"].shape == (5, 50) and len(prof["records"]) == 5 and prof["control_dt"] == 0.1
     for key, name in (("e_att", "abae"), ("e_pos", "ape"), ("e_ori", "aoe")):
         np.testing.assert_allclose(prof[key][:, -10:].mean(axis=1), [r[name] for r in prof["records"]], rtol=1e-9, err_msg=key)
     held = (prof["e_pos"][:, -10:] <= 0.05) & (prof["e_ori"][:, -10:] <= 0.1) & (prof["e_att"][:, -10:] <= 0.05)
@@ -38,6 +38,11 @@ def test_summary_of_hand_made_profiles():
     assert s["peak"] == pytest.approx(0.04) and s["peak_step"] == pytest.approx((3 + 1) / 2) and s["crossed"] == 0.5
     assert a["peak"] == pytest.approx(0.09) and a["peak_step"] == 5 and a["crossed"] == 1.0
     assert "| att | 1 |" in ap.table(rows)
+    margin = np.full(steps, 0.03)  # over 0.08: only the attitude failure's peak step
+    m_rows = ap.summary({"e_att": att, "records": recs}, eps_att=0.05, steps=(3, 12), margin=margin)
+    assert m_rows[0]["unrecoverable_episodes"] == 0.0 and m_rows[1]["unrecoverable_episodes"] == 1.0
+    assert m_rows[1]["unrecoverable_steps"] == pytest.approx(1 / steps)
+    assert "unrecoverable: episodes" in ap.table(m_rows)
 
 
 def test_bad_arguments_are_refused_by_name():

@@ -45,6 +45,33 @@ def test_env_publishes_the_attitude_and_contact_costs_of_each_step():
     assert seen_att > 0 and seen_contact > 0  # both costs occur, so both comparisons above saw ones and zeros
 
 
+def test_recovery_margin_is_the_angle_a_limit_torque_turns_the_lightest_axis_in_the_time_left():
+    # 0.5 * (0.1 N m / 41.6 kg m^2) * (30 steps * 0.1 s)^2 = 0.0108173 rad
+    got = task.attitude_recovery_margin([30, 0, -2], 0.1, 0.1, (41.6, 52.9, 52.9))
+    np.testing.assert_allclose(got, [0.5 * 0.1 / 41.6 * 9.0, 0.0, 0.0], rtol=1e-12)
+    assert got[0] == pytest.approx(0.0108173, rel=1e-5)
+
+
+def test_unrecoverable_attitude_cost_fires_above_threshold_plus_the_time_left_margin():
+    """The arm swings at full speed (its reaction turns the bus well past the threshold, and does
+    so early, where the margin is large) and the bus torque is off."""
+    env = SpaceManipulatorVecEnv(4)
+    env.seed(2)
+    env.reset()
+    eps = task.DEFAULT_REWARD.eps_att
+    arm = np.array([[1, 0, 0, 1, 1, 1], [-1, 0, 0, -1, 1, -1], [1, 0, 0, 0, 0, 0], [0, 0, 0, 1, -1, 1]], float)
+    fired_att_only = fired_both = 0
+    for step in range(1, 50):  # within the first episode: the history is this episode's
+        _, _, _, infos = env.step({"manipulator": arm, "base": np.zeros((4, 3))})
+        margin = 0.5 * 0.1 / 41.6 * ((50 - step) * 0.1) ** 2
+        for i, info in enumerate(infos):
+            e_att = env.core.history["e_att"][i, step - 1]
+            assert info["costs"]["attitude_unrecoverable"] == float(e_att > eps + margin), (step, i)
+            fired_both += info["costs"]["attitude_unrecoverable"]
+            fired_att_only += info["costs"]["attitude"] - info["costs"]["attitude_unrecoverable"]
+    assert fired_both > 0 and fired_att_only > 0  # steps on both sides of the margin were seen
+
+
 def _constrained(constraints, n_steps=20, **kw):
     env = SpaceManipulatorVecEnv(2)
     env.seed(1)

@@ -496,12 +496,18 @@ class SpaceManipulatorCore:
         tm = {k: np.asarray(v, float).tolist() for k, v in terms_m.items()}
         tb = {k: np.asarray(v, float).tolist() for k, v in terms_b.items()}
         # per-step costs (constrained RL, e.g. DualPPO's cost_constraints): the bus attitude above
-        # its threshold, and a contact with the spacecraft or between links
+        # its threshold; above it by more than the bus torque could still take back before the
+        # episode ends (task.attitude_recovery_margin, nominal bus); a contact with the spacecraft
+        # or between links
         att_cost = (state["e_att"] > cfg.eps_att).astype(float).tolist()
+        margin = task.attitude_recovery_margin(self.episode_steps - self.t, self.control_dt, model.BUS_TORQUE_LIMIT,
+                                               model.BUS_INERTIA)
+        unrecoverable_cost = (state["e_att"] > cfg.eps_att + margin).astype(float).tolist()
         contact_cost = collision.astype(float).tolist()
         infos = self.infos({
             "rewards": lambda i: {"manipulator": r_m_l[i], "base": r_b_l[i]},
-            "costs": lambda i: {"attitude": att_cost[i], "contact": contact_cost[i]},
+            "costs": lambda i: {"attitude": att_cost[i], "attitude_unrecoverable": unrecoverable_cost[i],
+                                "contact": contact_cost[i]},
             "reward_terms": lambda i: {"manipulator": {k: v[i] for k, v in tm.items()}, "base": {k: v[i] for k, v in tb.items()}},
         })
         for i in np.flatnonzero(truncated):

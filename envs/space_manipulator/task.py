@@ -185,6 +185,18 @@ def within_thresholds(e_pos, e_ori, e_att, cfg: RewardConfig = DEFAULT_REWARD) -
     return (np.asarray(e_pos) <= cfg.eps_pos) & (np.asarray(e_ori) <= cfg.eps_ori) & (np.asarray(e_att) <= cfg.eps_att)
 
 
+def attitude_recovery_margin(steps_left, control_dt: float, torque_limit: float, inertia: Sequence[float]) -> np.ndarray:
+    """How much attitude error the bus torque could still take back before the episode ends, at
+    most: ``0.5 * (torque_limit / min(inertia)) * (steps_left * control_dt) ** 2`` rad — the angle
+    a constant torque at the limit turns the bus from rest about its lightest principal axis in the
+    time left. A generous envelope (the arm adds inertia, and a bus that must also come to rest
+    turns less), so an error above ``eps_att`` plus this margin is one the bus agent cannot undo
+    in time: the ``attitude_unrecoverable`` cost of the env's ``info["costs"]``."""
+    alpha = float(torque_limit) / float(np.min(inertia))
+    t = np.maximum(np.asarray(steps_left, dtype=float), 0.0) * float(control_dt)
+    return 0.5 * alpha * t * t
+
+
 def episode_metrics(
     e_pos: Sequence[float],
     e_ori: Sequence[float],

@@ -8,7 +8,9 @@ keywords), records the attitude error of every step, and prints, per outcome cla
 window (success, or the failure classes of ``python -m sb3_dacmp.analysis.failures``), the mean
 attitude error at a few steps, the mean peak over the episode and the step it falls on, and the
 fraction of episodes whose attitude crossed its threshold at some step. Where the attitude-alone
-failures peak early and then recover too slowly, the arm's early motion is what fails them.
+failures peak early and then recover too slowly, the arm's early motion is what fails them. The
+last two columns count the steps over the threshold by more than the bus torque could still take
+back (the env's ``attitude_unrecoverable`` cost).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ STEPS = (5, 10, 20, 30, 40, 50)  # 1-based steps the table shows
 
 def attitude_profiles(model, episodes: int, seed: int, n_envs: int = 64,
                       env_kwargs: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
-    """``{"e_att", "e_pos", "e_ori": (episodes, steps) arrays, "records": [episode_metrics]}``
+    """``{"e_att", "e_pos", "e_ori": (episodes, steps) arrays, "records": [episode_metrics], "control_dt"}``
     from deterministic rollouts on ``SpaceManipulatorVecEnv(n_envs, **env_kwargs)`` seeded ``seed``."""
     from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 
@@ -54,12 +56,16 @@ def attitude_profiles(model, episodes: int, seed: int, n_envs: int = 64,
         raise ValueError(f"episodes of different lengths {sorted(lengths)}; profiles need one episode length")
     out = {k: np.array([d[k] for d in done]) for k in ("e_att", "e_pos", "e_ori")}
     out["records"] = records
+    out["control_dt"] = float(env.core.control_dt)
     return out
 
 
-def summary(profiles: Dict[str, Any], eps_att: float, steps: Sequence[int] = STEPS) -> List[Dict[str, Any]]:
+def summary(profiles: Dict[str, Any], eps_att: float, steps: Sequence[int] = STEPS,
+            margin: Optional[np.ndarray] = None) -> List[Dict[str, Any]]:
     """One row per outcome class present: episodes, mean attitude error at ``steps`` (1-based),
-    mean peak, mean (1-based) step of the peak, fraction crossing ``eps_att`` at some step."""
+    mean peak, mean (1-based) step of the peak, fraction crossing ``eps_att`` at some step; with
+    ``margin`` (one value per step, e.g. ``task.attitude_recovery_margin``), also the fraction of
+    episodes and of steps over ``eps_att + margin`` (the env's ``attitude_unrecoverable`` cost)."""
     att = profiles["e_att"]
     if max(steps) > att.shape[1] or min(steps) < 1:
         raise ValueError(f"steps must lie in 1..{att.shape[1]}, got {list(steps)}")
@@ -74,22 +80,29 @@ def summary(profiles: Dict[str, Any], eps_att: float, steps: Sequence[int] = STE
                      "at_step": {s: float(a[:, s - 1].mean()) for s in steps},
                      "peak": float(a.max(axis=1).mean()), "peak_step": float(a.argmax(axis=1).mean() + 1),
                      "crossed": float((a > eps_att).any(axis=1).mean())})
+        if margin is not None:
+            over = a > eps_att + np.asarray(margin, dtype=float)[None, :]
+            rows[-1].update(unrecoverable_episodes=float(over.any(axis=1).mean()), unrecoverable_steps=float(over.mean()))
     return rows
 
 
 def table(rows: List[Dict[str, Any]]) -> str:
     steps = list(rows[0]["at_step"]) if rows else list(STEPS)
+    unrec = bool(rows) and "unrecoverable_episodes" in rows[0]
+    extra = " unrecoverable: episodes | unrecoverable: steps |" if unrec else ""
     lines = ["| outcome | episodes | " + " | ".join(f"e_att at step {s}" for s in steps)
-             + " | mean peak | peak at step | crossed the threshold |",
-             "|---|---|" + "---|" * (len(steps) + 3)]
+             + " | mean peak | peak at step | crossed the threshold |" + extra,
+             "|---|---|" + "---|" * (len(steps) + 3 + 2 * unrec)]
     for r in rows:
+        tail = f" {r['unrecoverable_episodes']:.2f} | {r['unrecoverable_steps']:.3f} |" if unrec else ""
         lines.append(f"| {r['class']} | {r['episodes']} | " + " | ".join(f"{r['at_step'][s]:.3f}" for s in steps)
-                     + f" | {r['peak']:.3f} | {r['peak_step']:.1f} | {r['crossed']:.2f} |")
+                     + f" | {r['peak']:.3f} | {r['peak_step']:.1f} | {r['crossed']:.2f} |" + tail)
     return "\n".join(lines)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    from envs.space_manipulator.task import DEFAULT_REWARD
+    from envs.space_manipulator import model as robot
+    from envs.space_manipulator.task import DEFAULT_REWARD, attitude_recovery_margin
     from ..evaluation import load_model, model_env_kwargs
 
     parser = argparse.ArgumentParser(prog="python -m sb3_dacmp.analysis.attitude_profile",
@@ -103,7 +116,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         model = load_model(args.model)
         kw = {k: v for k, v in model_env_kwargs(model).items() if k != "backend"}
-        rows = summary(attitude_profiles(model, args.episodes, args.seed, args.n_envs, kw), DEFAULT_REWARD.eps_att)
+        prof = attitude_profiles(model, args.episodes, args.seed, args.n_envs, kw)
+        n = prof["e_att"].shape[1]
+        margin = attitude_recovery_margin(n - np.arange(1, n + 1), prof["control_dt"], robot.BUS_TORQUE_LIMIT,
+                                          robot.BUS_INERTIA)
+        rows = summary(prof, DEFAULT_REWARD.eps_att, margin=margin)
     except ValueError as e:
         parser.error(str(e))
     print(f"{args.model}: {args.episodes} momentum episodes, seed {args.seed}, deterministic")
