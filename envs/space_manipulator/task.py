@@ -189,9 +189,10 @@ def attitude_recovery_margin(steps_left, control_dt: float, torque_limit: float,
     """How much attitude error the bus torque could still take back before the episode ends, at
     most: ``0.5 * (torque_limit / min(inertia)) * (steps_left * control_dt) ** 2`` rad — the angle
     a constant torque at the limit turns the bus from rest about its lightest principal axis in the
-    time left. A generous envelope (the arm adds inertia, and a bus that must also come to rest
-    turns less), so an error above ``eps_att`` plus this margin is one the bus agent cannot undo
-    in time: the ``attitude_unrecoverable`` cost of the env's ``info["costs"]``."""
+    time left. Generous for a bus at rest (the arm adds inertia, and a bus that must also come to
+    rest turns less), so an error above ``eps_att`` plus this margin is one the bus torque alone
+    could not take back from rest in time; only the arm's own motion (or a bus already turning
+    back) could. The ``attitude_unrecoverable`` cost of the env's ``info["costs"]``."""
     alpha = float(torque_limit) / float(np.min(inertia))
     t = np.maximum(np.asarray(steps_left, dtype=float), 0.0) * float(control_dt)
     return 0.5 * alpha * t * t
