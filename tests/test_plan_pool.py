@@ -240,6 +240,41 @@ def test_dualppo_does_not_reset_an_expert_it_will_not_execute():
     assert Counting.resets == 4  # 2 envs at the start, 2 at step 50
 
 
+def test_expert_plans_only_for_episodes_a_guided_update_will_run():
+    """Episodes that begin on a guided rollout's last step belong to the next update: the expert
+    plans for them only if that update is guided too (an optimiser prior would otherwise solve a
+    batch of plans nobody executes when guidance ends), and a guided update plans first for the
+    episodes that began without a plan."""
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.experts.base import ExpertPolicy
+
+    class Logging(ExpertPolicy):
+        agents = ("manipulator", "base")
+        model = None
+        log = []
+
+        def _reset(self, i, info):
+            Logging.log.append((Logging.model.n_updates_done, i))
+
+        def _act(self, infos):
+            return {"manipulator": np.zeros((self.n_envs, 6)), "base": np.zeros((self.n_envs, 3))}
+
+    def run(active=None):
+        Logging.log = []
+        model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=50, batch_size=50, n_epochs=1, expert=Logging(2),
+                        k_g=1, her_updates=0, policy_kwargs=dict(net_arch=[8]), seed=0)
+        Logging.model = model
+        if active is not None:
+            model.guidance.active = active
+        model.learn(3 * 100)  # 3 updates of 2 envs x 50 steps: every episode ends on a rollout's last step
+        return Logging.log
+
+    # TESG with k_g = 1 guides updates 0 and 1: plans at the start and for update 1's episodes, none after
+    assert run() == [(0, 0), (0, 1), (0, 0), (0, 1)]
+    # guidance off at update 1 and on again at 2: update 2 plans first for the episodes it inherits
+    assert run(lambda k: k in (0, 2)) == [(0, 0), (0, 1), (2, 0), (2, 1)]
+
+
 def test_train_cli_pool_options(tmp_path, monkeypatch, capsys):
     from sb3_dacmp import train
 

@@ -611,6 +611,10 @@ class DualPPO(OnPolicyAlgorithm):
         if getattr(self, "_guidance_rng", None) is None:  # load() brings the saved generator
             self._guidance_rng = np.random.default_rng(self.seed)
         self._expert_infos: Optional[List[Dict[str, Any]]] = None
+        # envs whose running episode began without an expert reset (the update it began in was
+        # not guided, or it began on a guided rollout's last step before an unguided update): a
+        # guided rollout resets the expert there first
+        self._expert_stale: Optional[np.ndarray] = None
         self.relabeller = self._make_relabeller()
         self._her_data: Optional[Dict[str, th.Tensor]] = None
         if self.reward_scaling and getattr(self, "reward_rms", None) is None:  # load() brings the saved ones
@@ -757,6 +761,7 @@ class DualPPO(OnPolicyAlgorithm):
             "last_obs": self._last_obs,
             "last_episode_starts": self._last_episode_starts,
             "expert_infos": self._expert_infos,
+            "expert_stale": None if self._expert_stale is None else self._expert_stale.copy(),
             "expert": self.expert.get_state() if self.expert is not None else None,
             "env": env_state,
             "monitor": mon,
@@ -791,6 +796,8 @@ class DualPPO(OnPolicyAlgorithm):
         self._last_obs = state["last_obs"]
         self._last_episode_starts = state["last_episode_starts"]
         self._expert_infos = state["expert_infos"]
+        stale = state.get("expert_stale")  # absent from runs saved before it existed: they reset while guided
+        self._expert_stale = (np.zeros(self.n_envs, bool) if self._expert_infos is not None else None) if stale is None else stale.copy()
         if self.expert is not None and state["expert"] is not None:
             self.expert.set_state(state["expert"])
         th.set_rng_state(state["torch_rng"])
@@ -799,7 +806,7 @@ class DualPPO(OnPolicyAlgorithm):
     def _excluded_save_params(self) -> List[str]:
         # Saved besides SB3's: _guidance_rng (its draws continue after load), _relabeller_arg
         # (None stays None, a custom relabeller is pickled), _resume_state (``save``).
-        return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "timings", "_reward_checked",
+        return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "_expert_stale", "timings", "_reward_checked",
                                                       "relabeller", "_her_data", "_lenient_expert", "rollout_stats",
                                                       "_train_dtype", "_legacy_options", "_sigma_plan"]
 
@@ -878,8 +885,14 @@ class DualPPO(OnPolicyAlgorithm):
             )
         if self._expert_infos is None:  # first rollout after reset(): episodes just started
             self._expert_infos = [dict(i) for i in self._base_env().reset_infos]
-            if guided:  # an expert that plans at reset (RRT*, an optimiser) plans only where it will act
-                self._reset_expert(range(self.n_envs), self._expert_infos)
+            self._expert_stale = np.ones(self.n_envs, bool)
+        if guided and self._expert_stale.any():  # an expert that plans at reset (RRT*, an optimiser) plans only where it will act
+            stale = np.flatnonzero(self._expert_stale)
+            self._reset_expert(stale, self._expert_infos)
+            self._expert_stale[stale] = False
+        # episodes that end on this rollout's last step begin in the next update: plan for them
+        # only if that update is guided too
+        guided_next = guided and self.guidance.active(k + 1)
         record = None
         if self.relabeller is not None and k < self.her_updates:
             agent = self.relabeller.agent
@@ -981,10 +994,12 @@ class DualPPO(OnPolicyAlgorithm):
                 resets = self._base_env().reset_infos
                 for i in done_idx:
                     self._expert_infos[i] = resets[i]
-                if guided:  # once guidance has ended (p(k) = 1 for good) the expert rests
+                if guided if n_steps < n_rollout_steps else guided_next:  # once guidance has ended the expert rests
                     t3 = time.perf_counter()
                     self._reset_expert(done_idx, self._expert_infos)
                     timer["expert"] += time.perf_counter() - t3
+                else:
+                    self._expert_stale[done_idx] = True
 
         scales = {a: self.reward_scale(a) for a in self.agents}  # one per rollout (1.0 without scaling)
         for a in self.agents:  # in float32, as adding the bootstrap at each step was
@@ -1245,6 +1260,7 @@ class DualPPO(OnPolicyAlgorithm):
                           f"{next(iter(changed))}=...) to change it")
         if reset_num_timesteps or self._last_obs is None:  # the env is reset: episodes start anew
             self._expert_infos = None
+            self._expert_stale = None
         super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
         if log_interval is not None and self.logger.name_to_value:  # SB3 dumps before train(): flush the last update's train/*
             self.logger.dump(step=self.num_timesteps)
