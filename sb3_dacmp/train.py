@@ -35,7 +35,7 @@ from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 from .checks import goal_choice_arg
 from .callbacks import CURVE_EPISODES, curve_evaluation
 from .dual_ppo import DualPPO
-from .dual_ppo.dual_ppo import _check_cost_constraints, _make_shield
+from .dual_ppo.dual_ppo import _check_bc_coef, _check_cost_constraints, _make_shield
 from .evaluation import evaluate_model
 
 
@@ -174,6 +174,24 @@ def parse_cost_constraints(items) -> dict:
     return out
 
 
+def parse_bc_coef(text: str):
+    """``--bc-coef``'s value as DualPPO's ``bc_coef``: a number (every guided agent) or
+    ``AGENT=NUMBER`` items joined by commas."""
+    form = "a number >= 0, or AGENT=NUMBER[,AGENT=NUMBER], e.g. 0.5 or manipulator=0.5"
+    try:
+        if "=" not in text:
+            return float(text)
+        out = {}
+        for item in text.split(","):
+            agent, _, value = item.partition("=")
+            if not agent or agent in out:
+                raise ValueError
+            out[agent] = float(value)
+        return out
+    except ValueError:
+        raise ValueError(f"--bc-coef takes {form}, each agent once; got {text!r}") from None
+
+
 def _sigma_policy_kwargs(log_std_init) -> dict:
     """DualAgentPolicy keywords for ``--log-std-init`` (None: SB3's 0 for every agent)."""
     if isinstance(log_std_init, dict):
@@ -184,7 +202,7 @@ def _sigma_policy_kwargs(log_std_init) -> dict:
 # options that configure a new model (refused with --from-model, whose model keeps its own)
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic",
-                     "cost_constraint")
+                     "cost_constraint", "bc_coef")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
 ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "goal_joints", "bus_obs", "goal_choice", "target_pool",
                "target_pool_episodes")
@@ -291,6 +309,9 @@ def main(argv=None, results_dir: Path = None) -> int:
                         help="DualPPO cost_constraints (beyond the paper; PPO-Lagrangian): the env's per-step cost COST "
                              "(attitude: bus attitude above its threshold; contact) kept at a mean of LIMIT per step by a "
                              "learned price (dual step size LR, default 0.05) on the rewards of AGENTS (all, or a+b)")
+    parser.add_argument("--bc-coef", default=None, metavar="X | AGENT=X,...",
+                        help="DualPPO bc_coef (beyond the paper; TESG only): weight of the squared distance of the actor's "
+                             "mean to the expert's action on the steps the expert executed, for every guided agent or those named")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
@@ -316,6 +337,15 @@ def main(argv=None, results_dir: Path = None) -> int:
             cost_constraints = parse_cost_constraints(args.cost_constraint)
         except ValueError as e:
             parser.error(str(e))
+    bc_coef = 0.0
+    if args.bc_coef is not None:
+        try:
+            bc_coef = parse_bc_coef(args.bc_coef)
+            _check_bc_coef(bc_coef)
+        except ValueError as e:
+            parser.error(str(e))
+        if args.guidance != "tesg" and bc_coef:
+            parser.error(f"--bc-coef imitates the expert's executed actions, which only --guidance tesg stores; got --guidance {args.guidance}")
     if args.reset_sigma is not None:
         if args.from_model is None:
             parser.error("--reset-sigma applies to a fine-tuning run: give --from-model too")
@@ -399,7 +429,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                         | ({"squash_mean": True} if args.squash_mean else {}) | ({"central_critic": central} if central else {}),
                         shield=True if args.shield else None,
                         sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling,
-                        train_precision=args.train_precision, cost_constraints=cost_constraints)
+                        train_precision=args.train_precision, cost_constraints=cost_constraints,
+                        bc_coef=bc_coef)
     print(f"gradient steps in {'bf16' if model._train_dtype is not None else 'fp32'} (train_precision={model.train_precision!r})",
           flush=True)
     if not resuming:  # a new run (from scratch or fine-tuning) records its options
@@ -425,6 +456,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                              central_critic=list(getattr(model.policy, "central_agents", ())),
                              cost_constraints=getattr(model, "cost_constraints", None),
                              lagrange_multipliers=getattr(model, "lagrange_multipliers", None),
+                             bc_coef=getattr(model, "bc_coef", 0.0),
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_team=args.k_team, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
                              target_pool=args.target_pool, target_pool_episodes=pool_episodes,

@@ -172,6 +172,20 @@ def _one_sigma_schedule(name: str, schedule) -> Dict[str, Any]:
             "updates": check_int(f"{name}['updates']", schedule["updates"], minimum=1)}
 
 
+def _check_bc_coef(bc_coef) -> Union[float, Dict[str, float]]:
+    """``bc_coef`` as given, checked: a number >= 0 (every guided agent) or ``{agent: number >= 0}``."""
+    def one(name, v):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v) or v < 0:
+            raise ValueError(f"{name} must be a finite number >= 0 (0 disables the imitation term), got {v!r}")
+        return float(v)
+
+    if isinstance(bc_coef, Mapping):
+        if not all(isinstance(a, str) for a in bc_coef):
+            raise ValueError(f"bc_coef's keys must be agent names, got {list(bc_coef)!r}")
+        return {a: one(f"bc_coef[{a!r}]", v) for a, v in bc_coef.items()}
+    return one("bc_coef", bc_coef)
+
+
 def _check_sigma_schedule(schedule) -> Optional[Dict[str, Any]]:
     """None; one schedule ``{"start": float, "end": float, "updates": int}`` (every agent); or such
     schedules by agent name (``{"base": {...}}``: the agents named, the others' σ stays learned) —
@@ -381,6 +395,19 @@ class DualPPO(OnPolicyAlgorithm):
         ``constraints/<cost>_lambda``
     :param cost_info_key: the info entry holding the per-step costs (a dict by cost name;
         ``SpaceManipulator-v0``: ``"costs"`` with ``attitude`` and ``contact``)
+    :param bc_coef: 0 (default, the paper) or a weight > 0 — one number for every guided agent, or
+        ``{agent: weight}`` — of an imitation term beyond the paper, under TESG only: each gradient
+        step adds ``bc_coef * Σ_expert ||μ(s) - a_expert||² / B`` to the agent's loss, the sum over the
+        minibatch's (B samples) steps on which the expert's action was executed, μ the actor's mean
+        (its σ is left to PPO). It is the behaviour-cloning loss Nair et al. (2018, *Overcoming
+        Exploration in RL with Demonstrations*) add to DDPG's actor and DAPG's demonstration term
+        (Rajeswaran et al. 2018) in their normalisation: the expert's steps weigh in as their share of
+        the data. PPO alone trains on those steps through their advantage — raising the expert's
+        action where it did better than the critic expected and lowering it elsewhere — so an
+        expert whose plans the critic cannot yet value teaches little; this term copies them
+        outright while guidance runs (relabelled episodes excluded: their goal is not the
+        expert's). Logged as ``train/<agent>/bc_loss`` (mean squared distance on the expert's steps)
+        and ``train/<agent>/bc_term``
     :param stats_window_size: episodes over which the rollout/ statistics are averaged (SB3)
     :param tensorboard_log: TensorBoard log folder, or None (SB3)
     :param policy_kwargs: keywords of :class:`sb3_dacmp.DualAgentPolicy` (``agent_kwargs``: per
@@ -427,6 +454,7 @@ class DualPPO(OnPolicyAlgorithm):
         train_precision: str = "auto",
         cost_constraints: Optional[Dict[str, Dict[str, Any]]] = None,
         cost_info_key: str = "costs",
+        bc_coef: Union[float, Dict[str, float]] = 0.0,
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -526,6 +554,7 @@ class DualPPO(OnPolicyAlgorithm):
         if not isinstance(cost_info_key, str) or not cost_info_key:
             raise ValueError(f"cost_info_key must be a non-empty string (an info entry), got {cost_info_key!r}")
         self.cost_info_key = cost_info_key
+        self.bc_coef = _check_bc_coef(bc_coef)  # resolved per agent in _setup_model
         self.cost_constraints = cost_constraints  # checked against the env's agents in _setup_model
         self.lagrange_multipliers: Optional[Dict[str, float]] = None  # set in _setup_model; load() brings the saved ones
         self.n_updates_done = 0  # k of Eq. (24): completed updates
@@ -617,9 +646,30 @@ class DualPPO(OnPolicyAlgorithm):
         self._expert_stale: Optional[np.ndarray] = None
         self.relabeller = self._make_relabeller()
         self._her_data: Optional[Dict[str, th.Tensor]] = None
+        self._bc = self._resolve_bc_coef()
+        self._expert_steps: Optional[np.ndarray] = None  # (n_steps, n_envs): the rollout's expert-executed steps
         if self.reward_scaling and getattr(self, "reward_rms", None) is None:  # load() brings the saved ones
             self.reward_rms = {a: RunningMeanStd(shape=()) for a in self.agents}
         self._set_precision()
+
+    def _resolve_bc_coef(self) -> Dict[str, float]:
+        """``{agent: coefficient > 0}`` of the imitation term, checked against the agents and the guidance."""
+        bc = getattr(self, "bc_coef", 0.0)  # a model saved before the option loads without it
+        guided = tuple(self.guidance.agents or (self.expert.agents if self.expert is not None else self.agents))
+        if isinstance(bc, dict):
+            unknown = [a for a in bc if a not in self.agents]
+            if unknown:
+                raise ValueError(f"bc_coef names agents {unknown}; this env's agents are {list(self.agents)}")
+            chosen = {a: v for a, v in bc.items() if v > 0}
+        else:
+            chosen = {a: bc for a in guided} if bc > 0 else {}
+        if chosen and self.guidance_mode != "tesg":
+            raise ValueError(f"bc_coef imitates the actions the expert executed, which only TESG switching stores (guidance='tesg'); "
+                             f"guidance is {self.guidance_mode!r}: set bc_coef=0")
+        unguided = [a for a in chosen if a not in guided]
+        if unguided:
+            raise ValueError(f"bc_coef names {unguided}, for which the expert does not act (guided agents: {list(guided)})")
+        return chosen
 
     def _set_precision(self) -> None:
         """Resolve ``train_precision`` for this model's device, and say which was chosen."""
@@ -808,7 +858,7 @@ class DualPPO(OnPolicyAlgorithm):
         # (None stays None, a custom relabeller is pickled), _resume_state (``save``).
         return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "_expert_stale", "timings", "_reward_checked",
                                                       "relabeller", "_her_data", "_lenient_expert", "rollout_stats",
-                                                      "_train_dtype", "_legacy_options", "_sigma_plan"]
+                                                      "_train_dtype", "_legacy_options", "_sigma_plan", "_bc", "_expert_steps"]
 
     def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
         return ["policy"] + [f"policy.policies.{a}.optimizer" for a in self.policy.agents], []
@@ -900,6 +950,7 @@ class DualPPO(OnPolicyAlgorithm):
             others = {a: self.observation_space[a].shape[0] for a in self.agents if a != agent} if central else None
             record = HindsightRecorder(self.relabeller, n_rollout_steps, self.n_envs, self.observation_space[agent].shape[0], others)
         self._her_data = None
+        self._expert_steps = np.zeros((n_rollout_steps, self.n_envs), bool) if guided and self._bc else None
         expert_share, episodes, terms = [], [], {}
         shield_acted = 0
         scaling = self.reward_scaling
@@ -943,6 +994,8 @@ class DualPPO(OnPolicyAlgorithm):
                             _, lp, _ = self.policy.evaluate_actions(a, obs_t[a], act_t)
                             log_probs[a] = lp
             expert_share.append(share.mean())
+            if self._expert_steps is not None:
+                self._expert_steps[n_steps] = share > 0  # TESG: 1 where the expert's action was executed
             if action_batch:  # the env takes the arrays themselves
                 env_actions = {a: np.clip(executed[a], self.action_space[a].low, self.action_space[a].high) for a in self.agents}
             else:  # SB3's form: one action dict per env
@@ -1104,10 +1157,27 @@ class DualPPO(OnPolicyAlgorithm):
         clip_sets = [g["params"] for g in opt.param_groups] if self.grad_clip == "separate" else [params]
         pg_losses, value_losses, entropy_losses, clip_fractions, kls = [], [], [], [], []
         grad_norms = {g.get("name", str(k)): [] for k, g in enumerate(opt.param_groups)}  # before clipping
-        data_all = next(buf.get(None))._asdict()  # the whole buffer, flattened
+        rng_state = np.random.get_state()
+        order = np.random.permutation(buf.buffer_size * buf.n_envs)  # the shuffle SB3's get() draws next
+        np.random.set_state(rng_state)
+        data_all = next(buf.get(None))._asdict()  # the whole buffer, flattened and shuffled
         extra = self._her_data if self.relabeller is not None and agent == self.relabeller.agent else None
         if extra is not None:
             data_all = {key: th.cat([v, extra[key]]) for key, v in data_all.items()}
+        # the imitation term's samples: the real rollout's expert-executed steps (never relabelled
+        # ones: the expert acted for another goal), flattened as SB3's buffer flattens (env-major)
+        # and in the order of the shuffle above
+        self.timings.pop(f"bc_loss_{agent}", None)
+        coef = self._bc.get(agent, 0.0) if self._expert_steps is not None else 0.0
+        demo = None
+        if coef:
+            flat = self._expert_steps.swapaxes(0, 1).reshape(-1)[order]
+            if not np.array_equal(buf.actions[order], data_all["actions"][: len(order)].cpu().numpy()):
+                raise RuntimeError("the rollout buffer's samples are not in the order bc_coef expects (SB3's RolloutBuffer.get changed?)")
+            demo = th.as_tensor(flat, device=self.device)
+            if extra is not None:
+                demo = th.cat([demo, th.zeros(len(extra["actions"]), dtype=th.bool, device=self.device)])
+        bc_losses, bc_terms = [], []
         n = len(data_all["actions"])
         batch = self.batch_size
         if extra is not None and self.her_minibatches == "fixed":
@@ -1125,7 +1195,8 @@ class DualPPO(OnPolicyAlgorithm):
                 if steps_left == 0:
                     break
                 steps_left -= 1
-                data = RolloutBufferSamples(**{key: v[perm[start : start + batch]] for key, v in data_all.items()})
+                idx = perm[start : start + batch]
+                data = RolloutBufferSamples(**{key: v[idx] for key, v in data_all.items()})
                 with self._autocast():
                     values, log_prob, entropy = self.policy.evaluate_actions(agent, data.observations, data.actions)
                 # the loss and everything PPO's clip reads in fp32 (casts are no-ops without autocast)
@@ -1141,6 +1212,16 @@ class DualPPO(OnPolicyAlgorithm):
                 value_loss = F.mse_loss(data.returns, values)
                 entropy_loss = -th.mean(entropy) if entropy is not None else -th.mean(-log_prob)
                 loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+                if demo is not None:
+                    mask = demo[idx]
+                    if bool(mask.any()):  # squared distance of the actor's mean to the expert's action
+                        with self._autocast():
+                            mean = self.policy.policies[agent].get_distribution(data.observations[mask]).distribution.mean
+                        sq = ((mean.float() - data.actions[mask]) ** 2).sum(dim=-1)
+                        bc_term = sq.sum() / len(idx)  # per minibatch sample, as the expert's share of the batch
+                        loss = loss + coef * bc_term
+                        bc_losses.append(sq.mean().item())
+                        bc_terms.append(bc_term.item())
                 opt.zero_grad()
                 loss.backward()
                 for k, g in enumerate(opt.param_groups):
@@ -1167,6 +1248,10 @@ class DualPPO(OnPolicyAlgorithm):
         self.logger.record(f"{p}/approx_kl", float(np.mean(kls)))
         self.logger.record(f"{p}/clip_frac", float(np.mean(clip_fractions)))
         self.logger.record(f"{p}/explained_var", float(ev))
+        if bc_losses:  # the mean squared distance on the expert's steps, and the term the loss carried
+            self.timings[f"bc_loss_{agent}"] = float(np.mean(bc_losses))
+            self.logger.record(f"{p}/bc_loss", self.timings[f"bc_loss_{agent}"])
+            self.logger.record(f"{p}/bc_term", float(np.mean(bc_terms)))
         self.logger.record(f"{p}/gradient_steps", self.timings[f"gradient_steps_{agent}"])
         self.logger.record(f"{p}/minibatch", self.timings[f"minibatch_{agent}"])
         self.logger.record(f"{p}/std", float(th.exp(self.policy.policies[agent].log_std).mean().item()))
