@@ -75,6 +75,8 @@ class CurveCallback(BaseCallback):
         if row is None:
             return
         args, model = self.args, self.model
+        timings = getattr(model, "timings", {})  # the update just trained: its imitation term, where it had one
+        row.update({f"bc_loss_{a}": timings[f"bc_loss_{a}"] for a in model.agents if f"bc_loss_{a}" in timings})
         if args.eval_every and model.n_updates_done % args.eval_every == 0:
             ev = curve_evaluation(model, args.curve_episodes)
             for key in ("ASR", "ABAE", "APE", "AOE", "joint_stop_end_rate"):

@@ -162,3 +162,6 @@ def test_train_cli_passes_bc_coef_and_refuses_it_without_tesg(tmp_path, monkeypa
     model = DualPPO.load(tmp_path / "runs" / "b" / "model.zip", device="cpu")
     assert model.bc_coef == {"manipulator": 0.5}
     assert json.loads((tmp_path / "runs" / "b" / train.RUN_CONFIG).read_text())["bc_coef"] == "manipulator=0.5"
+    header, values = (line.split(",") for line in (tmp_path / "runs" / "b" / "b_curve.csv").read_text().splitlines()[:2])
+    assert "bc_loss_base" not in header  # the named agent only
+    assert float(values[header.index("bc_loss_manipulator")]) > 0  # its value: test_the_logged_term_is_...
