@@ -194,6 +194,39 @@ def parse_bc_coef(text: str):
         raise ValueError(f"--bc-coef takes {form}, each agent once; got {text!r}") from None
 
 
+REWARD_FLAGS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team")  # reward_config keys with their own flag
+
+
+def parse_reward(items) -> dict:
+    """``--reward``'s values as part of the env's ``reward_config``: each ``KEY=VALUE``, KEY a
+    ``RewardConfig`` field without a flag of its own (the env checks the values)."""
+    from envs.space_manipulator.task import RewardConfig
+
+    fields_ = RewardConfig.__dataclass_fields__
+    out = {}
+    for item in [items] if isinstance(items, str) else list(items):
+        key, sep, value = item.partition("=")
+        if not sep or not value or key in out:
+            raise ValueError(f"--reward takes KEY=VALUE items, each key once (e.g. k_ori=0.25); got {item!r}")
+        if key in REWARD_FLAGS:
+            raise ValueError(f"--reward {key}: give it as --{key.replace('_', '-')}")
+        if key.startswith("eps_"):  # the evaluations judge every run by the paper's thresholds
+            raise ValueError(f"--reward {key}: the success thresholds define what the evaluation measures and stay the paper's")
+        if key not in fields_:
+            raise ValueError(f"--reward: {key!r} is not a reward_config key; accepted: "
+                             f"{sorted(k for k in fields_ if k not in REWARD_FLAGS and not k.startswith('eps_'))}")
+        if fields_[key].type in (bool, "bool"):
+            if value not in ("true", "false"):
+                raise ValueError(f"--reward {key} takes true or false, got {value!r}")
+            out[key] = value == "true"
+        else:
+            try:
+                out[key] = float(value)
+            except ValueError:
+                raise ValueError(f"--reward {key} takes a number, got {value!r}") from None
+    return out
+
+
 def _sigma_policy_kwargs(log_std_init) -> dict:
     """DualAgentPolicy keywords for ``--log-std-init`` (None: SB3's 0 for every agent)."""
     if isinstance(log_std_init, dict):
@@ -206,7 +239,7 @@ FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", 
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic",
                      "cost_constraint", "bc_coef")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
-ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "goal_joints", "bus_obs", "goal_choice", "target_pool",
+ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "reward", "goal_joints", "bus_obs", "goal_choice", "target_pool",
                "target_pool_episodes")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
 
@@ -311,6 +344,9 @@ def main(argv=None, results_dir: Path = None) -> int:
                         help="DualPPO cost_constraints (beyond the paper; PPO-Lagrangian): the env's per-step cost COST "
                              "(attitude: bus attitude above its threshold; contact) kept at a mean of LIMIT per step by a "
                              "learned price (dual step size LR, default 0.05) on the rewards of AGENTS (all, or a+b)")
+    parser.add_argument("--reward", default=None, nargs="+", metavar="KEY=VALUE",
+                        help="more of the env's reward_config (RewardConfig fields other than the success thresholds, e.g. "
+                             "k_ori=0.25 k_aln=0.3); default: the paper's values")
     parser.add_argument("--bc-coef", default=None, metavar="X | AGENT=X,...",
                         help="DualPPO bc_coef (beyond the paper; TESG only): weight of the squared distance of the actor's "
                              "mean to the expert's action on the steps the expert executed, for every guided agent or those named")
@@ -360,6 +396,12 @@ def main(argv=None, results_dir: Path = None) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     results.mkdir(parents=True, exist_ok=True)
     _adopt_run_config(parser, args, run_dir)
+    reward_extra = {}  # parsed after the run's own options are adopted: a resumed run's env gets its reward
+    if args.reward is not None:
+        try:
+            reward_extra = parse_reward(args.reward)
+        except ValueError as e:
+            parser.error(str(e))
     n_steps = args.n_steps or 80_000 // args.n_envs
     pool_episodes = args.target_pool_episodes
     if pool_episodes is not None and args.target_pool is None:
@@ -372,7 +414,7 @@ def main(argv=None, results_dir: Path = None) -> int:
         print("--expert trajopt without --target-pool: every guided episode is solved at reset (~8 s per plan)", flush=True)
     try:
         venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
-                                                                  "k_arm_attitude": args.k_arm_attitude, "k_team": args.k_team},
+                                                                  "k_arm_attitude": args.k_arm_attitude, "k_team": args.k_team, **reward_extra},
                                       goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
                                       target_pool=args.target_pool, target_pool_episodes=pool_episodes)
     except ValueError as e:
@@ -459,7 +501,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                              cost_constraints=getattr(model, "cost_constraints", None),
                              lagrange_multipliers=getattr(model, "lagrange_multipliers", None),
                              bc_coef=getattr(model, "bc_coef", 0.0),
-                             k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_team=args.k_team, k_g=model.k_g,
+                             k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_team=args.k_team, reward=reward_extra, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
                              target_pool=args.target_pool, target_pool_episodes=pool_episodes,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)

@@ -160,3 +160,25 @@ def test_central_critic_option_builds_central_critics_and_refuses_unknown_agents
     model = DualPPO.load(tmp_path / "runs" / "c" / "model.zip", device="cpu")
     assert model.policy.central_agents == ("manipulator",)
     assert json.loads((tmp_path / "runs" / "c" / train.RUN_CONFIG).read_text())["central_critic"] == "manipulator"
+
+
+def test_reward_option_sets_reward_config_keys_and_a_resumed_run_keeps_them(tmp_path, monkeypatch, capsys):
+    assert train.parse_reward(["k_ori=0.5", "align_signed=true"]) == {"k_ori": 0.5, "align_signed": True}
+    for bad, match in ((["k_ori"], "KEY=VALUE"), (["k_ori=1", "k_ori=2"], "each key once"), (["k_collision=1"], "--k-collision"),
+                       (["eps_ori=0.2"], "success thresholds"), (["k_nope=1"], "not a reward_config key"),
+                       (["k_ori=x"], "takes a number"), (["align_signed=1"], "true or false")):
+        with pytest.raises(ValueError, match=match):
+            train.parse_reward(bad)
+    monkeypatch.chdir(tmp_path)
+    common = ["--name", "w", "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--guidance", "none",
+              "--her-updates", "0", "--eval-episodes", "0", "--eval-every", "0"]
+    seen = spy_env_kwargs(monkeypatch)
+    train.main(common + ["--iterations", "1", "--reward", "k_ori=0.5", "--k-team", "0.2"])
+    assert seen["reward_config"]["k_ori"] == 0.5 and seen["reward_config"]["k_team"] == 0.2
+    assert json.loads((tmp_path / "runs" / "w" / train.RUN_CONFIG).read_text())["reward"] == ["k_ori=0.5"]
+    seen.clear()
+    train.main(["--name", "w", "--n-envs", "2", "--resume", "--iterations", "2", "--eval-episodes", "0", "--eval-every", "0"])
+    assert seen["reward_config"]["k_ori"] == 0.5
+    with pytest.raises(SystemExit):
+        train.main(["--name", "w", "--n-envs", "2", "--resume", "--iterations", "3", "--reward", "k_ori=1"])
+    assert "--reward" in capsys.readouterr().err
