@@ -1,7 +1,8 @@
 """A/B learning comparison: ``python -m benchmarks.plot_ab CONTROL VARIANT [--updates 40] [--out ab.png]``.
 
 Reads ``benchmarks/results/<name>_curve.csv`` of two runs on the same seed and budget and the
-``train/<agent>/std`` scalars of their TensorBoard logs (``runs/<name>/tb``), and draws the
+``train/<agent>/std`` scalars of their TensorBoard logs (``runs/<name>/tb``; without one, the curve's
+``std_<agent>`` columns), and draws the
 periodic deterministic evaluation (ASR, APE) and each agent's exploration sigma per update.
 Prints the evaluation rows side by side (the numbers the README quotes).
 """
@@ -48,9 +49,11 @@ def main(argv=None) -> int:
         axes[0].plot([e[0] for e in ev], [e[1] for e in ev], "o-", color=f"C{n}", label=name)
         axes[1].plot([e[0] for e in ev], [e[2] for e in ev], "o-", color=f"C{n}", label=name)
         for agent, ls in (("manipulator", "-"), ("base", "--")):
-            pts = [(s, v) for s, v in tb_scalars(name, f"train/{agent}/std") if s <= args.updates * 80_000]
+            pts = [(s / 80_000, v) for s, v in tb_scalars(name, f"train/{agent}/std") if s <= args.updates * 80_000]
+            if not pts:  # no TensorBoard log here (a committed run): the curve's rollout sigma, the same value per update
+                pts = [(int(r["update"]) + 1, float(r[f"std_{agent}"])) for r in rows if r.get(f"std_{agent}", "") != ""]
             if pts:
-                axes[2].plot([s / 80_000 for s, _ in pts], [v for _, v in pts], ls, color=f"C{n}", label=f"{name} {agent}")
+                axes[2].plot([s for s, _ in pts], [v for _, v in pts], ls, color=f"C{n}", label=f"{name} {agent}")
     axes[0].set_ylabel("eval ASR (256 momentum episodes)")
     axes[1].set_ylabel("eval APE [m]")
     axes[2].set_ylabel("action sigma (train/<agent>/std)")
