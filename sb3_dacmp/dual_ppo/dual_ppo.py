@@ -1157,9 +1157,12 @@ class DualPPO(OnPolicyAlgorithm):
         clip_sets = [g["params"] for g in opt.param_groups] if self.grad_clip == "separate" else [params]
         pg_losses, value_losses, entropy_losses, clip_fractions, kls = [], [], [], [], []
         grad_norms = {g.get("name", str(k)): [] for k, g in enumerate(opt.param_groups)}  # before clipping
-        rng_state = np.random.get_state()
-        order = np.random.permutation(buf.buffer_size * buf.n_envs)  # the shuffle SB3's get() draws next
-        np.random.set_state(rng_state)
+        self.timings.pop(f"bc_loss_{agent}", None)
+        coef = self._bc.get(agent, 0.0) if self._expert_steps is not None else 0.0
+        if coef:  # the imitation term needs the order of the shuffle SB3's get() draws next
+            rng_state = np.random.get_state()
+            order = np.random.permutation(buf.buffer_size * buf.n_envs)
+            np.random.set_state(rng_state)
         data_all = next(buf.get(None))._asdict()  # the whole buffer, flattened and shuffled
         extra = self._her_data if self.relabeller is not None and agent == self.relabeller.agent else None
         if extra is not None:
@@ -1167,8 +1170,6 @@ class DualPPO(OnPolicyAlgorithm):
         # the imitation term's samples: the real rollout's expert-executed steps (never relabelled
         # ones: the expert acted for another goal), flattened as SB3's buffer flattens (env-major)
         # and in the order of the shuffle above
-        self.timings.pop(f"bc_loss_{agent}", None)
-        coef = self._bc.get(agent, 0.0) if self._expert_steps is not None else 0.0
         demo = None
         if coef:
             flat = self._expert_steps.swapaxes(0, 1).reshape(-1)[order]
