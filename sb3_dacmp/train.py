@@ -239,8 +239,8 @@ FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", 
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic",
                      "cost_constraint", "bc_coef")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
-ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "reward", "goal_joints", "bus_obs", "goal_choice", "target_pool",
-               "target_pool_episodes")
+ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "reward", "goal_joints", "bus_obs", "coupling_obs", "goal_choice",
+               "target_pool", "target_pool_episodes")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
 
 
@@ -337,6 +337,9 @@ def main(argv=None, results_dir: Path = None) -> int:
     parser.add_argument("--bus-obs", action="store_true",
                         help="env bus_obs=True (beyond the paper): the arm also observes the bus attitude error, its "
                              "angular velocity and e_att (7 more entries)")
+    parser.add_argument("--coupling-obs", action="store_true",
+                        help="env coupling_obs=True (beyond the paper): the arm also observes what each joint's motion does "
+                             "to the bus, the momentum model's coupling term -I^-1 H (18 more entries)")
     parser.add_argument("--central-critic", default=None, metavar="all | AGENT,...",
                         help="DualAgentPolicy central_critic (beyond the paper; MAPPO's centralised value function): these "
                              "agents' critics see every agent's observation, their actors their own; default: none")
@@ -415,8 +418,8 @@ def main(argv=None, results_dir: Path = None) -> int:
     try:
         venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
                                                                   "k_arm_attitude": args.k_arm_attitude, "k_team": args.k_team, **reward_extra},
-                                      goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
-                                      target_pool=args.target_pool, target_pool_episodes=pool_episodes)
+                                      goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs,
+                                      goal_choice=args.goal_choice, target_pool=args.target_pool, target_pool_episodes=pool_episodes)
     except ValueError as e:
         parser.error(str(e))
     central = None
@@ -502,8 +505,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                              lagrange_multipliers=getattr(model, "lagrange_multipliers", None),
                              bc_coef=getattr(model, "bc_coef", 0.0),
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_team=args.k_team, reward=reward_extra, k_g=model.k_g,
-                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, goal_choice=args.goal_choice,
-                             target_pool=args.target_pool, target_pool_episodes=pool_episodes,
+                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs,
+                             goal_choice=args.goal_choice, target_pool=args.target_pool, target_pool_episodes=pool_episodes,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (results / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))

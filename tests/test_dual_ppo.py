@@ -820,13 +820,14 @@ def test_learn_without_a_budget_trains_the_papers_150_updates(monkeypatch):
     assert asked == [12_000_000, 150 * 20 * 4]
 
 
-def test_learns_and_relabels_with_the_bus_observed_by_the_arm():
-    venv = SpaceManipulatorVecEnv(4, episode_steps=10, bus_obs=True, goal_joint_obs=True)
+@pytest.mark.parametrize("coupling_obs,dim", [(False, 54), (True, 72)])
+def test_learns_and_relabels_with_the_bus_observed_by_the_arm(coupling_obs, dim):
+    venv = SpaceManipulatorVecEnv(4, episode_steps=10, bus_obs=True, goal_joint_obs=True, coupling_obs=coupling_obs)
     model = DualPPO("DualAgentPolicy", venv, n_steps=20, batch_size=40, n_epochs=1, expert=FAST_EXPERT, k_g=2,
                     policy_kwargs=TINY, seed=0, her_updates=2)
     model.learn(160)
-    assert model.policy.observation_space["manipulator"].shape == (54,)
-    assert model.rollout_stats["her_episodes"] > 0  # relabelled episodes of 54-D observations entered the update
+    assert model.policy.observation_space["manipulator"].shape == (dim,)
+    assert model.rollout_stats["her_episodes"] > 0  # relabelled episodes of these observations entered the update
 
 
 def test_a_model_saved_before_an_option_goes_on_as_it_was_trained(tmp_path):

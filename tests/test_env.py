@@ -375,9 +375,85 @@ def test_bus_obs_appends_the_bus_state_and_evaluation_infers_the_options():
         assert model_env_kwargs(Model()) == ({"goal_joint_obs": True, "bus_obs": True} if goal else {"bus_obs": True})
         with pytest.raises(ValueError, match="bus_obs"):
             model_env_kwargs(Model(), {"bus_obs": False})
-    assert observation_options(41) == {"goal_joint_obs": False, "bus_obs": False}
+    assert observation_options(41) == {"goal_joint_obs": False, "bus_obs": False, "coupling_obs": False}
     with pytest.raises(ValueError, match="no observation layout"):
         observation_options(50)
+
+
+@pytest.mark.parametrize("backend", ["pybullet", "momentum"])
+def test_coupling_obs_predicts_the_bus_rate_the_arm_makes(backend):
+    """With zero momentum (no bus torque, an arm starting at rest) the bus angular velocity is the
+    observed coupling term times the observed joint rates: checked against the backend's own bus
+    rate — on PyBullet an independent simulation of the multibody, not the momentum model."""
+    from scipy.spatial.transform import Rotation
+
+    from envs.space_manipulator.layout import manipulator_layout
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    venv = SpaceManipulatorVecEnv(2, backend=backend, goal_joint_obs=True, bus_obs=True, coupling_obs=True)
+    venv.seed(3)
+    venv.reset()
+    lay = manipulator_layout(True, True, True)
+    rng = np.random.default_rng(0)
+    checked = 0
+    for _ in range(4):
+        cmd = rng.uniform(-0.8, 0.8, (2, 6)).astype(np.float32)
+        obs, _, _, infos = venv.step([{"manipulator": cmd[i], "base": np.zeros(3, np.float32)} for i in range(2)])
+        assert obs["manipulator"].shape == (2, lay.dim) == (2, 41 + 6 + 7 + 18)
+        for i, info in enumerate(infos):
+            row = obs["manipulator"][i].astype(float)
+            g = row[lay.slices["bus_coupling"]].reshape(3, 6)
+            omega = Rotation.from_quat(info["base_quat"]).as_matrix().T @ np.asarray(info["base_ang_vel"])
+            predicted = g @ row[lay.slices["qdot"]]
+            assert np.abs(omega).max() > 1e-3  # the bus turns: the comparison is of values, not zeros
+            # within 1 % of the rate's size (PyBullet's multibody drifts from zero momentum by ~0.1 %)
+            assert np.linalg.norm(predicted - omega) <= 0.01 * np.linalg.norm(omega), (predicted, omega)
+            checked += 1
+    assert checked == 8
+
+
+def test_coupling_obs_is_the_momentum_models_coupling_and_evaluation_infers_it():
+    """The observed entries equal -I⁻¹H from ``momentum.bus_coupling`` at the observed joint
+    angles (the compiled kernel against the NumPy model); a model's 72-D observation implies the
+    option; the relabeller keeps the entries as recorded; a bad value is refused."""
+    from envs.space_manipulator import kernels, momentum
+    from envs.space_manipulator.layout import manipulator_layout, observation_options
+    from envs.space_manipulator.relabel import HindsightRelabeller
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp.evaluate import model_env_kwargs
+
+    q = np.random.default_rng(1).uniform(-3, 3, (16, 6))
+    out = np.empty((16, 3, 6))
+    kernels.bus_coupling(q, out)
+    np.testing.assert_allclose(out, momentum.bus_coupling(q), rtol=0, atol=1e-12)
+    # L = I w + H qdot = 0 for w = G qdot (the defining property, on the NumPy model)
+    i_sys, h, _ = momentum.momentum_matrices(q, np.ones(16))
+    qdot = np.random.default_rng(2).normal(size=(16, 6))
+    w = np.einsum("bij,bj->bi", out, qdot)
+    np.testing.assert_allclose(np.einsum("bij,bj->bi", i_sys, w) + np.einsum("bij,bj->bi", h, qdot), 0, atol=1e-12)
+
+    venv = SpaceManipulatorVecEnv(3, coupling_obs=True)
+    venv.seed(0)
+    obs = venv.reset()
+    lay = manipulator_layout(False, False, True)
+    assert obs["manipulator"].shape == (3, 41 + 18)
+    for _ in range(2):
+        obs, _, _, _ = venv.step([{"manipulator": np.full(6, 0.5, np.float32), "base": np.zeros(3, np.float32)}] * 3)
+    qs = obs["manipulator"][:, lay.slices["q"]].astype(float)
+    np.testing.assert_allclose(obs["manipulator"][:, lay.slices["bus_coupling"]], momentum.bus_coupling(qs).reshape(3, 18),
+                               atol=1e-5)
+    assert venv.relabeller.obs_dim == lay.dim and venv.relabeller.coupling_obs
+
+    class Model:
+        observation_space = venv.observation_space
+    assert model_env_kwargs(Model()) == {"coupling_obs": True}
+    with pytest.raises(ValueError, match="coupling_obs"):
+        model_env_kwargs(Model(), {"coupling_obs": False})
+    assert observation_options(41 + 6 + 7 + 18) == {"goal_joint_obs": True, "bus_obs": True, "coupling_obs": True}
+    with pytest.raises(ValueError, match="coupling_obs must be True or False"):
+        SpaceManipulatorVecEnv(1, coupling_obs="yes")
+    with pytest.raises(ValueError, match="coupling_obs must be True or False"):
+        HindsightRelabeller(coupling_obs=1)
 
 
 def test_bus_obs_changes_what_the_arm_observes_not_the_episode():

@@ -21,11 +21,13 @@ def run(env, actions, seed, options=None):
     return np.array(manip), np.array(cmds), np.array(rewards)
 
 
-@pytest.mark.parametrize("goal_joint_obs", [False, True])
+@pytest.mark.parametrize("goal_joint_obs,more", [(False, {}), (True, {}), (True, {"bus_obs": True, "coupling_obs": True})])
 @pytest.mark.parametrize("backend", ["momentum", "pybullet"])
-def test_relabelled_episode_matches_the_env_with_that_goal(backend, goal_joint_obs):
+def test_relabelled_episode_matches_the_env_with_that_goal(backend, goal_joint_obs, more):
+    """``more``: the bus state and the coupling term do not depend on the goal; the replay with the
+    new goal must show them as recorded."""
     rng = np.random.default_rng(3)
-    env = SpaceManipulatorEnv(backend=backend, episode_steps=20, goal_joint_obs=goal_joint_obs)
+    env = SpaceManipulatorEnv(backend=backend, episode_steps=20, goal_joint_obs=goal_joint_obs, **more)
     # a smooth motion bending the elbow (so the flange ends inside the workspace), with command
     # jumps every 7 steps large enough to trigger the smoothness penalty
     actions, jump = [], rng.choice([-1, 1], 6)
@@ -52,10 +54,13 @@ def test_relabelled_episode_matches_the_env_with_that_goal(backend, goal_joint_o
     np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
     assert new_obs[-1, 27] < 1e-5 and new_obs[-1, 28] < 1e-3  # the final pose is the goal
     if goal_joint_obs:  # the goal configuration's offset was rebuilt: another goal, and the env's own pick
-        assert new_obs.shape == (21, 47)
-        assert np.abs(new_obs[:, 41:] - obs[:, 41:]).max() > 0.1
+        assert new_obs.shape == (21, 47 + (7 + 18 if more else 0))
+        assert np.abs(new_obs[:, 41:47] - obs[:, 41:47]).max() > 0.1
         goal = np.asarray(env.unwrapped.core.goal[0])
-        np.testing.assert_allclose(new_obs[:, 41:], goal - ref_obs[:, 29:35], atol=2e-5)
+        np.testing.assert_allclose(new_obs[:, 41:47], goal - ref_obs[:, 29:35], atol=2e-5)
+    if more:  # the kept entries are the recorded ones, and they carry values
+        np.testing.assert_array_equal(new_obs[:, 47:], obs[:, 47:])
+        assert np.abs(obs[:, 54:]).max() > 1e-3
     env.close()
 
 

@@ -52,9 +52,10 @@ def _side_stream(rng: np.random.Generator) -> np.random.Generator:
     return np.random.default_rng(np.frombuffer(digest, dtype=np.uint32))
 
 
-def obs_dims(goal_joint_obs: bool = False, bus_obs: bool = False) -> Dict[str, int]:
-    """Each agent's observation length (the manipulator's 41, + 6 with ``goal_joint_obs``, + 7 with ``bus_obs``)."""
-    return {a: lay.dim for a, lay in layouts(goal_joint_obs, bus_obs).items()}
+def obs_dims(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False) -> Dict[str, int]:
+    """Each agent's observation length (the manipulator's 41, + 6 with ``goal_joint_obs``, + 7 with
+    ``bus_obs``, + 18 with ``coupling_obs``)."""
+    return {a: lay.dim for a, lay in layouts(goal_joint_obs, bus_obs, coupling_obs).items()}
 
 
 def check_vector(value, n: int, name: str) -> np.ndarray:
@@ -114,6 +115,7 @@ class SpaceManipulatorCore:
         goal_choice: str = "nearest",
         target_pool=None,
         target_pool_episodes: Optional[int] = None,
+        coupling_obs: bool = False,
     ):
         if isinstance(episode_steps, bool) or not isinstance(episode_steps, (int, np.integer)) or episode_steps < 1:
             raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
@@ -160,8 +162,11 @@ class SpaceManipulatorCore:
         if not isinstance(bus_obs, bool):
             raise ValueError(f"bus_obs must be True or False, got {bus_obs!r}")
         self.bus_obs = bus_obs
+        if not isinstance(coupling_obs, bool):
+            raise ValueError(f"coupling_obs must be True or False, got {coupling_obs!r}")
+        self.coupling_obs = coupling_obs
         self.goal_choice = check_goal_choice(goal_choice)
-        self.obs_dims = obs_dims(goal_joint_obs, bus_obs)
+        self.obs_dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
         self.origin = np.array(model.MOUNT_POS)  # arm mount at reset, in the inertial frame
         self.rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
@@ -547,7 +552,8 @@ class SpaceManipulatorCore:
                 s["qdot"],
             ]
             + ([np.nan_to_num(self.obs_goal - s["q"])] if self.goal_joint_obs else [])  # 0 where no goal
-            + ([s["euler"], np.einsum("nji,nj->ni", s["bus_rot"], s["bus_ang_vel"]), s["e_att"][:, None]] if self.bus_obs else []),
+            + ([s["euler"], np.einsum("nji,nj->ni", s["bus_rot"], s["bus_ang_vel"]), s["e_att"][:, None]] if self.bus_obs else [])
+            + ([self._bus_coupling(s["q"])] if self.coupling_obs else []),
             axis=1,
         )
         # tau_{b,t-1} of the paper's base state: the torque the agent commanded (not what faulty
@@ -555,10 +561,19 @@ class SpaceManipulatorCore:
         base = np.concatenate([rot6(s["bus_rot"]), s["q"][:, :3], s["qdot"][:, :3], self.bus_torque_cmd], axis=1)
         return {"manipulator": manip.astype(np.float32), "base": base.astype(np.float32)}
 
+    def _bus_coupling(self, q: np.ndarray) -> np.ndarray:
+        """``layout.COUPLING``: -I^-1 H at the joint angles ``q`` (n, 6), nominal bus mass (what the
+        arm can know of its robot, also under a mass-variation scenario), flattened row-major."""
+        from . import kernels
+
+        out = np.empty((len(q), 3, 6))
+        kernels.bus_coupling(np.ascontiguousarray(q, dtype=np.float64), out)
+        return out.reshape(len(q), 18)
+
     def make_relabeller(self):
         """A :class:`~envs.space_manipulator.relabel.HindsightRelabeller` with this task's reward and workspace."""
         return HindsightRelabeller(self.reward_config, self.workspace, goal_joint_obs=self.goal_joint_obs, bus_obs=self.bus_obs,
-                                   goal_choice=self.goal_choice)
+                                   coupling_obs=self.coupling_obs, goal_choice=self.goal_choice)
 
     def observation(self, i: int) -> Dict[str, np.ndarray]:
         return {k: self.obs[k][i].copy() for k in AGENTS}

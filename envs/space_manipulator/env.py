@@ -68,8 +68,8 @@ def make_backend(backend: str, num_envs: int, physics_dt: float, actuation: str)
     raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
 
 
-def make_spaces(goal_joint_obs: bool = False, bus_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
-    dims = obs_dims(goal_joint_obs, bus_obs)
+def make_spaces(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
+    dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs)
     obs = spaces.Dict({k: spaces.Box(-np.inf, np.inf, (dims[k],), np.float32) for k in AGENTS})
     act = spaces.Dict({k: spaces.Box(-1.0, 1.0, (ACTION_DIMS[k],), np.float32) for k in AGENTS})
     return obs, act
@@ -124,6 +124,10 @@ class SpaceManipulatorEnv(gym.Env):
     :param target_pool_episodes: with a pool, only each env's first this many episodes draw from
         it (None: all); later ones sample the workspace as usual. Reset options
         ``target_pos``/``target_quat`` take precedence over the pool
+    :param coupling_obs: beyond the paper, off by default: append what each joint's motion does to
+        the bus at the present configuration, the coupling term -I⁻¹H of the momentum model (3×6,
+        row-major, 18 entries, ``layout.COUPLING``; nominal bus mass): with zero momentum the bus
+        angular velocity is this matrix times q̇, so the arm sees which of its motions turn it
     :param scenario_kwargs: robustness scenarios, see :class:`~envs.space_manipulator.scenario.Scenario`
     """
 
@@ -146,6 +150,7 @@ class SpaceManipulatorEnv(gym.Env):
         goal_choice: str = "nearest",
         target_pool=None,
         target_pool_episodes: Optional[int] = None,
+        coupling_obs: bool = False,
         **scenario_kwargs: Any,
     ):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorEnv")
@@ -157,9 +162,9 @@ class SpaceManipulatorEnv(gym.Env):
         self._backend = make_backend(backend, 1, physics_dt, actuation)
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
-            goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes,
+            goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes, coupling_obs,
         )
-        self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs)
+        self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs)
         self._marker = None
         self._render_sim = None  # the PyBullet sim that draws the state (its own one for other backends)
 

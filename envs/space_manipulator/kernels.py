@@ -206,6 +206,24 @@ def straight_path_attitude(q0, q1, n, out):
 
 # ----------------------------------------------------------------------------- geometry
 @njit(**_JIT)
+def bus_coupling(q, out):
+    """``momentum.bus_coupling`` for the rows of ``q`` (B, 6), nominal bus mass, written into
+    ``out`` (B, 3, 6)."""
+    i_sys = np.empty((3, 3))
+    h = np.empty((3, 6))
+    com, ee_pos, ee_rot = np.empty(3), np.empty(3), np.empty((3, 3))
+    b, w = np.empty(3), np.empty(3)
+    for k in range(q.shape[0]):
+        momentum_matrices(q[k], 1.0, i_sys, h, com, ee_pos, ee_rot)
+        for j in range(6):
+            for a in range(3):
+                b[a] = -h[a, j]
+            solve3(i_sys, b, w)
+            for a in range(3):
+                out[k, a, j] = w[a]
+
+
+@njit(**_JIT)
 def capsule_segments(f, a, b):
     """``collision.capsule_segments`` for one configuration from its DH frames f (7, 4, 4)."""
     for c in range(N_ARM):

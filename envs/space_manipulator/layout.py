@@ -11,6 +11,7 @@ continuous 6-D form (the first two columns of the rotation matrix, Zhou et al. 2
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Dict, Iterator, Sequence, Tuple
 
@@ -86,6 +87,14 @@ BUS_STATE = ObservationLayout([
     Field("e_att", 1, "rad", "bus attitude error (rotation angle from the initial attitude)"),
 ])
 
+#: Appended to the manipulator's state with ``coupling_obs=True``, beyond the paper: what each of
+#: the arm's joints does to the bus at the present configuration — the coupling term of the
+#: momentum model, -I^-1 H (``momentum.bus_coupling``), so the arm can see which motions turn it.
+COUPLING = ObservationLayout([
+    Field("bus_coupling", 18, "(rad/s)/(rad/s)",
+          "-I⁻¹H, row-major 3×6: bus angular velocity (bus frame) per unit rate of each joint at zero momentum, nominal bus mass"),
+])
+
 #: The base agent's state, the paper's CRR_bus, q_1..3, q̇_1..3 and the previous torque (its section 3.2.2).
 BASE = ObservationLayout([
     Field("bus_rot6", 6, "–", "bus attitude relative to its initial attitude (6-D form)"),
@@ -95,26 +104,37 @@ BASE = ObservationLayout([
 ])
 
 
-def manipulator_layout(goal_joint_obs: bool = False, bus_obs: bool = False) -> ObservationLayout:
+def manipulator_layout(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False) -> ObservationLayout:
     """The manipulator's layout: the paper's, then the goal-configuration offset when
-    ``goal_joint_obs``, then the bus state when ``bus_obs``."""
+    ``goal_joint_obs``, the bus state when ``bus_obs``, the coupling term when ``coupling_obs``."""
     layout = MANIPULATOR
     if goal_joint_obs:
         layout = layout + GOAL_JOINTS
     if bus_obs:
         layout = layout + BUS_STATE
+    if coupling_obs:
+        layout = layout + COUPLING
     return layout
 
 
-def layouts(goal_joint_obs: bool = False, bus_obs: bool = False) -> Dict[str, ObservationLayout]:
+def layouts(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False) -> Dict[str, ObservationLayout]:
     """Every agent's layout, by agent name."""
-    return {"manipulator": manipulator_layout(goal_joint_obs, bus_obs), "base": BASE}
+    return {"manipulator": manipulator_layout(goal_joint_obs, bus_obs, coupling_obs), "base": BASE}
+
+
+OBSERVATION_OPTIONS = ("goal_joint_obs", "bus_obs", "coupling_obs")
 
 
 def observation_options(manipulator_dim: int) -> Dict[str, bool]:
-    """The observation options (``goal_joint_obs``, ``bus_obs``) a manipulator observation of
-    ``manipulator_dim`` entries was built with (each combination has its own length)."""
-    found = {manipulator_layout(g, b).dim: {"goal_joint_obs": g, "bus_obs": b} for g in (False, True) for b in (False, True)}
+    """The observation options (``goal_joint_obs``, ``bus_obs``, ``coupling_obs``) a manipulator
+    observation of ``manipulator_dim`` entries was built with (each combination has its own
+    length)."""
+    found = {}
+    for flags in itertools.product((False, True), repeat=len(OBSERVATION_OPTIONS)):
+        dim = manipulator_layout(*flags).dim
+        if dim in found:  # the lengths must tell the options apart
+            raise RuntimeError(f"two observation layouts have a {dim}-D manipulator state")
+        found[dim] = dict(zip(OBSERVATION_OPTIONS, flags))
     if manipulator_dim not in found:
         raise ValueError(f"no observation layout has a {manipulator_dim}-D manipulator state; lengths are {sorted(found)}")
     return found[manipulator_dim]

@@ -8,7 +8,7 @@ batch of environments.
 
 from __future__ import annotations
 
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -112,6 +112,17 @@ def momentum_matrices(q: np.ndarray, bus_mass_scale: np.ndarray) -> Tuple[np.nda
     flange = frames[:, 6]
     extra = {"com": c, "ee_pos": flange[:, :3, 3] + _MOUNT, "ee_rot": flange[:, :3, :3]}
     return i_sys, np.swapaxes(h, 1, 2), extra
+
+
+def bus_coupling(q: np.ndarray, bus_mass_scale: Optional[np.ndarray] = None) -> np.ndarray:
+    """The bus angular velocity each joint's unit rate induces, -I^-1 H (B, 3, 6), in the bus
+    frame, for configurations ``q`` (B, 6): with the angular momentum zero, omega_bus = -I^-1 H
+    qdot (the row-``a``, column-``j`` entry is rad/s of bus rate about bus axis ``a`` per rad/s of
+    joint ``j``). ``bus_mass_scale`` (B,) defaults to the nominal bus (1)."""
+    q = np.atleast_2d(np.asarray(q, float))
+    scale = np.ones(len(q)) if bus_mass_scale is None else np.asarray(bus_mass_scale, float)
+    i_sys, h, _ = momentum_matrices(q, scale)
+    return -np.linalg.solve(i_sys, h)
 
 
 def straight_path_attitude(q0: np.ndarray, q1: np.ndarray, n: int = 10) -> np.ndarray:

@@ -63,14 +63,16 @@ class HindsightRelabeller:
     :param workspace: (inner, outer) radius of the target hemisphere shell around the arm mount
     :param goal_joint_obs: the observations hold the goal configuration's offset (47 entries, see
         the module docstring), rebuilt for the new goal
-    :param bus_obs: the observations end with the bus state (``layout.BUS_STATE``), which does not
+    :param bus_obs: the observations hold the bus state (``layout.BUS_STATE``), which does not
         depend on the goal and is kept as recorded
+    :param coupling_obs: the observations end with the coupling term (``layout.COUPLING``), which
+        does not depend on the goal either: kept as recorded
     """
 
     agent = "manipulator"
 
     def __init__(self, reward_config: task.RewardConfig = task.DEFAULT_REWARD, workspace: Tuple[float, float] = (0.25, 0.65),
-                 goal_joint_obs: bool = False, bus_obs: bool = False, goal_choice: str = "nearest"):
+                 goal_joint_obs: bool = False, bus_obs: bool = False, goal_choice: str = "nearest", coupling_obs: bool = False):
         if not isinstance(goal_joint_obs, bool):
             raise ValueError(f"goal_joint_obs must be True or False, got {goal_joint_obs!r}")
         self.reward_config = reward_config
@@ -79,8 +81,11 @@ class HindsightRelabeller:
         if not isinstance(bus_obs, bool):
             raise ValueError(f"bus_obs must be True or False, got {bus_obs!r}")
         self.bus_obs = bus_obs  # the bus state does not depend on the goal: kept as recorded
+        if not isinstance(coupling_obs, bool):
+            raise ValueError(f"coupling_obs must be True or False, got {coupling_obs!r}")
+        self.coupling_obs = coupling_obs  # a function of q only: kept as recorded
         self.goal_choice = check_goal_choice(goal_choice)  # the env's rule for the goal configuration
-        self.obs_dim = manipulator_layout(goal_joint_obs, bus_obs).dim
+        self.obs_dim = manipulator_layout(goal_joint_obs, bus_obs, coupling_obs).dim
         # the collision flags and the stops' cuts too when the reward has those terms (they do not
         # depend on the goal)
         self.info_keys = (("joint_velocity_command",) + (("collision",) if reward_config.k_collision else ())
