@@ -159,3 +159,36 @@ def test_sb3_save_load_surface(tmp_path):
     policy = DualAgentPolicy.load(tmp_path / "policy.pth")
     for x, y in zip(a.predict(obs, deterministic=True)[0], [policy.predict(obs, deterministic=True)[0]][0]):
         np.testing.assert_array_equal(x["base"], y["base"])
+
+
+def test_save_deflates_every_member_and_loads_the_same_model(tmp_path):
+    """``DualPPO.save`` writes SB3's members deflated (SB3 stores them uncompressed), to a path
+    (given SB3's ``.zip`` suffix) or an open file alike, and either loads to the same weights."""
+    import io
+    import json
+    import zipfile
+
+    a = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=10, batch_size=10, n_epochs=2, guidance="none",
+                policy_kwargs=dict(net_arch=[8]), seed=0)
+    a.learn(20)
+    a.save(tmp_path / "m")
+    buf = io.BytesIO()
+    a.save(buf)
+    with zipfile.ZipFile(tmp_path / "m.zip") as on_disk, zipfile.ZipFile(io.BytesIO(buf.getvalue())) as in_memory:
+        infos = on_disk.infolist()
+        assert {"data", "policy.pth", "pytorch_variables.pth", "_stable_baselines3_version"} <= set(on_disk.namelist())
+        assert all(i.compress_type == zipfile.ZIP_DEFLATED for i in infos)
+        assert sum(i.compress_size for i in infos) < sum(i.file_size for i in infos)
+        assert on_disk.namelist() == in_memory.namelist()
+        for name in on_disk.namelist():  # "data" pickles objects whose bytes vary between two saves
+            if name.endswith(".pth"):
+                assert on_disk.read(name) == in_memory.read(name), name
+        assert json.loads(on_disk.read("data")).keys() == json.loads(in_memory.read("data")).keys()
+    obs = a.env.reset()
+    for source in (tmp_path / "m", io.BytesIO(buf.getvalue())):
+        b = DualPPO.load(source)
+        for name, p in a.policy.state_dict().items():
+            assert th.equal(p, b.policy.state_dict()[name]), name
+        for agent in ("manipulator", "base"):
+            np.testing.assert_array_equal(a.predict(obs, deterministic=True)[0][0][agent],
+                                          b.predict(obs, deterministic=True)[0][0][agent])

@@ -37,6 +37,7 @@ from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.save_util import open_path
 from stable_baselines3.common.type_aliases import GymEnv, RolloutBufferSamples, Schedule
 from stable_baselines3.common.utils import FloatSchedule, explained_variance
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, is_vecenv_wrapped, unwrap_vec_normalize
@@ -269,6 +270,22 @@ def _zip_member(path, member: str) -> Optional[bytes]:
         name += ".zip"
     with zipfile.ZipFile(name) as z:
         return z.read(member) if member in z.namelist() else None
+
+
+def _write_deflated(raw: io.BytesIO, path) -> None:
+    """Write the zip SB3 built in ``raw`` to ``path`` (a path, given the ``.zip`` suffix where it has
+    none, as SB3 does, or an open binary file) with every member deflated: SB3 stores its members
+    uncompressed, and a resumable checkpoint's optimiser moments and rollout state shrink ~40 %.
+    The members' bytes are unchanged, so ``load`` reads the same model."""
+    raw.seek(0)
+    target = open_path(path, "w", verbose=0, suffix="zip")
+    try:
+        with zipfile.ZipFile(raw) as src, zipfile.ZipFile(target, mode="w", compression=zipfile.ZIP_DEFLATED) as out:
+            for info in src.infolist():
+                out.writestr(info.filename, src.read(info), compress_type=zipfile.ZIP_DEFLATED)
+    finally:
+        if isinstance(path, (str, os.PathLike)):
+            target.close()
 
 
 def _saved_keys(path) -> set:
@@ -822,9 +839,11 @@ class DualPPO(OnPolicyAlgorithm):
         that ``DualPPO.load(path, env, resume=True)`` continues it exactly."""
         self._resume_state = self._in_flight_state()
         try:
-            super().save(path, exclude=exclude, include=include)
+            raw = io.BytesIO()
+            super().save(raw, exclude=exclude, include=include)
         finally:
             del self._resume_state
+        _write_deflated(raw, path)
 
     def _resume(self) -> None:
         state = self.__dict__.pop("_resume_state", None)
