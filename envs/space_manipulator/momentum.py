@@ -125,28 +125,43 @@ def bus_coupling(q: np.ndarray, bus_mass_scale: Optional[np.ndarray] = None) -> 
     return -np.linalg.solve(i_sys, h)
 
 
-def straight_path_attitude(q0: np.ndarray, q1: np.ndarray, n: int = 10) -> np.ndarray:
-    """The bus rotation angle (rad) a straight joint-space motion from ``q0`` (6,) to each row of
-    ``q1`` (C, 6) leaves behind, with zero angular momentum and no bus torque, nominal bus mass.
+def path_attitude(paths: np.ndarray) -> np.ndarray:
+    """The bus rotation angle (rad) that each joint path of ``paths`` (B, T + 1, 6), or one path
+    (T + 1, 6), leaves behind with zero angular momentum, no bus torque and the nominal bus mass.
 
     With L = 0 the bus turns by w = -I^-1 H dq (bus frame) per joint displacement dq, whatever the
-    speed (the attitude a free-floating arm leaves is a property of the path, not of its timing);
-    the path is cut into ``n`` equal segments, each turning the bus by the rotation vector of its
-    midpoint's w (composed in the bus frame). ``kernels.straight_path_attitude`` is the compiled
-    twin the env uses to pick an attitude-friendly goal configuration (``goal_choice="attitude"``).
+    speed (the attitude a free-floating arm leaves is a property of the path, not of its timing):
+    each segment q_k -> q_k+1 turns the bus by the rotation vector of w at its midpoint, the
+    segments composed in order in the bus frame. A closed joint loop can leave the bus turned.
     """
-    q0 = np.asarray(q0, float)
-    q1 = np.atleast_2d(np.asarray(q1, float))
-    dq = q1 - q0[None]
-    quat = np.tile([0.0, 0.0, 0.0, 1.0], (len(q1), 1))
-    one = np.ones(len(q1))
-    for k in range(n):
-        i_sys, h, _ = momentum_matrices(q0[None] + (k + 0.5) / n * dq, one)
-        w = -np.linalg.solve(i_sys, np.einsum("bij,bj->bi", h, dq)[..., None])[..., 0] / n
+    p = np.asarray(paths, float)
+    single = p.ndim == 2
+    p = p[None] if single else p
+    if p.ndim != 3 or p.shape[2] != 6 or p.shape[1] < 2:
+        raise ValueError(f"paths must be (B, T + 1, 6) or (T + 1, 6) joint angles with T >= 1, got shape {np.shape(paths)}")
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (len(p), 1))
+    one = np.ones(len(p))
+    for k in range(p.shape[1] - 1):
+        dq = p[:, k + 1] - p[:, k]
+        i_sys, h, _ = momentum_matrices(0.5 * (p[:, k] + p[:, k + 1]), one)
+        w = -np.linalg.solve(i_sys, np.einsum("bij,bj->bi", h, dq)[..., None])[..., 0]
         ang = np.linalg.norm(w, axis=1, keepdims=True)
         axis = np.divide(w, ang, out=np.zeros_like(w), where=ang > 0)
         quat = _quat_mul(quat, np.concatenate([axis * np.sin(ang / 2), np.cos(ang / 2)], 1))
-    return 2 * np.arccos(np.clip(np.abs(quat[:, 3]) / np.linalg.norm(quat, axis=1), 0.0, 1.0))
+    out = 2 * np.arccos(np.clip(np.abs(quat[:, 3]) / np.linalg.norm(quat, axis=1), 0.0, 1.0))
+    return out[0] if single else out
+
+
+def straight_path_attitude(q0: np.ndarray, q1: np.ndarray, n: int = 10) -> np.ndarray:
+    """The bus rotation angle (rad) a straight joint-space motion from ``q0`` (6,) to each row of
+    ``q1`` (C, 6) leaves behind (``path_attitude`` of the straight path cut into ``n`` equal
+    segments). ``kernels.straight_path_attitude`` is the compiled twin the env uses to pick an
+    attitude-friendly goal configuration (``goal_choice="attitude"``).
+    """
+    q0 = np.asarray(q0, float)
+    q1 = np.atleast_2d(np.asarray(q1, float))
+    s = np.linspace(0.0, 1.0, n + 1)[None, :, None]
+    return path_attitude(q0[None, None] + s * (q1 - q0[None])[:, None])
 
 
 GOAL_CHOICES = ("nearest", "attitude", "attitude:T")
