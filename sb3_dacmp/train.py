@@ -176,9 +176,9 @@ def parse_cost_constraints(items) -> dict:
     return out
 
 
-def parse_bc_coef(text: str):
-    """``--bc-coef``'s value as DualPPO's ``bc_coef``: a number (every guided agent) or
-    ``AGENT=NUMBER`` items joined by commas."""
+def parse_bc_coef(text: str, flag: str = "--bc-coef"):
+    """``--bc-coef``'s (or ``--demo-coef``'s) value as DualPPO's ``bc_coef``: a number (every
+    guided agent) or ``AGENT=NUMBER`` items joined by commas."""
     form = "a number >= 0, or AGENT=NUMBER[,AGENT=NUMBER], e.g. 0.5 or manipulator=0.5"
     try:
         if "=" not in text:
@@ -191,7 +191,7 @@ def parse_bc_coef(text: str):
             out[agent] = float(value)
         return out
     except ValueError:
-        raise ValueError(f"--bc-coef takes {form}, each agent once; got {text!r}") from None
+        raise ValueError(f"{flag} takes {form}, each agent once; got {text!r}") from None
 
 
 REWARD_FLAGS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team")  # reward_config keys with their own flag
@@ -234,10 +234,35 @@ def _sigma_policy_kwargs(log_std_init) -> dict:
     return {"log_std_init": log_std_init or 0.0}
 
 
+def _env_kwargs(args, reward_extra, pool_episodes):
+    """The training env's keywords (its reward and observation options, the target pool)."""
+    return dict(reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
+                               "k_arm_attitude": args.k_arm_attitude, "k_team": args.k_team, **reward_extra},
+                goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs,
+                goal_choice=args.goal_choice, target_pool=args.target_pool, target_pool_episodes=pool_episodes)
+
+
+def _collect_demos(args, expert_spec, venv, reward_extra, path: Path):
+    """``--demo-episodes``: the expert alone on a twin of the training env (its targets from the
+    pool where there is one), its successful episodes kept and written to ``path``."""
+    from .dual_ppo.demonstrations import collect_demonstrations, save_demonstrations
+    from .experts.base import make_expert
+
+    twin = SpaceManipulatorVecEnv(venv.num_envs, **_env_kwargs(args, reward_extra, None if args.target_pool is None else args.demo_episodes))
+    twin.seed(args.seed + 10_000)  # other draws than the training env's
+    t0 = time.time()
+    demos = collect_demonstrations(make_expert(expert_spec, venv.num_envs), twin, args.demo_episodes,
+                                   keep=lambda info: bool(info["episode_metrics"]["success"]))
+    save_demonstrations(path, demos)
+    n = {a: len(d["actions"]) for a, d in demos.items()}
+    print(f"demonstrations: {args.demo_episodes} expert episodes, kept steps {n} ({time.time() - t0:.0f} s) -> {path}", flush=True)
+    return demos
+
+
 # options that configure a new model (refused with --from-model, whose model keeps its own)
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic",
-                     "cost_constraint", "bc_coef")
+                     "cost_constraint", "bc_coef", "demo_episodes", "demo_coef", "demo_decay")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
 ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "reward", "goal_joints", "bus_obs", "coupling_obs", "goal_choice",
                "target_pool", "target_pool_episodes")
@@ -353,6 +378,14 @@ def main(argv=None, results_dir: Path = None) -> int:
     parser.add_argument("--bc-coef", default=None, metavar="X | AGENT=X,...",
                         help="DualPPO bc_coef (beyond the paper; TESG only): weight of the squared distance of the actor's "
                              "mean to the expert's action on the steps the expert executed, for every guided agent or those named")
+    parser.add_argument("--demo-episodes", type=int, default=None, metavar="N",
+                        help="before training, run the --expert alone for N episodes on the run's env (with --target-pool, on "
+                             "its targets) and keep the successful ones as demonstrations (runs/NAME/demonstrations.npz) for "
+                             "--demo-coef")
+    parser.add_argument("--demo-coef", default=None, metavar="X | AGENT=X,...",
+                        help="DualPPO demo_coef (beyond the paper; DAPG): weight of the squared distance of the actor's mean to "
+                             "the demonstrations' actions on every update, for every agent the expert acts for or those named")
+    parser.add_argument("--demo-decay", type=float, default=1.0, help="DualPPO demo_decay: the weight's factor per update (default 1)")
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args(argv)
     if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
@@ -387,6 +420,19 @@ def main(argv=None, results_dir: Path = None) -> int:
             parser.error(str(e))
         if args.guidance != "tesg" and bc_coef:
             parser.error(f"--bc-coef imitates the expert's executed actions, which only --guidance tesg stores; got --guidance {args.guidance}")
+    demo_coef = 0.0
+    if args.demo_coef is not None:
+        try:
+            demo_coef = parse_bc_coef(args.demo_coef, "--demo-coef")
+            _check_bc_coef(demo_coef, "--demo-coef")
+        except ValueError as e:
+            parser.error(str(e))
+    if (args.demo_episodes is None) != (args.demo_coef is None):
+        parser.error("--demo-episodes and --demo-coef go together: the set to imitate and its weight")
+    if args.demo_episodes is not None and args.demo_episodes < 1:
+        parser.error(f"--demo-episodes must be >= 1, got {args.demo_episodes}")
+    if not 0 < args.demo_decay <= 1:
+        parser.error(f"--demo-decay must lie in (0, 1], got {args.demo_decay}")
     if args.reset_sigma is not None:
         if args.from_model is None:
             parser.error("--reset-sigma applies to a fine-tuning run: give --from-model too")
@@ -416,10 +462,7 @@ def main(argv=None, results_dir: Path = None) -> int:
     if args.expert == "trajopt" and args.target_pool is None:
         print("--expert trajopt without --target-pool: every guided episode is solved at reset (~8 s per plan)", flush=True)
     try:
-        venv = SpaceManipulatorVecEnv(args.n_envs, reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
-                                                                  "k_arm_attitude": args.k_arm_attitude, "k_team": args.k_team, **reward_extra},
-                                      goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs,
-                                      goal_choice=args.goal_choice, target_pool=args.target_pool, target_pool_episodes=pool_episodes)
+        venv = SpaceManipulatorVecEnv(args.n_envs, **_env_kwargs(args, reward_extra, pool_episodes))
     except ValueError as e:
         parser.error(str(e))
     central = None
@@ -438,12 +481,16 @@ def main(argv=None, results_dir: Path = None) -> int:
     curve_path = results / f"{args.name}_curve.csv"
     rows = []
     resuming = args.resume and ckpt.exists()
+    demo_path = run_dir / "demonstrations.npz"
+    demo_kwargs = {"demonstrations": str(demo_path)} if resuming and demo_path.exists() else {}
     if resuming:
         try:  # exact continuation: the env's episodes in flight and the random streams too
-            model = DualPPO.load(ckpt, env=venv, device="cpu", resume=True)
+            model = DualPPO.load(ckpt, env=venv, device="cpu", resume=True, **demo_kwargs)
         except ValueError as e:  # a checkpoint written before resumable checkpoints existed
+            if "demonstrations" in str(e):
+                raise
             print(f"resuming with fresh episodes ({e})", flush=True)
-            model = DualPPO.load(ckpt, env=venv, device="cpu")
+            model = DualPPO.load(ckpt, env=venv, device="cpu", **demo_kwargs)
         if curve_path.exists():
             rows = list(csv.DictReader(curve_path.open()))
     elif args.from_model is not None:
@@ -469,6 +516,9 @@ def main(argv=None, results_dir: Path = None) -> int:
             expert = {**expert, "kwargs": {**expert["kwargs"], "goal_choice": args.goal_choice}}  # the RRT* priors plan to the env's goal
         elif expert is not None and args.goal_choice != "nearest":
             parser.error(f"--goal-choice {args.goal_choice} applies to the RRT* priors (rrt, rrt-closed); --expert {args.expert} picks no goal")
+        demonstrations = None
+        if args.demo_episodes is not None:
+            demonstrations = _collect_demos(args, priors[args.expert], venv, reward_extra, demo_path)
         model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance, k_g=args.k_g,
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
@@ -477,7 +527,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                         shield=True if args.shield else None,
                         sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling,
                         train_precision=args.train_precision, cost_constraints=cost_constraints,
-                        bc_coef=bc_coef)
+                        bc_coef=bc_coef, demonstrations=demonstrations, demo_coef=demo_coef, demo_decay=args.demo_decay)
     print(f"gradient steps in {'bf16' if model._train_dtype is not None else 'fp32'} (train_precision={model.train_precision!r})",
           flush=True)
     if not resuming:  # a new run (from scratch or fine-tuning) records its options
@@ -503,7 +553,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                              central_critic=list(getattr(model.policy, "central_agents", ())),
                              cost_constraints=getattr(model, "cost_constraints", None),
                              lagrange_multipliers=getattr(model, "lagrange_multipliers", None),
-                             bc_coef=getattr(model, "bc_coef", 0.0),
+                             bc_coef=getattr(model, "bc_coef", 0.0), demo_coef=getattr(model, "demo_coef", 0.0),
+                             demo_decay=getattr(model, "demo_decay", 1.0), demo_episodes=args.demo_episodes,
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_team=args.k_team, reward=reward_extra, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs,
                              goal_choice=args.goal_choice, target_pool=args.target_pool, target_pool_episodes=pool_episodes,

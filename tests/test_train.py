@@ -183,3 +183,26 @@ def test_reward_option_sets_reward_config_keys_and_a_resumed_run_keeps_them(tmp_
     with pytest.raises(SystemExit):
         train.main(["--name", "w", "--n-envs", "2", "--resume", "--iterations", "3", "--reward", "k_ori=1"])
     assert "--reward" in capsys.readouterr().err
+
+
+def test_demo_episodes_collect_the_experts_successes_and_a_resumed_run_trains_on_the_same_set(tmp_path, monkeypatch, capsys):
+    from sb3_dacmp.dual_ppo.demonstrations import digest, load_demonstrations
+
+    monkeypatch.chdir(tmp_path)
+    common = ["--name", "d", "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--expert", "gjm", "--k-g", "1",
+              "--her-updates", "0", "--eval-episodes", "0", "--eval-every", "0"]
+    with pytest.raises(SystemExit):
+        train.main(common + ["--iterations", "1", "--demo-episodes", "6"])
+    assert "go together" in capsys.readouterr().err
+    train.main(common + ["--iterations", "1", "--demo-episodes", "6", "--demo-coef", "manipulator=0.5", "--demo-decay", "0.9"])
+    run = tmp_path / "runs" / "d"
+    demos = load_demonstrations(run / "demonstrations.npz")
+    kept = len(demos["manipulator"]["actions"])
+    assert kept > 0 and kept % 50 == 0 and kept < 6 * 50  # whole successful episodes only (the GJM prior fails some)
+    saved = json.loads((run / train.RUN_CONFIG).read_text())
+    assert saved["demo_episodes"] == 6 and saved["demo_coef"] == "manipulator=0.5" and saved["demo_decay"] == 0.9
+    model = DualPPO.load(run / "model.zip", device="cpu")
+    assert model.demo_coef == {"manipulator": 0.5} and model._demo_digest == digest(demos)
+    train.main(["--name", "d", "--n-envs", "2", "--resume", "--iterations", "2", "--eval-episodes", "0", "--eval-every", "0"])
+    resumed = DualPPO.load(run / "model.zip", device="cpu")
+    assert resumed.n_updates_done == 2 and resumed._demo_digest == digest(demos)

@@ -173,8 +173,8 @@ def _one_sigma_schedule(name: str, schedule) -> Dict[str, Any]:
             "updates": check_int(f"{name}['updates']", schedule["updates"], minimum=1)}
 
 
-def _check_bc_coef(bc_coef) -> Union[float, Dict[str, float]]:
-    """``bc_coef`` as given, checked: a number >= 0 (every guided agent) or ``{agent: number >= 0}``."""
+def _check_bc_coef(bc_coef, label: str = "bc_coef") -> Union[float, Dict[str, float]]:
+    """``bc_coef`` (or ``demo_coef``) as given, checked: a number >= 0 or ``{agent: number >= 0}``."""
     def one(name, v):
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v) or v < 0:
             raise ValueError(f"{name} must be a finite number >= 0 (0 disables the imitation term), got {v!r}")
@@ -182,9 +182,9 @@ def _check_bc_coef(bc_coef) -> Union[float, Dict[str, float]]:
 
     if isinstance(bc_coef, Mapping):
         if not all(isinstance(a, str) for a in bc_coef):
-            raise ValueError(f"bc_coef's keys must be agent names, got {list(bc_coef)!r}")
-        return {a: one(f"bc_coef[{a!r}]", v) for a, v in bc_coef.items()}
-    return one("bc_coef", bc_coef)
+            raise ValueError(f"{label}'s keys must be agent names, got {list(bc_coef)!r}")
+        return {a: one(f"{label}[{a!r}]", v) for a, v in bc_coef.items()}
+    return one(label, bc_coef)
 
 
 def _check_sigma_schedule(schedule) -> Optional[Dict[str, Any]]:
@@ -252,7 +252,7 @@ def _check_cost_constraints(constraints, agents: Sequence[str]) -> Optional[Dict
 # so it goes on training as it was trained (never silently with today's default)
 BEFORE_THE_OPTION = {"her_minibatches": "extra", "grad_clip": "joint", "gradient_steps": None, "sigma_schedule": None,
                      "reward_scaling": False, "train_precision": "fp32", "shield": None, "cost_constraints": None,
-                     "cost_info_key": "costs"}
+                     "cost_info_key": "costs", "demo_coef": 0.0, "demo_decay": 1.0}
 
 
 def _zip_member(path, member: str) -> Optional[bytes]:
@@ -425,6 +425,20 @@ class DualPPO(OnPolicyAlgorithm):
         outright while guidance runs (relabelled episodes excluded: their goal is not the
         expert's). Logged as ``train/<agent>/bc_loss`` (mean squared distance on the expert's steps)
         and ``train/<agent>/bc_term``
+    :param demonstrations: a fixed demonstration set for the demonstration term, ``{agent:
+        {"observations": (N, obs_dim), "actions": (N, act_dim)}}`` or the path of its ``.npz``
+        (``sb3_dacmp.dual_ppo.demonstrations``: ``collect_demonstrations`` runs an expert alone
+        and keeps its episodes). Not written into the model's zip (its SHA-256 digest is, and a
+        loaded model refuses another set); pass it again to ``load`` to train on
+    :param demo_coef: 0 (default) or a weight > 0 — one number for every agent the set holds, or
+        ``{agent: weight}`` — of DAPG's demonstration term (Rajeswaran et al. 2018) beyond the
+        paper: each gradient step adds ``demo_coef * demo_decay**k * mean ||μ(s_d) - a_d||²`` over
+        as many demonstration pairs as the minibatch has samples, drawn at random (NumPy's global
+        generator, saved and resumed with the run), k the completed updates. Unlike ``bc_coef``
+        it acts on every update, whatever the guidance. Logged as ``train/<agent>/demo_loss`` and
+        ``train/<agent>/demo_weight``
+    :param demo_decay: the demonstration weight's factor per update, in (0, 1] (1: constant;
+        DAPG: 0.95–0.99)
     :param stats_window_size: episodes over which the rollout/ statistics are averaged (SB3)
     :param tensorboard_log: TensorBoard log folder, or None (SB3)
     :param policy_kwargs: keywords of :class:`sb3_dacmp.DualAgentPolicy` (``agent_kwargs``: per
@@ -472,6 +486,9 @@ class DualPPO(OnPolicyAlgorithm):
         cost_constraints: Optional[Dict[str, Dict[str, Any]]] = None,
         cost_info_key: str = "costs",
         bc_coef: Union[float, Dict[str, float]] = 0.0,
+        demonstrations: Any = None,
+        demo_coef: Union[float, Dict[str, float]] = 0.0,
+        demo_decay: float = 1.0,
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -572,6 +589,12 @@ class DualPPO(OnPolicyAlgorithm):
             raise ValueError(f"cost_info_key must be a non-empty string (an info entry), got {cost_info_key!r}")
         self.cost_info_key = cost_info_key
         self.bc_coef = _check_bc_coef(bc_coef)  # resolved per agent in _setup_model
+        self.demo_coef = _check_bc_coef(demo_coef, "demo_coef")  # resolved per agent in _setup_model
+        if isinstance(demo_decay, bool) or not isinstance(demo_decay, (int, float, np.integer, np.floating)) or not 0 < demo_decay <= 1:
+            raise ValueError(f"demo_decay must be a number in (0, 1] (the demonstration weight's factor per update), got {demo_decay!r}")
+        self.demo_decay = float(demo_decay)
+        self.demonstrations = demonstrations  # checked against the env's spaces in _setup_model
+        self._demo_digest: Optional[str] = None
         self.cost_constraints = cost_constraints  # checked against the env's agents in _setup_model
         self.lagrange_multipliers: Optional[Dict[str, float]] = None  # set in _setup_model; load() brings the saved ones
         self.n_updates_done = 0  # k of Eq. (24): completed updates
@@ -664,6 +687,7 @@ class DualPPO(OnPolicyAlgorithm):
         self.relabeller = self._make_relabeller()
         self._her_data: Optional[Dict[str, th.Tensor]] = None
         self._bc = self._resolve_bc_coef()
+        self._demos = self._resolve_demonstrations()
         self._expert_steps: Optional[np.ndarray] = None  # (n_steps, n_envs): the rollout's expert-executed steps
         if self.reward_scaling and getattr(self, "reward_rms", None) is None:  # load() brings the saved ones
             self.reward_rms = {a: RunningMeanStd(shape=()) for a in self.agents}
@@ -687,6 +711,46 @@ class DualPPO(OnPolicyAlgorithm):
         if unguided:
             raise ValueError(f"bc_coef names {unguided}, for which the expert does not act (guided agents: {list(guided)})")
         return chosen
+
+    def _wants_demos(self) -> bool:
+        coef = getattr(self, "demo_coef", 0.0)
+        return any(v > 0 for v in coef.values()) if isinstance(coef, dict) else coef > 0
+
+    def _resolve_demonstrations(self) -> Optional[Dict[str, Tuple[th.Tensor, th.Tensor, float]]]:
+        """``{agent: (observations, actions, demo_coef)}`` as tensors for the agents with a
+        demonstration weight, or None where the model has none; checks the set against the env's
+        spaces and, for a loaded model, against the digest of the set it was trained with."""
+        from .demonstrations import check_demonstrations, digest, load_demonstrations
+
+        coef = getattr(self, "demo_coef", 0.0)  # a model saved before the option loads without it
+        demos = getattr(self, "demonstrations", None)
+        if isinstance(demos, (str, os.PathLike)):
+            demos = load_demonstrations(demos)
+        if isinstance(coef, dict):
+            unknown = [a for a in coef if a not in self.agents]
+            if unknown:
+                raise ValueError(f"demo_coef names agents {unknown}; this env's agents are {list(self.agents)}")
+            chosen = {a: v for a, v in coef.items() if v > 0}
+        else:
+            chosen = {a: coef for a in (demos or {})} if coef > 0 else {}
+        if demos is None:
+            if self._wants_demos() and getattr(self, "_demo_digest", None) is None:
+                raise ValueError("demo_coef > 0 needs demonstrations: DualPPO(..., demonstrations={agent: {'observations', "
+                                 "'actions'}} or a .npz path; sb3_dacmp.dual_ppo.demonstrations.collect_demonstrations makes one)")
+            return None  # a loaded model predicts without them; learn() asks for them (_demos_or_fail)
+        demos = check_demonstrations(demos, self.observation_space.spaces, self.action_space.spaces)
+        missing = [a for a in chosen if a not in demos]
+        if missing:
+            raise ValueError(f"demo_coef weighs {missing}, for which the demonstrations hold nothing (they hold {sorted(demos)})")
+        saved = getattr(self, "_demo_digest", None)
+        got = digest(demos)
+        if saved is not None and saved != got:
+            raise ValueError("these demonstrations are not the set this model was trained with (their digest differs); "
+                             "pass the run's own set, e.g. runs/NAME/demonstrations.npz")
+        self._demo_digest = got
+        self.demonstrations = None  # not pickled into the model's zip: its digest is
+        return {a: (th.as_tensor(demos[a]["observations"], device=self.device), th.as_tensor(demos[a]["actions"], device=self.device),
+                    chosen[a]) for a in chosen}
 
     def _set_precision(self) -> None:
         """Resolve ``train_precision`` for this model's device, and say which was chosen."""
@@ -877,7 +941,8 @@ class DualPPO(OnPolicyAlgorithm):
         # (None stays None, a custom relabeller is pickled), _resume_state (``save``).
         return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "_expert_stale", "timings", "_reward_checked",
                                                       "relabeller", "_her_data", "_lenient_expert", "rollout_stats",
-                                                      "_train_dtype", "_legacy_options", "_sigma_plan", "_bc", "_expert_steps"]
+                                                      "_train_dtype", "_legacy_options", "_sigma_plan", "_bc", "_expert_steps",
+                                                      "demonstrations", "_demos"]
 
     def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
         return ["policy"] + [f"policy.policies.{a}.optimizer" for a in self.policy.agents], []
@@ -1177,6 +1242,7 @@ class DualPPO(OnPolicyAlgorithm):
         pg_losses, value_losses, entropy_losses, clip_fractions, kls = [], [], [], [], []
         grad_norms = {g.get("name", str(k)): [] for k, g in enumerate(opt.param_groups)}  # before clipping
         self.timings.pop(f"bc_loss_{agent}", None)
+        self.timings.pop(f"demo_loss_{agent}", None)
         coef = self._bc.get(agent, 0.0) if self._expert_steps is not None else 0.0
         if coef:  # the imitation term needs the order of the shuffle SB3's get() draws next
             rng_state = np.random.get_state()
@@ -1198,6 +1264,9 @@ class DualPPO(OnPolicyAlgorithm):
             if extra is not None:
                 demo = th.cat([demo, th.zeros(len(extra["actions"]), dtype=th.bool, device=self.device)])
         bc_losses, bc_terms = [], []
+        demo_set = self._demos.get(agent) if getattr(self, "_demos", None) else None
+        demo_weight = demo_set[2] * self.demo_decay ** self.n_updates_done if demo_set is not None else 0.0
+        demo_losses: List[float] = []
         n = len(data_all["actions"])
         batch = self.batch_size
         if extra is not None and self.her_minibatches == "fixed":
@@ -1242,6 +1311,13 @@ class DualPPO(OnPolicyAlgorithm):
                         loss = loss + coef * bc_term
                         bc_losses.append(sq.mean().item())
                         bc_terms.append(bc_term.item())
+                if demo_set is not None:  # DAPG's term: the actor's mean against a minibatch of demonstrations
+                    pick = th.as_tensor(np.random.randint(0, len(demo_set[0]), size=len(idx)), device=self.device)
+                    with self._autocast():
+                        mean = self.policy.policies[agent].get_distribution(demo_set[0][pick]).distribution.mean
+                    demo_loss = ((mean.float() - demo_set[1][pick]) ** 2).sum(dim=-1).mean()
+                    loss = loss + demo_weight * demo_loss
+                    demo_losses.append(demo_loss.item())
                 opt.zero_grad()
                 loss.backward()
                 for k, g in enumerate(opt.param_groups):
@@ -1268,6 +1344,11 @@ class DualPPO(OnPolicyAlgorithm):
         self.logger.record(f"{p}/approx_kl", float(np.mean(kls)))
         self.logger.record(f"{p}/clip_frac", float(np.mean(clip_fractions)))
         self.logger.record(f"{p}/explained_var", float(ev))
+        if demo_losses:  # the mean squared distance to the demonstrations, and the weight of this update
+            self.timings[f"demo_loss_{agent}"] = float(np.mean(demo_losses))
+            self.logger.record(f"{p}/demo_loss", self.timings[f"demo_loss_{agent}"])
+            self.timings[f"demo_weight_{agent}"] = demo_weight
+            self.logger.record(f"{p}/demo_weight", demo_weight)
         if bc_losses:  # the mean squared distance on the expert's steps, and the term the loss carried
             self.timings[f"bc_loss_{agent}"] = float(np.mean(bc_losses))
             self.logger.record(f"{p}/bc_loss", self.timings[f"bc_loss_{agent}"])
@@ -1357,6 +1438,9 @@ class DualPPO(OnPolicyAlgorithm):
         paper's M T = 2.4e5 episodes x 50 steps)."""
         if total_timesteps is None:
             total_timesteps = PAPER_UPDATES * self.n_steps * self.n_envs
+        if self._wants_demos() and getattr(self, "_demos", None) is None:
+            raise ValueError("this model trains with a demonstration term (demo_coef > 0) and was loaded without its "
+                             "demonstrations: DualPPO.load(path, env=..., demonstrations=SET or its .npz path)")
         legacy = self.__dict__.pop("_legacy_options", None)
         if legacy:
             changed = legacy["options"]
