@@ -693,17 +693,21 @@ class DualPPO(OnPolicyAlgorithm):
             self.reward_rms = {a: RunningMeanStd(shape=()) for a in self.agents}
         self._set_precision()
 
+    def _weights_by_agent(self, name: str, weight, default_agents: Sequence[str]) -> Dict[str, float]:
+        """A weight given as one number (for ``default_agents``) or ``{agent: number}``, as
+        ``{agent: weight > 0}``; agents the env lacks are refused."""
+        if isinstance(weight, dict):
+            unknown = [a for a in weight if a not in self.agents]
+            if unknown:
+                raise ValueError(f"{name} names agents {unknown}; this env's agents are {list(self.agents)}")
+            return {a: v for a, v in weight.items() if v > 0}
+        return {a: weight for a in default_agents} if weight > 0 else {}
+
     def _resolve_bc_coef(self) -> Dict[str, float]:
         """``{agent: coefficient > 0}`` of the imitation term, checked against the agents and the guidance."""
         bc = getattr(self, "bc_coef", 0.0)  # a model saved before the option loads without it
         guided = tuple(self.guidance.agents or (self.expert.agents if self.expert is not None else self.agents))
-        if isinstance(bc, dict):
-            unknown = [a for a in bc if a not in self.agents]
-            if unknown:
-                raise ValueError(f"bc_coef names agents {unknown}; this env's agents are {list(self.agents)}")
-            chosen = {a: v for a, v in bc.items() if v > 0}
-        else:
-            chosen = {a: bc for a in guided} if bc > 0 else {}
+        chosen = self._weights_by_agent("bc_coef", bc, guided)
         if chosen and self.guidance_mode != "tesg":
             raise ValueError(f"bc_coef imitates the actions the expert executed, which only TESG switching stores (guidance='tesg'); "
                              f"guidance is {self.guidance_mode!r}: set bc_coef=0")
@@ -726,13 +730,7 @@ class DualPPO(OnPolicyAlgorithm):
         demos = getattr(self, "demonstrations", None)
         if isinstance(demos, (str, os.PathLike)):
             demos = load_demonstrations(demos)
-        if isinstance(coef, dict):
-            unknown = [a for a in coef if a not in self.agents]
-            if unknown:
-                raise ValueError(f"demo_coef names agents {unknown}; this env's agents are {list(self.agents)}")
-            chosen = {a: v for a, v in coef.items() if v > 0}
-        else:
-            chosen = {a: coef for a in (demos or {})} if coef > 0 else {}
+        chosen = self._weights_by_agent("demo_coef", coef, tuple(demos or {}))
         if demos is None:
             if self._wants_demos() and getattr(self, "_demo_digest", None) is None:
                 raise ValueError("demo_coef > 0 needs demonstrations: DualPPO(..., demonstrations={agent: {'observations', "
