@@ -27,6 +27,7 @@ import json
 import math
 import time
 from pathlib import Path
+from typing import Any, Dict
 
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -243,26 +244,40 @@ def _env_kwargs(args, reward_extra, pool_episodes):
 
 
 def _collect_demos(args, expert_spec, venv, reward_extra, path: Path):
-    """``--demo-episodes``: the expert alone on a twin of the training env (its targets from the
-    pool where there is one), its successful episodes kept and written to ``path``."""
+    """``--demo-episodes``: the demonstrating expert alone on a twin of the training env (the same
+    reward and observation options; its targets from ``--demo-pool`` where there is one), its
+    successful episodes kept and written to ``path``."""
     from .dual_ppo.demonstrations import collect_demonstrations, save_demonstrations
     from .experts.base import make_expert
 
-    twin = SpaceManipulatorVecEnv(venv.num_envs, **_env_kwargs(args, reward_extra, None if args.target_pool is None else args.demo_episodes))
+    pool = args.demo_pool
+    kwargs = _env_kwargs(args, reward_extra, None if pool is None else args.demo_episodes) | {"target_pool": pool}
+    twin = SpaceManipulatorVecEnv(venv.num_envs, **kwargs)
     twin.seed(args.seed + 10_000)  # other draws than the training env's
     t0 = time.time()
     demos = collect_demonstrations(make_expert(expert_spec, venv.num_envs), twin, args.demo_episodes,
                                    keep=lambda info: bool(info["episode_metrics"]["success"]))
     save_demonstrations(path, demos)
-    n = {a: len(d["actions"]) for a, d in demos.items()}
-    print(f"demonstrations: {args.demo_episodes} expert episodes, kept steps {n} ({time.time() - t0:.0f} s) -> {path}", flush=True)
+    n = {a: len(x) for a, x in demos["actions"].items()}
+    print(f"demonstrations: {args.demo_episodes} episodes of --demo-expert {args.demo_expert}"
+          f"{'' if pool is None else ' on ' + str(pool)}, kept steps {n} ({time.time() - t0:.0f} s) -> {path}", flush=True)
     return demos
+
+
+def _priors(pool) -> Dict[str, Dict[str, Any]]:
+    """The experts ``--expert`` and ``--demo-expert`` name, as ``make_expert`` specs (the
+    trajectory optimiser reads its plans from ``pool`` where there is one)."""
+    return {"rrt": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}},
+            "gjm": {"class": "sb3_dacmp.experts.gjm_prior"},
+            "rrt-closed": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry", "replan_frame": "bus"}},
+            "trajopt": {"class": "sb3_dacmp.experts.trajopt_prior",  # tracks its joint path, as the RRT* prior does
+                        "kwargs": {"track_joints": True} | ({} if pool is None else {"plan_pool": pool})}}
 
 
 # options that configure a new model (refused with --from-model, whose model keeps its own)
 FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic",
-                     "cost_constraint", "bc_coef", "demo_episodes", "demo_coef", "demo_decay")
+                     "cost_constraint", "bc_coef", "demo_episodes", "demo_expert", "demo_pool", "demo_coef", "demo_decay")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
 ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "reward", "goal_joints", "bus_obs", "coupling_obs", "goal_choice",
                "target_pool", "target_pool_episodes")
@@ -379,9 +394,15 @@ def main(argv=None, results_dir: Path = None) -> int:
                         help="DualPPO bc_coef (beyond the paper; TESG only): weight of the squared distance of the actor's "
                              "mean to the expert's action on the steps the expert executed, for every guided agent or those named")
     parser.add_argument("--demo-episodes", type=int, default=None, metavar="N",
-                        help="before training, run the --expert alone for N episodes on the run's env (with --target-pool, on "
-                             "its targets) and keep the successful ones as demonstrations (runs/NAME/demonstrations.npz) for "
+                        help="before training, run the --demo-expert alone for N episodes on a twin of the run's env (with "
+                             "--demo-pool, on its targets) and keep the successful ones as demonstrations (runs/NAME/demonstrations.npz) for "
                              "--demo-coef")
+    parser.add_argument("--demo-expert", choices=("rrt", "gjm", "rrt-closed", "trajopt"), default=None,
+                        help="the expert --demo-episodes runs (default: --expert), e.g. the trajectory optimiser's plans as "
+                             "demonstrations while RRT*+PID is TESG's prior")
+    parser.add_argument("--demo-pool", default=None, metavar="POOL.npz",
+                        help="the targets (and, for --demo-expert trajopt, the plans) of the --demo-episodes, from a plan pool "
+                             "(default: --target-pool; without either, the env's own targets)")
     parser.add_argument("--demo-coef", default=None, metavar="X | AGENT=X,...",
                         help="DualPPO demo_coef (beyond the paper; DAPG): weight of the squared distance of the actor's mean to "
                              "the demonstrations' actions on every update, for every agent the expert acts for or those named")
@@ -429,6 +450,11 @@ def main(argv=None, results_dir: Path = None) -> int:
             parser.error(str(e))
     if (args.demo_episodes is None) != (args.demo_coef is None):
         parser.error("--demo-episodes and --demo-coef go together: the set to imitate and its weight")
+    if args.demo_episodes is None and (args.demo_expert is not None or args.demo_pool is not None):
+        parser.error("--demo-expert and --demo-pool choose how --demo-episodes are collected: give --demo-episodes and --demo-coef too")
+    if args.demo_episodes is not None:  # resolved here so that run_config records what collected the set
+        args.demo_expert = args.demo_expert or args.expert
+        args.demo_pool = args.demo_pool if args.demo_pool is not None else args.target_pool
     if args.demo_episodes is not None and args.demo_episodes < 1:
         parser.error(f"--demo-episodes must be >= 1, got {args.demo_episodes}")
     if not 0 < args.demo_decay <= 1:
@@ -503,12 +529,7 @@ def main(argv=None, results_dir: Path = None) -> int:
         if curve_path.exists():
             rows = list(csv.DictReader(curve_path.open()))
     else:
-        priors = {"rrt": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}},
-                  "gjm": {"class": "sb3_dacmp.experts.gjm_prior"},
-                  "rrt-closed": {"class": "sb3_dacmp.experts.paper_prior",
-                                 "kwargs": {"checker": "geometry", "replan_frame": "bus"}},
-                  "trajopt": {"class": "sb3_dacmp.experts.trajopt_prior",  # tracks its joint path, as the RRT* prior does
-                              "kwargs": {"track_joints": True} | ({} if args.target_pool is None else {"plan_pool": args.target_pool})}}
+        priors = _priors(args.target_pool)
         if args.guidance == "none" and args.expert != "rrt":
             parser.error("--expert needs guidance (tesg or linear); --guidance none executes no prior")
         expert = priors[args.expert] if args.guidance != "none" else None
@@ -518,7 +539,10 @@ def main(argv=None, results_dir: Path = None) -> int:
             parser.error(f"--goal-choice {args.goal_choice} applies to the RRT* priors (rrt, rrt-closed); --expert {args.expert} picks no goal")
         demonstrations = None
         if args.demo_episodes is not None:
-            demonstrations = _collect_demos(args, priors[args.expert], venv, reward_extra, demo_path)
+            demo_expert = _priors(args.demo_pool)[args.demo_expert]
+            if args.goal_choice != "nearest" and "checker" in demo_expert.get("kwargs", {}):
+                demo_expert = {**demo_expert, "kwargs": {**demo_expert["kwargs"], "goal_choice": args.goal_choice}}
+            demonstrations = _collect_demos(args, demo_expert, venv, reward_extra, demo_path)
         model = DualPPO("DualAgentPolicy", venv, n_steps=n_steps, batch_size=args.batch_size, n_epochs=9, guidance=args.guidance, k_g=args.k_g,
                         expert=expert, her_updates=args.her_updates, seed=args.seed, tensorboard_log=str(run_dir / "tb"),
                         her_minibatches=args.her_minibatches, grad_clip=args.grad_clip,
@@ -555,6 +579,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                              lagrange_multipliers=getattr(model, "lagrange_multipliers", None),
                              bc_coef=getattr(model, "bc_coef", 0.0), demo_coef=getattr(model, "demo_coef", 0.0),
                              demo_decay=getattr(model, "demo_decay", 1.0), demo_episodes=args.demo_episodes,
+                             demo_expert=args.demo_expert, demo_pool=args.demo_pool,
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_team=args.k_team, reward=reward_extra, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs,
                              goal_choice=args.goal_choice, target_pool=args.target_pool, target_pool_episodes=pool_episodes,

@@ -197,12 +197,34 @@ def test_demo_episodes_collect_the_experts_successes_and_a_resumed_run_trains_on
     train.main(common + ["--iterations", "1", "--demo-episodes", "6", "--demo-coef", "manipulator=0.5", "--demo-decay", "0.9"])
     run = tmp_path / "runs" / "d"
     demos = load_demonstrations(run / "demonstrations.npz")
-    kept = len(demos["manipulator"]["actions"])
+    kept = len(demos["actions"]["manipulator"])
     assert kept > 0 and kept % 50 == 0 and kept < 6 * 50  # whole successful episodes only (the GJM prior fails some)
+    assert len(demos["observations"]["base"]) == kept  # every agent's observation on the same rows
     saved = json.loads((run / train.RUN_CONFIG).read_text())
     assert saved["demo_episodes"] == 6 and saved["demo_coef"] == "manipulator=0.5" and saved["demo_decay"] == 0.9
+    assert saved["demo_expert"] == "gjm" and saved["demo_pool"] is None  # defaults: the run's --expert and --target-pool
     model = DualPPO.load(run / "model.zip", device="cpu")
     assert model.demo_coef == {"manipulator": 0.5} and model._demo_digest == digest(demos)
     train.main(["--name", "d", "--n-envs", "2", "--resume", "--iterations", "2", "--eval-episodes", "0", "--eval-every", "0"])
     resumed = DualPPO.load(run / "model.zip", device="cpu")
     assert resumed.n_updates_done == 2 and resumed._demo_digest == digest(demos)
+
+
+def test_demo_expert_collects_with_another_expert_than_tesgs_prior(tmp_path, monkeypatch, capsys):
+    from sb3_dacmp.experts import base
+
+    monkeypatch.chdir(tmp_path)
+    made = []
+    real = base.make_expert
+    monkeypatch.setattr(base, "make_expert", lambda spec, n_envs=1: made.append(spec["class"] if isinstance(spec, dict) else spec) or real(spec, n_envs))
+    common = ["--name", "e", "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--k-g", "1", "--her-updates", "0",
+              "--eval-episodes", "0", "--eval-every", "0", "--iterations", "1"]
+    with pytest.raises(SystemExit):
+        train.main(common + ["--demo-expert", "gjm"])
+    assert "give --demo-episodes" in capsys.readouterr().err
+    train.main(common + ["--demo-episodes", "6", "--demo-coef", "0.5", "--demo-expert", "gjm"])
+    assert made[0] == "sb3_dacmp.experts.gjm_prior"  # the set's expert, built before the model
+    saved = json.loads((tmp_path / "runs" / "e" / train.RUN_CONFIG).read_text())
+    assert saved["expert"] == "rrt" and saved["demo_expert"] == "gjm"
+    model = DualPPO.load(tmp_path / "runs" / "e" / "model.zip", device="cpu")
+    assert model.expert_config["class"] == "sb3_dacmp.experts.paper_prior"  # TESG's prior stays RRT*+PID

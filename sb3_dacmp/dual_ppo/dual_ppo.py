@@ -425,12 +425,14 @@ class DualPPO(OnPolicyAlgorithm):
         outright while guidance runs (relabelled episodes excluded: their goal is not the
         expert's). Logged as ``train/<agent>/bc_loss`` (mean squared distance on the expert's steps)
         and ``train/<agent>/bc_term``
-    :param demonstrations: a fixed demonstration set for the demonstration term, ``{agent:
-        {"observations": (N, obs_dim), "actions": (N, act_dim)}}`` or the path of its ``.npz``
+    :param demonstrations: a fixed demonstration set for the demonstration term, one row per
+        step: ``{"observations": {agent: (N, obs_dim)} for every agent, "actions": {agent: (N,
+        act_dim)} for the demonstrated agents}``, or the path of its ``.npz``
         (``sb3_dacmp.dual_ppo.demonstrations``: ``collect_demonstrations`` runs an expert alone
-        and keeps its episodes). Not written into the model's zip (its SHA-256 digest is, and a
+        and keeps its episodes); the observations are normalised as the policy's own when the
+        term is computed. Not written into the model's zip (its SHA-256 digest is, and a
         loaded model refuses another set); pass it again to ``load`` to train on
-    :param demo_coef: 0 (default) or a weight > 0 — one number for every agent the set holds, or
+    :param demo_coef: 0 (default) or a weight > 0 — one number for every agent the set holds actions of, or
         ``{agent: weight}`` — of DAPG's demonstration term (Rajeswaran et al. 2018) beyond the
         paper: each gradient step adds ``demo_coef * demo_decay**k * mean ||μ(s_d) - a_d||²`` over
         as many demonstration pairs as the minibatch has samples, drawn at random (NumPy's global
@@ -720,26 +722,28 @@ class DualPPO(OnPolicyAlgorithm):
         coef = getattr(self, "demo_coef", 0.0)
         return any(v > 0 for v in coef.values()) if isinstance(coef, dict) else coef > 0
 
-    def _resolve_demonstrations(self) -> Optional[Dict[str, Tuple[th.Tensor, th.Tensor, float]]]:
-        """``{agent: (observations, actions, demo_coef)}`` as tensors for the agents with a
-        demonstration weight, or None where the model has none; checks the set against the env's
-        spaces and, for a loaded model, against the digest of the set it was trained with."""
+    def _resolve_demonstrations(self) -> Optional[Dict[str, Any]]:
+        """``{"observations": {agent: tensor} for every agent, "actions": {agent: (tensor, demo_coef)}}``
+        for the agents with a demonstration weight, or None where the model has none; checks the
+        set against the env's spaces and, for a loaded model, against the digest of the set it was
+        trained with."""
         from .demonstrations import check_demonstrations, digest, load_demonstrations
 
         coef = getattr(self, "demo_coef", 0.0)  # a model saved before the option loads without it
         demos = getattr(self, "demonstrations", None)
         if isinstance(demos, (str, os.PathLike)):
             demos = load_demonstrations(demos)
-        chosen = self._weights_by_agent("demo_coef", coef, tuple(demos or {}))
         if demos is None:
+            self._weights_by_agent("demo_coef", coef, ())  # names only this env's agents
             if self._wants_demos() and getattr(self, "_demo_digest", None) is None:
                 raise ValueError("demo_coef > 0 needs demonstrations: DualPPO(..., demonstrations={agent: {'observations', "
                                  "'actions'}} or a .npz path; sb3_dacmp.dual_ppo.demonstrations.collect_demonstrations makes one)")
             return None  # a loaded model predicts without them; learn() asks for them (_demos_or_fail)
         demos = check_demonstrations(demos, self.observation_space.spaces, self.action_space.spaces)
-        missing = [a for a in chosen if a not in demos]
+        chosen = self._weights_by_agent("demo_coef", coef, tuple(demos["actions"]))
+        missing = [a for a in chosen if a not in demos["actions"]]
         if missing:
-            raise ValueError(f"demo_coef weighs {missing}, for which the demonstrations hold nothing (they hold {sorted(demos)})")
+            raise ValueError(f"demo_coef weighs {missing}, for which the demonstrations hold no actions (they hold {sorted(demos['actions'])})")
         saved = getattr(self, "_demo_digest", None)
         got = digest(demos)
         if saved is not None and saved != got:
@@ -747,8 +751,8 @@ class DualPPO(OnPolicyAlgorithm):
                              "pass the run's own set, e.g. runs/NAME/demonstrations.npz")
         self._demo_digest = got
         self.demonstrations = None  # not pickled into the model's zip: its digest is
-        return {a: (th.as_tensor(demos[a]["observations"], device=self.device), th.as_tensor(demos[a]["actions"], device=self.device),
-                    chosen[a]) for a in chosen}
+        return {"observations": {a: th.as_tensor(x, device=self.device) for a, x in demos["observations"].items()},
+                "actions": {a: (th.as_tensor(demos["actions"][a], device=self.device), chosen[a]) for a in chosen}}
 
     def _set_precision(self) -> None:
         """Resolve ``train_precision`` for this model's device, and say which was chosen."""
@@ -1262,8 +1266,9 @@ class DualPPO(OnPolicyAlgorithm):
             if extra is not None:
                 demo = th.cat([demo, th.zeros(len(extra["actions"]), dtype=th.bool, device=self.device)])
         bc_losses, bc_terms = [], []
-        demo_set = self._demos.get(agent) if getattr(self, "_demos", None) else None
-        demo_weight = demo_set[2] * self.demo_decay ** self.n_updates_done if demo_set is not None else 0.0
+        demos = getattr(self, "_demos", None)
+        demo_set = demos["actions"].get(agent) if demos else None  # (actions, demo_coef) where this agent imitates
+        demo_weight = demo_set[1] * self.demo_decay ** self.n_updates_done if demo_set is not None else 0.0
         demo_losses: List[float] = []
         n = len(data_all["actions"])
         batch = self.batch_size
@@ -1311,9 +1316,12 @@ class DualPPO(OnPolicyAlgorithm):
                         bc_terms.append(bc_term.item())
                 if demo_set is not None:  # DAPG's term: the actor's mean against a minibatch of demonstrations
                     pick = th.as_tensor(np.random.randint(0, len(demo_set[0]), size=len(idx)), device=self.device)
+                    # the network's input as in a rollout: normalised with the current statistics, and
+                    # the joint observation where this agent has a central critic
+                    demo_in = self.policy.agent_obs({a: x[pick] for a, x in demos["observations"].items()})[agent]
                     with self._autocast():
-                        mean = self.policy.policies[agent].get_distribution(demo_set[0][pick]).distribution.mean
-                    demo_loss = ((mean.float() - demo_set[1][pick]) ** 2).sum(dim=-1).mean()
+                        mean = self.policy.policies[agent].get_distribution(demo_in).distribution.mean
+                    demo_loss = ((mean.float() - demo_set[0][pick]) ** 2).sum(dim=-1).mean()
                     loss = loss + demo_weight * demo_loss
                     demo_losses.append(demo_loss.item())
                 opt.zero_grad()
