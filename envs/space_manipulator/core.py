@@ -468,7 +468,7 @@ class SpaceManipulatorCore:
 
         cfg, prev = self.reward_config, self.prev
         terms_m = task.manipulator_reward_terms(state["e_pos"], state["e_ori"], prev["e_ori"], qdot, prev_qdot_cmd, cfg, collision,
-                                                self.joint_stop_cut, state["e_att"])
+                                                self.joint_stop_cut, state["e_att"], state.get("e_fc"), prev.get("e_fc"))
         terms_b = task.base_reward_terms(state["e_att"], prev["e_att"], state["euler"], prev["euler"], cfg, state["e_pos"], state["e_ori"])
         r_m, r_b = sum(terms_m.values()), sum(terms_b.values())
         ok = task.within_thresholds(state["e_pos"], state["e_ori"], state["e_att"], cfg)
@@ -531,6 +531,8 @@ class SpaceManipulatorCore:
         s["target_rot"] = self.sc.target_rotation(self.t, self.target_rot0)
         s["e_pos"], s["e_ori"] = task.pose_errors(s["ee_pos"], s["ee_rot"], s["target_pos"], s["target_rot"])
         s["e_att"], s["euler"] = task.attitude_error(s["bus_rot"])
+        if self.reward_config.k_forecast:  # the arm's forecast shaping (RewardConfig.k_forecast)
+            s["e_fc"] = task.attitude_forecast(s["bus_rot"], s["q"], self.goal)
         return s
 
     def _observe(self, s: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:

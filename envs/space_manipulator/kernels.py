@@ -170,38 +170,58 @@ def momentum_matrices(q, scale, i_sys, h, com, ee_pos, ee_rot):
 
 
 @njit(**_JIT)
+def _straight_path_quat(q0, q1, n, i_sys, h, com, ee_pos, ee_rot, q, dq, b, w):
+    """The bus rotation (quaternion x, y, z, w; bus frame) of the straight joint path q0 -> q1 cut
+    into ``n`` segments, zero momentum, nominal mass (``momentum.path_rotation``); the arrays
+    after ``n`` are scratch space."""
+    for j in range(6):
+        dq[j] = q1[j] - q0[j]
+    x, y, z, qw = 0.0, 0.0, 0.0, 1.0
+    for k in range(n):
+        s = (k + 0.5) / n
+        for j in range(6):
+            q[j] = q0[j] + s * dq[j]
+        momentum_matrices(q, 1.0, i_sys, h, com, ee_pos, ee_rot)
+        for a in range(3):
+            acc = 0.0
+            for j in range(6):
+                acc += h[a, j] * dq[j]
+            b[a] = -acc / n
+        solve3(i_sys, b, w)
+        ang = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        if ang > 0.0:
+            sh = np.sin(ang / 2) / ang
+            bx, by, bz, bw = w[0] * sh, w[1] * sh, w[2] * sh, np.cos(ang / 2)
+        else:
+            bx, by, bz, bw = 0.0, 0.0, 0.0, 1.0
+        # (x, y, z, qw) <- (x, y, z, qw) * (bx, by, bz, bw), the Hamilton product of momentum._quat_mul
+        x, y, z, qw = (qw * bx + x * bw + y * bz - z * by, qw * by - x * bz + y * bw + z * bx,
+                       qw * bz + x * by - y * bx + z * bw, qw * bw - x * bx - y * by - z * bz)
+    norm = np.sqrt(x * x + y * y + z * z + qw * qw)
+    return x / norm, y / norm, z / norm, qw / norm
+
+
+@njit(**_JIT)
 def straight_path_attitude(q0, q1, n, out):
     """``momentum.straight_path_attitude`` for the rows of ``q1`` (C, 6), written into ``out`` (C,)."""
-    i_sys = np.empty((3, 3))
-    h = np.empty((3, 6))
+    i_sys, h = np.empty((3, 3)), np.empty((3, 6))
     com, ee_pos, ee_rot = np.empty(3), np.empty(3), np.empty((3, 3))
     q, dq, b, w = np.empty(6), np.empty(6), np.empty(3), np.empty(3)
     for c in range(q1.shape[0]):
-        for j in range(6):
-            dq[j] = q1[c, j] - q0[j]
-        x, y, z, qw = 0.0, 0.0, 0.0, 1.0
-        for k in range(n):
-            s = (k + 0.5) / n
-            for j in range(6):
-                q[j] = q0[j] + s * dq[j]
-            momentum_matrices(q, 1.0, i_sys, h, com, ee_pos, ee_rot)
-            for a in range(3):
-                acc = 0.0
-                for j in range(6):
-                    acc += h[a, j] * dq[j]
-                b[a] = -acc / n
-            solve3(i_sys, b, w)
-            ang = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-            if ang > 0.0:
-                sh = np.sin(ang / 2) / ang
-                bx, by, bz, bw = w[0] * sh, w[1] * sh, w[2] * sh, np.cos(ang / 2)
-            else:
-                bx, by, bz, bw = 0.0, 0.0, 0.0, 1.0
-            # (x, y, z, qw) <- (x, y, z, qw) * (bx, by, bz, bw), the Hamilton product of momentum._quat_mul
-            x, y, z, qw = (qw * bx + x * bw + y * bz - z * by, qw * by - x * bz + y * bw + z * bx,
-                           qw * bz + x * by - y * bx + z * bw, qw * bw - x * bx - y * by - z * bz)
-        norm = np.sqrt(x * x + y * y + z * z + qw * qw)
-        out[c] = 2.0 * np.arccos(min(1.0, abs(qw) / norm))
+        qw = _straight_path_quat(q0, q1[c], n, i_sys, h, com, ee_pos, ee_rot, q, dq, b, w)[3]
+        out[c] = 2.0 * np.arccos(min(1.0, abs(qw)))
+
+
+@njit(**_JIT)
+def straight_path_rotations(q0, q1, n, out):
+    """``momentum.straight_path_rotation`` row by row: the bus rotation of the straight path from
+    ``q0[b]`` to ``q1[b]`` (both (B, 6)) as a unit quaternion (x, y, z, w), written into ``out`` (B, 4)."""
+    i_sys, h = np.empty((3, 3)), np.empty((3, 6))
+    com, ee_pos, ee_rot = np.empty(3), np.empty(3), np.empty((3, 3))
+    q, dq, b, w = np.empty(6), np.empty(6), np.empty(3), np.empty(3)
+    for r in range(q0.shape[0]):
+        x, y, z, qw = _straight_path_quat(q0[r], q1[r], n, i_sys, h, com, ee_pos, ee_rot, q, dq, b, w)
+        out[r, 0], out[r, 1], out[r, 2], out[r, 3] = x, y, z, qw
 
 
 # ----------------------------------------------------------------------------- geometry

@@ -101,6 +101,20 @@ def euler_zyx(r: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], -1)
 
 
+def euler_zyx_matrix(euler: np.ndarray) -> np.ndarray:
+    """R = Rz(psi) Ry(theta) Rx(phi) from Z-Y-X Euler angles (roll phi, pitch theta, yaw psi),
+    the inverse of :func:`euler_zyx` (for |pitch| < pi / 2)."""
+    e = np.asarray(euler, dtype=float)
+    cr, sr = np.cos(e[..., 0]), np.sin(e[..., 0])
+    cp, sp = np.cos(e[..., 1]), np.sin(e[..., 1])
+    cy, sy = np.cos(e[..., 2]), np.sin(e[..., 2])
+    r = np.empty(e.shape[:-1] + (3, 3))
+    r[..., 0, 0], r[..., 0, 1], r[..., 0, 2] = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
+    r[..., 1, 0], r[..., 1, 1], r[..., 1, 2] = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
+    r[..., 2, 0], r[..., 2, 1], r[..., 2, 2] = -sp, cp * sr, cp * cr
+    return r
+
+
 def rot6(r: np.ndarray) -> np.ndarray:
     """Continuous 6-D rotation representation: the first two columns of R, concatenated."""
     r = np.asarray(r)

@@ -125,9 +125,10 @@ def bus_coupling(q: np.ndarray, bus_mass_scale: Optional[np.ndarray] = None) -> 
     return -np.linalg.solve(i_sys, h)
 
 
-def path_attitude(paths: np.ndarray) -> np.ndarray:
-    """The bus rotation angle (rad) that each joint path of ``paths`` (B, T + 1, 6), or one path
-    (T + 1, 6), leaves behind with zero angular momentum, no bus torque and the nominal bus mass.
+def path_rotation(paths: np.ndarray) -> np.ndarray:
+    """The bus rotation, as unit quaternions (x, y, z, w) in the bus frame, that each joint path of
+    ``paths`` (B, T + 1, 6), or one path (T + 1, 6), leaves behind with zero angular momentum, no
+    bus torque and the nominal bus mass (so the bus attitude after the path is R_before R(quat)).
 
     With L = 0 the bus turns by w = -I^-1 H dq (bus frame) per joint displacement dq, whatever the
     speed (the attitude a free-floating arm leaves is a property of the path, not of its timing):
@@ -148,8 +149,27 @@ def path_attitude(paths: np.ndarray) -> np.ndarray:
         ang = np.linalg.norm(w, axis=1, keepdims=True)
         axis = np.divide(w, ang, out=np.zeros_like(w), where=ang > 0)
         quat = _quat_mul(quat, np.concatenate([axis * np.sin(ang / 2), np.cos(ang / 2)], 1))
-    out = 2 * np.arccos(np.clip(np.abs(quat[:, 3]) / np.linalg.norm(quat, axis=1), 0.0, 1.0))
-    return out[0] if single else out
+    quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    return quat[0] if single else quat
+
+
+def path_attitude(paths: np.ndarray) -> np.ndarray:
+    """The bus rotation angle (rad) of :func:`path_rotation`: what each joint path of ``paths``
+    (B, T + 1, 6), or one path (T + 1, 6), leaves behind with zero momentum and no bus torque."""
+    quat = np.atleast_2d(path_rotation(paths))
+    out = 2 * np.arccos(np.clip(np.abs(quat[:, 3]), 0.0, 1.0))
+    return out[0] if np.ndim(paths) == 2 else out
+
+
+def straight_path_rotation(q0: np.ndarray, q1: np.ndarray, n: int = 10) -> np.ndarray:
+    """Row by row, the bus rotation (unit quaternion, :func:`path_rotation`) of the straight
+    joint path from ``q0[b]`` to ``q1[b]`` (both (B, 6)) cut into ``n`` equal segments;
+    ``kernels.straight_path_rotations`` is its compiled twin (the env's attitude forecast)."""
+    q0, q1 = np.atleast_2d(np.asarray(q0, float)), np.atleast_2d(np.asarray(q1, float))
+    if q0.shape != q1.shape or q0.shape[1:] != (6,):
+        raise ValueError(f"q0 and q1 must both be (B, 6) joint angles, got {q0.shape} and {q1.shape}")
+    s = np.linspace(0.0, 1.0, n + 1)[None, :, None]
+    return path_rotation(q0[:, None] + s * (q1 - q0)[:, None])
 
 
 def straight_path_attitude(q0: np.ndarray, q1: np.ndarray, n: int = 10) -> np.ndarray:

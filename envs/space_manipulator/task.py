@@ -12,7 +12,7 @@ from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .kinematics import euler_zyx, random_rotation, rotation_angle
+from .kinematics import euler_zyx, quat_to_matrix, random_rotation, rotation_angle
 
 
 # --------------------------------------------------------------------------------------------
@@ -51,6 +51,15 @@ class RewardConfig:
     # to *both* agents on every step that meets the success condition (all three thresholds), so
     # the arm is paid for what the episode is judged on. 0 keeps the paper's reward.
     k_team: float = 0.0
+    # Not in the paper: potential-based shaping of the arm's reward (Ng, Harada & Russell 1999,
+    # undiscounted form) on the attitude forecast e_fc, the bus attitude error the arm would leave
+    # were it to move straight in joint space from its present configuration to its goal
+    # configuration with no bus torque (``attitude_forecast``): +k_forecast (e_fc[t-1] - e_fc[t]).
+    # A straight path keeps the forecast about where it is and earns nothing; a step that bends the
+    # path so that the rest of it turns the bus back earns at that step, where the per-step
+    # attitude penalty pays only as the error shows. Over an episode it sums to
+    # k_forecast (e_fc[0] - e_fc[T]). 0 keeps the paper's reward.
+    k_forecast: float = 0.0
     # The predecessor's (RTPC's) alignment term is the *signed* decrease k_aln * (e[t-1] - e[t]),
     # which also penalises a growing error (RTPC's public code, Hu et al. 2025); False: the paper's
     # Eq. (14) as implemented here, the decrease only.
@@ -91,19 +100,39 @@ def attitude_error(bus_rot) -> Tuple[np.ndarray, np.ndarray]:
     return rotation_angle(bus_rot), euler_zyx(bus_rot)
 
 
+def attitude_forecast(bus_rot, q, q_goal) -> np.ndarray:
+    """The attitude forecast (rad): the bus attitude error w.r.t. the initial attitude after a
+    straight joint-space path from ``q`` to ``q_goal`` (both (B, 6)) with zero momentum, no bus
+    torque and the nominal mass, starting from the bus rotation ``bus_rot`` (B, 3, 3) —
+    the angle of bus_rot R(path), R(path) from ``kernels.straight_path_rotations`` (10 segments).
+    Rows whose goal configuration is unknown (NaN) forecast the present error."""
+    from . import kernels
+
+    bus_rot = np.asarray(bus_rot, dtype=float)
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    q_goal = np.asarray(q_goal, dtype=np.float64)
+    known = ~np.isnan(q_goal).any(-1)
+    quat = np.zeros((len(q), 4))
+    quat[:, 3] = 1.0
+    kernels.straight_path_rotations(q, np.ascontiguousarray(np.where(known[:, None], q_goal, q)), 10, quat)
+    return rotation_angle(bus_rot @ quat_to_matrix(quat))
+
+
 # --------------------------------------------------------------------------------------------
 # Rewards (section 3.2.3; Eqs. 11-15 for the manipulator, 16-20 for the base)
 # --------------------------------------------------------------------------------------------
 def manipulator_reward_terms(
     e_pos, e_ori, prev_e_ori, joint_velocities, prev_joint_velocities, cfg: RewardConfig = DEFAULT_REWARD,
-    collision=None, joint_stop_cut=None, e_att=None,
+    collision=None, joint_stop_cut=None, e_att=None, e_fc=None, prev_e_fc=None,
 ) -> Dict[str, np.ndarray]:
     """The four terms of r^m from errors and the executed joint velocities (rad/s), plus a
     ``collision`` term ``-k_collision * collision`` when ``cfg.k_collision`` is not 0, a
     ``joint_stop`` term ``-k_joint_stop * joint_stop_cut`` when ``cfg.k_joint_stop`` is not 0
     (``joint_stop_cut``: the commanded speed the stops cut off, summed over joints, in units of
     the joint velocity limit) and a ``bus_attitude`` term ``-k_arm_attitude * e_att`` when
-    ``cfg.k_arm_attitude`` is not 0 (``e_att``: the bus attitude error after the step, rad).
+    ``cfg.k_arm_attitude`` is not 0 (``e_att``: the bus attitude error after the step, rad),
+    and a ``forecast`` term ``k_forecast * (prev_e_fc - e_fc)`` when ``cfg.k_forecast`` is not 0
+    (the attitude forecast before and after the step, :func:`attitude_forecast`).
 
     The orientation-alignment term rewards the *decrease* of the orientation error,
     ``k_aln * max(e_ori[t-1] - e_ori[t], 0)``. The paper prints ``max(|e[t-1] - e[t]|, 0)``,
@@ -134,6 +163,10 @@ def manipulator_reward_terms(
         terms["bus_attitude"] = -cfg.k_arm_attitude * np.asarray(e_att, dtype=float)
     if cfg.k_team:
         terms["team"] = cfg.k_team * within_thresholds(e_pos, e_ori, e_att, cfg).astype(float)
+    if cfg.k_forecast:
+        if e_fc is None or prev_e_fc is None:
+            raise ValueError("reward_config.k_forecast is set: pass the attitude forecast after and before each step, e_fc and prev_e_fc")
+        terms["forecast"] = cfg.k_forecast * (np.asarray(prev_e_fc, dtype=float) - np.asarray(e_fc, dtype=float))
     return terms
 
 

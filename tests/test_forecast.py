@@ -1,0 +1,99 @@
+"""The attitude forecast (the bus attitude error a straight joint path to the goal configuration
+would leave) and the arm's shaping term on it (``RewardConfig.k_forecast``)."""
+
+import numpy as np
+import pytest
+
+from envs.space_manipulator import kernels, momentum, task
+from envs.space_manipulator.env import SpaceManipulatorEnv
+from envs.space_manipulator.kinematics import matrix_to_quat
+from envs.space_manipulator.relabel import HindsightRelabeller, rotation_from_rot6
+
+
+def test_compiled_rotations_equal_numpy_and_their_angle_is_the_straight_path_attitude():
+    rng = np.random.default_rng(0)
+    q0, q1 = rng.uniform(-2, 2, (7, 6)), rng.uniform(-2, 2, (7, 6))
+    ref = momentum.straight_path_rotation(q0, q1)
+    got = np.zeros((7, 4))
+    kernels.straight_path_rotations(q0, q1, 10, got)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+    angles = [momentum.straight_path_attitude(q0[b], q1[b][None])[0] for b in range(7)]
+    np.testing.assert_allclose(2 * np.arccos(np.abs(ref[:, 3])), angles, atol=1e-12)
+    assert min(angles) > 1e-3  # the paths do turn the bus
+    with pytest.raises(ValueError, match="q0 and q1 must both be"):
+        momentum.straight_path_rotation(q0, q1[:3])
+
+
+@pytest.mark.parametrize("backend", ["momentum", "pybullet"])
+def test_forecast_predicts_the_attitude_a_straight_path_to_the_goal_leaves(backend):
+    """After a few steps of another motion (the bus already turned), the arm moves straight in
+    joint space to its goal configuration with no bus torque: the attitude error it ends with is
+    the forecast made before the straight motion, on either physics (PyBullet: an independent
+    multibody simulation)."""
+    env = SpaceManipulatorEnv(backend=backend, episode_steps=40, goal_joint_obs=True)
+    env.reset(seed=4)
+    core = env.unwrapped.core
+    goal = core.goal[0].copy()
+    assert not np.isnan(goal).any()
+    zero = np.zeros(3)
+    for _ in range(5):  # the shoulder and elbow swing: the bus turns
+        env.step({"manipulator": 0.5 * np.array([1.0, -1.0, 0.5, 0.0, 0.0, 0.0]), "base": zero})
+    s = core.state
+    forecast = task.attitude_forecast(s["bus_rot"][:1], s["q"][:1], goal[None])[0]
+    now = float(s["e_att"][0])
+    steps = 30  # constant joint rates reach the goal in 30 steps, within the 2 rad/s limit
+    rate = (goal - s["q"][0]) / (steps * core.control_dt)
+    assert np.abs(rate).max() < 2.0
+    for _ in range(steps):
+        _, _, _, _, info = env.step({"manipulator": rate / 2.0, "base": zero})
+    np.testing.assert_allclose(core.state["q"][0], goal, atol=2e-3)
+    final = float(info["e_att"])
+    assert abs(forecast - now) > 0.01  # the straight path changes the error: the forecast says by how much
+    assert abs(final - forecast) < 0.05 * abs(forecast - now) + 1e-3, (now, forecast, final)
+    env.close()
+
+
+def _drive(env, options=None):
+    obs, _ = env.reset(seed=5, options=options)
+    manip, cmds, terms, fcs = [obs["manipulator"]], [], [], [env.unwrapped.core.state["e_fc"][0]]
+    for t in range(10):
+        a = 0.7 * np.array([1.0, -0.5, 0.3, 0.0, 0.2, 0.0]) * (1 if t < 5 else -0.5)
+        obs, _, _, _, info = env.step({"manipulator": a, "base": np.full(3, 0.3)})
+        manip.append(obs["manipulator"])
+        cmds.append(info["joint_velocity_command"])
+        terms.append(info["reward_terms"]["manipulator"])
+        fcs.append(env.unwrapped.core.state["e_fc"][0])
+    return np.array(manip), np.array(cmds), terms, np.array(fcs)
+
+
+def test_the_term_pays_the_forecasts_decrease_and_relabelling_replays_it():
+    kw = dict(backend="momentum", episode_steps=10, workspace=(0.0, 5.0), bus_obs=True)
+    plain = SpaceManipulatorEnv(**kw)
+    plain.reset(seed=5)
+    _, _, _, _, info = plain.step({"manipulator": np.zeros(6), "base": np.zeros(3)})
+    assert "forecast" not in info["reward_terms"]["manipulator"]  # the paper's reward by default
+    env = SpaceManipulatorEnv(**kw, reward_config={"k_forecast": 3.0})
+    obs, cmds, terms, fcs = _drive(env)
+    core = env.unwrapped.core
+    # the forecast after each step, recomputed from the env's state, and the term its decrease
+    np.testing.assert_allclose(fcs[-1], task.attitude_forecast(core.state["bus_rot"][:1], core.state["q"][:1], core.goal[:1])[0])
+    np.testing.assert_allclose([t["forecast"] for t in terms], 3.0 * (fcs[:-1] - fcs[1:]), atol=1e-12)
+    assert np.ptp(fcs) > 2e-3  # the forecast moves over the episode (0.003 here: nearly straight motions barely move it)
+
+    relabeller = HindsightRelabeller(core.reward_config, workspace=(0.0, 5.0), bus_obs=True)
+    _, new_rewards = relabeller.relabel(obs, {"joint_velocity_command": cmds})
+    goal = {"target_pos": env.unwrapped.origin + obs[-1, 0:3].astype(float),
+            "target_quat": matrix_to_quat(rotation_from_rot6(obs[-1, 3:9]))}
+    _, _, ref_terms, ref_fcs = _drive(env, goal)
+    ref_rewards = np.array([sum(t.values()) for t in ref_terms])
+    assert np.abs(ref_fcs - fcs).max() > 1e-3  # another goal configuration, another forecast
+    np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
+    env.close()
+
+
+def test_the_term_needs_its_inputs():
+    with pytest.raises(ValueError, match="relabelling it needs bus_obs=True"):
+        HindsightRelabeller(task.RewardConfig(k_forecast=1.0))
+    z = np.zeros(6)
+    with pytest.raises(ValueError, match="k_forecast is set: pass the attitude forecast"):
+        task.manipulator_reward_terms(0.1, 0.2, 0.3, z, z, task.RewardConfig(k_forecast=1.0))
