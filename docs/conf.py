@@ -44,7 +44,7 @@ def _generate_tables() -> None:
     observation layout, the action scaling, the reward configuration's defaults."""
     from envs.space_manipulator import model, task
     from envs.space_manipulator.core import ACTION_DIMS
-    from envs.space_manipulator.layout import BASE, BUS_STATE, COUPLING, GOAL_JOINTS, MANIPULATOR
+    from envs.space_manipulator.layout import BASE, BUS_STATE, COUPLING, FORECAST, GOAL_JOINTS, MANIPULATOR
 
     out = DOCS / "_generated"
     out.mkdir(exist_ok=True)
@@ -57,7 +57,8 @@ def _generate_tables() -> None:
         f"**Manipulator** ({MANIPULATOR.dim}-D; `envs.space_manipulator.layout.MANIPULATOR`):\n\n{MANIPULATOR.markdown_table()}\n\n"
         f"With `goal_joint_obs=True` (beyond the paper; {MANIPULATOR.dim + GOAL_JOINTS.dim}-D) one more field:\n\n{goal}\n\n"
         f"With `bus_obs=True` (beyond the paper; {BUS_STATE.dim} more entries, after those above):\n\n{BUS_STATE.markdown_table()}\n\n"
-        f"With `coupling_obs=True` (beyond the paper; {COUPLING.dim} more entries, last):\n\n{COUPLING.markdown_table()}\n\n"
+        f"With `coupling_obs=True` (beyond the paper; {COUPLING.dim} more entries, after those above):\n\n{COUPLING.markdown_table()}\n\n"
+        f"With `forecast_obs=True` (beyond the paper; {FORECAST.dim} more entries, last):\n\n{FORECAST.markdown_table()}\n\n"
         f"**Base** ({BASE.dim}-D; `envs.space_manipulator.layout.BASE`):\n\n{BASE.markdown_table()}\n"
     )
     (out / "actions.md").write_text(

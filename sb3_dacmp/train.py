@@ -239,7 +239,7 @@ def _env_kwargs(args, reward_extra, pool_episodes):
     """The training env's keywords (its reward and observation options, the target pool)."""
     return dict(reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
                                "k_arm_attitude": args.k_arm_attitude, "k_team": args.k_team, **reward_extra},
-                goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs,
+                goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs, forecast_obs=args.forecast_obs,
                 goal_choice=args.goal_choice, target_pool=args.target_pool, target_pool_episodes=pool_episodes)
 
 
@@ -279,7 +279,7 @@ FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", 
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic",
                      "cost_constraint", "bc_coef", "demo_episodes", "demo_expert", "demo_pool", "demo_coef", "demo_decay")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
-ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "reward", "goal_joints", "bus_obs", "coupling_obs", "goal_choice",
+ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "reward", "goal_joints", "bus_obs", "coupling_obs", "forecast_obs", "goal_choice",
                "target_pool", "target_pool_episodes")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
 
@@ -380,6 +380,9 @@ def main(argv=None, results_dir: Path = None) -> int:
     parser.add_argument("--coupling-obs", action="store_true",
                         help="env coupling_obs=True (beyond the paper): the arm also observes what each joint's motion does "
                              "to the bus, the momentum model's coupling term -I^-1 H (18 more entries)")
+    parser.add_argument("--forecast-obs", action="store_true",
+                        help="env forecast_obs=True (beyond the paper; needs --bus-obs): the arm also observes the attitude "
+                             "forecast, the bus attitude error a straight joint path to its goal would leave (3 more entries)")
     parser.add_argument("--central-critic", default=None, metavar="all | AGENT,...",
                         help="DualAgentPolicy central_critic (beyond the paper; MAPPO's centralised value function): these "
                              "agents' critics see every agent's observation, their actors their own; default: none")
@@ -581,7 +584,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                              demo_decay=getattr(model, "demo_decay", 1.0), demo_episodes=args.demo_episodes,
                              demo_expert=args.demo_expert, demo_pool=args.demo_pool,
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_team=args.k_team, reward=reward_extra, k_g=model.k_g,
-                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs,
+                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs, forecast_obs=args.forecast_obs,
                              goal_choice=args.goal_choice, target_pool=args.target_pool, target_pool_episodes=pool_episodes,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (results / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))

@@ -97,3 +97,44 @@ def test_the_term_needs_its_inputs():
     z = np.zeros(6)
     with pytest.raises(ValueError, match="k_forecast is set: pass the attitude forecast"):
         task.manipulator_reward_terms(0.1, 0.2, 0.3, z, z, task.RewardConfig(k_forecast=1.0))
+
+
+@pytest.mark.parametrize("backend", ["momentum", "pybullet"])
+def test_forecast_obs_is_the_rotation_the_straight_path_leaves_and_evaluation_infers_it(backend):
+    """``forecast_obs``: the arm observes the forecast as a rotation vector; after a straight joint
+    path to the goal with no bus torque the bus attitude is that rotation (PyBullet: an independent
+    simulation); a model's observation length implies the option."""
+    from scipy.spatial.transform import Rotation
+
+    from envs.space_manipulator.layout import manipulator_layout, observation_options
+    from sb3_dacmp.evaluate import model_env_kwargs
+
+    env = SpaceManipulatorEnv(backend=backend, episode_steps=40, goal_joint_obs=True, bus_obs=True, forecast_obs=True)
+    lay = manipulator_layout(True, True, False, True)
+    obs, _ = env.reset(seed=4)
+    core = env.unwrapped.core
+    goal, zero = core.goal[0].copy(), np.zeros(3)
+    for _ in range(5):
+        obs, _, _, _, _ = env.step({"manipulator": 0.5 * np.array([1.0, -1.0, 0.5, 0.0, 0.0, 0.0]), "base": zero})
+    assert obs["manipulator"].shape == (lay.dim,) == (41 + 6 + 7 + 3,)
+    seen = obs["manipulator"][lay.slices["attitude_forecast"]].astype(float)
+    s = core.state
+    np.testing.assert_allclose(np.linalg.norm(seen), task.attitude_forecast(s["bus_rot"][:1], s["q"][:1], goal[None])[0], atol=1e-6)
+    rate = (goal - s["q"][0]) / (30 * core.control_dt)
+    for _ in range(30):
+        obs, _, _, _, info = env.step({"manipulator": rate / 2.0, "base": zero})
+    reached = Rotation.from_quat(info["base_quat"]).as_rotvec()  # the inertial frame is the bus frame at reset
+    assert np.linalg.norm(seen) > 0.03
+    assert np.linalg.norm(reached - seen) < 0.02 * np.linalg.norm(seen), (seen, reached)
+    # at the goal the forecast is the present error
+    np.testing.assert_allclose(np.linalg.norm(obs["manipulator"][lay.slices["attitude_forecast"]]), info["e_att"], atol=2e-3)
+
+    class Model:
+        observation_space = env.observation_space
+    assert model_env_kwargs(Model()) == {"goal_joint_obs": True, "bus_obs": True, "forecast_obs": True}
+    assert observation_options(41 + 3) == {"goal_joint_obs": False, "bus_obs": False, "coupling_obs": False, "forecast_obs": True}
+    env.close()
+    with pytest.raises(ValueError, match="forecast_obs must be True or False"):
+        SpaceManipulatorEnv(backend="momentum", forecast_obs="yes")
+    with pytest.raises(ValueError, match="forecast_obs observes the attitude forecast.*needs bus_obs=True"):
+        HindsightRelabeller(forecast_obs=True)

@@ -21,11 +21,16 @@ def run(env, actions, seed, options=None):
     return np.array(manip), np.array(cmds), np.array(rewards)
 
 
-@pytest.mark.parametrize("goal_joint_obs,more", [(False, {}), (True, {}), (True, {"bus_obs": True, "coupling_obs": True})])
+@pytest.mark.parametrize("goal_joint_obs,more", [(False, {}), (True, {}), (True, {"bus_obs": True, "coupling_obs": True}),
+                                                 (True, {"bus_obs": True, "coupling_obs": True, "forecast_obs": True}),
+                                                 (False, {"bus_obs": True, "forecast_obs": True})])
 @pytest.mark.parametrize("backend", ["momentum", "pybullet"])
 def test_relabelled_episode_matches_the_env_with_that_goal(backend, goal_joint_obs, more):
     """``more``: the bus state and the coupling term do not depend on the goal; the replay with the
-    new goal must show them as recorded."""
+    new goal must show them as recorded. The attitude forecast does: rebuilt for the new goal."""
+    from envs.space_manipulator.layout import manipulator_layout
+
+    lay = manipulator_layout(goal_joint_obs, **more)
     rng = np.random.default_rng(3)
     env = SpaceManipulatorEnv(backend=backend, episode_steps=20, goal_joint_obs=goal_joint_obs, **more)
     # a smooth motion bending the elbow (so the flange ends inside the workspace), with command
@@ -53,14 +58,18 @@ def test_relabelled_episode_matches_the_env_with_that_goal(backend, goal_joint_o
     np.testing.assert_allclose(new_obs, ref_obs, atol=2e-5)
     np.testing.assert_allclose(new_rewards, ref_rewards, atol=2e-5)
     assert new_obs[-1, 27] < 1e-5 and new_obs[-1, 28] < 1e-3  # the final pose is the goal
+    assert new_obs.shape == (21, lay.dim)
     if goal_joint_obs:  # the goal configuration's offset was rebuilt: another goal, and the env's own pick
-        assert new_obs.shape == (21, 47 + (7 + 18 if more else 0))
         assert np.abs(new_obs[:, 41:47] - obs[:, 41:47]).max() > 0.1
         goal = np.asarray(env.unwrapped.core.goal[0])
         np.testing.assert_allclose(new_obs[:, 41:47], goal - ref_obs[:, 29:35], atol=2e-5)
-    if more:  # the kept entries are the recorded ones, and they carry values
-        np.testing.assert_array_equal(new_obs[:, 47:], obs[:, 47:])
-        assert np.abs(obs[:, 54:]).max() > 1e-3
+    for field in ("bus_euler", "bus_ang_vel", "e_att", "bus_coupling"):  # kept as recorded, and carrying values
+        if field in lay.slices:
+            np.testing.assert_array_equal(new_obs[:, lay.slices[field]], obs[:, lay.slices[field]])
+            assert np.abs(obs[1:, lay.slices[field]]).max() > 1e-4
+    if "attitude_forecast" in lay.slices:  # rebuilt for the new goal (and equal to the env's above)
+        sl = lay.slices["attitude_forecast"]
+        assert np.abs(new_obs[:, sl] - obs[:, sl]).max() > 1e-3
     env.close()
 
 

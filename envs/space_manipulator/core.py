@@ -24,7 +24,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 
 from . import model, task
-from .kinematics import analytic_ik, ik_candidates_batch, matrix_to_quat, quat_to_matrix, rot6
+from .kinematics import analytic_ik, ik_candidates_batch, matrix_to_quat, quat_to_matrix, rot6, rotation_log
 from .infos import InfoBatch
 from .layout import GOAL_JOINTS, layouts
 from .momentum import check_goal_choice, pick_goal
@@ -52,10 +52,11 @@ def _side_stream(rng: np.random.Generator) -> np.random.Generator:
     return np.random.default_rng(np.frombuffer(digest, dtype=np.uint32))
 
 
-def obs_dims(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False) -> Dict[str, int]:
+def obs_dims(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
+             forecast_obs: bool = False) -> Dict[str, int]:
     """Each agent's observation length (the manipulator's 41, + 6 with ``goal_joint_obs``, + 7 with
-    ``bus_obs``, + 18 with ``coupling_obs``)."""
-    return {a: lay.dim for a, lay in layouts(goal_joint_obs, bus_obs, coupling_obs).items()}
+    ``bus_obs``, + 18 with ``coupling_obs``, + 3 with ``forecast_obs``)."""
+    return {a: lay.dim for a, lay in layouts(goal_joint_obs, bus_obs, coupling_obs, forecast_obs).items()}
 
 
 def check_vector(value, n: int, name: str) -> np.ndarray:
@@ -116,6 +117,7 @@ class SpaceManipulatorCore:
         target_pool=None,
         target_pool_episodes: Optional[int] = None,
         coupling_obs: bool = False,
+        forecast_obs: bool = False,
     ):
         if isinstance(episode_steps, bool) or not isinstance(episode_steps, (int, np.integer)) or episode_steps < 1:
             raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
@@ -156,7 +158,10 @@ class SpaceManipulatorCore:
         # Under a spinning target or target observation errors the target the arm perceives moves,
         # so its goal configuration is tracked step by step (see _track_goal); otherwise it is the
         # one solved at reset.
-        self.goal_moves = goal_joint_obs and any(
+        if not isinstance(forecast_obs, bool):
+            raise ValueError(f"forecast_obs must be True or False, got {forecast_obs!r}")
+        self.forecast_obs = forecast_obs
+        self.goal_moves = (goal_joint_obs or forecast_obs) and any(
             getattr(self.scenario, k) for k in ("target_spin", "target_pos_obs_error", "target_ori_obs_error"))
         self.goal_joint_obs = goal_joint_obs
         if not isinstance(bus_obs, bool):
@@ -166,7 +171,7 @@ class SpaceManipulatorCore:
             raise ValueError(f"coupling_obs must be True or False, got {coupling_obs!r}")
         self.coupling_obs = coupling_obs
         self.goal_choice = check_goal_choice(goal_choice)
-        self.obs_dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs)
+        self.obs_dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
         self.origin = np.array(model.MOUNT_POS)  # arm mount at reset, in the inertial frame
         self.rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
@@ -555,7 +560,9 @@ class SpaceManipulatorCore:
             ]
             + ([np.nan_to_num(self.obs_goal - s["q"])] if self.goal_joint_obs else [])  # 0 where no goal
             + ([s["euler"], np.einsum("nji,nj->ni", s["bus_rot"], s["bus_ang_vel"]), s["e_att"][:, None]] if self.bus_obs else [])
-            + ([self._bus_coupling(s["q"])] if self.coupling_obs else []),
+            + ([self._bus_coupling(s["q"])] if self.coupling_obs else [])
+            # the forecast to the goal configuration of the target as perceived (the present error where none)
+            + ([rotation_log(task.attitude_forecast_rotation(s["bus_rot"], s["q"], self.obs_goal))] if self.forecast_obs else []),
             axis=1,
         )
         # tau_{b,t-1} of the paper's base state: the torque the agent commanded (not what faulty
@@ -575,7 +582,7 @@ class SpaceManipulatorCore:
     def make_relabeller(self):
         """A :class:`~envs.space_manipulator.relabel.HindsightRelabeller` with this task's reward and workspace."""
         return HindsightRelabeller(self.reward_config, self.workspace, goal_joint_obs=self.goal_joint_obs, bus_obs=self.bus_obs,
-                                   coupling_obs=self.coupling_obs, goal_choice=self.goal_choice)
+                                   coupling_obs=self.coupling_obs, goal_choice=self.goal_choice, forecast_obs=self.forecast_obs)
 
     def observation(self, i: int) -> Dict[str, np.ndarray]:
         return {k: self.obs[k][i].copy() for k in AGENTS}

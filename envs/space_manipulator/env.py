@@ -68,8 +68,9 @@ def make_backend(backend: str, num_envs: int, physics_dt: float, actuation: str)
     raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
 
 
-def make_spaces(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
-    dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs)
+def make_spaces(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
+                forecast_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
+    dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs)
     obs = spaces.Dict({k: spaces.Box(-np.inf, np.inf, (dims[k],), np.float32) for k in AGENTS})
     act = spaces.Dict({k: spaces.Box(-1.0, 1.0, (ACTION_DIMS[k],), np.float32) for k in AGENTS})
     return obs, act
@@ -128,6 +129,10 @@ class SpaceManipulatorEnv(gym.Env):
         the bus at the present configuration, the coupling term -I⁻¹H of the momentum model (3×6,
         row-major, 18 entries, ``layout.COUPLING``; nominal bus mass): with zero momentum the bus
         angular velocity is this matrix times q̇, so the arm sees which of its motions turn it
+    :param forecast_obs: beyond the paper, off by default: append the attitude forecast
+        (``layout.FORECAST``, 3 entries), the rotation vector of the bus attitude error a straight
+        joint path from the present configuration to the goal configuration would leave with no
+        bus torque (``task.attitude_forecast_rotation``) — what the arm's path still has to take back
     :param scenario_kwargs: robustness scenarios, see :class:`~envs.space_manipulator.scenario.Scenario`
     """
 
@@ -151,6 +156,7 @@ class SpaceManipulatorEnv(gym.Env):
         target_pool=None,
         target_pool_episodes: Optional[int] = None,
         coupling_obs: bool = False,
+        forecast_obs: bool = False,
         **scenario_kwargs: Any,
     ):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorEnv")
@@ -162,9 +168,9 @@ class SpaceManipulatorEnv(gym.Env):
         self._backend = make_backend(backend, 1, physics_dt, actuation)
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
-            goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes, coupling_obs,
+            goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes, coupling_obs, forecast_obs,
         )
-        self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs)
+        self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs, forecast_obs)
         self._marker = None
         self._render_sim = None  # the PyBullet sim that draws the state (its own one for other backends)
 

@@ -95,6 +95,15 @@ COUPLING = ObservationLayout([
           "-I⁻¹H, row-major 3×6: bus angular velocity (bus frame) per unit rate of each joint at zero momentum, nominal bus mass"),
 ])
 
+#: Appended to the manipulator's state with ``forecast_obs=True``, beyond the paper: the attitude
+#: forecast (``task.attitude_forecast``) as a rotation vector — the bus attitude error, w.r.t. the
+#: initial attitude, that a straight joint path from the present configuration to the goal
+#: configuration would leave with no bus torque (its norm is the forecast error e_fc).
+FORECAST = ObservationLayout([
+    Field("attitude_forecast", 3, "rad",
+          "rotation vector of the bus attitude error a straight joint path to the goal configuration would leave (the present error where there is no goal)"),
+])
+
 #: The base agent's state, the paper's CRR_bus, q_1..3, q̇_1..3 and the previous torque (its section 3.2.2).
 BASE = ObservationLayout([
     Field("bus_rot6", 6, "–", "bus attitude relative to its initial attitude (6-D form)"),
@@ -104,9 +113,11 @@ BASE = ObservationLayout([
 ])
 
 
-def manipulator_layout(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False) -> ObservationLayout:
+def manipulator_layout(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
+                       forecast_obs: bool = False) -> ObservationLayout:
     """The manipulator's layout: the paper's, then the goal-configuration offset when
-    ``goal_joint_obs``, the bus state when ``bus_obs``, the coupling term when ``coupling_obs``."""
+    ``goal_joint_obs``, the bus state when ``bus_obs``, the coupling term when ``coupling_obs``,
+    the attitude forecast when ``forecast_obs``."""
     layout = MANIPULATOR
     if goal_joint_obs:
         layout = layout + GOAL_JOINTS
@@ -114,19 +125,22 @@ def manipulator_layout(goal_joint_obs: bool = False, bus_obs: bool = False, coup
         layout = layout + BUS_STATE
     if coupling_obs:
         layout = layout + COUPLING
+    if forecast_obs:
+        layout = layout + FORECAST
     return layout
 
 
-def layouts(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False) -> Dict[str, ObservationLayout]:
+def layouts(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
+            forecast_obs: bool = False) -> Dict[str, ObservationLayout]:
     """Every agent's layout, by agent name."""
-    return {"manipulator": manipulator_layout(goal_joint_obs, bus_obs, coupling_obs), "base": BASE}
+    return {"manipulator": manipulator_layout(goal_joint_obs, bus_obs, coupling_obs, forecast_obs), "base": BASE}
 
 
-OBSERVATION_OPTIONS = ("goal_joint_obs", "bus_obs", "coupling_obs")
+OBSERVATION_OPTIONS = ("goal_joint_obs", "bus_obs", "coupling_obs", "forecast_obs")
 
 
 def observation_options(manipulator_dim: int) -> Dict[str, bool]:
-    """The observation options (``goal_joint_obs``, ``bus_obs``, ``coupling_obs``) a manipulator
+    """The observation options (``goal_joint_obs``, ``bus_obs``, ``coupling_obs``, ``forecast_obs``) a manipulator
     observation of ``manipulator_dim`` entries was built with (each combination has its own
     length)."""
     found = {}

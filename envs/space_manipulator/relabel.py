@@ -33,7 +33,7 @@ from typing import Dict, Mapping, Optional, Tuple
 import numpy as np
 
 from . import collision, task
-from .kinematics import analytic_ik, euler_zyx_matrix, ik_candidates, rot6
+from .kinematics import analytic_ik, euler_zyx_matrix, ik_candidates, rot6, rotation_angle, rotation_log
 from .layout import MANIPULATOR, manipulator_layout
 from .momentum import check_goal_choice, pick_goal
 
@@ -68,7 +68,8 @@ class HindsightRelabeller:
     :param coupling_obs: the observations end with the coupling term (``layout.COUPLING``), which
         does not depend on the goal either: kept as recorded
 
-    With ``reward_config.k_forecast`` the attitude forecast is rebuilt for the new goal's
+    With ``reward_config.k_forecast`` or ``forecast_obs`` (the observations end with the
+    attitude forecast, ``layout.FORECAST``) the attitude forecast is rebuilt for the new goal's
     configuration from the recorded joint angles and bus attitude (its Z-Y-X Euler angles in the
     observation, so ``bus_obs`` must be on); a goal without a collision-free solution forecasts
     the present attitude error, as in the env.
@@ -77,7 +78,8 @@ class HindsightRelabeller:
     agent = "manipulator"
 
     def __init__(self, reward_config: task.RewardConfig = task.DEFAULT_REWARD, workspace: Tuple[float, float] = (0.25, 0.65),
-                 goal_joint_obs: bool = False, bus_obs: bool = False, goal_choice: str = "nearest", coupling_obs: bool = False):
+                 goal_joint_obs: bool = False, bus_obs: bool = False, goal_choice: str = "nearest", coupling_obs: bool = False,
+                 forecast_obs: bool = False):
         if not isinstance(goal_joint_obs, bool):
             raise ValueError(f"goal_joint_obs must be True or False, got {goal_joint_obs!r}")
         self.reward_config = reward_config
@@ -90,12 +92,19 @@ class HindsightRelabeller:
             raise ValueError(f"coupling_obs must be True or False, got {coupling_obs!r}")
         self.coupling_obs = coupling_obs  # a function of q only: kept as recorded
         self.goal_choice = check_goal_choice(goal_choice)  # the env's rule for the goal configuration
-        layout = manipulator_layout(goal_joint_obs, bus_obs, coupling_obs)
+        if not isinstance(forecast_obs, bool):
+            raise ValueError(f"forecast_obs must be True or False, got {forecast_obs!r}")
+        self.forecast_obs = forecast_obs
+        layout = manipulator_layout(goal_joint_obs, bus_obs, coupling_obs, forecast_obs)
         self.obs_dim = layout.dim
-        if reward_config.k_forecast and not bus_obs:
-            raise ValueError("reward_config.k_forecast shapes the arm's reward with the attitude forecast, which the relabeller "
-                             "rebuilds from the bus attitude in the observation: relabelling it needs bus_obs=True")
+        for what, on in (("reward_config.k_forecast shapes the arm's reward with", reward_config.k_forecast),
+                         ("forecast_obs observes", forecast_obs)):
+            if on and not bus_obs:
+                raise ValueError(f"{what} the attitude forecast, which the relabeller rebuilds from the bus attitude in the "
+                                 "observation: relabelling it needs bus_obs=True")
         self.bus_euler = layout.slices["bus_euler"] if bus_obs else None
+        self.forecast_slice = layout.slices["attitude_forecast"] if forecast_obs else None
+        self.forecast = bool(reward_config.k_forecast) or forecast_obs
         # the collision flags and the stops' cuts too when the reward has those terms (they do not
         # depend on the goal)
         self.info_keys = (("joint_velocity_command",) + (("collision",) if reward_config.k_collision else ())
@@ -140,7 +149,7 @@ class HindsightRelabeller:
         if not self.in_workspace(goal_pos):
             return None
         goal_rot = rotation_from_rot6(obs[-1, SLICES["ee_rot6"]])
-        if self.goal_joint_obs or self.reward_config.k_forecast:
+        if self.goal_joint_obs or self.forecast:
             q_goal = self.goal_configuration(goal_pos, goal_rot, obs[0, Q])
             if q_goal is None and self.goal_joint_obs:
                 return None
@@ -159,10 +168,13 @@ class HindsightRelabeller:
         prev_cmd = np.vstack([np.zeros((1, 6)), cmd[:-1]])  # the command is zero at reset
         collision, cut, e_att = infos.get("collision"), infos.get("joint_stop_cut"), infos.get("e_att")
         e_fc = None
-        if self.reward_config.k_forecast:  # the forecast for the new goal, from the recorded bus attitude and joints
+        if self.forecast:  # the forecast for the new goal, from the recorded bus attitude and joints
             goal = np.full((len(obs), 6), np.nan) if q_goal is None else np.tile(q_goal, (len(obs), 1))
-            e_fc = task.attitude_forecast(euler_zyx_matrix(obs[:, self.bus_euler]), obs[:, Q], goal)
+            rot = task.attitude_forecast_rotation(euler_zyx_matrix(obs[:, self.bus_euler]), obs[:, Q], goal)
+            e_fc = rotation_angle(rot)
+            if self.forecast_obs:
+                new[:, self.forecast_slice] = rotation_log(rot)
         terms = task.manipulator_reward_terms(e_pos[1:], e_ori[1:], e_ori[:-1], cmd, prev_cmd, self.reward_config, collision, cut,
-                                              e_att, None if e_fc is None else e_fc[1:], None if e_fc is None else e_fc[:-1])
+                                              e_att, *((None, None) if not self.reward_config.k_forecast else (e_fc[1:], e_fc[:-1])))
         rewards = sum(terms.values())
         return new.astype(np.float32), np.asarray(rewards, dtype=np.float32)

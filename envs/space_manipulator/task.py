@@ -100,12 +100,12 @@ def attitude_error(bus_rot) -> Tuple[np.ndarray, np.ndarray]:
     return rotation_angle(bus_rot), euler_zyx(bus_rot)
 
 
-def attitude_forecast(bus_rot, q, q_goal) -> np.ndarray:
-    """The attitude forecast (rad): the bus attitude error w.r.t. the initial attitude after a
-    straight joint-space path from ``q`` to ``q_goal`` (both (B, 6)) with zero momentum, no bus
-    torque and the nominal mass, starting from the bus rotation ``bus_rot`` (B, 3, 3) —
-    the angle of bus_rot R(path), R(path) from ``kernels.straight_path_rotations`` (10 segments).
-    Rows whose goal configuration is unknown (NaN) forecast the present error."""
+def attitude_forecast_rotation(bus_rot, q, q_goal) -> np.ndarray:
+    """The rotation (B, 3, 3) from the initial bus attitude to the attitude a straight joint-space
+    path from ``q`` to ``q_goal`` (both (B, 6)) would leave with zero momentum, no bus torque and
+    the nominal mass, starting from the bus rotation ``bus_rot`` (B, 3, 3): bus_rot R(path),
+    R(path) from ``kernels.straight_path_rotations`` (10 segments). Rows whose goal configuration
+    is unknown (NaN) keep the present rotation."""
     from . import kernels
 
     bus_rot = np.asarray(bus_rot, dtype=float)
@@ -115,7 +115,14 @@ def attitude_forecast(bus_rot, q, q_goal) -> np.ndarray:
     quat = np.zeros((len(q), 4))
     quat[:, 3] = 1.0
     kernels.straight_path_rotations(q, np.ascontiguousarray(np.where(known[:, None], q_goal, q)), 10, quat)
-    return rotation_angle(bus_rot @ quat_to_matrix(quat))
+    return bus_rot @ quat_to_matrix(quat)
+
+
+def attitude_forecast(bus_rot, q, q_goal) -> np.ndarray:
+    """The attitude forecast e_fc (rad): the angle of :func:`attitude_forecast_rotation`, the bus
+    attitude error a straight joint path from ``q`` to ``q_goal`` would leave (the present error
+    where the goal configuration is unknown)."""
+    return rotation_angle(attitude_forecast_rotation(bus_rot, q, q_goal))
 
 
 # --------------------------------------------------------------------------------------------

@@ -52,6 +52,8 @@ class SpaceManipulatorVecEnv(VecEnv):
         :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     :param target_pool_episodes: the pool's episodes per env (None: all), as there
     :param coupling_obs: append the coupling term -I⁻¹H to the manipulator's observation (beyond the paper)
+    :param forecast_obs: append the attitude forecast to the manipulator's observation (beyond the
+        paper), as for :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     :param scenario_kwargs: the robustness scenario keywords (all off by default), as for
         :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     """
@@ -78,6 +80,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         target_pool=None,
         target_pool_episodes: Optional[int] = None,
         coupling_obs: bool = False,
+        forecast_obs: bool = False,
         **scenario_kwargs: Any,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -87,9 +90,9 @@ class SpaceManipulatorVecEnv(VecEnv):
         self._backend = make_backend(backend, int(num_envs), physics_dt, actuation)
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
-            goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes, coupling_obs,
+            goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes, coupling_obs, forecast_obs,
         )
-        obs_space, act_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs)
+        obs_space, act_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs, forecast_obs)
         self.render_mode = None  # no renderer here: render with the PyBullet env
         super().__init__(int(num_envs), obs_space, act_space)
         self._actions: Optional[Dict[str, np.ndarray]] = None
