@@ -59,7 +59,8 @@ def _generate_tables() -> None:
         f"With `bus_obs=True` (beyond the paper; {BUS_STATE.dim} more entries, after those above):\n\n{BUS_STATE.markdown_table()}\n\n"
         f"With `coupling_obs=True` (beyond the paper; {COUPLING.dim} more entries, after those above):\n\n{COUPLING.markdown_table()}\n\n"
         f"With `forecast_obs=True` (beyond the paper; {FORECAST.dim} more entries, last):\n\n{FORECAST.markdown_table()}\n\n"
-        f"**Base** ({BASE.dim}-D; `envs.space_manipulator.layout.BASE`):\n\n{BASE.markdown_table()}\n"
+        f"**Base** ({BASE.dim}-D; `envs.space_manipulator.layout.BASE`):\n\n{BASE.markdown_table()}\n\n"
+        f"With `base_forecast_obs=True` (beyond the paper; {FORECAST.dim} more entries): the same forecast as the arm's above.\n"
     )
     (out / "actions.md").write_text(
         "| agent | size | range in the space | physical command |\n|---|---|---|---|\n"

@@ -31,6 +31,10 @@ class JointAgentWrapper(gym.Wrapper):
 
     def __init__(self, env: gym.Env):
         super().__init__(env)
+        got = {a: getattr(env.observation_space[a], "shape", None) for a in ("manipulator", "base")}
+        if got != {"manipulator": (41,), "base": (15,)}:
+            raise ValueError(f"JointAgentWrapper takes the paper's observations (manipulator 41-D, base 15-D), got {got}: "
+                             "build the env without the observation options beyond the paper")
         self.observation_space = spaces.Box(-np.inf, np.inf, (50,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (9,), np.float32)
 
@@ -202,7 +206,11 @@ class AgentView(VecEnvWrapper):
             raise ValueError("AgentView wraps a SpaceManipulator-v0 vector env (Dict spaces 'manipulator', 'base')")
         if venv.observation_space["manipulator"].shape != (41,):
             raise ValueError(f"AgentView takes the paper's 41-D manipulator observation, got "
-                             f"{venv.observation_space['manipulator'].shape} (build the env with goal_joint_obs=False)")
+                             f"{venv.observation_space['manipulator'].shape} (build the env without the observation options "
+                             f"beyond the paper: goal_joint_obs, bus_obs, coupling_obs, forecast_obs)")
+        if venv.observation_space["base"].shape != (15,):
+            raise ValueError(f"AgentView takes the paper's 15-D base observation, got {venv.observation_space['base'].shape} "
+                             f"(build the env with base_forecast_obs=False)")
         self.layout, self.flat = layout, flat
         self.agent, obs_dim, act_dim = LAYOUTS[layout]
         self.bus_spec = bus

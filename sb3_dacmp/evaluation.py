@@ -383,7 +383,8 @@ def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] =
 def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
     """``env_kwargs`` completed with what the model's observation layout implies: a model whose
     manipulator observation is 47-D was trained with ``goal_joint_obs=True`` and is evaluated with
-    it (likewise ``bus_obs``, ``envs.space_manipulator.layout.observation_options``); a
+    it (likewise ``bus_obs``, ``envs.space_manipulator.layout.observation_options``, and
+    ``base_forecast_obs`` from the base observation's length); a
     contradicting option is refused (its observation would not fit the model)."""
     env_kwargs = dict(env_kwargs or {})
     space = getattr(model, "observation_space", None)
@@ -398,6 +399,19 @@ def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict
                              f"manipulator observation is {dim}-D ({key}={wanted})")
         if wanted:
             env_kwargs[key] = True
+    if "base" in space.spaces:  # the base's observation: the paper's 15, or 18 with the forecast
+        from envs.space_manipulator.layout import base_layout
+
+        base_dim = space["base"].shape[0]
+        found = {base_layout(flag).dim: flag for flag in (False, True)}
+        if base_dim not in found:
+            raise ValueError(f"no observation layout has a {base_dim}-D base state; lengths are {sorted(found)}")
+        wanted = found[base_dim]
+        if env_kwargs.get("base_forecast_obs", wanted) != wanted:
+            raise ValueError(f"env_kwargs['base_forecast_obs']={env_kwargs['base_forecast_obs']!r} does not fit the model, "
+                             f"whose base observation is {base_dim}-D (base_forecast_obs={wanted})")
+        if wanted:
+            env_kwargs["base_forecast_obs"] = True
     return env_kwargs
 
 

@@ -138,3 +138,41 @@ def test_forecast_obs_is_the_rotation_the_straight_path_leaves_and_evaluation_in
         SpaceManipulatorEnv(backend="momentum", forecast_obs="yes")
     with pytest.raises(ValueError, match="forecast_obs observes the attitude forecast.*needs bus_obs=True"):
         HindsightRelabeller(forecast_obs=True)
+
+
+def test_base_forecast_obs_shows_the_base_the_arms_forecast_and_evaluation_infers_it():
+    from envs.space_manipulator.layout import BASE, base_layout, manipulator_layout
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from envs.wrappers import AgentView, JointAgentWrapper
+    from sb3_dacmp.evaluate import model_env_kwargs
+
+    venv, plain = (SpaceManipulatorVecEnv(2, goal_joint_obs=True, bus_obs=True, forecast_obs=True, base_forecast_obs=flag)
+                   for flag in (True, False))
+    for env in (venv, plain):
+        env.seed(2)
+        env.reset()
+    act = {"manipulator": np.full((2, 6), 0.5, np.float32), "base": np.full((2, 3), 0.3, np.float32)}
+    for _ in range(4):
+        obs, _, _, _ = venv.step(act)
+        ref, _, _, _ = plain.step(act)
+    lay, blay = manipulator_layout(True, True, False, True), base_layout(True)
+    assert obs["base"].shape == (2, BASE.dim + 3) == (2, blay.dim)
+    np.testing.assert_array_equal(obs["base"][:, :BASE.dim], ref["base"])  # the paper's 15 entries as without the option
+    forecast = obs["base"][:, blay.slices["attitude_forecast"]]
+    np.testing.assert_array_equal(forecast, obs["manipulator"][:, lay.slices["attitude_forecast"]])  # the arm's own
+    s = venv.core.state
+    np.testing.assert_allclose(np.linalg.norm(forecast, axis=1), task.attitude_forecast(s["bus_rot"], s["q"], venv.core.goal), atol=1e-6)
+    assert np.linalg.norm(forecast, axis=1).min() > 1e-3
+
+    class Model:
+        observation_space = venv.observation_space
+    assert model_env_kwargs(Model())["base_forecast_obs"] is True
+    with pytest.raises(ValueError, match="base_forecast_obs"):
+        model_env_kwargs(Model(), {"base_forecast_obs": False})
+    only_base = SpaceManipulatorVecEnv(1, base_forecast_obs=True)
+    with pytest.raises(ValueError, match="15-D base observation"):
+        AgentView(only_base, "arm")
+    with pytest.raises(ValueError, match="JointAgentWrapper takes the paper's observations"):
+        JointAgentWrapper(SpaceManipulatorEnv(backend="momentum", base_forecast_obs=True))
+    with pytest.raises(ValueError, match="base_forecast_obs must be True or False"):
+        SpaceManipulatorVecEnv(1, base_forecast_obs=1)

@@ -53,10 +53,11 @@ def _side_stream(rng: np.random.Generator) -> np.random.Generator:
 
 
 def obs_dims(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
-             forecast_obs: bool = False) -> Dict[str, int]:
+             forecast_obs: bool = False, base_forecast_obs: bool = False) -> Dict[str, int]:
     """Each agent's observation length (the manipulator's 41, + 6 with ``goal_joint_obs``, + 7 with
-    ``bus_obs``, + 18 with ``coupling_obs``, + 3 with ``forecast_obs``)."""
-    return {a: lay.dim for a, lay in layouts(goal_joint_obs, bus_obs, coupling_obs, forecast_obs).items()}
+    ``bus_obs``, + 18 with ``coupling_obs``, + 3 with ``forecast_obs``; the base's 15, + 3 with
+    ``base_forecast_obs``)."""
+    return {a: lay.dim for a, lay in layouts(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs).items()}
 
 
 def check_vector(value, n: int, name: str) -> np.ndarray:
@@ -118,6 +119,7 @@ class SpaceManipulatorCore:
         target_pool_episodes: Optional[int] = None,
         coupling_obs: bool = False,
         forecast_obs: bool = False,
+        base_forecast_obs: bool = False,
     ):
         if isinstance(episode_steps, bool) or not isinstance(episode_steps, (int, np.integer)) or episode_steps < 1:
             raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
@@ -161,7 +163,10 @@ class SpaceManipulatorCore:
         if not isinstance(forecast_obs, bool):
             raise ValueError(f"forecast_obs must be True or False, got {forecast_obs!r}")
         self.forecast_obs = forecast_obs
-        self.goal_moves = (goal_joint_obs or forecast_obs) and any(
+        if not isinstance(base_forecast_obs, bool):
+            raise ValueError(f"base_forecast_obs must be True or False, got {base_forecast_obs!r}")
+        self.base_forecast_obs = base_forecast_obs
+        self.goal_moves = (goal_joint_obs or forecast_obs or base_forecast_obs) and any(
             getattr(self.scenario, k) for k in ("target_spin", "target_pos_obs_error", "target_ori_obs_error"))
         self.goal_joint_obs = goal_joint_obs
         if not isinstance(bus_obs, bool):
@@ -171,7 +176,7 @@ class SpaceManipulatorCore:
             raise ValueError(f"coupling_obs must be True or False, got {coupling_obs!r}")
         self.coupling_obs = coupling_obs
         self.goal_choice = check_goal_choice(goal_choice)
-        self.obs_dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs)
+        self.obs_dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
         self.origin = np.array(model.MOUNT_POS)  # arm mount at reset, in the inertial frame
         self.rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
@@ -545,6 +550,9 @@ class SpaceManipulatorCore:
         self.seen_target = (tpos, trot)  # published in the infos (the experts plan on it)
         e_pos, e_ori = task.pose_errors(s["ee_pos"], s["ee_rot"], tpos, trot)
         ee_rot_t = np.swapaxes(s["ee_rot"], -1, -2)
+        # the forecast to the goal configuration of the target as perceived (the present error where none)
+        forecast = (rotation_log(task.attitude_forecast_rotation(s["bus_rot"], s["q"], self.obs_goal))
+                    if self.forecast_obs or self.base_forecast_obs else None)
         manip = np.concatenate(  # in the order of layout.MANIPULATOR (+ GOAL_JOINTS)
             [
                 s["ee_pos"] - self.origin,
@@ -561,13 +569,13 @@ class SpaceManipulatorCore:
             + ([np.nan_to_num(self.obs_goal - s["q"])] if self.goal_joint_obs else [])  # 0 where no goal
             + ([s["euler"], np.einsum("nji,nj->ni", s["bus_rot"], s["bus_ang_vel"]), s["e_att"][:, None]] if self.bus_obs else [])
             + ([self._bus_coupling(s["q"])] if self.coupling_obs else [])
-            # the forecast to the goal configuration of the target as perceived (the present error where none)
-            + ([rotation_log(task.attitude_forecast_rotation(s["bus_rot"], s["q"], self.obs_goal))] if self.forecast_obs else []),
+            + ([forecast] if self.forecast_obs else []),
             axis=1,
         )
         # tau_{b,t-1} of the paper's base state: the torque the agent commanded (not what faulty
         # actuators delivered, which would show the fault to the agent; identical when nominal)
-        base = np.concatenate([rot6(s["bus_rot"]), s["q"][:, :3], s["qdot"][:, :3], self.bus_torque_cmd], axis=1)
+        base = np.concatenate([rot6(s["bus_rot"]), s["q"][:, :3], s["qdot"][:, :3], self.bus_torque_cmd]
+                              + ([forecast] if self.base_forecast_obs else []), axis=1)
         return {"manipulator": manip.astype(np.float32), "base": base.astype(np.float32)}
 
     def _bus_coupling(self, q: np.ndarray) -> np.ndarray:

@@ -69,8 +69,8 @@ def make_backend(backend: str, num_envs: int, physics_dt: float, actuation: str)
 
 
 def make_spaces(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
-                forecast_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
-    dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs)
+                forecast_obs: bool = False, base_forecast_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
+    dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs)
     obs = spaces.Dict({k: spaces.Box(-np.inf, np.inf, (dims[k],), np.float32) for k in AGENTS})
     act = spaces.Dict({k: spaces.Box(-1.0, 1.0, (ACTION_DIMS[k],), np.float32) for k in AGENTS})
     return obs, act
@@ -133,6 +133,9 @@ class SpaceManipulatorEnv(gym.Env):
         (``layout.FORECAST``, 3 entries), the rotation vector of the bus attitude error a straight
         joint path from the present configuration to the goal configuration would leave with no
         bus torque (``task.attitude_forecast_rotation``) — what the arm's path still has to take back
+    :param base_forecast_obs: beyond the paper, off by default: append the same forecast to the
+        base agent's observation (3 entries after the paper's 15), so the bus torque can work
+        against the attitude error the arm's motion is about to make rather than the one it made
     :param scenario_kwargs: robustness scenarios, see :class:`~envs.space_manipulator.scenario.Scenario`
     """
 
@@ -157,6 +160,7 @@ class SpaceManipulatorEnv(gym.Env):
         target_pool_episodes: Optional[int] = None,
         coupling_obs: bool = False,
         forecast_obs: bool = False,
+        base_forecast_obs: bool = False,
         **scenario_kwargs: Any,
     ):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorEnv")
@@ -169,8 +173,9 @@ class SpaceManipulatorEnv(gym.Env):
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
             goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes, coupling_obs, forecast_obs,
+            base_forecast_obs,
         )
-        self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs, forecast_obs)
+        self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs)
         self._marker = None
         self._render_sim = None  # the PyBullet sim that draws the state (its own one for other backends)
 

@@ -95,7 +95,8 @@ COUPLING = ObservationLayout([
           "-I⁻¹H, row-major 3×6: bus angular velocity (bus frame) per unit rate of each joint at zero momentum, nominal bus mass"),
 ])
 
-#: Appended to the manipulator's state with ``forecast_obs=True``, beyond the paper: the attitude
+#: Appended to the manipulator's state with ``forecast_obs=True`` (and to the base's with
+#: ``base_forecast_obs=True``), beyond the paper: the attitude
 #: forecast (``task.attitude_forecast``) as a rotation vector — the bus attitude error, w.r.t. the
 #: initial attitude, that a straight joint path from the present configuration to the goal
 #: configuration would leave with no bus torque (its norm is the forecast error e_fc).
@@ -130,10 +131,16 @@ def manipulator_layout(goal_joint_obs: bool = False, bus_obs: bool = False, coup
     return layout
 
 
+def base_layout(base_forecast_obs: bool = False) -> ObservationLayout:
+    """The base's layout: the paper's, then the attitude forecast when ``base_forecast_obs``."""
+    return BASE + FORECAST if base_forecast_obs else BASE
+
+
 def layouts(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
-            forecast_obs: bool = False) -> Dict[str, ObservationLayout]:
+            forecast_obs: bool = False, base_forecast_obs: bool = False) -> Dict[str, ObservationLayout]:
     """Every agent's layout, by agent name."""
-    return {"manipulator": manipulator_layout(goal_joint_obs, bus_obs, coupling_obs, forecast_obs), "base": BASE}
+    return {"manipulator": manipulator_layout(goal_joint_obs, bus_obs, coupling_obs, forecast_obs),
+            "base": base_layout(base_forecast_obs)}
 
 
 OBSERVATION_OPTIONS = ("goal_joint_obs", "bus_obs", "coupling_obs", "forecast_obs")
