@@ -19,6 +19,9 @@ def test_profiles_give_back_the_envs_episode_metrics():
     held = (prof["e_pos"][:, -10:] <= 0.05) & (prof["e_ori"][:, -10:] <= 0.1) & (prof["e_att"][:, -10:] <= 0.05)
     assert held.all(axis=1).tolist() == [bool(r["success"]) for r in prof["records"]]
     assert len({tuple(np.round(a, 6)) for a in prof["e_att"]}) == 5  # five different episodes, not one repeated
+    assert prof["effort"].shape == (5, 50) and np.abs(prof["effort"]).max() > 0.1  # the bus torque acted
+    rows = ap.summary(prof, eps_att=0.05)
+    assert all(set(r["effort"]) == set(ap.EFFORT_WINDOWS) for r in rows) and "effort, steps 1–15" in ap.table(rows)
 
 
 def test_summary_of_hand_made_profiles():
@@ -50,3 +53,20 @@ def test_bad_arguments_are_refused_by_name():
         ap.summary({"e_att": np.zeros((1, 4)), "records": [{"success": 1.0}]}, 0.05, steps=(5,))
     with pytest.raises(ValueError, match="episodes and n_envs must be >= 1"):
         ap.attitude_profiles(None, 0, seed=0)
+
+
+def test_torque_effort_of_hand_made_torques():
+    from scipy.spatial.transform import Rotation
+
+    limit, u = 0.1, np.array([1.0, -2.0, 0.0])
+    eye = np.tile(np.eye(3), (3, 1, 1))
+    best = -limit * np.sign(u)  # the box corner against the error: (-0.1, +0.1, 0)
+    torque = np.stack([best, -best, np.zeros(3)])
+    np.testing.assert_allclose(ap.torque_effort(torque, eye, 0.07 * u / np.linalg.norm(u), limit), [1.0, -1.0, 0.0])
+    # in a bus frame turned by 90 degrees about z the same torque no longer pushes against the error
+    # the most; the corner of that frame does
+    rot = np.tile(Rotation.from_euler("z", 90, degrees=True).as_matrix(), (2, 1, 1))
+    d = rot[0].T @ u
+    got = ap.torque_effort(np.stack([best, -limit * np.sign(d)]), rot, u, limit)
+    assert got[0] < 0.5 and got[1] == pytest.approx(1.0)
+    np.testing.assert_array_equal(ap.torque_effort(torque, eye, np.zeros(3), limit), 0.0)
