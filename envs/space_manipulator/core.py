@@ -155,26 +155,17 @@ class SpaceManipulatorCore:
         q0 = model.HOME_JOINT_ANGLES if initial_joint_angles is None else initial_joint_angles
         self.initial_joint_angles = check_joint_angles(q0, "initial_joint_angles")
         self.scenario = scenario or Scenario()
-        if not isinstance(goal_joint_obs, bool):
-            raise ValueError(f"goal_joint_obs must be True or False, got {goal_joint_obs!r}")
+        options = {"goal_joint_obs": goal_joint_obs, "bus_obs": bus_obs, "coupling_obs": coupling_obs,
+                   "forecast_obs": forecast_obs, "base_forecast_obs": base_forecast_obs}
+        for name, value in options.items():  # the observation options
+            if not isinstance(value, bool):
+                raise ValueError(f"{name} must be True or False, got {value!r}")
+            setattr(self, name, value)
         # Under a spinning target or target observation errors the target the arm perceives moves,
         # so its goal configuration is tracked step by step (see _track_goal); otherwise it is the
         # one solved at reset.
-        if not isinstance(forecast_obs, bool):
-            raise ValueError(f"forecast_obs must be True or False, got {forecast_obs!r}")
-        self.forecast_obs = forecast_obs
-        if not isinstance(base_forecast_obs, bool):
-            raise ValueError(f"base_forecast_obs must be True or False, got {base_forecast_obs!r}")
-        self.base_forecast_obs = base_forecast_obs
         self.goal_moves = (goal_joint_obs or forecast_obs or base_forecast_obs) and any(
             getattr(self.scenario, k) for k in ("target_spin", "target_pos_obs_error", "target_ori_obs_error"))
-        self.goal_joint_obs = goal_joint_obs
-        if not isinstance(bus_obs, bool):
-            raise ValueError(f"bus_obs must be True or False, got {bus_obs!r}")
-        self.bus_obs = bus_obs
-        if not isinstance(coupling_obs, bool):
-            raise ValueError(f"coupling_obs must be True or False, got {coupling_obs!r}")
-        self.coupling_obs = coupling_obs
         self.goal_choice = check_goal_choice(goal_choice)
         self.obs_dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
