@@ -207,7 +207,7 @@ class AgentView(VecEnvWrapper):
         if venv.observation_space["manipulator"].shape != (41,):
             raise ValueError(f"AgentView takes the paper's 41-D manipulator observation, got "
                              f"{venv.observation_space['manipulator'].shape} (build the env without the observation options "
-                             f"beyond the paper: goal_joint_obs, bus_obs, coupling_obs, forecast_obs)")
+                             f"beyond the paper: goal_joint_obs, bus_obs, coupling_obs, forecast_obs, forecast_grad_obs)")
         if venv.observation_space["base"].shape != (15,):
             raise ValueError(f"AgentView takes the paper's 15-D base observation, got {venv.observation_space['base'].shape} "
                              f"(build the env with base_forecast_obs=False)")

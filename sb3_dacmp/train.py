@@ -240,7 +240,8 @@ def _env_kwargs(args, reward_extra, pool_episodes):
     return dict(reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
                                "k_arm_attitude": args.k_arm_attitude, "k_team": args.k_team, **reward_extra},
                 goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs, forecast_obs=args.forecast_obs,
-                base_forecast_obs=args.base_forecast_obs, goal_choice=args.goal_choice, target_pool=args.target_pool, target_pool_episodes=pool_episodes)
+                base_forecast_obs=args.base_forecast_obs, forecast_grad_obs=args.forecast_grad_obs, goal_choice=args.goal_choice,
+                target_pool=args.target_pool, target_pool_episodes=pool_episodes)
 
 
 def _collect_demos(args, expert_spec, venv, reward_extra, path: Path):
@@ -279,8 +280,8 @@ FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", 
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic",
                      "cost_constraint", "bc_coef", "demo_episodes", "demo_expert", "demo_pool", "demo_coef", "demo_decay")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
-ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "reward", "goal_joints", "bus_obs", "coupling_obs", "forecast_obs", "base_forecast_obs", "goal_choice",
-               "target_pool", "target_pool_episodes")
+ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "reward", "goal_joints", "bus_obs", "coupling_obs", "forecast_obs", "base_forecast_obs",
+               "forecast_grad_obs", "goal_choice", "target_pool", "target_pool_episodes")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
 
 
@@ -383,6 +384,10 @@ def main(argv=None, results_dir: Path = None) -> int:
     parser.add_argument("--forecast-obs", action="store_true",
                         help="env forecast_obs=True (beyond the paper; needs --bus-obs): the arm also observes the attitude "
                              "forecast, the bus attitude error a straight joint path to its goal would leave (3 more entries)")
+    parser.add_argument("--forecast-grad-obs", action="store_true",
+                        help="env forecast_grad_obs=True (beyond the paper; needs --goal-joints and --forecast-obs): the arm "
+                             "also observes the forecast's slope along each joint, which way a bend of its path lowers the "
+                             "attitude the bus is left with (6 more entries)")
     parser.add_argument("--base-forecast-obs", action="store_true",
                         help="env base_forecast_obs=True (beyond the paper): the base agent observes the same forecast (3 more "
                              "entries), so its torque can act against the attitude error the arm's motion is about to make")
@@ -588,7 +593,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                              demo_expert=args.demo_expert, demo_pool=args.demo_pool,
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_team=args.k_team, reward=reward_extra, k_g=model.k_g,
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs, forecast_obs=args.forecast_obs,
-                             base_forecast_obs=args.base_forecast_obs, goal_choice=args.goal_choice, target_pool=args.target_pool, target_pool_episodes=pool_episodes,
+                             base_forecast_obs=args.base_forecast_obs, forecast_grad_obs=args.forecast_grad_obs, goal_choice=args.goal_choice,
+                             target_pool=args.target_pool, target_pool_episodes=pool_episodes,
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (results / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))

@@ -375,7 +375,8 @@ def test_bus_obs_appends_the_bus_state_and_evaluation_infers_the_options():
         assert model_env_kwargs(Model()) == ({"goal_joint_obs": True, "bus_obs": True} if goal else {"bus_obs": True})
         with pytest.raises(ValueError, match="bus_obs"):
             model_env_kwargs(Model(), {"bus_obs": False})
-    assert observation_options(41) == {"goal_joint_obs": False, "bus_obs": False, "coupling_obs": False, "forecast_obs": False}
+    assert observation_options(41) == {"goal_joint_obs": False, "bus_obs": False, "coupling_obs": False, "forecast_obs": False,
+                                       "forecast_grad_obs": False}
     with pytest.raises(ValueError, match="no observation layout"):
         observation_options(49)
 
@@ -450,7 +451,7 @@ def test_coupling_obs_is_the_momentum_models_coupling_and_evaluation_infers_it()
     with pytest.raises(ValueError, match="coupling_obs"):
         model_env_kwargs(Model(), {"coupling_obs": False})
     assert observation_options(41 + 6 + 7 + 18) == {"goal_joint_obs": True, "bus_obs": True, "coupling_obs": True,
-                                                    "forecast_obs": False}
+                                                    "forecast_obs": False, "forecast_grad_obs": False}
     with pytest.raises(ValueError, match="coupling_obs must be True or False"):
         SpaceManipulatorVecEnv(1, coupling_obs="yes")
     with pytest.raises(ValueError, match="coupling_obs must be True or False"):

@@ -132,7 +132,8 @@ def test_forecast_obs_is_the_rotation_the_straight_path_leaves_and_evaluation_in
     class Model:
         observation_space = env.observation_space
     assert model_env_kwargs(Model()) == {"goal_joint_obs": True, "bus_obs": True, "forecast_obs": True}
-    assert observation_options(41 + 3) == {"goal_joint_obs": False, "bus_obs": False, "coupling_obs": False, "forecast_obs": True}
+    assert observation_options(41 + 3) == {"goal_joint_obs": False, "bus_obs": False, "coupling_obs": False, "forecast_obs": True,
+                                           "forecast_grad_obs": False}
     env.close()
     with pytest.raises(ValueError, match="forecast_obs must be True or False"):
         SpaceManipulatorEnv(backend="momentum", forecast_obs="yes")
@@ -176,3 +177,100 @@ def test_base_forecast_obs_shows_the_base_the_arms_forecast_and_evaluation_infer
         JointAgentWrapper(SpaceManipulatorEnv(backend="momentum", base_forecast_obs=True))
     with pytest.raises(ValueError, match="base_forecast_obs must be True or False"):
         SpaceManipulatorVecEnv(1, base_forecast_obs=1)
+
+
+def test_forecast_gradient_is_the_slope_of_the_forecast_along_each_joint():
+    """Entry j is the change of the forecast error when joint j moves first by a small step and the
+    straight path then starts from there: checked against ``momentum.path_rotation`` of that whole
+    path (NumPy, its own segment rule), from a turned bus; an unknown goal has slope 0."""
+    from envs.space_manipulator.kinematics import axis_angle_to_matrix, quat_to_matrix, rotation_angle
+
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-2.0, 2.0, (4, 6))
+    goal = q + rng.uniform(-1.5, 1.5, (4, 6))
+    bus = axis_angle_to_matrix(rng.normal(0.0, 0.04, (4, 3)))
+    slope = task.attitude_forecast_gradient(bus, q, goal)
+    h, s = 1e-4, np.linspace(0.0, 1.0, 11)[None, :, None]
+    now = rotation_angle(bus @ quat_to_matrix(momentum.straight_path_rotation(q, goal, 10)))
+    for j in range(6):
+        moved = q.copy()
+        moved[:, j] += h
+        path = np.concatenate([q[:, None], moved[:, None] + s * (goal - moved)[:, None]], 1)
+        after = rotation_angle(bus @ quat_to_matrix(momentum.path_rotation(path)))
+        np.testing.assert_allclose(slope[:, j], (after - now) / h, atol=3e-5 + 0.01 * np.abs(slope[:, j]).max())
+    assert np.abs(slope).max() > 5e-3  # not a vanishing quantity
+    goal[1] = np.nan
+    np.testing.assert_array_equal(task.attitude_forecast_gradient(bus, q, goal)[1], np.zeros(6))
+    with pytest.raises(ValueError, match="step must be > 0"):
+        task.attitude_forecast_gradient(bus, q, goal, step=0.0)
+    with pytest.raises(ValueError, match="segments must be an integer >= 1"):
+        task.attitude_forecast_gradient(bus, q, goal, segments=0)
+
+
+def test_forecast_grad_obs_points_where_the_forecast_falls_and_relabelling_rebuilds_it():
+    """The arm observes the slope of its forecast; a joint step against it lowers the forecast of
+    the env's next state (momentum physics, bus torque and all), a step along it raises it. The
+    relabeller rebuilds the slope for the achieved goal as the env computes it for that goal; the
+    option needs the goal offset and the forecast, and evaluation infers it."""
+    from envs.space_manipulator.layout import manipulator_layout, observation_options
+    from sb3_dacmp.evaluate import model_env_kwargs
+
+    kw = dict(backend="momentum", episode_steps=10, workspace=(0.0, 5.0), goal_joint_obs=True, bus_obs=True, forecast_obs=True,
+              forecast_grad_obs=True)
+    env = SpaceManipulatorEnv(**kw)
+    lay = manipulator_layout(True, True, False, True, True)
+    obs, _ = env.reset(seed=4)
+    core = env.unwrapped.core
+    for _ in range(3):
+        obs, _, _, _, _ = env.step({"manipulator": 0.5 * np.array([1.0, -1.0, 0.5, 0.0, 0.0, 0.0]), "base": np.zeros(3)})
+    assert obs["manipulator"].shape == (lay.dim,) == (41 + 6 + 7 + 3 + 6,)
+    slope = obs["manipulator"][lay.slices["forecast_gradient"]].astype(float)
+    s = core.state
+    np.testing.assert_allclose(slope, task.attitude_forecast_gradient(s["bus_rot"][:1], s["q"][:1], core.goal[:1],
+                                                                       segments=task.FORECAST_GRADIENT_SEGMENTS)[0], rtol=1e-5, atol=1e-8)
+    assert np.linalg.norm(slope) > 1e-3
+    forecasts = {}
+    for sign in (-1.0, 1.0):
+        trial = SpaceManipulatorEnv(**kw)
+        trial.reset(seed=4)
+        for _ in range(3):
+            trial.step({"manipulator": 0.5 * np.array([1.0, -1.0, 0.5, 0.0, 0.0, 0.0]), "base": np.zeros(3)})
+        step = sign * 0.05 * slope / np.linalg.norm(slope)  # rad, one control step
+        trial.step({"manipulator": step / (2.0 * trial.unwrapped.core.control_dt), "base": np.zeros(3)})
+        t = trial.unwrapped.core
+        forecasts[sign] = task.attitude_forecast(t.state["bus_rot"][:1], t.state["q"][:1], t.goal[:1])[0]
+        trial.close()
+    before = task.attitude_forecast(s["bus_rot"][:1], s["q"][:1], core.goal[:1])[0]
+    assert forecasts[-1.0] < before < forecasts[1.0], (forecasts, before)
+    np.testing.assert_allclose(before - forecasts[-1.0], 0.05 * np.linalg.norm(slope), rtol=0.2)
+
+    # relabelling: the slope for the final pose's goal, as an env given that goal observes it
+    obs, _ = env.reset(seed=5)
+    manip, cmds = [obs["manipulator"]], []
+    for t in range(6):
+        obs, _, _, _, info = env.step({"manipulator": 0.7 * np.array([1.0, -0.5, 0.3, 0.0, 0.2, 0.0]), "base": np.full(3, 0.3)})
+        manip.append(obs["manipulator"])
+        cmds.append(info["joint_velocity_command"])
+    manip = np.array(manip)
+    new, _ = core.make_relabeller().relabel(manip, {"joint_velocity_command": np.array(cmds)})
+    goal = {"target_pos": env.unwrapped.origin + manip[-1, 0:3].astype(float),
+            "target_quat": matrix_to_quat(rotation_from_rot6(manip[-1, 3:9]))}
+    obs, _ = env.reset(seed=5, options=goal)
+    ref = [obs["manipulator"]]
+    for a in cmds:
+        obs, _, _, _, _ = env.step({"manipulator": a / 2.0, "base": np.full(3, 0.3)})
+        ref.append(obs["manipulator"])
+    ref = np.array(ref)
+    sl = lay.slices["forecast_gradient"]
+    assert np.abs(ref[:, sl] - manip[:, sl]).max() > 1e-3  # another goal, another slope
+    np.testing.assert_allclose(new[:, sl], ref[:, sl], atol=2e-4)
+
+    class Model:
+        observation_space = env.observation_space
+    assert model_env_kwargs(Model()) == {"goal_joint_obs": True, "bus_obs": True, "forecast_obs": True, "forecast_grad_obs": True}
+    assert observation_options(41 + 6 + 3 + 6)["forecast_grad_obs"] is True
+    env.close()
+    with pytest.raises(ValueError, match="forecast_grad_obs=True needs goal_joint_obs=True and forecast_obs=True"):
+        SpaceManipulatorEnv(backend="momentum", bus_obs=True, forecast_obs=True, forecast_grad_obs=True)
+    with pytest.raises(ValueError, match="forecast_grad_obs must be True or False"):
+        SpaceManipulatorEnv(backend="momentum", goal_joint_obs=True, forecast_obs=True, forecast_grad_obs=1)

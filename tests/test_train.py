@@ -129,10 +129,11 @@ def test_resume_takes_the_runs_own_env_options_and_refuses_contradicting_ones(tm
     monkeypatch.chdir(tmp_path)  # runs/<name>/ (and the results in it) stay out of the repository
     common = ["--name", "r", "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--guidance", "none",
               "--her-updates", "0", "--eval-episodes", "0", "--eval-every", "0"]
-    train.main(common + ["--iterations", "1", "--goal-joints", "--coupling-obs", "--bus-obs", "--forecast-obs", "--k-arm-attitude", "0.5"])
+    train.main(common + ["--iterations", "1", "--goal-joints", "--coupling-obs", "--bus-obs", "--forecast-obs", "--forecast-grad-obs",
+                         "--k-arm-attitude", "0.5"])
     saved = json.loads((tmp_path / "runs" / "r" / train.RUN_CONFIG).read_text())
     assert saved["goal_joints"] is True and saved["k_arm_attitude"] == 0.5 and saved["guidance"] == "none"
-    assert saved["coupling_obs"] is True and saved["forecast_obs"] is True
+    assert saved["coupling_obs"] is True and saved["forecast_obs"] is True and saved["forecast_grad_obs"] is True
     # a contradicting option is refused before anything trains
     with pytest.raises(SystemExit):
         train.main(["--name", "r", "--n-envs", "2", "--resume", "--iterations", "2", "--k-arm-attitude", "1"])
@@ -144,9 +145,10 @@ def test_resume_takes_the_runs_own_env_options_and_refuses_contradicting_ones(tm
     seen = spy_env_kwargs(monkeypatch)
     train.main(["--name", "r", "--n-envs", "2", "--resume", "--iterations", "2", "--eval-episodes", "0", "--eval-every", "0"])
     assert seen["goal_joint_obs"] is True and seen["coupling_obs"] is True and seen["forecast_obs"] is True
+    assert seen["forecast_grad_obs"] is True
     assert seen["reward_config"]["k_arm_attitude"] == 0.5
     resumed = DualPPO.load(tmp_path / "runs" / "r" / "model.zip", device="cpu")
-    assert resumed.n_updates_done == 2 and resumed.observation_space["manipulator"].shape == (47 + 7 + 18 + 3,)
+    assert resumed.n_updates_done == 2 and resumed.observation_space["manipulator"].shape == (47 + 7 + 18 + 3 + 6,)
 
 
 

@@ -53,11 +53,12 @@ def _side_stream(rng: np.random.Generator) -> np.random.Generator:
 
 
 def obs_dims(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
-             forecast_obs: bool = False, base_forecast_obs: bool = False) -> Dict[str, int]:
+             forecast_obs: bool = False, base_forecast_obs: bool = False, forecast_grad_obs: bool = False) -> Dict[str, int]:
     """Each agent's observation length (the manipulator's 41, + 6 with ``goal_joint_obs``, + 7 with
-    ``bus_obs``, + 18 with ``coupling_obs``, + 3 with ``forecast_obs``; the base's 15, + 3 with
-    ``base_forecast_obs``)."""
-    return {a: lay.dim for a, lay in layouts(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs).items()}
+    ``bus_obs``, + 18 with ``coupling_obs``, + 3 with ``forecast_obs``, + 6 with
+    ``forecast_grad_obs``; the base's 15, + 3 with ``base_forecast_obs``)."""
+    return {a: lay.dim for a, lay in layouts(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs,
+                                             forecast_grad_obs).items()}
 
 
 def check_vector(value, n: int, name: str) -> np.ndarray:
@@ -120,6 +121,7 @@ class SpaceManipulatorCore:
         coupling_obs: bool = False,
         forecast_obs: bool = False,
         base_forecast_obs: bool = False,
+        forecast_grad_obs: bool = False,
     ):
         if isinstance(episode_steps, bool) or not isinstance(episode_steps, (int, np.integer)) or episode_steps < 1:
             raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
@@ -156,7 +158,7 @@ class SpaceManipulatorCore:
         self.initial_joint_angles = check_joint_angles(q0, "initial_joint_angles")
         self.scenario = scenario or Scenario()
         options = {"goal_joint_obs": goal_joint_obs, "bus_obs": bus_obs, "coupling_obs": coupling_obs,
-                   "forecast_obs": forecast_obs, "base_forecast_obs": base_forecast_obs}
+                   "forecast_obs": forecast_obs, "base_forecast_obs": base_forecast_obs, "forecast_grad_obs": forecast_grad_obs}
         for name, value in options.items():  # the observation options
             if not isinstance(value, bool):
                 raise ValueError(f"{name} must be True or False, got {value!r}")
@@ -167,7 +169,7 @@ class SpaceManipulatorCore:
         self.goal_moves = (goal_joint_obs or forecast_obs or base_forecast_obs) and any(
             getattr(self.scenario, k) for k in ("target_spin", "target_pos_obs_error", "target_ori_obs_error"))
         self.goal_choice = check_goal_choice(goal_choice)
-        self.obs_dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs)
+        self.obs_dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs, forecast_grad_obs)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
         self.origin = np.array(model.MOUNT_POS)  # arm mount at reset, in the inertial frame
         self.rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
@@ -560,7 +562,9 @@ class SpaceManipulatorCore:
             + ([np.nan_to_num(self.obs_goal - s["q"])] if self.goal_joint_obs else [])  # 0 where no goal
             + ([s["euler"], np.einsum("nji,nj->ni", s["bus_rot"], s["bus_ang_vel"]), s["e_att"][:, None]] if self.bus_obs else [])
             + ([self._bus_coupling(s["q"])] if self.coupling_obs else [])
-            + ([forecast] if self.forecast_obs else []),
+            + ([forecast] if self.forecast_obs else [])
+            + ([task.attitude_forecast_gradient(s["bus_rot"], s["q"], self.obs_goal,
+                                                            segments=task.FORECAST_GRADIENT_SEGMENTS)] if self.forecast_grad_obs else []),
             axis=1,
         )
         # tau_{b,t-1} of the paper's base state: the torque the agent commanded (not what faulty
@@ -581,7 +585,8 @@ class SpaceManipulatorCore:
     def make_relabeller(self):
         """A :class:`~envs.space_manipulator.relabel.HindsightRelabeller` with this task's reward and workspace."""
         return HindsightRelabeller(self.reward_config, self.workspace, goal_joint_obs=self.goal_joint_obs, bus_obs=self.bus_obs,
-                                   coupling_obs=self.coupling_obs, goal_choice=self.goal_choice, forecast_obs=self.forecast_obs)
+                                   coupling_obs=self.coupling_obs, goal_choice=self.goal_choice, forecast_obs=self.forecast_obs,
+                                   forecast_grad_obs=self.forecast_grad_obs)
 
     def observation(self, i: int) -> Dict[str, np.ndarray]:
         return {k: self.obs[k][i].copy() for k in AGENTS}

@@ -69,8 +69,9 @@ def make_backend(backend: str, num_envs: int, physics_dt: float, actuation: str)
 
 
 def make_spaces(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
-                forecast_obs: bool = False, base_forecast_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
-    dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs)
+                forecast_obs: bool = False, base_forecast_obs: bool = False,
+                forecast_grad_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
+    dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs, forecast_grad_obs)
     obs = spaces.Dict({k: spaces.Box(-np.inf, np.inf, (dims[k],), np.float32) for k in AGENTS})
     act = spaces.Dict({k: spaces.Box(-1.0, 1.0, (ACTION_DIMS[k],), np.float32) for k in AGENTS})
     return obs, act
@@ -136,6 +137,10 @@ class SpaceManipulatorEnv(gym.Env):
     :param base_forecast_obs: beyond the paper, off by default: append the same forecast to the
         base agent's observation (3 entries after the paper's 15), so the bus torque can work
         against the attitude error the arm's motion is about to make rather than the one it made
+    :param forecast_grad_obs: beyond the paper, off by default (needs ``goal_joint_obs`` and
+        ``forecast_obs``): append the forecast's slope along each joint (``layout.FORECAST_GRADIENT``,
+        6 entries, ``task.attitude_forecast_gradient``), the direction in which a bend of the path
+        lowers the attitude error the bus will be left with
     :param scenario_kwargs: robustness scenarios, see :class:`~envs.space_manipulator.scenario.Scenario`
     """
 
@@ -161,6 +166,7 @@ class SpaceManipulatorEnv(gym.Env):
         coupling_obs: bool = False,
         forecast_obs: bool = False,
         base_forecast_obs: bool = False,
+        forecast_grad_obs: bool = False,
         **scenario_kwargs: Any,
     ):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorEnv")
@@ -173,9 +179,10 @@ class SpaceManipulatorEnv(gym.Env):
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
             goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes, coupling_obs, forecast_obs,
-            base_forecast_obs,
+            base_forecast_obs, forecast_grad_obs,
         )
-        self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs)
+        self.observation_space, self.action_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs,
+                                                                forecast_grad_obs)
         self._marker = None
         self._render_sim = None  # the PyBullet sim that draws the state (its own one for other backends)
 

@@ -105,6 +105,15 @@ FORECAST = ObservationLayout([
           "rotation vector of the bus attitude error a straight joint path to the goal configuration would leave (the present error where there is no goal)"),
 ])
 
+#: Appended to the manipulator's state, after the forecast, with ``forecast_grad_obs=True``
+#: (which needs ``goal_joint_obs`` and ``forecast_obs``), beyond the paper: the forecast's slope
+#: along each joint (``task.attitude_forecast_gradient``) — which way to bend the path so that
+#: the bus is left less turned.
+FORECAST_GRADIENT = ObservationLayout([
+    Field("forecast_gradient", 6, "rad/rad",
+          "slope of the attitude forecast error along each joint (0 where there is no goal); its negative lowers the forecast fastest"),
+])
+
 #: The base agent's state, the paper's CRR_bus, q_1..3, q̇_1..3 and the previous torque (its section 3.2.2).
 BASE = ObservationLayout([
     Field("bus_rot6", 6, "–", "bus attitude relative to its initial attitude (6-D form)"),
@@ -115,10 +124,15 @@ BASE = ObservationLayout([
 
 
 def manipulator_layout(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
-                       forecast_obs: bool = False) -> ObservationLayout:
+                       forecast_obs: bool = False, forecast_grad_obs: bool = False) -> ObservationLayout:
     """The manipulator's layout: the paper's, then the goal-configuration offset when
     ``goal_joint_obs``, the bus state when ``bus_obs``, the coupling term when ``coupling_obs``,
-    the attitude forecast when ``forecast_obs``."""
+    the attitude forecast when ``forecast_obs`` and its slope when ``forecast_grad_obs`` (which
+    is read beside the forecast and the goal offset, so it needs both: this also keeps every
+    layout's length its own)."""
+    if forecast_grad_obs and not (goal_joint_obs and forecast_obs):
+        raise ValueError("forecast_grad_obs=True needs goal_joint_obs=True and forecast_obs=True (the slope is read "
+                         f"beside the goal offset and the forecast), got goal_joint_obs={goal_joint_obs!r}, forecast_obs={forecast_obs!r}")
     layout = MANIPULATOR
     if goal_joint_obs:
         layout = layout + GOAL_JOINTS
@@ -128,6 +142,8 @@ def manipulator_layout(goal_joint_obs: bool = False, bus_obs: bool = False, coup
         layout = layout + COUPLING
     if forecast_obs:
         layout = layout + FORECAST
+    if forecast_grad_obs:
+        layout = layout + FORECAST_GRADIENT
     return layout
 
 
@@ -137,25 +153,27 @@ def base_layout(base_forecast_obs: bool = False) -> ObservationLayout:
 
 
 def layouts(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
-            forecast_obs: bool = False, base_forecast_obs: bool = False) -> Dict[str, ObservationLayout]:
+            forecast_obs: bool = False, base_forecast_obs: bool = False, forecast_grad_obs: bool = False) -> Dict[str, ObservationLayout]:
     """Every agent's layout, by agent name."""
-    return {"manipulator": manipulator_layout(goal_joint_obs, bus_obs, coupling_obs, forecast_obs),
+    return {"manipulator": manipulator_layout(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, forecast_grad_obs),
             "base": base_layout(base_forecast_obs)}
 
 
-OBSERVATION_OPTIONS = ("goal_joint_obs", "bus_obs", "coupling_obs", "forecast_obs")
+OBSERVATION_OPTIONS = ("goal_joint_obs", "bus_obs", "coupling_obs", "forecast_obs", "forecast_grad_obs")
 
 
 def observation_options(manipulator_dim: int) -> Dict[str, bool]:
-    """The observation options (``goal_joint_obs``, ``bus_obs``, ``coupling_obs``, ``forecast_obs``) a manipulator
-    observation of ``manipulator_dim`` entries was built with (each combination has its own
-    length)."""
+    """The observation options (``OBSERVATION_OPTIONS``) a manipulator observation of
+    ``manipulator_dim`` entries was built with (each allowed combination has its own length)."""
     found = {}
     for flags in itertools.product((False, True), repeat=len(OBSERVATION_OPTIONS)):
+        options = dict(zip(OBSERVATION_OPTIONS, flags))
+        if options["forecast_grad_obs"] and not (options["goal_joint_obs"] and options["forecast_obs"]):
+            continue  # not a layout (manipulator_layout refuses it)
         dim = manipulator_layout(*flags).dim
         if dim in found:  # the lengths must tell the options apart
             raise RuntimeError(f"two observation layouts have a {dim}-D manipulator state")
-        found[dim] = dict(zip(OBSERVATION_OPTIONS, flags))
+        found[dim] = options
     if manipulator_dim not in found:
         raise ValueError(f"no observation layout has a {manipulator_dim}-D manipulator state; lengths are {sorted(found)}")
     return found[manipulator_dim]

@@ -72,14 +72,15 @@ class HindsightRelabeller:
     attitude forecast, ``layout.FORECAST``) the attitude forecast is rebuilt for the new goal's
     configuration from the recorded joint angles and bus attitude (its Z-Y-X Euler angles in the
     observation, so ``bus_obs`` must be on); a goal without a collision-free solution forecasts
-    the present attitude error, as in the env.
+    the present attitude error, as in the env. With ``forecast_grad_obs`` its slope along each
+    joint (``layout.FORECAST_GRADIENT``) is rebuilt from the same, 0 where the goal has none.
     """
 
     agent = "manipulator"
 
     def __init__(self, reward_config: task.RewardConfig = task.DEFAULT_REWARD, workspace: Tuple[float, float] = (0.25, 0.65),
                  goal_joint_obs: bool = False, bus_obs: bool = False, goal_choice: str = "nearest", coupling_obs: bool = False,
-                 forecast_obs: bool = False):
+                 forecast_obs: bool = False, forecast_grad_obs: bool = False):
         if not isinstance(goal_joint_obs, bool):
             raise ValueError(f"goal_joint_obs must be True or False, got {goal_joint_obs!r}")
         self.reward_config = reward_config
@@ -95,7 +96,10 @@ class HindsightRelabeller:
         if not isinstance(forecast_obs, bool):
             raise ValueError(f"forecast_obs must be True or False, got {forecast_obs!r}")
         self.forecast_obs = forecast_obs
-        layout = manipulator_layout(goal_joint_obs, bus_obs, coupling_obs, forecast_obs)
+        if not isinstance(forecast_grad_obs, bool):
+            raise ValueError(f"forecast_grad_obs must be True or False, got {forecast_grad_obs!r}")
+        self.forecast_grad_obs = forecast_grad_obs
+        layout = manipulator_layout(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, forecast_grad_obs)
         self.obs_dim = layout.dim
         for what, on in (("reward_config.k_forecast shapes the arm's reward with", reward_config.k_forecast),
                          ("forecast_obs observes", forecast_obs)):
@@ -104,6 +108,7 @@ class HindsightRelabeller:
                                  "observation: relabelling it needs bus_obs=True")
         self.bus_euler = layout.slices["bus_euler"] if bus_obs else None
         self.forecast_slice = layout.slices["attitude_forecast"] if forecast_obs else None
+        self.gradient_slice = layout.slices["forecast_gradient"] if forecast_grad_obs else None
         self.forecast = bool(reward_config.k_forecast) or forecast_obs
         # the collision flags and the stops' cuts too when the reward has those terms (they do not
         # depend on the goal)
@@ -170,10 +175,14 @@ class HindsightRelabeller:
         e_fc = None
         if self.forecast:  # the forecast for the new goal, from the recorded bus attitude and joints
             goal = np.full((len(obs), 6), np.nan) if q_goal is None else np.tile(q_goal, (len(obs), 1))
-            rot = task.attitude_forecast_rotation(euler_zyx_matrix(obs[:, self.bus_euler]), obs[:, Q], goal)
+            bus_rot = euler_zyx_matrix(obs[:, self.bus_euler])
+            rot = task.attitude_forecast_rotation(bus_rot, obs[:, Q], goal)
             e_fc = rotation_angle(rot)
             if self.forecast_obs:
                 new[:, self.forecast_slice] = rotation_log(rot)
+            if self.forecast_grad_obs:
+                new[:, self.gradient_slice] = task.attitude_forecast_gradient(bus_rot, obs[:, Q], goal,
+                                                                             segments=task.FORECAST_GRADIENT_SEGMENTS)
         terms = task.manipulator_reward_terms(e_pos[1:], e_ori[1:], e_ori[:-1], cmd, prev_cmd, self.reward_config, collision, cut,
                                               e_att, *((None, None) if not self.reward_config.k_forecast else (e_fc[1:], e_fc[:-1])))
         rewards = sum(terms.values())

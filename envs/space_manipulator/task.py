@@ -12,7 +12,7 @@ from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .kinematics import euler_zyx, quat_to_matrix, random_rotation, rotation_angle
+from .kinematics import axis_angle_to_matrix, euler_zyx, quat_to_matrix, random_rotation, rotation_angle
 
 
 # --------------------------------------------------------------------------------------------
@@ -116,6 +116,47 @@ def attitude_forecast_rotation(bus_rot, q, q_goal) -> np.ndarray:
     quat[:, 3] = 1.0
     kernels.straight_path_rotations(q, np.ascontiguousarray(np.where(known[:, None], q_goal, q)), 10, quat)
     return bus_rot @ quat_to_matrix(quat)
+
+
+#: Segments of the straight paths behind the observed forecast slope (``forecast_grad_obs``): with 5
+#: its direction is within cos 0.9998 (median; 0.993 at the 5th percentile) of the one with 40
+#: (300 random configurations, goals and bus attitudes), at half the cost of 10.
+FORECAST_GRADIENT_SEGMENTS = 5
+
+
+def attitude_forecast_gradient(bus_rot, q, q_goal, step: float = 1e-3, segments: int = 10) -> np.ndarray:
+    """The slope (B, 6), rad per rad, of the attitude forecast e_fc (:func:`attitude_forecast`)
+    along each joint: entry j is (e_fc after joint j moves by ``step`` - e_fc now) / ``step``,
+    where the move turns the bus by ``step`` times column j of the coupling term -I^-1 H at ``q``
+    (zero momentum, nominal mass, ``momentum.bus_coupling``) and the forecast is then taken from
+    the moved configuration. -slope is the joint direction that lowers the forecast fastest, the
+    step the arm's forecast shaping (``RewardConfig.k_forecast``) pays for, to first order. Rows
+    whose goal configuration is unknown (NaN) get 0. ``segments``: of each straight path, as for
+    the forecast."""
+    from . import kernels
+
+    bus_rot = np.asarray(bus_rot, dtype=float)
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    q_goal = np.asarray(q_goal, dtype=np.float64)
+    if not step > 0:
+        raise ValueError(f"step must be > 0 rad, got {step!r}")
+    if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 1:
+        raise ValueError(f"segments must be an integer >= 1, got {segments!r}")
+    n = len(q)
+    known = ~np.isnan(q_goal).any(-1)
+    goal = np.where(known[:, None], q_goal, q)
+    coupling = np.empty((n, 3, 6))
+    kernels.bus_coupling(q, coupling)
+    moved = q[:, None, :] + step * np.eye(6)[None]  # (n, 6 joints, 6)
+    starts = np.concatenate([q[:, None, :], moved], 1).reshape(-1, 6)  # now, then each joint moved
+    quat = np.zeros((len(starts), 4))
+    quat[:, 3] = 1.0
+    kernels.straight_path_rotations(starts, np.ascontiguousarray(np.repeat(goal, 7, axis=0)), segments, quat)
+    rest = quat_to_matrix(quat).reshape(n, 7, 3, 3)
+    turn = axis_angle_to_matrix(step * np.swapaxes(coupling, 1, 2).reshape(-1, 3)).reshape(n, 6, 3, 3)
+    now = rotation_angle(bus_rot @ rest[:, 0])
+    after = rotation_angle(bus_rot[:, None] @ turn @ rest[:, 1:])
+    return np.where(known[:, None], (after - now[:, None]) / step, 0.0)
 
 
 def attitude_forecast(bus_rot, q, q_goal) -> np.ndarray:

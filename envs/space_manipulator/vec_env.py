@@ -55,6 +55,8 @@ class SpaceManipulatorVecEnv(VecEnv):
     :param forecast_obs: append the attitude forecast to the manipulator's observation (beyond the
         paper), as for :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     :param base_forecast_obs: append it to the base agent's observation (beyond the paper), as there
+    :param forecast_grad_obs: append the forecast's slope along each joint to the manipulator's
+        observation (beyond the paper; needs ``goal_joint_obs`` and ``forecast_obs``), as there
     :param scenario_kwargs: the robustness scenario keywords (all off by default), as for
         :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     """
@@ -83,6 +85,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         coupling_obs: bool = False,
         forecast_obs: bool = False,
         base_forecast_obs: bool = False,
+        forecast_grad_obs: bool = False,
         **scenario_kwargs: Any,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -93,9 +96,9 @@ class SpaceManipulatorVecEnv(VecEnv):
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
             goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes, coupling_obs, forecast_obs,
-            base_forecast_obs,
+            base_forecast_obs, forecast_grad_obs,
         )
-        obs_space, act_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs)
+        obs_space, act_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs, forecast_grad_obs)
         self.render_mode = None  # no renderer here: render with the PyBullet env
         super().__init__(int(num_envs), obs_space, act_space)
         self._actions: Optional[Dict[str, np.ndarray]] = None
