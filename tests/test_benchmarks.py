@@ -104,3 +104,25 @@ def test_ceiling_table_compares_the_same_episodes_and_classifies_failures():
     assert failure_class(base) == "window"
     lo, hi = wilson(200, 200)
     assert 0.980 < lo < 0.982 and hi == pytest.approx(1.0)
+
+
+def test_forecast_descent_bends_a_path_the_bus_is_left_less_turned_by():
+    """``benchmarks.forecast_descent``: without a bend the scripted path is the straight one (its bus
+    rotation as ``momentum.path_rotation`` of the straight path); bent down the forecast's slope it
+    ends at the same goal with the bus turned less, on a path that is longer."""
+    from benchmarks.forecast_descent import descend
+    from envs.space_manipulator import momentum
+
+    rng = np.random.default_rng(2)
+    q0 = rng.uniform(-1.5, 1.5, (3, 6))
+    goal = q0 + rng.uniform(-1.5, 1.5, (3, 6))
+    s = np.linspace(0.0, 1.0, 41)[None, :, None]  # the descent's legs: 20 steps of 2 segments
+    straight = momentum.path_attitude(q0[:, None] + s * (goal - q0)[:, None])
+    flat, flat_len = descend(q0, goal, 20, 0.0)
+    np.testing.assert_allclose(flat, straight, rtol=1e-9)
+    np.testing.assert_allclose(flat_len, np.linalg.norm(goal - q0, axis=1), rtol=1e-9)
+    assert straight.min() > 0.02
+    gentle, gentle_len = descend(q0, goal, 20, 0.4)
+    bent, bent_len = descend(q0, goal, 20, 1.6)
+    assert np.all(gentle < 0.9 * straight) and np.all(bent < 0.4 * straight), (gentle, bent, straight)
+    assert np.all(flat_len * 1.2 < gentle_len) and np.all(gentle_len < bent_len)
