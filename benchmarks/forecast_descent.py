@@ -3,11 +3,12 @@ straight path, on an evaluation's targets: ``python -m benchmarks.forecast_desce
 [--steps 30] [--bend 0.4]``.
 
 Kinematic and free-floating with zero angular momentum and no bus torque (the bus attitude a path
-leaves is a property of the path: ``momentum.path_rotation``). Each of ``--steps`` steps goes
-1/k of the way to the goal configuration (k steps left) and then sideways down the slope of the
-forecast there (``task.attitude_forecast_gradient``), by the one of the sizes 0, 1/8, 1/4, 1/2
-and 1 of ``--bend`` times three straight steps that leaves the lowest forecast; the last step
-lands on the goal. It asks whether the slope the arm may observe (``forecast_grad_obs``) points
+leaves is a property of the path: ``momentum.path_rotation``), the rule of the forecast-descent
+expert (``sb3_dacmp.experts.descent.descent_step``): each of ``--steps`` steps goes 1/k of the
+way to the goal configuration (k steps left) and then sideways down the slope of the forecast
+there (``task.attitude_forecast_gradient``), by the one of the sizes 0, 1/8, 1/4, 1/2 and 1 of
+``--bend`` times three straight steps that leaves the lowest forecast; the last step lands on the
+goal. It asks whether the slope the arm may observe (``forecast_grad_obs``) points
 to paths the bus can hold: per bin of the straight path's bus rotation it prints the share of
 targets each path leaves within the 0.05 rad threshold (before any bus torque, which takes back
 ~0.03 rad per axis in an episode) and how much longer the bent path is.
@@ -19,37 +20,20 @@ import argparse
 
 import numpy as np
 
-from envs.space_manipulator import momentum, task
+from envs.space_manipulator import momentum
 from envs.space_manipulator.kinematics import quat_to_matrix, rotation_angle
 from sb3_dacmp.analysis.goal_attitude import BINS, episode_goals
+from sb3_dacmp.experts.descent import _leg, descent_step
 
 
 def descend(q0: np.ndarray, goal: np.ndarray, steps: int, bend: float):
     """The bus attitude angle (B,) the descending paths from ``q0`` to ``goal`` (both (B, 6))
     leave, and their joint-space lengths (B,)."""
     q, rot, length = q0.copy(), np.tile(np.eye(3), (len(q0), 1, 1)), np.zeros(len(q0))
-    sizes = bend * np.array([0.0, 0.125, 0.25, 0.5, 1.0]) * 3.0
-
-    def leg(a, b):  # the rotation one straight segment a -> b leaves
-        return quat_to_matrix(momentum.straight_path_rotation(a, b, 2))
-
     for k in range(steps, 0, -1):
-        d = (goal - q) / k
-        nxt = q + d
-        if k > 1:
-            base = q + d
-            slope = task.attitude_forecast_gradient(rot @ leg(q, base), base, goal)
-            unit = slope / np.maximum(np.linalg.norm(slope, axis=1, keepdims=True), 1e-12)
-            size = np.linalg.norm(d, axis=1, keepdims=True)
-            best = np.full(len(q), np.inf)
-            for s in sizes:
-                cand = base - s * size * unit
-                fc = task.attitude_forecast(rot @ leg(q, cand), cand, goal)
-                better = fc < best - 1e-9
-                best = np.where(better, fc, best)
-                nxt = np.where(better[:, None], cand, nxt)
+        nxt = descent_step(q, goal, rot, np.full(len(q), k), bend)
         length += np.linalg.norm(nxt - q, axis=1)
-        rot = rot @ leg(q, nxt)
+        rot = rot @ _leg(q, nxt)
         q = nxt
     return rotation_angle(rot), length
 

@@ -16,6 +16,7 @@ _WHERE = {
     "default_expert": "registry", "env_id_of": "registry", "register_default_expert": "registry",
     "default_action_filter": "registry", "register_default_action_filter": "registry",
     "RRTStarArmExpert": "rrt",
+    "ForecastDescentArmExpert": "descent", "descent_prior": "descent",
     "TrajOptExpert": "trajopt", "trajopt_prior": "trajopt",
 }
 __all__ = list(_WHERE)

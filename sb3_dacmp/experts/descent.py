@@ -1,0 +1,141 @@
+"""Forecast descent: a closed-loop arm expert that bends its joint path so that the bus is left
+less turned (beyond the paper).
+
+With zero angular momentum the attitude a free-floating arm leaves its bus in depends on the
+joint-space path it takes, not on its speed. The attitude forecast (``task.attitude_forecast``)
+is the bus attitude error a straight joint path from the present configuration to the goal
+configuration would leave; its slope along each joint (``task.attitude_forecast_gradient``) says
+which way a bend of the path lowers it. Each step this expert goes ``1/k`` of the way to the goal
+configuration (``k`` steps left until ``arrive_steps``) and then sideways, down the slope taken at
+that point, by the one of a few sizes (0 up to ``bend`` times three straight steps) that leaves
+the lowest forecast — from the bus attitude measured now, so the bus torque's work is in it. After
+``arrive_steps`` it servoes the flange to the target pose through the generalized Jacobian
+(``GeneralizedJacobianArmExpert``): the goal configuration is the fixed-base solution for the
+mount at reset, and the bus has moved and turned under the arm since. Its rates are held to the joint speed limit (the
+direction kept), stopped at the joint ranges and projected away from contacts by the clearance
+filter (``sb3_dacmp.shield.clearance_filter``), as the other experts do.
+
+``benchmarks.forecast_descent`` runs the same rule kinematically, without bus torque, over an
+evaluation's targets; ``descent_prior`` pairs it with the attitude PID on the bus, like the
+paper's prior.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Mapping, Sequence
+
+import numpy as np
+
+from envs.space_manipulator import model, momentum, task
+from envs.space_manipulator.kinematics import quat_to_matrix
+
+from ..shield import clearance_filter
+from .base import ExpertPolicy
+
+CONTROL_DT = 0.1
+VMAX = model.JOINT_VELOCITY_LIMIT
+SIZES = (0.0, 0.125, 0.25, 0.5, 1.0)  # sideways steps tried, in units of ``bend`` x three straight steps
+
+
+def _leg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The bus rotation (n, 3, 3) one straight joint segment a -> b leaves (zero momentum)."""
+    return quat_to_matrix(momentum.straight_path_rotation(a, b, 2))
+
+
+def descent_step(q: np.ndarray, goal: np.ndarray, bus_rot: np.ndarray, steps_left: np.ndarray, bend: float) -> np.ndarray:
+    """The next joint configurations (n, 6) of the descent rule from ``q`` toward ``goal`` (both
+    (n, 6)) with the bus at ``bus_rot`` (n, 3, 3) and ``steps_left`` (n,) >= 1 steps to arrive."""
+    k = np.maximum(np.asarray(steps_left, float), 1.0)[:, None]
+    base = q + (goal - q) / k
+    out = base.copy()
+    bending = k[:, 0] > 1
+    if bend > 0 and bending.any():
+        b, g, r, q0 = base[bending], goal[bending], bus_rot[bending], q[bending]
+        slope = task.attitude_forecast_gradient(r @ _leg(q0, b), b, g)
+        unit = slope / np.maximum(np.linalg.norm(slope, axis=1, keepdims=True), 1e-12)
+        size = np.linalg.norm(g - q0, axis=1, keepdims=True) / k[bending]
+        best, pick = np.full(len(b), np.inf), b.copy()
+        for s in SIZES:
+            cand = b - (s * bend * 3.0) * size * unit
+            fc = task.attitude_forecast(r @ _leg(q0, cand), cand, g)
+            better = fc < best - 1e-9
+            best = np.where(better, fc, best)
+            pick = np.where(better[:, None], cand, pick)
+        out[bending] = pick
+    return out
+
+
+class ForecastDescentArmExpert(ExpertPolicy):
+    """The forecast-descent arm (module docstring).
+
+    :param arrive_steps: the step by which the path reaches the goal configuration (then a servo)
+    :param bend: the largest sideways step, in units of three straight steps (0: the straight path)
+    :param stop_distance: clearance (m) that no checked pair may close below within a step
+    :param watch_distance: pairs closer than this (m) are checked each step
+    :param finish: after ``arrive_steps``: ``"servo"`` (the pose servo of the generalized-Jacobian
+        expert, default) or ``"goal"`` (hold the goal configuration)
+    """
+
+    agents = ("manipulator",)
+    state_attrs = ()  # the rule reads only the step's info (the servo keeps no state it reads)
+
+    def __init__(self, n_envs: int = 1, arrive_steps: int = 30, bend: float = 0.4, stop_distance: float = 0.01,
+                 watch_distance: float = 0.08, finish: str = "servo"):
+        super().__init__(n_envs, arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
+                         finish=finish)
+        if finish not in ("servo", "goal"):
+            raise ValueError(f"finish must be 'servo' or 'goal', got {finish!r}")
+        if isinstance(arrive_steps, bool) or not isinstance(arrive_steps, (int, np.integer)) or arrive_steps < 1:
+            raise ValueError(f"arrive_steps must be an integer >= 1, got {arrive_steps!r}")
+        if not (np.isfinite(bend) and bend >= 0):
+            raise ValueError(f"bend must be a finite number >= 0, got {bend!r}")
+        if not (np.isfinite(stop_distance) and np.isfinite(watch_distance) and 0 < stop_distance < watch_distance):
+            raise ValueError(f"need 0 < stop_distance < watch_distance (m), got {stop_distance!r}, {watch_distance!r}")
+        self.arrive_steps, self.bend = int(arrive_steps), float(bend)
+        self.stop_distance, self.watch_distance = float(stop_distance), float(watch_distance)
+        self.finish = finish
+        from .gjm import GeneralizedJacobianArmExpert
+
+        self.servo = GeneralizedJacobianArmExpert(n_envs, stop_distance=stop_distance, watch_distance=watch_distance)
+
+    def _reset(self, env_index: int, info: Mapping[str, Any]) -> None:
+        self.status[env_index] = {"status": "descent" if info.get("goal_joint_angles") is not None else "no_goal",
+                                  "planning_time": 0.0}
+
+    def joint_rates_batch(self, infos: Sequence[Mapping[str, Any]]) -> np.ndarray:
+        """Joint velocities (n, 6), rad/s, for a batch of envs (0 where the target has no goal
+        configuration)."""
+        q = np.array([np.asarray(i["joint_angles"], float) for i in infos])
+        known = np.array([i.get("goal_joint_angles") is not None for i in infos])
+        qdot = np.zeros_like(q)
+        late = np.array([int(i["step"]) >= self.arrive_steps for i in infos])
+        servo = late if self.finish == "servo" else np.zeros_like(late)
+        known &= ~servo
+        if known.any():
+            goal = np.array([np.asarray(i["goal_joint_angles"], float) for i, k in zip(infos, known) if k])
+            bus_rot = quat_to_matrix(np.array([np.asarray(i["base_quat"], float) for i, k in zip(infos, known) if k]))
+            left = np.array([self.arrive_steps - int(i["step"]) for i, k in zip(infos, known) if k])
+            nxt = descent_step(q[known], goal, bus_rot, left, self.bend)
+            qdot[known] = (nxt - q[known]) / CONTROL_DT
+        peak = np.abs(qdot).max(1)
+        fast = peak > VMAX
+        qdot[fast] *= (VMAX / peak[fast])[:, None]  # the same direction, at the speed limit
+        q_next = q + qdot * CONTROL_DT
+        over = np.abs(q_next) > model.JOINT_LIMITS
+        qdot = np.where(over, (np.sign(q_next) * model.JOINT_LIMITS - q) / CONTROL_DT, qdot)
+        qdot, _ = clearance_filter(q, qdot, self.stop_distance, self.watch_distance, respect_limits=True)
+        if servo.any():  # the pose servo, with its own limits and clearance filter
+            qdot[servo] = self.servo.joint_rates_batch([i for i, s in zip(infos, servo) if s])[0]
+        return qdot
+
+    def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
+        return {"manipulator": self.joint_rates_batch(infos) / VMAX}
+
+
+def descent_prior(n_envs: int = 1, **descent_kwargs: Any):
+    """The forecast-descent arm with the attitude PID on the bus (``expert={"class":
+    "sb3_dacmp.experts.descent_prior"}``, ``--expert descent``)."""
+    from .composite import CompositeExpert
+    from .pid import PIDExpert
+
+    return CompositeExpert(n_envs, experts={"manipulator": ForecastDescentArmExpert(n_envs, **descent_kwargs), "base": PIDExpert(n_envs)})
