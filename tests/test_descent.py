@@ -1,0 +1,66 @@
+"""The forecast-descent expert (``sb3_dacmp.experts.descent``)."""
+
+import numpy as np
+import pytest
+
+from envs.space_manipulator import SpaceManipulatorEnv, momentum
+from sb3_dacmp.experts import ForecastDescentArmExpert, descent_prior
+
+
+def _hard_start(min_turn=0.05):
+    """A momentum env reset on the first seed whose straight path to the goal turns the bus by at
+    least ``min_turn`` rad, its reset info and that turn."""
+    env = SpaceManipulatorEnv(backend="momentum")
+    for seed in range(40):
+        _, info = env.reset(seed=seed)
+        goal = info["goal_joint_angles"]
+        if goal is not None:
+            turn = momentum.straight_path_attitude(info["joint_angles"], goal[None])[0]
+            if turn >= min_turn:
+                return env, seed, info, turn
+    raise AssertionError("no such target in 40 seeds")
+
+
+def _run(env, seed, expert, steps):
+    _, info = env.reset(seed=seed)
+    expert.reset(0, info)
+    qs = [info["joint_angles"].copy()]
+    for _ in range(steps):
+        act = expert.act([info])["manipulator"][0]
+        _, _, _, _, info = env.step({"manipulator": act, "base": np.zeros(3)})  # no bus torque
+        qs.append(info["joint_angles"].copy())
+    return np.array(qs), info
+
+
+def test_without_a_bend_the_path_is_straight_and_with_one_the_bus_is_left_less_turned():
+    env, seed, info, turn = _hard_start()
+    goal = info["goal_joint_angles"].copy()
+    straight, end = _run(env, seed, ForecastDescentArmExpert(1, arrive_steps=30, bend=0.0, finish="goal"), 30)
+    s = np.linspace(0.0, 1.0, 31)[:, None]
+    np.testing.assert_allclose(straight, straight[0] + s * (goal - straight[0]), atol=1e-6)
+    straight_att = end["e_att"]
+    np.testing.assert_allclose(straight_att, turn, rtol=0.05)  # the physics turns the bus as the forecast said
+    bent, end = _run(env, seed, ForecastDescentArmExpert(1, arrive_steps=30, bend=0.4, finish="goal"), 30)
+    np.testing.assert_allclose(bent[-1], goal, atol=1e-6)  # it still arrives
+    assert np.abs(bent[1:-1] - straight[1:-1]).max() > 0.05  # on another path
+    assert straight_att > 0.05 > end["e_att"], (end["e_att"], straight_att)  # over the threshold -> under it
+    env.close()
+
+
+def test_the_servo_finish_closes_the_pose_the_moving_bus_opened():
+    env, seed, _, _ = _hard_start()
+    _, at_goal = _run(env, seed, ForecastDescentArmExpert(1, finish="goal"), 45)
+    _, served = _run(env, seed, ForecastDescentArmExpert(1, finish="servo"), 45)
+    assert at_goal["e_pos"] > 0.02  # the fixed-base goal configuration misses the target once the bus has moved
+    assert served["e_pos"] < 0.5 * at_goal["e_pos"] and served["e_pos"] < 0.02, (served["e_pos"], at_goal["e_pos"])
+    env.close()
+
+
+def test_descent_prior_pairs_the_arm_with_the_pid_and_refuses_bad_settings():
+    prior = descent_prior(2, bend=0.2)
+    assert prior.agents == ("manipulator", "base")
+    assert prior.to_config()["kwargs"]["experts"]["manipulator"]["kwargs"]["bend"] == 0.2
+    for bad, match in ((dict(arrive_steps=0), "arrive_steps"), (dict(bend=-1.0), "bend"), (dict(finish="hold"), "finish"),
+                       (dict(stop_distance=0.1, watch_distance=0.05), "stop_distance")):
+        with pytest.raises(ValueError, match=match):
+            ForecastDescentArmExpert(1, **bad)
