@@ -220,7 +220,7 @@ def _metrics(i: int, info: Dict[str, Any]) -> Dict[str, Any]:
 
 EXPERT_KINDS = {"rrt": "RRT*+PID", "gjm": "GJM+PID", "rrt-closed": "RRT*+PID, closed loop",
                 "trajopt": "Trajectory optimisation, open loop", "trajopt-mpc": "Trajectory optimisation, receding horizon",
-                "descent": "Forecast descent+PID"}
+                "descent": "Forecast descent+PID", "descent-clear": "Forecast descent+PID, wide bends kept clear"}
 TRAJOPT_KINDS = ("trajopt", "trajopt-mpc")  # the kinds of sb3_dacmp.experts.trajopt (one expert for both agents)
 PLANNING_KINDS = ("rrt", "rrt-closed")  # the kinds whose arm plans with RRT* (a time budget and a seed)
 
@@ -286,7 +286,11 @@ def evaluate_expert(
     else:
         from sb3_dacmp.experts.descent import descent_prior
 
-        make_expert = {"gjm": gjm_prior, "descent": descent_prior}.get(kind, paper_prior)
+        from sb3_dacmp.experts.descent import CLEAR
+
+        if kind == "descent-clear":
+            expert_kwargs = {**CLEAR, **dict(expert_kwargs or {})}
+        make_expert = {"gjm": gjm_prior, "descent": descent_prior, "descent-clear": descent_prior}.get(kind, paper_prior)
 
     def arm_status(expert, i):  # the arm's planner status (the trajectory optimiser plans for both agents)
         return expert.status[i] if kind in TRAJOPT_KINDS else expert.parts["manipulator"].status[i]

@@ -268,9 +268,12 @@ def _collect_demos(args, expert_spec, venv, reward_extra, path: Path):
 def _priors(pool) -> Dict[str, Dict[str, Any]]:
     """The experts ``--expert`` and ``--demo-expert`` name, as ``make_expert`` specs (the
     trajectory optimiser reads its plans from ``pool`` where there is one)."""
+    from .experts.descent import CLEAR
+
     return {"rrt": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}},
             "gjm": {"class": "sb3_dacmp.experts.gjm_prior"},
             "descent": {"class": "sb3_dacmp.experts.descent_prior"},
+            "descent-clear": {"class": "sb3_dacmp.experts.descent_prior", "kwargs": dict(CLEAR)},
             "rrt-closed": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry", "replan_frame": "bus"}},
             "trajopt": {"class": "sb3_dacmp.experts.trajopt_prior",  # tracks its joint path, as the RRT* prior does
                         "kwargs": {"track_joints": True} | ({} if pool is None else {"plan_pool": pool})}}
@@ -339,13 +342,14 @@ def main(argv=None, results_dir: Path = None) -> int:
                              "not named keeps SB3's 0); default: SB3's 0")
     parser.add_argument("--her-minibatches", choices=("extra", "fixed"), default="fixed", help="DualPPO her_minibatches (default fixed: K = 90)")
     parser.add_argument("--grad-clip", choices=("joint", "separate"), default="joint", help="DualPPO grad_clip")
-    parser.add_argument("--expert", choices=("rrt", "gjm", "rrt-closed", "trajopt", "descent"), default="rrt",
+    parser.add_argument("--expert", choices=("rrt", "gjm", "rrt-closed", "trajopt", "descent", "descent-clear"), default="rrt",
                         help="the prior TESG executes: RRT*+PID (the paper's), the generalized-Jacobian servo + PID, "
                              "RRT*+PID re-planning as the bus turns under the arm (replan_frame='bus'; beyond the paper), or "
                              "the trajectory optimiser's plans (TrajOptExpert, its joint path tracked from the measured angles "
                              "as the RRT* prior tracks its path; with --target-pool the plans are the pool's, else each guided "
                              "episode is solved at reset, ~8 s each), or the forecast-descent arm + PID (beyond the paper: "
-                             "bends its path down the attitude forecast's slope, sb3_dacmp.experts.descent)")
+                             "bends its path down the attitude forecast's slope, sb3_dacmp.experts.descent; descent-clear: wider bends "
+                             "kept 15 mm from contacts)")
     parser.add_argument("--target-pool", default=None, metavar="POOL.npz",
                         help="env target_pool (beyond the paper): the guided episodes draw their targets from this pool "
                              "(a plan pool of python -m sb3_dacmp.experts.plan_pool); --expert trajopt reads its plans from it")
@@ -410,7 +414,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                         help="before training, run the --demo-expert alone for N episodes on a twin of the run's env (with "
                              "--demo-pool, on its targets) and keep the successful ones as demonstrations (runs/NAME/demonstrations.npz) for "
                              "--demo-coef")
-    parser.add_argument("--demo-expert", choices=("rrt", "gjm", "rrt-closed", "trajopt", "descent"), default=None,
+    parser.add_argument("--demo-expert", choices=("rrt", "gjm", "rrt-closed", "trajopt", "descent", "descent-clear"), default=None,
                         help="the expert --demo-episodes runs (default: --expert), e.g. the trajectory optimiser's plans as "
                              "demonstrations while RRT*+PID is TESG's prior")
     parser.add_argument("--demo-pool", default=None, metavar="POOL.npz",

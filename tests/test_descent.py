@@ -64,3 +64,29 @@ def test_descent_prior_pairs_the_arm_with_the_pid_and_refuses_bad_settings():
                        (dict(stop_distance=0.1, watch_distance=0.05), "stop_distance")):
         with pytest.raises(ValueError, match=match):
             ForecastDescentArmExpert(1, **bad)
+
+
+def test_a_sideways_step_kept_clear_brings_no_pair_nearer_than_the_clearance():
+    from envs.space_manipulator import collision, kernels
+    from envs.space_manipulator.kinematics import axis_angle_to_matrix
+    from sb3_dacmp.experts.descent import descent_step
+
+    rng = np.random.default_rng(5)
+    q = rng.uniform(-2.5, 2.5, (200, 6))
+    goal = q + rng.uniform(-2.0, 2.0, (200, 6))
+    rot = axis_angle_to_matrix(rng.normal(0.0, 0.03, (200, 3)))
+    left = np.full(200, 10)
+    straight = q + (goal - q) / 10
+    free = descent_step(q, goal, rot, left, bend=2.0)
+    kept = descent_step(q, goal, rot, left, bend=2.0, clearance=0.05)
+
+    def clear(x):
+        out = np.empty((len(x), collision.N_PAIRS))
+        kernels.batch_clearances(np.ascontiguousarray(x), out)
+        return out
+
+    floor = np.minimum(clear(q), 0.05) - 1e-3
+    bent = np.abs(kept - straight).max(1) > 1e-9
+    assert bent.sum() > 50  # most rows still bend
+    assert (clear(kept[bent]) >= floor[bent]).all()
+    assert (clear(free) < floor).any(1).sum() > 5  # without the check some bends do close a pair

@@ -26,7 +26,7 @@ from typing import Any, Dict, Mapping, Sequence
 
 import numpy as np
 
-from envs.space_manipulator import model, momentum, task
+from envs.space_manipulator import collision, kernels, model, momentum, task
 from envs.space_manipulator.kinematics import quat_to_matrix
 
 from ..shield import clearance_filter
@@ -42,9 +42,13 @@ def _leg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return quat_to_matrix(momentum.straight_path_rotation(a, b, 2))
 
 
-def descent_step(q: np.ndarray, goal: np.ndarray, bus_rot: np.ndarray, steps_left: np.ndarray, bend: float) -> np.ndarray:
+def descent_step(q: np.ndarray, goal: np.ndarray, bus_rot: np.ndarray, steps_left: np.ndarray, bend: float,
+                 clearance: float = 0.0) -> np.ndarray:
     """The next joint configurations (n, 6) of the descent rule from ``q`` toward ``goal`` (both
-    (n, 6)) with the bus at ``bus_rot`` (n, 3, 3) and ``steps_left`` (n,) >= 1 steps to arrive."""
+    (n, 6)) with the bus at ``bus_rot`` (n, 3, 3) and ``steps_left`` (n,) >= 1 steps to arrive.
+    ``clearance`` > 0 (m): a sideways candidate that brings a checked pair (link-link, link-bus)
+    nearer than this, or nearer than it is now where it is nearer already (less 1 mm), is not
+    taken (the straight step always may be)."""
     k = np.maximum(np.asarray(steps_left, float), 1.0)[:, None]
     base = q + (goal - q) / k
     out = base.copy()
@@ -55,10 +59,18 @@ def descent_step(q: np.ndarray, goal: np.ndarray, bus_rot: np.ndarray, steps_lef
         unit = slope / np.maximum(np.linalg.norm(slope, axis=1, keepdims=True), 1e-12)
         size = np.linalg.norm(g - q0, axis=1, keepdims=True) / k[bending]
         best, pick = np.full(len(b), np.inf), b.copy()
+        if clearance > 0:
+            now = np.empty((len(b), collision.N_PAIRS))
+            kernels.batch_clearances(np.ascontiguousarray(q0), now)
+            floor = np.minimum(now, clearance) - 1e-3
         for s in SIZES:
             cand = b - (s * bend * 3.0) * size * unit
             fc = task.attitude_forecast(r @ _leg(q0, cand), cand, g)
             better = fc < best - 1e-9
+            if clearance > 0 and s > 0:
+                near = np.empty((len(cand), collision.N_PAIRS))
+                kernels.batch_clearances(np.ascontiguousarray(cand), near)
+                better &= (near >= floor).all(1)
             best = np.where(better, fc, best)
             pick = np.where(better[:, None], cand, pick)
         out[bending] = pick
@@ -72,6 +84,9 @@ class ForecastDescentArmExpert(ExpertPolicy):
     :param bend: the largest sideways step, in units of three straight steps (0: the straight path)
     :param stop_distance: clearance (m) that no checked pair may close below within a step
     :param watch_distance: pairs closer than this (m) are checked each step
+    :param clearance: a sideways step that brings a checked pair nearer than this (m), or nearer
+        than it is where it is nearer already, is not taken (0: no such check; the clearance
+        filter still acts on every rate)
     :param finish: after ``arrive_steps``: ``"servo"`` (the pose servo of the generalized-Jacobian
         expert, default) or ``"goal"`` (hold the goal configuration)
     """
@@ -80,9 +95,11 @@ class ForecastDescentArmExpert(ExpertPolicy):
     state_attrs = ()  # the rule reads only the step's info (the servo keeps no state it reads)
 
     def __init__(self, n_envs: int = 1, arrive_steps: int = 30, bend: float = 0.4, stop_distance: float = 0.01,
-                 watch_distance: float = 0.08, finish: str = "servo"):
+                 watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0):
         super().__init__(n_envs, arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
-                         finish=finish)
+                         finish=finish, **({"clearance": clearance} if clearance else {}))
+        if not (np.isfinite(clearance) and clearance >= 0):
+            raise ValueError(f"clearance must be a finite number >= 0 (m), got {clearance!r}")
         if finish not in ("servo", "goal"):
             raise ValueError(f"finish must be 'servo' or 'goal', got {finish!r}")
         if isinstance(arrive_steps, bool) or not isinstance(arrive_steps, (int, np.integer)) or arrive_steps < 1:
@@ -93,7 +110,7 @@ class ForecastDescentArmExpert(ExpertPolicy):
             raise ValueError(f"need 0 < stop_distance < watch_distance (m), got {stop_distance!r}, {watch_distance!r}")
         self.arrive_steps, self.bend = int(arrive_steps), float(bend)
         self.stop_distance, self.watch_distance = float(stop_distance), float(watch_distance)
-        self.finish = finish
+        self.finish, self.clearance = finish, float(clearance)
         from .gjm import GeneralizedJacobianArmExpert
 
         self.servo = GeneralizedJacobianArmExpert(n_envs, stop_distance=stop_distance, watch_distance=watch_distance)
@@ -115,7 +132,7 @@ class ForecastDescentArmExpert(ExpertPolicy):
             goal = np.array([np.asarray(i["goal_joint_angles"], float) for i, k in zip(infos, known) if k])
             bus_rot = quat_to_matrix(np.array([np.asarray(i["base_quat"], float) for i, k in zip(infos, known) if k]))
             left = np.array([self.arrive_steps - int(i["step"]) for i, k in zip(infos, known) if k])
-            nxt = descent_step(q[known], goal, bus_rot, left, self.bend)
+            nxt = descent_step(q[known], goal, bus_rot, left, self.bend, self.clearance)
             qdot[known] = (nxt - q[known]) / CONTROL_DT
         peak = np.abs(qdot).max(1)
         fast = peak > VMAX
@@ -132,9 +149,15 @@ class ForecastDescentArmExpert(ExpertPolicy):
         return {"manipulator": self.joint_rates_batch(infos) / VMAX}
 
 
+#: ``--expert descent-clear``: wider bends that keep 15 mm from contacts (chosen on 128 momentum
+#: episodes of evaluation seed 0 among bends 0.4-1.2 and clearances 0.01-0.05; the research log)
+CLEAR = {"bend": 1.0, "clearance": 0.015}
+
+
 def descent_prior(n_envs: int = 1, **descent_kwargs: Any):
     """The forecast-descent arm with the attitude PID on the bus (``expert={"class":
-    "sb3_dacmp.experts.descent_prior"}``, ``--expert descent``)."""
+    "sb3_dacmp.experts.descent_prior"}``, ``--expert descent``; with ``**CLEAR``, ``--expert
+    descent-clear``)."""
     from .composite import CompositeExpert
     from .pid import PIDExpert
 
