@@ -25,6 +25,7 @@ from .checks import goal_choice_arg
 # the core's public names, so that ``from sb3_dacmp.evaluate import evaluate_model`` keeps working
 from .evaluation import (  # noqa: F401
     EXPERT_KINDS,
+    GOAL_READING_KINDS,
     METRIC_ROWS,
     METRICS,
     PLANNING_KINDS,
@@ -102,10 +103,13 @@ def main(argv=None) -> int:
                 raise ValueError(f"--planning-time is RRT*'s time budget; --expert {args.expert} does not plan")
             kwargs = planner_kwargs(args.expert, args.seed, args.planning_time)
             if args.goal_choice != "nearest":
-                if args.expert not in PLANNING_KINDS:
-                    raise ValueError(f"--goal-choice {args.goal_choice} picks the goal an RRT* expert plans to; --expert {args.expert} "
-                                     "plans to none")
-                kwargs["goal_choice"] = args.goal_choice
+                if args.expert in GOAL_READING_KINDS:
+                    pass  # it walks to the env's goal configuration, which env_kwargs' goal_choice picks
+                elif args.expert not in PLANNING_KINDS:
+                    raise ValueError(f"--goal-choice {args.goal_choice} picks the goal an RRT* expert plans to or a descent "
+                                     f"expert walks to; --expert {args.expert} does neither")
+                else:
+                    kwargs["goal_choice"] = args.goal_choice
             result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs, kwargs,
                                      progress=not args.no_progress, kind=args.expert)
             title = EXPERT_KINDS[args.expert]

@@ -223,6 +223,7 @@ EXPERT_KINDS = {"rrt": "RRT*+PID", "gjm": "GJM+PID", "rrt-closed": "RRT*+PID, cl
                 "descent": "Forecast descent+PID", "descent-clear": "Forecast descent+PID, wide bends kept clear"}
 TRAJOPT_KINDS = ("trajopt", "trajopt-mpc")  # the kinds of sb3_dacmp.experts.trajopt (one expert for both agents)
 PLANNING_KINDS = ("rrt", "rrt-closed")  # the kinds whose arm plans with RRT* (a time budget and a seed)
+GOAL_READING_KINDS = ("descent", "descent-clear")  # the kinds whose arm walks to the env's goal configuration (goal_choice)
 
 
 def planner_kwargs(kind: str, seed: int, planning_time: float = 0.5) -> Dict[str, Any]:

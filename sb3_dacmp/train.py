@@ -552,8 +552,9 @@ def main(argv=None, results_dir: Path = None) -> int:
         expert = priors[args.expert] if args.guidance != "none" else None
         if expert is not None and args.goal_choice != "nearest" and "kwargs" in expert and "checker" in expert["kwargs"]:
             expert = {**expert, "kwargs": {**expert["kwargs"], "goal_choice": args.goal_choice}}  # the RRT* priors plan to the env's goal
-        elif expert is not None and args.goal_choice != "nearest":
-            parser.error(f"--goal-choice {args.goal_choice} applies to the RRT* priors (rrt, rrt-closed); --expert {args.expert} picks no goal")
+        elif expert is not None and args.goal_choice != "nearest" and not args.expert.startswith("descent"):
+            parser.error(f"--goal-choice {args.goal_choice} applies to the RRT* priors (rrt, rrt-closed) and the descent experts "
+                         f"(which walk to the env's goal configuration); --expert {args.expert} picks no goal")
         demonstrations = None
         if args.demo_episodes is not None:
             demo_expert = _priors(args.demo_pool)[args.demo_expert]

@@ -162,7 +162,7 @@ def test_commands_refuse_a_goal_choice_that_would_change_nothing(capsys):
     assert "applies to the RRT* priors" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         evaluate.main(["--expert", "gjm", "--goal-choice", "attitude", "--episodes", "1"])
-    assert "plans to none" in capsys.readouterr().err
+    assert "does neither" in capsys.readouterr().err
 
 
 def test_the_analysis_regenerates_an_evaluations_targets_and_bins_its_episodes():
