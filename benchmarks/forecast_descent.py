@@ -23,7 +23,7 @@ import numpy as np
 from envs.space_manipulator import momentum
 from envs.space_manipulator.kinematics import quat_to_matrix, rotation_angle
 from sb3_dacmp.analysis.goal_attitude import BINS, episode_goals
-from sb3_dacmp.experts.descent import _leg, descent_step
+from sb3_dacmp.experts.descent import descent_step, segment_rotation
 
 
 def descend(q0: np.ndarray, goal: np.ndarray, steps: int, bend: float):
@@ -33,7 +33,7 @@ def descend(q0: np.ndarray, goal: np.ndarray, steps: int, bend: float):
     for k in range(steps, 0, -1):
         nxt = descent_step(q, goal, rot, np.full(len(q), k), bend)
         length += np.linalg.norm(nxt - q, axis=1)
-        rot = rot @ _leg(q, nxt)
+        rot = rot @ segment_rotation(q, nxt)
         q = nxt
     return rotation_angle(rot), length
 

@@ -103,13 +103,11 @@ def main(argv=None) -> int:
                 raise ValueError(f"--planning-time is RRT*'s time budget; --expert {args.expert} does not plan")
             kwargs = planner_kwargs(args.expert, args.seed, args.planning_time)
             if args.goal_choice != "nearest":
-                if args.expert in GOAL_READING_KINDS:
-                    pass  # it walks to the env's goal configuration, which env_kwargs' goal_choice picks
-                elif args.expert not in PLANNING_KINDS:
+                if args.expert in PLANNING_KINDS:
+                    kwargs["goal_choice"] = args.goal_choice  # a descent expert reads the env's goal (env_kwargs)
+                elif args.expert not in GOAL_READING_KINDS:
                     raise ValueError(f"--goal-choice {args.goal_choice} picks the goal an RRT* expert plans to or a descent "
                                      f"expert walks to; --expert {args.expert} does neither")
-                else:
-                    kwargs["goal_choice"] = args.goal_choice
             result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs, kwargs,
                                      progress=not args.no_progress, kind=args.expert)
             title = EXPERT_KINDS[args.expert]

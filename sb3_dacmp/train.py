@@ -37,7 +37,7 @@ from .checks import goal_choice_arg
 from .callbacks import CURVE_EPISODES, curve_evaluation
 from .dual_ppo import DualPPO
 from .dual_ppo.dual_ppo import _check_bc_coef, _check_cost_constraints, _make_shield
-from .evaluation import evaluate_model
+from .evaluation import GOAL_READING_KINDS, evaluate_model
 
 
 class CurveCallback(BaseCallback):
@@ -552,7 +552,7 @@ def main(argv=None, results_dir: Path = None) -> int:
         expert = priors[args.expert] if args.guidance != "none" else None
         if expert is not None and args.goal_choice != "nearest" and "kwargs" in expert and "checker" in expert["kwargs"]:
             expert = {**expert, "kwargs": {**expert["kwargs"], "goal_choice": args.goal_choice}}  # the RRT* priors plan to the env's goal
-        elif expert is not None and args.goal_choice != "nearest" and not args.expert.startswith("descent"):
+        elif expert is not None and args.goal_choice != "nearest" and args.expert not in GOAL_READING_KINDS:
             parser.error(f"--goal-choice {args.goal_choice} applies to the RRT* priors (rrt, rrt-closed) and the descent experts "
                          f"(which walk to the env's goal configuration); --expert {args.expert} picks no goal")
         demonstrations = None

@@ -37,7 +37,7 @@ VMAX = model.JOINT_VELOCITY_LIMIT
 SIZES = (0.0, 0.125, 0.25, 0.5, 1.0)  # sideways steps tried, in units of ``bend`` x three straight steps
 
 
-def _leg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def segment_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The bus rotation (n, 3, 3) one straight joint segment a -> b leaves (zero momentum)."""
     return quat_to_matrix(momentum.straight_path_rotation(a, b, 2))
 
@@ -55,7 +55,7 @@ def descent_step(q: np.ndarray, goal: np.ndarray, bus_rot: np.ndarray, steps_lef
     bending = k[:, 0] > 1
     if bend > 0 and bending.any():
         b, g, r, q0 = base[bending], goal[bending], bus_rot[bending], q[bending]
-        slope = task.attitude_forecast_gradient(r @ _leg(q0, b), b, g)
+        slope = task.attitude_forecast_gradient(r @ segment_rotation(q0, b), b, g)
         unit = slope / np.maximum(np.linalg.norm(slope, axis=1, keepdims=True), 1e-12)
         size = np.linalg.norm(g - q0, axis=1, keepdims=True) / k[bending]
         best, pick = np.full(len(b), np.inf), b.copy()
@@ -65,7 +65,7 @@ def descent_step(q: np.ndarray, goal: np.ndarray, bus_rot: np.ndarray, steps_lef
             floor = np.minimum(now, clearance) - 1e-3
         for s in SIZES:
             cand = b - (s * bend * 3.0) * size * unit
-            fc = task.attitude_forecast(r @ _leg(q0, cand), cand, g)
+            fc = task.attitude_forecast(r @ segment_rotation(q0, cand), cand, g)
             better = fc < best - 1e-9
             if clearance > 0 and s > 0:
                 near = np.empty((len(cand), collision.N_PAIRS))
@@ -97,7 +97,7 @@ class ForecastDescentArmExpert(ExpertPolicy):
     def __init__(self, n_envs: int = 1, arrive_steps: int = 30, bend: float = 0.4, stop_distance: float = 0.01,
                  watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0):
         super().__init__(n_envs, arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
-                         finish=finish, **({"clearance": clearance} if clearance else {}))
+                         finish=finish, clearance=clearance)
         if not (np.isfinite(clearance) and clearance >= 0):
             raise ValueError(f"clearance must be a finite number >= 0 (m), got {clearance!r}")
         if finish not in ("servo", "goal"):
