@@ -285,9 +285,7 @@ def evaluate_expert(
             expert_kwargs = {"replan_every": 10, **dict(expert_kwargs or {})}
         make_expert = trajopt_prior
     else:
-        from sb3_dacmp.experts.descent import descent_prior
-
-        from sb3_dacmp.experts.descent import CLEAR
+        from sb3_dacmp.experts.descent import CLEAR, descent_prior
 
         if kind == "descent-clear":
             expert_kwargs = {**CLEAR, **dict(expert_kwargs or {})}
@@ -483,8 +481,21 @@ def evaluate_model(
             from envs.wrappers import AgentView
 
             venv = AgentView(venv, **spec)
-        return (venv, lambda obs, infos: model.predict(obs, deterministic=deterministic)[0],
-                lambda i, info: None, on_done, lambda: None)
+        config = getattr(model, "residual_config", None)
+        if config is None:
+            return (venv, lambda obs, infos: model.predict(obs, deterministic=deterministic)[0],
+                    lambda i, info: None, on_done, lambda: None)
+        from sb3_dacmp.experts.base import make_expert
+
+        prior = make_expert(config, n)  # a residual model: its prior's action added to its own, as in training
+
+        def act(obs, infos):
+            acts = model.predict(obs, deterministic=deterministic)[0]
+            batch = {a: np.stack([x[a] for x in acts]) for a in acts[0]}
+            sent = model.residual_actions(batch, infos, prior)
+            return [{a: sent[a][i] for a in sent} for i in range(n)]
+
+        return venv, act, prior.reset, on_done, prior.close
 
     try:
         if threads:
@@ -496,7 +507,8 @@ def evaluate_model(
     result["config"] = {"policy": type(model).__name__, "episodes": episodes, "seed": seed, "n_envs": n_envs,
                         "env_kwargs": env_kwargs, "deterministic": deterministic, "view": spec,
                         "workers": _use_workers(workers, n_envs, env_kwargs),
-                        "shield": shield.config() if shield is not None else None}
+                        "shield": shield.config() if shield is not None else None,
+                        "residual": getattr(model, "residual_config", None)}
     if shield is not None:
         steps = np.array([r["shield_steps"] for r in records], float)
         result["shield"] = {**shield.config(), "episodes_acted": float(np.mean(steps > 0)),

@@ -79,7 +79,7 @@ class CurveCallback(BaseCallback):
         timings = getattr(model, "timings", {})  # the update just trained: its imitation term, where it had one
         row.update({f"bc_loss_{a}": timings[f"bc_loss_{a}"] for a in model.agents if f"bc_loss_{a}" in timings})
         if args.eval_every and model.n_updates_done % args.eval_every == 0:
-            ev = curve_evaluation(model, args.curve_episodes)
+            ev = curve_evaluation(model, args.curve_episodes, env_kwargs={"backend": "momentum", "goal_choice": args.goal_choice})
             for key in ("ASR", "ABAE", "APE", "AOE", "joint_stop_end_rate"):
                 if key in ev:  # the stop rate since the joint-stop diagnostic exists
                     row[f"eval_{key}"] = ev[key]
@@ -279,8 +279,9 @@ def _priors(pool) -> Dict[str, Dict[str, Any]]:
                         "kwargs": {"track_joints": True} | ({} if pool is None else {"plan_pool": pool})}}
 
 
+RESIDUAL_KINDS = ("gjm", "descent", "descent-clear")  # the closed-loop priors --residual takes (no planning per episode)
 # options that configure a new model (refused with --from-model, whose model keeps its own)
-FROM_SCRATCH_ONLY = ("guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
+FROM_SCRATCH_ONLY = ("residual", "guidance", "k_g", "her_updates", "n_steps", "batch_size", "seed", "log_std_init", "her_minibatches",
                      "grad_clip", "expert", "sigma_schedule", "reward_scaling", "squash_mean", "train_precision", "central_critic",
                      "cost_constraint", "bc_coef", "demo_episodes", "demo_expert", "demo_pool", "demo_coef", "demo_decay")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
@@ -417,6 +418,10 @@ def main(argv=None, results_dir: Path = None) -> int:
     parser.add_argument("--demo-expert", choices=("rrt", "gjm", "rrt-closed", "trajopt", "descent", "descent-clear"), default=None,
                         help="the expert --demo-episodes runs (default: --expert), e.g. the trajectory optimiser's plans as "
                              "demonstrations while RRT*+PID is TESG's prior")
+    parser.add_argument("--residual", choices=RESIDUAL_KINDS, default=None,
+                        help="DualPPO residual (beyond the paper): on every step the agents' actions are added to this "
+                             "prior's (the forecast-descent or GJM arm with the attitude PID) and they learn the correction; "
+                             "needs --guidance none --her-updates 0 (the prior acts on every step; a relabelled goal would change its action)")
     parser.add_argument("--demo-pool", default=None, metavar="POOL.npz",
                         help="the targets (and, for --demo-expert trajopt, the plans) of the --demo-episodes, from a plan pool "
                              "(default: --target-pool; without either, the env's own targets)")
@@ -481,6 +486,9 @@ def main(argv=None, results_dir: Path = None) -> int:
             parser.error("--reset-sigma applies to a fine-tuning run: give --from-model too")
         if not (args.reset_sigma > 0 and math.isfinite(args.reset_sigma)):
             parser.error(f"--reset-sigma must be a finite value > 0, got {args.reset_sigma}")
+    if args.residual is not None and (args.guidance != "none" or args.her_updates != 0):
+        parser.error(f"--residual {args.residual} needs --guidance none and --her-updates 0 (got --guidance {args.guidance}, "
+                     f"--her-updates {args.her_updates}): the prior acts on every step, and a relabelled goal would change its action")
     if not args.name or "/" in args.name or args.name in (".", ".."):
         parser.error(f"--name must be a plain folder name, got {args.name!r}")
     run_dir = args.runs_dir / args.name
@@ -569,7 +577,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                         shield=True if args.shield else None,
                         sigma_schedule=sigma_schedule, reward_scaling=args.reward_scaling,
                         train_precision=args.train_precision, cost_constraints=cost_constraints,
-                        bc_coef=bc_coef, demonstrations=demonstrations, demo_coef=demo_coef, demo_decay=args.demo_decay)
+                        bc_coef=bc_coef, demonstrations=demonstrations, demo_coef=demo_coef, demo_decay=args.demo_decay,
+                        residual=None if args.residual is None else priors[args.residual])
     print(f"gradient steps in {'bf16' if model._train_dtype is not None else 'fp32'} (train_precision={model.train_precision!r})",
           flush=True)
     if not resuming:  # a new run (from scratch or fine-tuning) records its options

@@ -252,7 +252,7 @@ def _check_cost_constraints(constraints, agents: Sequence[str]) -> Optional[Dict
 # so it goes on training as it was trained (never silently with today's default)
 BEFORE_THE_OPTION = {"her_minibatches": "extra", "grad_clip": "joint", "gradient_steps": None, "sigma_schedule": None,
                      "reward_scaling": False, "train_precision": "fp32", "shield": None, "cost_constraints": None,
-                     "cost_info_key": "costs", "demo_coef": 0.0, "demo_decay": 1.0}
+                     "cost_info_key": "costs", "demo_coef": 0.0, "demo_decay": 1.0, "residual": None}
 
 
 def _zip_member(path, member: str) -> Optional[bytes]:
@@ -441,6 +441,20 @@ class DualPPO(OnPolicyAlgorithm):
         ``train/<agent>/demo_weight``
     :param demo_decay: the demonstration weight's factor per update, in (0, 1] (1: constant;
         DAPG: 0.95–0.99)
+    :param residual: None (default, the paper) or an expert (an ExpertPolicy, a config ``{"class":
+        ..., "kwargs": ...}`` or a class path) that the agents it acts for learn a correction of:
+        residual policy learning beyond the paper (Silver et al. 2018, *Residual Policy Learning*;
+        Johannink et al. 2019, *Residual Reinforcement Learning for Robot Control*). On every step
+        such an agent's env action is ``clip(clip(a) + a_prior)`` — its own action ``a`` and the
+        expert's ``a_prior`` each in the action's bounds, the sum held to them as the env holds
+        every action — while the agent is trained on ``a`` (the prior is part of what it acts on).
+        A new policy's mean is near 0, so it starts as the prior. The expert is reset at every
+        episode start, its in-flight state saved and resumed with the run, and its config saved
+        with the model: ``sb3_dacmp.evaluation.evaluate_model`` adds it again; ``predict`` alone
+        gives the corrections (:meth:`residual_actions` adds the prior to them). Needs
+        ``guidance="none"`` (the prior acts on every step already) and no hindsight relabelling
+        (``her_updates=0`` or ``relabeller=None``: a relabelled goal would have changed the prior's
+        action); not with a ``shield``
     :param stats_window_size: episodes over which the rollout/ statistics are averaged (SB3)
     :param tensorboard_log: TensorBoard log folder, or None (SB3)
     :param policy_kwargs: keywords of :class:`sb3_dacmp.DualAgentPolicy` (``agent_kwargs``: per
@@ -491,6 +505,7 @@ class DualPPO(OnPolicyAlgorithm):
         demonstrations: Any = None,
         demo_coef: Union[float, Dict[str, float]] = 0.0,
         demo_decay: float = 1.0,
+        residual: Union[ExpertPolicy, Dict[str, Any], str, None] = None,
         stats_window_size: int = 100,
         tensorboard_log: Optional[str] = None,
         policy_kwargs: Optional[Dict[str, Any]] = None,
@@ -554,6 +569,19 @@ class DualPPO(OnPolicyAlgorithm):
         self.her_minibatches, self.grad_clip = her_minibatches, grad_clip
         self.gradient_steps = None if gradient_steps is None else check_int(
             "gradient_steps", gradient_steps, minimum=1, note="or None: n_epochs passes")
+        if residual is not None:
+            if guidance is None:  # auto: the prior acts on every step, so no TESG
+                guidance = self.guidance_mode = "none"
+            if guidance != "none":
+                raise ValueError(f"residual needs guidance='none' (its prior acts on every step), got guidance={guidance!r}")
+            if her_updates > 0 and relabeller is not None:
+                raise ValueError("residual needs her_updates=0 or relabeller=None: a relabelled goal would have changed the "
+                                 f"prior's action, got her_updates={her_updates}")
+            if shield is not None and shield is not False:
+                raise ValueError("residual with a shield is not supported: the shield would filter the correction, not the "
+                                 "executed sum; give one of them")
+        self._residual_instance = residual if isinstance(residual, ExpertPolicy) else None
+        self.residual_config = residual.to_config() if isinstance(residual, ExpertPolicy) else residual
         if expert is None and guidance != "none" and self.env is not None:
             from ..experts.registry import default_expert, env_id_of
 
@@ -679,6 +707,13 @@ class DualPPO(OnPolicyAlgorithm):
             unknown = [a for a in (self.expert.agents if self.expert is not None else ()) if a not in self.agents]
             if unknown:
                 raise ValueError(f"the expert acts for {unknown}, which the env's action space does not have")
+        self.residual_expert: Optional[ExpertPolicy] = None
+        if getattr(self, "residual_config", None) is not None:
+            inst = getattr(self, "_residual_instance", None)
+            self.residual_expert = inst if inst is not None and inst.n_envs == self.n_envs else make_expert(self.residual_config, self.n_envs)
+            unknown = [a for a in self.residual_expert.agents if a not in self.agents]
+            if unknown:
+                raise ValueError(f"the residual's prior acts for {unknown}, which the env's action space does not have")
         if getattr(self, "_guidance_rng", None) is None:  # load() brings the saved generator
             self._guidance_rng = np.random.default_rng(self.seed)
         self._expert_infos: Optional[List[Dict[str, Any]]] = None
@@ -896,6 +931,7 @@ class DualPPO(OnPolicyAlgorithm):
             "expert_infos": self._expert_infos,
             "expert_stale": None if self._expert_stale is None else self._expert_stale.copy(),
             "expert": self.expert.get_state() if self.expert is not None else None,
+            "residual": self.residual_expert.get_state() if getattr(self, "residual_expert", None) is not None else None,
             "env": env_state,
             "monitor": mon,
         }
@@ -935,6 +971,10 @@ class DualPPO(OnPolicyAlgorithm):
         self._expert_stale = (np.zeros(self.n_envs, bool) if self._expert_infos is not None else None) if stale is None else stale.copy()
         if self.expert is not None and state["expert"] is not None:
             self.expert.set_state(state["expert"])
+        if self.residual_expert is not None:
+            if state.get("residual") is None:
+                raise ValueError("this model has a residual prior but its checkpoint holds no prior state to resume")
+            self.residual_expert.set_state(state["residual"])
         th.set_rng_state(state["torch_rng"])
         np.random.set_state(state["numpy_rng"])
 
@@ -944,7 +984,7 @@ class DualPPO(OnPolicyAlgorithm):
         return super()._excluded_save_params() + ["expert", "_expert_instance", "guidance", "_expert_infos", "_expert_stale", "timings", "_reward_checked",
                                                       "relabeller", "_her_data", "_lenient_expert", "rollout_stats",
                                                       "_train_dtype", "_legacy_options", "_sigma_plan", "_bc", "_expert_steps",
-                                                      "demonstrations", "_demos"]
+                                                      "demonstrations", "_demos", "residual_expert", "_residual_instance"]
 
     def _get_torch_save_params(self) -> Tuple[List[str], List[str]]:
         return ["policy"] + [f"policy.policies.{a}.optimizer" for a in self.policy.agents], []
@@ -1019,9 +1059,13 @@ class DualPPO(OnPolicyAlgorithm):
                 f"guidance {self.guidance_mode!r} is active at update {k} but the expert {self.expert_config!r} "
                 "could not be built; load the model with DualPPO.load(path, env, expert=<ExpertPolicy>)"
             )
+        prior = self.residual_expert
         if self._expert_infos is None:  # first rollout after reset(): episodes just started
             self._expert_infos = [dict(i) for i in self._base_env().reset_infos]
             self._expert_stale = np.ones(self.n_envs, bool)
+            if prior is not None:
+                for i in range(self.n_envs):
+                    prior.reset(i, self._expert_infos[i])
         if guided and self._expert_stale.any():  # an expert that plans at reset (RRT*, an optimiser) plans only where it will act
             stale = np.flatnonzero(self._expert_stale)
             self._reset_expert(stale, self._expert_infos)
@@ -1082,10 +1126,15 @@ class DualPPO(OnPolicyAlgorithm):
             expert_share.append(share.mean())
             if self._expert_steps is not None:
                 self._expert_steps[n_steps] = share > 0  # TESG: 1 where the expert's action was executed
+            sent = executed
+            if prior is not None:  # residual: the prior's action added to the agent's
+                t3 = time.perf_counter()
+                sent = self.residual_actions(executed, self._expert_infos)
+                timer["residual"] = timer.get("residual", 0.0) + time.perf_counter() - t3
             if action_batch:  # the env takes the arrays themselves
-                env_actions = {a: np.clip(executed[a], self.action_space[a].low, self.action_space[a].high) for a in self.agents}
+                env_actions = {a: np.clip(sent[a], self.action_space[a].low, self.action_space[a].high) for a in self.agents}
             else:  # SB3's form: one action dict per env
-                env_actions = [{a: np.clip(executed[a][i], self.action_space[a].low, self.action_space[a].high) for a in self.agents}
+                env_actions = [{a: np.clip(sent[a][i], self.action_space[a].low, self.action_space[a].high) for a in self.agents}
                                for i in range(self.n_envs)]
             t2 = time.perf_counter()
             new_obs, env_rewards, dones, infos = env.step(env_actions)
@@ -1133,6 +1182,8 @@ class DualPPO(OnPolicyAlgorithm):
                 resets = self._base_env().reset_infos
                 for i in done_idx:
                     self._expert_infos[i] = resets[i]
+                    if prior is not None:
+                        prior.reset(int(i), resets[i])
                 if guided if n_steps < n_rollout_steps else guided_next:  # once guidance has ended the expert rests
                     t3 = time.perf_counter()
                     self._reset_expert(done_idx, self._expert_infos)
@@ -1393,6 +1444,24 @@ class DualPPO(OnPolicyAlgorithm):
         kw["agent_kwargs"] = agent_kwargs
         self.policy_kwargs = kw
 
+    def residual_actions(self, actions: Dict[str, np.ndarray], infos: Sequence[Mapping[str, Any]],
+                         prior: Optional[ExpertPolicy] = None) -> Dict[str, np.ndarray]:
+        """The env actions of a residual model (``residual``): for each agent the prior acts for,
+        ``clip(clip(a) + a_prior)`` in its action bounds, ``a_prior`` from ``prior.act(infos)``
+        (default: the model's own prior, ``residual_expert``, as in training); the other agents'
+        actions as given. ``actions`` is ``{agent: (n_envs, dim)}``; the caller resets ``prior`` at
+        each episode start (``prior.reset(i, reset_info)``), as training does."""
+        prior = self.residual_expert if prior is None else prior
+        if prior is None:
+            raise ValueError("this model has no residual prior (DualPPO(residual=...))")
+        proposal = prior.act(infos)
+        out = dict(actions)
+        for a, base in proposal.items():
+            space = self.action_space[a]
+            own = np.clip(np.asarray(actions[a], np.float32), space.low, space.high)
+            out[a] = np.clip(own + np.asarray(base, np.float32).reshape(own.shape), space.low, space.high).astype(np.float32)
+        return out
+
     # ==========================================================================================
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
         """One action dict for one observation; a list of dicts for a batch."""
@@ -1400,7 +1469,7 @@ class DualPPO(OnPolicyAlgorithm):
 
     @classmethod
     def load(cls, path, env=None, device="auto", custom_objects=None, print_system_info=False, force_reset=True,
-             expert: Optional[ExpertPolicy] = None, resume: bool = False, **kwargs):
+             expert: Optional[ExpertPolicy] = None, resume: bool = False, residual: Optional[ExpertPolicy] = None, **kwargs):
         """SB3's ``load``; ``expert=`` supplies the expert (an ExpertPolicy) instead of rebuilding the
         saved one from its class path, and an expert that cannot be rebuilt only warns (prediction
         and evaluation do not need it).
@@ -1409,7 +1478,9 @@ class DualPPO(OnPolicyAlgorithm):
         is put back in the saved state, with its episodes in flight, and so are the expert's
         plans and the random streams (torch and NumPy global generators included); then
         ``model.learn(remaining, reset_num_timesteps=False)`` goes on as if the run had never
-        stopped. Without it, the env is reset on the next ``learn`` (SB3's behaviour)."""
+        stopped. Without it, the env is reset on the next ``learn`` (SB3's behaviour).
+        ``residual=`` supplies a residual model's prior (an ExpertPolicy of the saved config's
+        class) instead of rebuilding it from its class path."""
         if not isinstance(resume, bool):
             raise ValueError(f"resume must be True or False, got {resume!r}")
         kwargs["_lenient_expert"] = True
@@ -1426,6 +1497,10 @@ class DualPPO(OnPolicyAlgorithm):
             if not isinstance(expert, ExpertPolicy):
                 raise ValueError(f"expert must be an ExpertPolicy instance, got {type(expert).__name__}")
             kwargs["_expert_instance"] = expert
+        if residual is not None:
+            if not isinstance(residual, ExpertPolicy):
+                raise ValueError(f"residual must be an ExpertPolicy instance, got {type(residual).__name__}")
+            kwargs["_residual_instance"] = residual
         model = super().load(path, env=env, device=device, custom_objects=custom_objects,
                              print_system_info=print_system_info, force_reset=force_reset, **kwargs)
         if env is not None and view_spec_of(model.env) != getattr(model, "view_spec", None):
