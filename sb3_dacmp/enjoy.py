@@ -26,6 +26,22 @@ def _with_view(env, model, deterministic: bool):
     from envs.wrappers import JointAgentWrapper, ManipulatorOnlyWrapper
 
     spec = getattr(model, "view_spec", None)
+    residual = getattr(model, "residual_config", None)
+    if residual is not None and spec is None:  # a residual model: its prior's action added, as in training
+        import numpy as np
+
+        from .experts.base import make_expert
+
+        prior = make_expert(residual, 1)
+
+        def policy(obs, info):
+            if int(info["step"]) == 0:  # the reset info: a new episode
+                prior.reset(0, info)
+            own = model.predict(obs, deterministic=deterministic)[0]
+            sent = model.residual_actions({a: np.asarray(v)[None] for a, v in own.items()}, [info], prior)
+            return {a: v[0] for a, v in sent.items()}
+
+        return env, policy
     if spec is None:
         return env, lambda obs, info: model.predict(obs, deterministic=deterministic)[0]
     if spec["layout"] == "joint":

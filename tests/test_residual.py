@@ -154,3 +154,28 @@ def test_residual_refuses_what_it_cannot_honour():
     model = DualPPO("DualAgentPolicy", env, n_steps=N_STEPS, batch_size=30, guidance="none", seed=0)
     with pytest.raises(ValueError, match="no residual prior"):
         model.residual_actions({"manipulator": np.zeros((2, 6))}, [{}, {}])
+
+
+def test_the_replay_command_adds_the_prior_too():
+    from envs.space_manipulator import SpaceManipulatorEnv
+    from sb3_dacmp.enjoy import _with_view
+    from sb3_dacmp.experts.descent import CLEAR, descent_prior
+
+    model = make(SpaceManipulatorVecEnv(2), {"class": "sb3_dacmp.experts.descent_prior", "kwargs": dict(CLEAR)})
+    _zero_mean(model)
+    env, policy = _with_view(SpaceManipulatorEnv(backend="momentum", episode_steps=12), model, deterministic=True)
+    twin = descent_prior(1, **CLEAR)
+    largest = 0.0
+    for episode in range(2):  # the second episode checks that the prior was reset
+        obs, info = env.reset(seed=episode)
+        twin.reset(0, info)
+        for _ in range(12):
+            action = policy(obs, info)
+            want = twin.act([info])
+            for a in ("manipulator", "base"):
+                np.testing.assert_allclose(action[a], np.clip(want[a][0], -1, 1), rtol=0, atol=1e-6)
+            largest = max(largest, float(np.abs(action["manipulator"]).max()))
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+    assert largest > 0.1  # the arm moved: the replayed actions are the prior's, not the zero correction

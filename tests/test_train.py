@@ -153,6 +153,26 @@ def test_resume_takes_the_runs_own_env_options_and_refuses_contradicting_ones(tm
 
 
 
+def test_residual_option_trains_on_its_prior_and_refuses_guidance_or_relabelling(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    common = ["--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--eval-episodes", "0", "--eval-every", "0", "--iterations", "1"]
+    with pytest.raises(SystemExit):  # TESG on (the default) would replace the prior's sum by an expert's action
+        train.main(["--name", "bad", "--residual", "descent-clear", "--her-updates", "0", *common])
+    assert "--residual descent-clear needs --guidance none and --her-updates 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train.main(["--name", "bad", "--residual", "descent", "--guidance", "none", *common])
+    assert "--her-updates 70" in capsys.readouterr().err
+    seen = []
+    real = train.curve_evaluation
+    monkeypatch.setattr(train, "curve_evaluation", lambda m, n, env_kwargs=None: seen.append(env_kwargs) or real(m, n, env_kwargs=env_kwargs))
+    train.main(["--name", "r", "--residual", "descent-clear", "--guidance", "none", "--her-updates", "0", "--goal-joints",
+                "--goal-choice", "attitude", *common[:-4], "--eval-every", "1", "--curve-episodes", "4", "--iterations", "1"])
+    assert seen == [{"backend": "momentum", "goal_choice": "attitude"}]  # the periodic evaluation walks to the run's goals
+    model = DualPPO.load(tmp_path / "runs" / "r" / "model.zip", device="cpu")
+    assert model.residual_config == {"class": "sb3_dacmp.experts.descent_prior", "kwargs": {"bend": 1.0, "clearance": 0.015}}
+    assert json.loads((tmp_path / "runs" / "r" / train.RUN_CONFIG).read_text())["residual"] == "descent-clear"
+
+
 def test_central_critic_option_builds_central_critics_and_refuses_unknown_agents(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     common = ["--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--guidance", "none", "--her-updates", "0",
