@@ -19,18 +19,20 @@ import torch as th
 def cost_rates(model, episodes: int, seed: int, deterministic: bool, n_envs: int = 64) -> Dict[str, Dict[str, float]]:
     """``{cost: {"per_step": mean, "episodes_with_any": fraction}}`` over ``episodes`` episodes."""
     from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
-    from sb3_dacmp.evaluation import model_env_kwargs
+    from sb3_dacmp.evaluation import ModelActor, model_env_kwargs
 
     kw = {k: v for k, v in model_env_kwargs(model).items() if k != "backend"}
     env = SpaceManipulatorVecEnv(n_envs, **kw)
     env.seed(seed)
     th.manual_seed(seed)
     obs = env.reset()
+    actor = ModelActor(model, n_envs, deterministic)  # a residual model's prior added, as in training
+    actor.start(env)
     current: List[Dict[str, List[float]]] = [{} for _ in range(n_envs)]  # the running episode's costs
     done_eps: List[Dict[str, List[float]]] = []
     while len(done_eps) < episodes:
-        action, _ = model.predict(obs, deterministic=deterministic)
-        obs, _, dones, infos = env.step(action)
+        obs, _, dones, infos = env.step(actor(obs))
+        actor.observe(env, dones, infos)
         for i, info in enumerate(infos):
             costs = info.get("costs")
             if costs is None:

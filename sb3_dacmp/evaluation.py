@@ -386,6 +386,49 @@ def find_zoo_model(folder: Path, algo: str, env_id: str, exp_id: Optional[int] =
     return path
 
 
+class ModelActor:
+    """A model's actions for a vector env of ``n_envs``: ``actor(obs, infos)`` is ``model.predict``
+    (a list of per-env action dicts), with a residual model's prior (``DualPPO(residual=...)``)
+    added as in training; ``actor.reset(i, info)`` at each episode start of env ``i`` (with its
+    reset info) resets that prior. ``start(venv)`` after ``venv.reset()`` and ``observe(venv,
+    dones, infos)`` after each step keep the infos for a caller that steps the env itself."""
+
+    def __init__(self, model, n_envs: int, deterministic: bool = True):
+        from sb3_dacmp.experts.base import make_expert
+
+        config = getattr(model, "residual_config", None)
+        self.model, self.n_envs, self.deterministic = model, n_envs, deterministic
+        self.prior = None if config is None else make_expert(config, n_envs)
+        self.infos: List[Dict[str, Any]] = []
+
+    def reset(self, i: int, info: Dict[str, Any]) -> None:
+        if self.prior is not None:
+            self.prior.reset(i, info)
+
+    def __call__(self, obs, infos=None):
+        acts = self.model.predict(obs, deterministic=self.deterministic)[0]
+        if self.prior is None:
+            return acts
+        batch = {a: np.stack([x[a] for x in acts]) for a in acts[0]}
+        sent = self.model.residual_actions(batch, self.infos if infos is None else infos, self.prior)
+        return [{a: sent[a][i] for a in sent} for i in range(self.n_envs)]
+
+    def start(self, venv) -> None:
+        self.infos = list(venv.reset_infos)
+        for i, info in enumerate(self.infos):
+            self.reset(i, info)
+
+    def observe(self, venv, dones, infos) -> None:
+        self.infos = list(infos)
+        for i in np.flatnonzero(dones):
+            self.infos[i] = venv.reset_infos[i]
+            self.reset(int(i), self.infos[i])
+
+    def close(self) -> None:
+        if self.prior is not None:
+            self.prior.close()
+
+
 def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
     """``env_kwargs`` completed with what the model's observation layout implies: a model whose
     manipulator observation is 47-D was trained with ``goal_joint_obs=True`` and is evaluated with
@@ -481,21 +524,8 @@ def evaluate_model(
             from envs.wrappers import AgentView
 
             venv = AgentView(venv, **spec)
-        config = getattr(model, "residual_config", None)
-        if config is None:
-            return (venv, lambda obs, infos: model.predict(obs, deterministic=deterministic)[0],
-                    lambda i, info: None, on_done, lambda: None)
-        from sb3_dacmp.experts.base import make_expert
-
-        prior = make_expert(config, n)  # a residual model: its prior's action added to its own, as in training
-
-        def act(obs, infos):
-            acts = model.predict(obs, deterministic=deterministic)[0]
-            batch = {a: np.stack([x[a] for x in acts]) for a in acts[0]}
-            sent = model.residual_actions(batch, infos, prior)
-            return [{a: sent[a][i] for a in sent} for i in range(n)]
-
-        return venv, act, prior.reset, on_done, prior.close
+        actor = ModelActor(model, n, deterministic)
+        return venv, actor, actor.reset, on_done, actor.close
 
     try:
         if threads:

@@ -50,12 +50,15 @@ def attitude_profiles(model, episodes: int, seed: int, n_envs: int = 64,
     """``{"e_att", "e_pos", "e_ori": (episodes, steps) arrays, "records": [episode_metrics], "control_dt"}``
     from deterministic rollouts on ``SpaceManipulatorVecEnv(n_envs, **env_kwargs)`` seeded ``seed``."""
     from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from ..evaluation import ModelActor
 
     if episodes < 1 or n_envs < 1:
         raise ValueError(f"episodes and n_envs must be >= 1, got {episodes} and {n_envs}")
     env = SpaceManipulatorVecEnv(n_envs, **(env_kwargs or {}))
     env.seed(seed)
     obs = env.reset()
+    actor = ModelActor(model, n_envs, True)  # a residual model's prior added, as in training
+    actor.start(env)
     from envs.space_manipulator import model as robot
     from envs.space_manipulator.kinematics import quat_to_matrix, rotation_log
 
@@ -64,8 +67,8 @@ def attitude_profiles(model, episodes: int, seed: int, n_envs: int = 64,
     done: List[Dict[str, List[Any]]] = []
     records: List[Dict[str, float]] = []
     while len(done) < episodes:
-        action, _ = model.predict(obs, deterministic=True)
-        obs, _, dones, infos = env.step(action)
+        obs, _, dones, infos = env.step(actor(obs))
+        actor.observe(env, dones, infos)
         for i, info in enumerate(infos):
             for k in keys:
                 running[i][k].append(float(info[k]))

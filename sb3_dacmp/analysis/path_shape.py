@@ -58,18 +58,21 @@ def model_paths(model, episodes: int, seed: int, n_envs: int = 64,
     """Joint paths (E, T + 1, 6) of deterministic rollouts on ``SpaceManipulatorVecEnv(n_envs,
     **env_kwargs)`` seeded ``seed``, with each episode's ``episode_metrics`` (``records``)."""
     from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from ..evaluation import ModelActor
 
     if episodes < 1 or n_envs < 1:
         raise ValueError(f"episodes and n_envs must be >= 1, got {episodes} and {n_envs}")
     env = SpaceManipulatorVecEnv(n_envs, **(env_kwargs or {}))
     env.seed(seed)
     obs = env.reset()
+    actor = ModelActor(model, n_envs, True)  # a residual model's prior added, as in training
+    actor.start(env)
     # each episode's start: the state its reset left (VecEnv.reset_infos, refreshed at every auto-reset)
     running: List[List[np.ndarray]] = [[np.asarray(env.reset_infos[i]["joint_angles"], float).copy()] for i in range(n_envs)]
     paths, records = [], []
     while len(paths) < episodes:
-        action, _ = model.predict(obs, deterministic=True)
-        obs, _, dones, infos = env.step(action)
+        obs, _, dones, infos = env.step(actor(obs))
+        actor.observe(env, dones, infos)
         for i, info in enumerate(infos):
             running[i].append(np.asarray(info["joint_angles"], float).copy())  # the terminal step's state at a done
             if dones[i]:
