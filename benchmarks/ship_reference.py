@@ -21,7 +21,7 @@ from sb3_dacmp.reference import MODELS_DIR, REFERENCE_NAME
 
 SUMMARY = ("ASR", "SSR", "APE", "AOE", "ABAE", "collision_rate", "episodes")
 HYPER = ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range", "guidance_mode", "k_g", "her_updates",
-         "her_minibatches", "grad_clip", "sigma_schedule", "seed", "policy_kwargs")
+         "her_minibatches", "grad_clip", "sigma_schedule", "residual_config", "seed", "policy_kwargs")
 
 
 def main(argv=None) -> int:
@@ -36,6 +36,8 @@ def main(argv=None) -> int:
     cfg = ev["config"]
     if cfg.get("env_kwargs", {}).get("backend", "pybullet") != "pybullet" or not cfg.get("deterministic", False):
         raise SystemExit(f"--eval {args.eval}: needs a deterministic PyBullet evaluation, got {cfg}")
+    choice = cfg.get("env_kwargs", {}).get("goal_choice", "nearest")  # not in the model: the command must say it
+    goal = "" if choice == "nearest" else f" --goal-choice {choice}"
     hyper = {}
     for k in HYPER:
         v = getattr(model, k, None)
@@ -50,7 +52,7 @@ def main(argv=None) -> int:
         "hyperparameters": hyper,
         "evaluation": {
             "command": (f"python -m sb3_dacmp.evaluate --model reference --episodes {cfg['episodes']} "
-                        f"--seed {cfg['seed']} --n-envs {cfg['n_envs']}"),
+                        f"--seed {cfg['seed']} --n-envs {cfg['n_envs']}" + goal),
             "config": {k: cfg[k] for k in ("episodes", "seed", "n_envs", "env_kwargs", "deterministic")},
             "results": {k: ev[k] for k in SUMMARY},
             "per_episode_file": str(args.eval),

@@ -72,8 +72,8 @@ def main(argv=None) -> int:
     parser.add_argument("--episode-steps", type=int, default=50)
     parser.add_argument("--planning-time", type=float, default=0.5, help="RRT* time budget per episode (s)")
     parser.add_argument("--backend", choices=("pybullet", "momentum"), default="pybullet", help="physics of the evaluation env")
-    parser.add_argument("--goal-choice", type=goal_choice_arg, default="nearest", metavar="nearest | attitude | attitude:T",
-                        help="env goal_choice: give the one the model was trained with (the training command's run_config.json)")
+    parser.add_argument("--goal-choice", type=goal_choice_arg, default=None, metavar="nearest | attitude | attitude:T",
+                        help="env goal_choice (default: the one a model recorded from its training env, else nearest)")
     parser.add_argument("--stochastic", action="store_true", help="sample model actions instead of the mean")
     on_off = parser.add_mutually_exclusive_group()
     on_off.add_argument("--shield", action="store_true",
@@ -85,7 +85,9 @@ def main(argv=None) -> int:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _scenario_flags(parser)
     args = parser.parse_args(argv)
-    env_kwargs: Dict[str, Any] = {"episode_steps": args.episode_steps, "backend": args.backend, "goal_choice": args.goal_choice}
+    env_kwargs: Dict[str, Any] = {"episode_steps": args.episode_steps, "backend": args.backend}
+    if args.goal_choice is not None:  # else the model's own (model_env_kwargs), or the env's default
+        env_kwargs["goal_choice"] = args.goal_choice
     env_kwargs.update({f.name: getattr(args, f.name) for f in fields(Scenario) if getattr(args, f.name) is not None})
     try:
         SpaceManipulatorEnv(**env_kwargs).close()  # validate flags before starting workers
@@ -102,7 +104,7 @@ def main(argv=None) -> int:
             if args.expert not in PLANNING_KINDS and args.planning_time != 0.5:
                 raise ValueError(f"--planning-time is RRT*'s time budget; --expert {args.expert} does not plan")
             kwargs = planner_kwargs(args.expert, args.seed, args.planning_time)
-            if args.goal_choice != "nearest":
+            if args.goal_choice not in (None, "nearest"):
                 if args.expert in PLANNING_KINDS:
                     kwargs["goal_choice"] = args.goal_choice  # a descent expert reads the env's goal (env_kwargs)
                 elif args.expert not in GOAL_READING_KINDS:
@@ -115,7 +117,7 @@ def main(argv=None) -> int:
             if args.folder is not None:
                 args.model = find_zoo_model(args.folder, args.algo, args.env, args.exp_id)
             model = load_model(args.model)
-            if args.goal_choice != "nearest" and not model_env_kwargs(model).get("goal_joint_obs"):
+            if args.goal_choice not in (None, "nearest") and not model_env_kwargs(model).get("goal_joint_obs"):
                 raise ValueError(f"--goal-choice {args.goal_choice} changes the goal configuration a model observes with "
                                  f"goal_joint_obs; {args.model} does not observe one")
             result = evaluate_model(model, args.episodes, args.seed, args.n_envs, env_kwargs,

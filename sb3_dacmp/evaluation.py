@@ -434,8 +434,13 @@ def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict
     manipulator observation is 47-D was trained with ``goal_joint_obs=True`` and is evaluated with
     it (likewise ``bus_obs``, ``envs.space_manipulator.layout.observation_options``, and
     ``base_forecast_obs`` from the base observation's length); a
-    contradicting option is refused (its observation would not fit the model)."""
+    contradicting option is refused (its observation would not fit the model). The options a
+    DualPPO model recorded from its training env (``env_options``: ``goal_choice``) fill in what
+    ``env_kwargs`` leaves out; one given is kept (evaluating with another goal choice is an
+    experiment, not a misfit)."""
     env_kwargs = dict(env_kwargs or {})
+    for key, value in (getattr(model, "env_options", None) or {}).items():
+        env_kwargs.setdefault(key, value)
     space = getattr(model, "observation_space", None)
     if getattr(model, "view_spec", None) is not None or not hasattr(space, "spaces") or "manipulator" not in space.spaces:
         return env_kwargs

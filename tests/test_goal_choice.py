@@ -238,3 +238,24 @@ def test_paired_rules_split_episodes_by_whether_the_rules_agree_and_mix_by_thres
                              "mixed": 0.5}]
     with pytest.raises(ValueError, match="episodes"):
         paired_rules(goals, nearest[:3], attitude)
+
+
+def test_a_model_records_its_goal_choice_and_evaluation_takes_it_unless_told_otherwise(tmp_path):
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.evaluation import model_env_kwargs
+
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2, goal_joint_obs=True, goal_choice="attitude:0.06"), n_steps=8,
+                    batch_size=8, guidance="none", seed=0)
+    assert model.env_options == {"goal_choice": "attitude:0.06"}
+    model.save(tmp_path / "m")
+    loaded = DualPPO.load(tmp_path / "m", device="cpu")
+    assert loaded.env_options == {"goal_choice": "attitude:0.06"}
+    assert model_env_kwargs(loaded, {"backend": "momentum"}) == {"backend": "momentum", "goal_joint_obs": True,
+                                                                  "goal_choice": "attitude:0.06"}
+    assert model_env_kwargs(loaded, {"goal_choice": "nearest"})["goal_choice"] == "nearest"  # given: kept
+    # a model saved before DualPPO recorded them says nothing, whatever env it is loaded with
+    loaded.__dict__.pop("env_options")
+    loaded.save(tmp_path / "old")
+    old = DualPPO.load(tmp_path / "old", env=SpaceManipulatorVecEnv(2, goal_joint_obs=True, goal_choice="attitude"), device="cpu")
+    assert old.env_options is None and "goal_choice" not in model_env_kwargs(old)

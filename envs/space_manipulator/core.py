@@ -212,6 +212,13 @@ class SpaceManipulatorCore:
     # =========================================================================================
     # reset
     # =========================================================================================
+
+    def model_options(self) -> dict:
+        """The options a model trained on this env depends on that its observation and action
+        spaces do not show: ``{"goal_choice": ...}`` (which goal configuration the arm observes
+        and a prior walks to). ``DualPPO`` saves them with the model and evaluation takes them
+        as its defaults (``sb3_dacmp.evaluation.model_env_kwargs``)."""
+        return {"goal_choice": self.goal_choice}
     def _check_target(self, pos, quat, pos_name: str, quat_name: str) -> Tuple[np.ndarray, np.ndarray]:
         """A given target (position, unit quaternion x, y, z, w) checked against the workspace, as
         (position, rotation matrix)."""

@@ -186,6 +186,11 @@ class SpaceManipulatorEnv(gym.Env):
         self._marker = None
         self._render_sim = None  # the PyBullet sim that draws the state (its own one for other backends)
 
+    @property
+    def model_options(self) -> dict:
+        """What a model trained here depends on beyond its spaces (``SpaceManipulatorCore.model_options``)."""
+        return self.core.model_options()
+
     # Convenient views of the core.
     @property
     def sim(self):

@@ -104,6 +104,11 @@ class SpaceManipulatorVecEnv(VecEnv):
         self._actions: Optional[Dict[str, np.ndarray]] = None
         self._started = False
 
+    @property
+    def model_options(self) -> dict:
+        """What a model trained here depends on beyond its spaces (``SpaceManipulatorCore.model_options``)."""
+        return self.core.model_options()
+
     @classmethod
     def from_env_fns(cls, env_fns, **vec_env_kwargs):
         """A ``vec_env_cls`` for SB3's ``make_vec_env`` (and rl-zoo3): one batched env in place of

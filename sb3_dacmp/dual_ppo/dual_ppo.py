@@ -629,6 +629,7 @@ class DualPPO(OnPolicyAlgorithm):
         self.lagrange_multipliers: Optional[Dict[str, float]] = None  # set in _setup_model; load() brings the saved ones
         self.n_updates_done = 0  # k of Eq. (24): completed updates
         self.view_spec = view_spec_of(self.env)  # a single-agent view (baselines): evaluation rebuilds it
+        self.env_options = self._read_env_options()  # what the model depends on beyond its spaces: evaluation's defaults
         if _init_setup_model:
             self._setup_model()
 
@@ -998,6 +999,20 @@ class DualPPO(OnPolicyAlgorithm):
                 group["lr"] = critic if group.get("name") == "critic" else actor
 
     # ==========================================================================================
+    def _read_env_options(self) -> Optional[Dict[str, Any]]:
+        """The training env's ``model_options`` (the options a model depends on that its spaces do
+        not show, e.g. ``SpaceManipulator-v0``'s ``goal_choice``), or None where the env has none."""
+        if self.env is None:
+            return None
+        base = self._base_env()
+        options = getattr(base, "model_options", None)
+        if options is None and hasattr(base, "get_attr"):  # a DummyVecEnv / SubprocVecEnv of Gymnasium envs
+            try:
+                options = base.get_attr("model_options", [0])[0]
+            except AttributeError:
+                options = None
+        return dict(options) if isinstance(options, Mapping) else None
+
     def _base_env(self) -> VecEnv:
         """The task's own vector env, found by interface: the outermost layer whose class defines
         ``get_state`` and ``set_state`` (the task's resumable state: ``SpaceManipulatorVecEnv``, or
@@ -1506,6 +1521,8 @@ class DualPPO(OnPolicyAlgorithm):
         if env is not None and view_spec_of(model.env) != getattr(model, "view_spec", None):
             raise ValueError(f"the env's view {view_spec_of(model.env)} differs from the one this model was trained on "
                              f"({getattr(model, 'view_spec', None)}); wrap the env in envs.wrappers.AgentView(venv, **model.view_spec)")
+        if "env_options" not in saved:  # saved before DualPPO recorded them: unknown, not the env passed here
+            model.env_options = None
         if resume:
             model._resume()
         else:
