@@ -13,7 +13,7 @@ curve_episodes: 256
 cpus_per_trial: 2
 methods:
   DACMP: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 150}
-  DACMP + goal configuration: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 150}  # the package's default (not in the paper)
+  DACMP + goal configuration: {algo: dualppo, config: zoo_configs/dualppo_cc.yml, updates: 150}  # the package's from-scratch coordination config (not in the paper)
   RTPC: {algo: rtpc, config: zoo_configs/rtpc.yml, updates: 250}
   RTPC-9D: {algo: rtpc9d, config: zoo_configs/rtpc9d.yml, updates: 250}
   TD3: {algo: td3split, config: zoo_configs/td3split.yml, updates: 250, seeds: [0]}

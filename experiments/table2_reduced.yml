@@ -21,7 +21,7 @@ curve_episodes: 256
 cpus_per_trial: 1
 methods:
   TD3: {algo: td3split, config: zoo_configs/td3split.yml, updates: 3}
-  DACMP + goal configuration: {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 40}  # the package's default (not in the paper)
+  DACMP + goal configuration: {algo: dualppo, config: zoo_configs/dualppo_cc.yml, updates: 40}  # the package's from-scratch coordination config (not in the paper)
   DACMP: {algo: dualppo, config: zoo_configs/dualppo_paper.yml, updates: 40, seeds: [0, 1, 2]}
   RTPC: {algo: rtpc, config: zoo_configs/rtpc.yml, updates: 40, seeds: [0, 1, 2]}
   RTPC-9D: {algo: rtpc9d, config: zoo_configs/rtpc9d.yml, updates: 40, seeds: [0, 1, 2]}

@@ -26,7 +26,7 @@ def _grid(tmp_path, updates=2):
         "name": "tiny", "results": str(tmp_path / "results"), "seeds": [0, 1], "eval_episodes": 4,
         "eval_env_kwargs": {"backend": "momentum", "episode_steps": 25}, "curve_every": 1, "curve_episodes": 4,
         "methods": {
-            "DACMP": {"algo": "dualppo", "config": str(ROOT / "zoo_configs/dualppo.yml"), "updates": updates, "hyperparams": TINY_DACMP},
+            "DACMP": {"algo": "dualppo", "config": str(ROOT / "zoo_configs/dualppo_cc.yml"), "updates": updates, "hyperparams": TINY_DACMP},
             "RTPC": {"algo": "rtpc", "config": str(ROOT / "zoo_configs/rtpc.yml"), "updates": updates, "hyperparams": TINY_RTPC},
         },
         "tables": {"Table 9 (RTPC first)": ["RTPC", "DACMP"], "only DACMP": ["DACMP"]},

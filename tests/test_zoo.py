@@ -21,14 +21,24 @@ def test_zoo_configs_hold_the_paper_hyperparameters(name):
     assert cfg["batch_size"] == 8000 and cfg["n_epochs"] * cfg["n_envs"] * cfg["n_steps"] // cfg["batch_size"] == 90
     assert (cfg["gamma"], cfg["gae_lambda"], cfg["clip_range"]) == (0.96, 0.95, 0.1)
     assert (cfg["learning_rate"], cfg["critic_learning_rate"]) == (2e-4, 1e-4)
-    assert cfg["n_timesteps"] == 2.4e5 * 50 and cfg["k_g"] == 15 and cfg["her_updates"] == 70
 
 
-def test_default_zoo_config_departs_from_the_paper_only_in_the_coordination_options():
+def test_the_paper_config_has_the_papers_budget_guidance_and_relabelling():
+    cfg = yaml.safe_load((ROOT / "zoo_configs" / "dualppo_paper.yml").read_text())["SpaceManipulator-v0"]
+    assert cfg["n_timesteps"] == 2.4e5 * 50 and cfg["guidance"] == "tesg" and cfg["k_g"] == 15 and cfg["her_updates"] == 70
+
+
+def test_default_zoo_config_departs_from_the_paper_in_the_residual_prior_and_the_coordination_options():
     default, paper = (yaml.safe_load((ROOT / "zoo_configs" / n).read_text())["SpaceManipulator-v0"]
                       for n in ("dualppo.yml", "dualppo_paper.yml"))
-    assert default.pop("env_kwargs") == {**paper.pop("env_kwargs"), "goal_joint_obs": True, "bus_obs": True,
-                                         "reward_config": {"k_arm_attitude": 0.5, "k_collision": 0.5}}
+    assert default.pop("env_kwargs") == {**paper.pop("env_kwargs"), "goal_joint_obs": True, "bus_obs": True, "forecast_obs": True,
+                                         "goal_choice": "attitude:0.06",
+                                         "reward_config": {"k_arm_attitude": 0.5, "k_collision": 0.5, "k_team": 0.2, "k_forecast": 20.0}}
+    assert default.pop("residual") == {"class": "sb3_dacmp.experts.descent_prior", "kwargs": {"bend": 1.0, "clearance": 0.015}}
+    assert (default.pop("guidance"), default.pop("her_updates"), default.pop("n_timesteps")) == ("none", 0, 50 * 80_000)
+    assert default.pop("sigma_schedule") == {a: {"start": 0.1, "end": 0.03, "updates": 50} for a in ("manipulator", "base")}
+    for key in ("guidance", "her_updates", "n_timesteps", "k_g", "expert"):
+        paper.pop(key)
     assert (default.pop("policy_kwargs"), paper.pop("policy_kwargs")) == ("dict(central_critic=True)", "dict()")
     assert default.pop("train_precision") == "auto" and paper.pop("train_precision", "auto") == "auto"  # DualPPO's default
     assert default == paper
@@ -46,10 +56,12 @@ def test_zoo_train_entry_point_trains_and_saves(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     path = find_zoo_model(tmp_path / "logs", "dualppo", "SpaceManipulator-v0")
     model = DualPPO.load(path)
-    assert model.num_timesteps == 400 and model.n_updates_done == 2 and model.guidance_mode == "tesg"
+    assert model.num_timesteps == 400 and model.n_updates_done == 2 and model.guidance_mode == "none"
     assert model.n_envs == 4 and model.n_steps == 50
-    assert model.observation_space["manipulator"].shape == (54,)  # the config's goal_joint_obs and bus_obs reached the env
+    assert model.observation_space["manipulator"].shape == (57,)  # the config's goal, bus and forecast observations reached the env
     assert model.policy.central_agents == ("base", "manipulator")
+    assert model.residual_config["class"] == "sb3_dacmp.experts.descent_prior"  # the prior, saved with the model
+    assert model.env_options == {"goal_choice": "attitude:0.06"}  # so evaluate --folder walks to the same goals
     assert list((tmp_path / "tb").rglob("events.out.tfevents*"))
 
     gif = tmp_path / "replay.gif"
@@ -80,7 +92,7 @@ def test_zoo_trains_a_baseline_and_tunes_dualppo_with_optuna(tmp_path):
     model = DualPPO.load(find_zoo_model(tmp_path / "logs", "rtpc", "SpaceManipulator-v0"))
     assert model.agents == ("manipulator",) and model.view_spec["layout"] == "arm" and model.gradient_steps == 2
     storage = f"sqlite:///{tmp_path / 'study.db'}"
-    subprocess.run(base + ["--algo", "dualppo", "-conf", str(ROOT / "zoo_configs/dualppo.yml"), "-optimize", "--n-trials", "2",
+    subprocess.run(base + ["--algo", "dualppo", "-conf", str(ROOT / "zoo_configs/dualppo_cc.yml"), "-optimize", "--n-trials", "2",
                            "--n-evaluations", "1", "--eval-episodes", "2", "--storage", storage, "--study-name", "t",
                            "--n-jobs", "1", "-params", *small],
                    check=True, cwd=ROOT, capture_output=True)

@@ -1,12 +1,13 @@
-# DACMP as this package trains it by default, in rl-zoo3 format: the paper's hyperparameters
-# (Appendix A, Table A.1) and the departures the experiments support (docs/results/learning.md):
-# the arm also observes q_goal - q, the offset to the target's IK configuration (goal_joint_obs),
-# and the bus state (bus_obs); it pays for the bus attitude error (k_arm_attitude) and for
-# contacts (k_collision); both agents' critics read both agents' observations (central_critic,
-# MAPPO's centralised value function). ASR 0.720 +- 0.012 over seeds 0-2 (1000 PyBullet
-# episodes each) against 0.663 +- 0.006 over 3 seeds for goal_joint_obs alone. The paper's literal
-# setting: zoo_configs/dualppo_paper.yml.
-# Train: python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml
+# DACMP learned from scratch with the coordination options, in rl-zoo3 format (the package's
+# default config until 2026-12-22; zoo_configs/dualppo.yml now adds the residual prior): the
+# paper's hyperparameters (Appendix A, Table A.1) and the departures the experiments support
+# (docs/results/learning.md): the arm also observes q_goal - q, the offset to the target's IK
+# configuration (goal_joint_obs), and the bus state (bus_obs); it pays for the bus attitude error
+# (k_arm_attitude) and for contacts (k_collision); both agents' critics read both agents'
+# observations (central_critic, MAPPO's centralised value function). ASR 0.720 +- 0.012 over seeds
+# 0-2 (1000 PyBullet episodes each) against 0.663 +- 0.006 over 3 seeds for goal_joint_obs alone.
+# The paper's literal setting: zoo_configs/dualppo_paper.yml.
+# Train: python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo_cc.yml
 SpaceManipulator-v0:
   # 2.4e5 training episodes x 50 steps (Table A.1: M = 2.4e5)
   n_timesteps: !!float 1.2e7
