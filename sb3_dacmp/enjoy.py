@@ -37,7 +37,7 @@ def _with_view(env, model, deterministic: bool):
         def policy(obs, info):
             if int(info["step"]) == 0:  # the reset info: a new episode
                 prior.reset(0, info)
-            own = model.predict(obs, deterministic=deterministic)[0]
+            own = model.policy.predict(obs, deterministic=deterministic)[0]  # the corrections
             sent = model.residual_actions({a: np.asarray(v)[None] for a, v in own.items()}, [info], prior)
             return {a: v[0] for a, v in sent.items()}
 

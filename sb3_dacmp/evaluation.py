@@ -406,9 +406,9 @@ class ModelActor:
             self.prior.reset(i, info)
 
     def __call__(self, obs, infos=None):
-        acts = self.model.predict(obs, deterministic=self.deterministic)[0]
         if self.prior is None:
-            return acts
+            return self.model.predict(obs, deterministic=self.deterministic)[0]
+        acts = self.model.policy.predict(obs, deterministic=self.deterministic)[0]  # the corrections
         batch = {a: np.stack([x[a] for x in acts]) for a in acts[0]}
         sent = self.model.residual_actions(batch, self.infos if infos is None else infos, self.prior)
         return [{a: sent[a][i] for a in sent} for i in range(self.n_envs)]

@@ -151,6 +151,9 @@ def test_residual_refuses_what_it_cannot_honour():
         DualPPO("DualAgentPolicy", env, n_steps=N_STEPS, residual=prior(2), guidance="none")
     with pytest.raises(ValueError, match="shield"):
         DualPPO("DualAgentPolicy", env, n_steps=N_STEPS, residual=prior(2), guidance="none", her_updates=0, shield=True)
+    residual = make(env, prior(2))
+    with pytest.raises(ValueError, match="residual model: predict.. would return its corrections"):
+        residual.predict(env.reset())  # SB3's EvalCallback would have scored the corrections alone
     model = DualPPO("DualAgentPolicy", env, n_steps=N_STEPS, batch_size=30, guidance="none", seed=0)
     with pytest.raises(ValueError, match="no residual prior"):
         model.residual_actions({"manipulator": np.zeros((2, 6))}, [{}, {}])

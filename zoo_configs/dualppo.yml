@@ -9,7 +9,8 @@
 # 50 updates (4 M steps): ASR 0.919 and 0.921 on seeds 0 and 1 (1000 PyBullet episodes each, no
 # contact) against 0.907 for the prior alone. Learned from scratch with the same options and TESG:
 # zoo_configs/dualppo_cc.yml. The paper's literal setting: zoo_configs/dualppo_paper.yml.
-# Train: python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml
+# Train: python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml --eval-freq -1
+# (SB3's EvalCallback would call predict, which a residual model refuses; the callback below evaluates with the prior)
 SpaceManipulator-v0:
   # 50 updates of C = 80 000 transitions (the paper's budget is 150: 1.2e7)
   n_timesteps: !!float 4e6

@@ -450,8 +450,9 @@ class DualPPO(OnPolicyAlgorithm):
         every action — while the agent is trained on ``a`` (the prior is part of what it acts on).
         A new policy's mean is near 0, so it starts as the prior. The expert is reset at every
         episode start, its in-flight state saved and resumed with the run, and its config saved
-        with the model: ``sb3_dacmp.evaluation.evaluate_model`` adds it again; ``predict`` alone
-        gives the corrections (:meth:`residual_actions` adds the prior to them). Needs
+        with the model: ``sb3_dacmp.evaluation.evaluate_model`` adds it again; ``predict`` refuses
+        (it has no infos for the prior; ``model.policy.predict`` gives the corrections, which
+        :meth:`residual_actions` adds the prior to). Needs
         ``guidance="none"`` (the prior acts on every step already) and no hindsight relabelling
         (``her_updates=0`` or ``relabeller=None``: a relabelled goal would have changed the prior's
         action); not with a ``shield``
@@ -1479,7 +1480,16 @@ class DualPPO(OnPolicyAlgorithm):
 
     # ==========================================================================================
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
-        """One action dict for one observation; a list of dicts for a batch."""
+        """One action dict for one observation; a list of dicts for a batch. A residual model
+        (``residual``) refuses: its actions need the prior, which needs the env's infos —
+        ``sb3_dacmp.evaluation.ModelActor`` (what ``evaluate_model`` and the replay use) or
+        :meth:`residual_actions` add it; ``model.policy.predict`` gives the corrections alone."""
+        if getattr(self, "residual_config", None) is not None:
+            raise ValueError("this is a residual model: predict() would return its corrections without the prior they "
+                             "correct; use sb3_dacmp.evaluation.ModelActor(model, n_envs) with the env's infos (as "
+                             "evaluate_model does), model.residual_actions(actions, infos), or model.policy.predict for "
+                             "the corrections alone (SB3's EvalCallback: pass --eval-freq -1 to the zoo; the config's "
+                             "PaperMetricsCallback evaluates with the prior)")
         return self.policy.predict(observation, state, episode_start, deterministic)
 
     @classmethod
