@@ -8,7 +8,8 @@ import argparse
 from envs.space_manipulator import SpaceManipulatorEnv
 from envs.space_manipulator.rendering import record_episode
 from sb3_dacmp import DualPPO
-from sb3_dacmp.evaluation import evaluate_model, format_table
+from sb3_dacmp.enjoy import replay_policy
+from sb3_dacmp.evaluation import evaluate_model, format_table, model_env_kwargs
 
 parser = argparse.ArgumentParser()
 parser.add_argument("model")
@@ -21,8 +22,10 @@ model = DualPPO.load(args.model, device="cpu")  # no env needed to predict
 result = evaluate_model(model, args.episodes, seed=0, n_envs=args.n_envs, env_kwargs={"backend": "pybullet"})
 print(format_table(result, f"{args.model} over {args.episodes} episodes (PyBullet)"))
 
-env = SpaceManipulatorEnv(render_mode="rgb_array")
-infos = record_episode(env, lambda obs, info: model.predict(obs, deterministic=True)[0], args.gif, seed=0)
+# the env the model was trained on (its observation options, goal choice), and its actions as the
+# replay command takes them (a residual model's prior added, a baseline's single-agent view)
+env, policy = replay_policy(SpaceManipulatorEnv(render_mode="rgb_array", **model_env_kwargs(model)), model)
+infos = record_episode(env, policy, args.gif, seed=0)
 m = infos[-1]["episode_metrics"]
 print(f"rendered {len(infos) - 1} steps to {args.gif}: success={bool(m['success'])}, final e_pos {infos[-1]['e_pos']:.3f} m")
 env.close()

@@ -19,7 +19,7 @@ from .demo import print_episode
 from .evaluation import find_zoo_model, load_model, model_env_kwargs
 
 
-def _with_view(env, model, deterministic: bool):
+def replay_policy(env, model, deterministic: bool = True):
     """The env and a ``policy(obs, info)`` for the model; a baseline trained on a single-agent view
     (``model.view_spec``) is replayed through the per-env wrapper of the same view (the tests hold
     the two equal step by step)."""
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         parser.error(str(e))
     try:
-        env, policy = _with_view(env, model, deterministic=not args.stochastic)
+        env, policy = replay_policy(env, model, deterministic=not args.stochastic)
     except ValueError as e:
         parser.error(str(e))
     for n in range(args.episodes):

@@ -103,11 +103,11 @@ def test_enjoy_replays_a_baseline_through_the_per_env_form_of_its_view(tmp_path)
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from envs.space_manipulator import SpaceManipulatorEnv
-    from sb3_dacmp.enjoy import _with_view
+    from sb3_dacmp.enjoy import replay_policy
 
     m = DualPPO("DualAgentPolicy", AgentView(SpaceManipulatorVecEnv(2), "arm", bus=PID), n_steps=20, batch_size=20,
                 guidance="none", her_updates=0, policy_kwargs={"net_arch": [8]}, seed=0)
-    env, policy = _with_view(SpaceManipulatorEnv(episode_steps=6), m, deterministic=True)
+    env, policy = replay_policy(SpaceManipulatorEnv(episode_steps=6), m, deterministic=True)
     obs, info = env.reset(seed=3)
     single = []
     for _ in range(6):

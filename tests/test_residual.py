@@ -161,12 +161,12 @@ def test_residual_refuses_what_it_cannot_honour():
 
 def test_the_replay_command_adds_the_prior_too():
     from envs.space_manipulator import SpaceManipulatorEnv
-    from sb3_dacmp.enjoy import _with_view
+    from sb3_dacmp.enjoy import replay_policy
     from sb3_dacmp.experts.descent import CLEAR, descent_prior
 
     model = make(SpaceManipulatorVecEnv(2), {"class": "sb3_dacmp.experts.descent_prior", "kwargs": dict(CLEAR)})
     _zero_mean(model)
-    env, policy = _with_view(SpaceManipulatorEnv(backend="momentum", episode_steps=12), model, deterministic=True)
+    env, policy = replay_policy(SpaceManipulatorEnv(backend="momentum", episode_steps=12), model, deterministic=True)
     twin = descent_prior(1, **CLEAR)
     largest = 0.0
     for episode in range(2):  # the second episode checks that the prior was reset
