@@ -6,8 +6,8 @@
 # paper's hyperparameters (Appendix A, Table A.1) otherwise, with the coordination options the
 # experiments kept: the arm observes its goal configuration, the bus and the attitude forecast,
 # pays for the bus attitude, contacts and the forecast, a team reward, central critics.
-# 50 updates (4 M steps): ASR 0.919 and 0.921 on seeds 0 and 1 (1000 PyBullet episodes each, no
-# contact) against 0.907 for the prior alone. Learned from scratch with the same options and TESG:
+# 50 updates (4 M steps): ASR 0.920 +- 0.001 over seeds 0-2 (1000 PyBullet episodes each; one
+# contact in the 3000) against 0.907 for the prior alone. Learned from scratch with the same options and TESG:
 # zoo_configs/dualppo_cc.yml. The paper's literal setting: zoo_configs/dualppo_paper.yml.
 # Train: python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo.yml --eval-freq -1
 # (SB3's EvalCallback would call predict, which a residual model refuses; the callback below evaluates with the prior)
