@@ -27,19 +27,17 @@ def replay_policy(env, model, deterministic: bool = True):
 
     spec = getattr(model, "view_spec", None)
     residual = getattr(model, "residual_config", None)
-    if residual is not None and spec is None:  # a residual model: its prior's action added, as in training
+    if residual is not None and spec is None:  # a residual model: its prior's action added, as in evaluation
         import numpy as np
 
-        from .experts.base import make_expert
+        from .evaluation import ModelActor
 
-        prior = make_expert(residual, 1)
+        actor = ModelActor(model, 1, deterministic)
 
         def policy(obs, info):
             if int(info["step"]) == 0:  # the reset info: a new episode
-                prior.reset(0, info)
-            own = model.policy.predict(obs, deterministic=deterministic)[0]  # the corrections
-            sent = model.residual_actions({a: np.asarray(v)[None] for a, v in own.items()}, [info], prior)
-            return {a: v[0] for a, v in sent.items()}
+                actor.reset(0, info)
+            return actor({a: np.asarray(v)[None] for a, v in obs.items()}, [info])[0]
 
         return env, policy
     if spec is None:
