@@ -27,6 +27,7 @@ from envs.space_manipulator import collision, kernels, model
 
 CONTROL_DT = 0.1
 VMAX = model.JOINT_VELOCITY_LIMIT
+_JOINT_LIMITS = np.ascontiguousarray(np.broadcast_to(np.asarray(model.JOINT_LIMITS, float), (6,)))
 
 
 def project_clearance(clear: np.ndarray, grad: np.ndarray, qdot: np.ndarray, stop_distance: float,
@@ -77,8 +78,9 @@ def clearance_filter(q: np.ndarray, qdot: np.ndarray, stop_distance: float = 0.0
     """Joint rates ``qdot`` (n, 6) at joint angles ``q`` (n, 6) projected by
     :func:`project_clearance` for every env with a pair closer than ``watch_distance``; returns
     the rates (clipped to the joint speed limit) and which envs the constraint changed (n,).
-    ``engine``: ``"numba"`` (compiled kernels: lower bounds far from contact, exact near it) or
-    ``"numpy"`` (the reference geometry, every pair exact). ``respect_limits``: keep the rates
+    ``engine``: ``"numba"`` (compiled kernels: lower bounds far from contact, exact near it; the
+    whole filter one compiled loop over the envs, ``sb3_dacmp.kernels.clearance_filter_batch``)
+    or ``"numpy"`` (the reference geometry, every pair exact). ``respect_limits``: keep the rates
     within :func:`rate_box` during the projection (the shield; the GJM expert clamps its joints
     before projecting and keeps its original behaviour with False)."""
     if not (np.isfinite(stop_distance) and np.isfinite(watch_distance) and 0 < stop_distance < watch_distance):
@@ -95,15 +97,13 @@ def clearance_filter(q: np.ndarray, qdot: np.ndarray, stop_distance: float = 0.0
         for i in np.flatnonzero((clear_all < watch_distance).any(1)):
             box = rate_box(q[i]) if respect_limits else None
             qdot[i], acted[i] = project_clearance(clear_all[i], grad_all[i], qdot[i], stop_distance, watch_distance, box=box)
-    else:
-        bound = np.empty((len(q), collision.N_PAIRS))
-        kernels.batch_clearances(q, bound)
-        for i in np.flatnonzero((bound < watch_distance).any(1)):
-            pairs = np.flatnonzero(bound[i] < watch_distance)
-            clear, grad = np.empty(len(pairs)), np.empty((len(pairs), 6))
-            kernels.clearance_jacobians(q[i], pairs, len(pairs), clear, grad)
-            box = rate_box(q[i]) if respect_limits else None
-            qdot[i], acted[i] = project_clearance(clear, grad, qdot[i], stop_distance, watch_distance, box=box)
+    else:  # the compiled twin of the loop above (sb3_dacmp.kernels): the same projections, per env in parallel
+        from . import kernels as compiled
+
+        out = np.empty_like(qdot)
+        compiled.clearance_filter_batch(q, np.ascontiguousarray(qdot), float(stop_distance), float(watch_distance), bool(respect_limits),
+                                        _JOINT_LIMITS, float(VMAX), CONTROL_DT, out, acted)
+        return out, acted
     return np.clip(qdot, -VMAX, VMAX), acted
 
 

@@ -43,12 +43,25 @@ def segment_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def descent_step(q: np.ndarray, goal: np.ndarray, bus_rot: np.ndarray, steps_left: np.ndarray, bend: float,
-                 clearance: float = 0.0) -> np.ndarray:
+                 clearance: float = 0.0, engine: str = "numba") -> np.ndarray:
     """The next joint configurations (n, 6) of the descent rule from ``q`` toward ``goal`` (both
     (n, 6)) with the bus at ``bus_rot`` (n, 3, 3) and ``steps_left`` (n,) >= 1 steps to arrive.
     ``clearance`` > 0 (m): a sideways candidate that brings a checked pair (link-link, link-bus)
     nearer than this, or nearer than it is now where it is nearer already (less 1 mm), is not
-    taken (the straight step always may be)."""
+    taken (the straight step always may be). ``engine``: ``"numba"`` (the whole rule one compiled
+    loop over the rows, ``sb3_dacmp.kernels.descent_step_batch``; the expert's) or ``"numpy"``
+    (this function's NumPy body, the reference; the two agree to ~1e-9 rad, round-off amplified
+    by the slope's finite difference)."""
+    if engine not in ("numba", "numpy"):
+        raise ValueError(f"engine must be 'numba' or 'numpy', got {engine!r}")
+    if engine == "numba":
+        from .. import kernels as compiled
+
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        out = np.empty_like(q)
+        compiled.descent_step_batch(q, np.ascontiguousarray(goal, dtype=np.float64), np.ascontiguousarray(bus_rot, dtype=np.float64),
+                                    np.ascontiguousarray(steps_left, dtype=np.float64), float(bend), float(clearance), out)
+        return out
     k = np.maximum(np.asarray(steps_left, float), 1.0)[:, None]
     base = q + (goal - q) / k
     out = base.copy()
