@@ -322,3 +322,29 @@ def test_compare_puts_subjects_side_by_side_relative_to_their_own_nominal(tmp_pa
     suite.write_text("paper_nominal: 90.8\nsweeps:\n  target_spin: {values: [0]}\n")
     with pytest.raises(ValueError, match="paper_nominal must be an ASR"):
         compare_sweeps(suite, ["dacmp"], str(tmp_path))
+
+
+def test_a_local_grid_runs_without_ray_and_status_says_where_each_trial_stands(tmp_path, capsys):
+    from sb3_dacmp.experiments.__main__ import main
+    from sb3_dacmp.experiments.runner import grid_status, load_grid, run_grid, trials
+    from sb3_dacmp.experiments.trial import run_trial
+
+    grid = _grid(tmp_path)
+    summaries = run_grid(grid, only=["DACMP"], local=True)
+    assert sorted((s["name"], s["seed"]) for s in summaries) == [("DACMP", 0), ("DACMP", 1)]
+    spec = [s for s in trials(load_grid(grid)) if s["name"] == "RTPC" and s["seed"] == 0][0]
+    spec.pop("name")
+    assert run_trial(**spec, stop_after=1) == {"stopped_after": 1}  # RTPC seed 0 part-way
+    rows = {(r["method"], r["seed"]): r for r in grid_status(grid)}
+    assert rows["DACMP", 0]["state"] == rows["DACMP", 1]["state"] == "done" and rows["DACMP", 0]["hours_left"] == 0.0
+    part = rows["RTPC", 0]
+    wall = float(list(csv.DictReader((Path(spec["out_dir"]) / "curve.csv").open()))[0]["wall_s"])
+    assert part["state"] == "part-way" and part["updates"] == 1 and part["budget"] == 2
+    assert part["s_per_update"] == pytest.approx(wall) and part["hours_left"] == pytest.approx(wall / 3600)
+    fresh = rows["RTPC", 1]  # not started: timed by its timed sibling
+    assert fresh["state"] == "not started" and fresh["hours_left"] == pytest.approx(2 * wall / 3600)
+    assert main(["status", str(grid)]) == 0
+    out = capsys.readouterr().out
+    assert "RTPC seed 0: part-way (update 1 of 2" in out and "2 of 4 trials done" in out
+    with pytest.raises(ValueError, match="local"):
+        run_grid(grid, local=True, address="auto")

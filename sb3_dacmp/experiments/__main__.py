@@ -1,4 +1,5 @@
-"""``python -m sb3_dacmp.experiments run GRID [--results DIR] [--address ADDR] [--num-cpus N] [--only M ...]``,
+"""``python -m sb3_dacmp.experiments run GRID [--results DIR] [--address ADDR] [--num-cpus N] [--only M ...] [--local]``,
+``python -m sb3_dacmp.experiments status GRID [--results DIR]``,
 ``python -m sb3_dacmp.experiments report DIR [--out DIR]`` and
 ``python -m sb3_dacmp.experiments sweep (--model M | --expert rrt) --scenario NAME --values 0,1,3`` and
 ``python -m sb3_dacmp.experiments sweeps experiments/robustness.yml (--model reference | --expert rrt)`` and
@@ -22,6 +23,11 @@ def main(argv=None) -> int:
     run.add_argument("--address", default=None, help="an existing Ray cluster (e.g. HEAD:6379 or 'auto'); default: start Ray here")
     run.add_argument("--num-cpus", type=int, default=None, help="CPUs Ray may use here (default: all)")
     run.add_argument("--only", nargs="+", default=None, help="run only these methods of the grid")
+    run.add_argument("--local", action="store_true", help="no Ray: the trials one after another in this process")
+    st = sub.add_parser("status", help="which trials of a grid are done, part-way (update k of n) or not started, and the hours left")
+    st.add_argument("grid", help="grid file, e.g. experiments/table2.yml")
+    st.add_argument("--results", default=None, help="results folder (default: the grid's 'results')")
+    st.add_argument("--only", nargs="+", default=None, help="only these methods of the grid")
     rep = sub.add_parser("report", help="table (markdown + CSV) and curve figure of a results folder")
     rep.add_argument("results")
     rep.add_argument("--out", default=None, help="where to write (default: the results folder)")
@@ -59,8 +65,21 @@ def main(argv=None) -> int:
         if args.command == "run":
             from .runner import run_grid
 
-            for s in run_grid(args.grid, args.results, args.address, args.num_cpus, args.only):
+            for s in run_grid(args.grid, args.results, args.address, args.num_cpus, args.only, args.local):
                 print(f"{s['name']} seed {s['seed']}: ASR {s['ASR']}")
+        elif args.command == "status":
+            from .runner import grid_status
+
+            rows = grid_status(args.grid, args.results, args.only)
+            left = [r["hours_left"] for r in rows if r["state"] != "done"]
+            for r in rows:
+                where = f"update {r['updates']} of {r['budget']}" if r["budget"] else "evaluation only"
+                rate = f", {r['s_per_update']:.0f} s per update" if r["s_per_update"] else ""
+                hours = "" if r["state"] == "done" else (f", {r['hours_left']:.1f} h left" if r["hours_left"] is not None else ", not timed yet")
+                print(f"{r['method']} seed {r['seed']}: {r['state']} ({where}{rate}{hours})")
+            known = [h for h in left if h is not None]
+            print(f"{sum(r['state'] == 'done' for r in rows)} of {len(rows)} trials done; "
+                  f"{sum(known):.1f} h left on the timed ones" + (f", {len(left) - len(known)} not timed" if len(known) < len(left) else ""))
         elif args.command == "sweep":
             from .sweep import run_sweep
 

@@ -133,10 +133,14 @@ def _run(spec: Dict[str, Any]) -> Dict[str, Any]:
 
 
 def run_grid(grid_path, results: Optional[str] = None, address: Optional[str] = None, num_cpus: Optional[int] = None,
-             only: Optional[List[str]] = None) -> List[Dict[str, Any]]:
-    """Run (or continue) every trial of a grid on Ray; return one summary per trial."""
-    ray = require("ray", "experiments")
+             only: Optional[List[str]] = None, local: bool = False) -> List[Dict[str, Any]]:
+    """Run (or continue) every trial of a grid on Ray; return one summary per trial.
 
+    ``local``: no Ray; the trials one after another in this process, in the queue's order (one
+    heavy job at a time on a small machine; the process can be paused with SIGSTOP and continued
+    with SIGCONT, which a Ray worker does not survive: its raylet declares it dead)."""
+    if local and (address or num_cpus):
+        raise ValueError("local runs the trials in this process: it takes neither --address nor --num-cpus")
     grid = load_grid(grid_path)
     specs = trials(grid, results)
     if only:
@@ -154,7 +158,57 @@ def run_grid(grid_path, results: Optional[str] = None, address: Optional[str] = 
         s["out_dir"] = str((root / s["out_dir"]).resolve())
         if "config" in s["method"]:
             s["method"]["config"] = str((root / s["method"]["config"]).resolve())
+    if local:
+        return [_run(s) for s in specs]
+    ray = require("ray", "experiments")
     with ray_session(address, num_cpus):
         task = ray.remote(_run)
         refs = [task.options(num_cpus=s["threads"], max_retries=0).remote(s) for s in specs]
         return ray.get(refs)
+
+
+def grid_status(grid_path, results: Optional[str] = None, only: Optional[List[str]] = None) -> List[Dict[str, Any]]:
+    """Where each trial of a grid stands, read from its folder: ``state`` is ``done``,
+    ``part-way`` (``updates`` of ``budget`` checkpointed) or ``not started``; ``s_per_update`` is
+    the trial's own mean wall clock per update (``curve.csv``), or, for a trial not yet timed, the
+    mean of the grid's timed trials of the same algorithm and budget; ``hours_left`` what the rest
+    of its budget costs at that rate (None where nothing of its kind has been timed). Model-based
+    baselines have no budget: ``done`` or ``not started``."""
+    import csv
+
+    grid = load_grid(grid_path)
+    specs = trials(grid, results)
+    if only:
+        unknown = sorted(set(only) - set(grid["methods"]))
+        if unknown:
+            raise ValueError(f"--only names unknown methods {unknown}; the grid has {sorted(grid['methods'])}")
+        specs = [s for s in specs if s["name"] in only]
+    rows = []
+    for s in specs:
+        out = Path(s["out_dir"])
+        budget = s["method"].get("updates")
+        row = {"method": s["name"], "seed": s["seed"], "budget": budget, "updates": 0, "s_per_update": None,
+               "hours_left": 0.0 if (out / "done").exists() else None}
+        if (out / "done").exists():
+            row["state"] = "done"
+            row["updates"] = budget
+        elif (out / "state.json").exists():
+            row["state"] = "part-way"
+            row["updates"] = int(json.loads((out / "state.json").read_text())["updates"])
+        else:
+            row["state"] = "not started"
+        curve = out / "curve.csv"
+        if curve.exists():
+            walls = [float(r["wall_s"]) for r in csv.DictReader(curve.open()) if r.get("wall_s")]
+            # wall_s restarts at 0 when a trial resumes: the per-update times are the positive steps
+            steps = [b - a for a, b in zip([0.0] + walls, walls) if b - a > 0]
+            row["s_per_update"] = sum(steps) / len(steps) if steps else None
+        rows.append(row)
+    for row, s in zip(rows, specs):
+        if row["s_per_update"] is None and row["budget"]:
+            kin = [r["s_per_update"] for r, t in zip(rows, specs) if r["s_per_update"] is not None
+                   and t["method"].get("algo") == s["method"].get("algo") and t["method"].get("config") == s["method"].get("config")]
+            row["s_per_update"] = sum(kin) / len(kin) if kin else None
+        if row["state"] != "done" and row["budget"] and row["s_per_update"] is not None:
+            row["hours_left"] = (row["budget"] - row["updates"]) * row["s_per_update"] / 3600
+    return rows
