@@ -47,6 +47,8 @@ def _scenario_flags(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("robustness scenarios (see envs/space_manipulator/scenario.py)")
     for f in fields(Scenario):
         flag = f"--{f.name.replace('_', '-')}"
+        if f.name == "randomize":  # domain randomisation is a training option: evaluation is on fixed scenarios
+            continue
         if f.name == "wheel_model":
             group.add_argument(flag, choices=("physical", "budget"), default=None, dest=f.name, help=f"default {f.default}")
             continue
@@ -88,7 +90,7 @@ def main(argv=None) -> int:
     env_kwargs: Dict[str, Any] = {"episode_steps": args.episode_steps, "backend": args.backend}
     if args.goal_choice is not None:  # else the model's own (model_env_kwargs), or the env's default
         env_kwargs["goal_choice"] = args.goal_choice
-    env_kwargs.update({f.name: getattr(args, f.name) for f in fields(Scenario) if getattr(args, f.name) is not None})
+    env_kwargs.update({f.name: getattr(args, f.name) for f in fields(Scenario) if getattr(args, f.name, None) is not None})
     try:
         SpaceManipulatorEnv(**env_kwargs).close()  # validate flags before starting workers
         shield = False if args.no_shield else None

@@ -198,6 +198,40 @@ def parse_bc_coef(text: str, flag: str = "--bc-coef"):
 REWARD_FLAGS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team")  # reward_config keys with their own flag
 
 
+#: ``--randomize paper``: the ranges of the paper's robustness study as this package sweeps them
+#: (``experiments/robustness.yml``: each sweep's first to last value; the wheels stay nominal),
+#: a third of the episodes nominal
+RANDOMIZE_PAPER = {"nominal": 1 / 3, "target_spin": (0.0, 0.2), "disturbance_torque": (0.0, 10.0), "obs_delay": (0.0, 0.5),
+                   "action_delay": (0.0, 0.5), "base_efficiency_loss": (0.0, 0.5), "arm_efficiency_loss": (0.0, 0.5),
+                   "base_mass_variation": (-0.5, 0.5), "target_pos_obs_error": (0.0, 0.24), "target_ori_obs_error": (0.0, 0.5)}
+
+
+def parse_randomize(items) -> dict:
+    """``--randomize``'s values: ``paper`` (:data:`RANDOMIZE_PAPER`) or items ``KEY=LOW,HIGH`` (a
+    scenario keyword's range) and ``nominal=P``; the env checks the keywords and ranges."""
+    items = list(items)
+    if items == ["paper"]:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in RANDOMIZE_PAPER.items()}
+    out = {}
+    for item in items:
+        key, sep, val = item.partition("=")
+        if not sep:
+            raise ValueError(f"--randomize takes 'paper' or KEY=LOW,HIGH items (and nominal=P), got {item!r}")
+        try:
+            nums = [float(v) for v in val.split(",")]
+        except ValueError:
+            raise ValueError(f"--randomize {item!r}: the value must be numbers, LOW,HIGH (or P for nominal)") from None
+        if key == "nominal":
+            if len(nums) != 1:
+                raise ValueError(f"--randomize nominal=P takes one probability, got {val!r}")
+            out[key] = nums[0]
+        else:
+            if len(nums) != 2:
+                raise ValueError(f"--randomize {key}=LOW,HIGH takes two numbers, got {val!r}")
+            out[key] = nums
+    return out
+
+
 def parse_reward(items) -> dict:
     """``--reward``'s values as part of the env's ``reward_config``: each ``KEY=VALUE``, KEY a
     ``RewardConfig`` field without a flag of its own (the env checks the values)."""
@@ -241,7 +275,8 @@ def _env_kwargs(args, reward_extra, pool_episodes):
                                "k_arm_attitude": args.k_arm_attitude, "k_team": args.k_team, **reward_extra},
                 goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs, forecast_obs=args.forecast_obs,
                 base_forecast_obs=args.base_forecast_obs, forecast_grad_obs=args.forecast_grad_obs, goal_choice=args.goal_choice,
-                target_pool=args.target_pool, target_pool_episodes=pool_episodes)
+                target_pool=args.target_pool, target_pool_episodes=pool_episodes,
+                **({} if args.randomize is None else {"randomize": parse_randomize(args.randomize)}))
 
 
 def _collect_demos(args, expert_spec, venv, reward_extra, path: Path):
@@ -286,7 +321,7 @@ FROM_SCRATCH_ONLY = ("residual", "guidance", "k_g", "her_updates", "n_steps", "b
                      "cost_constraint", "bc_coef", "demo_episodes", "demo_expert", "demo_pool", "demo_coef", "demo_decay")
 # options that shape the training env (its reward and observation); a checkpoint does not hold them
 ENV_OPTIONS = ("k_collision", "k_joint_stop", "k_arm_attitude", "k_team", "reward", "goal_joints", "bus_obs", "coupling_obs", "forecast_obs", "base_forecast_obs",
-               "forecast_grad_obs", "goal_choice", "target_pool", "target_pool_episodes")
+               "forecast_grad_obs", "goal_choice", "target_pool", "target_pool_episodes", "randomize")
 RUN_CONFIG = "run_config.json"  # in runs/<name>/: the options the run was started with
 
 
@@ -376,7 +411,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                         help="env goal_joint_obs=True (beyond the paper): the arm also observes q_goal - q, the offset to the "
                              "target's IK solution picked at reset (47-D); --resume takes it from the run, --from-model needs it given")
     parser.add_argument("--train-precision", choices=("fp32", "bf16", "auto"), default="auto",
-                        help="DualPPO train_precision: the numerics of the gradient steps (bf16: mixed precision)")
+                        help="DualPPO train_precision: the numerics of the gradient steps (bf16: mixed precision); "
+                             "with --from-model it replaces the loaded model's")
     parser.add_argument("--goal-choice", type=goal_choice_arg, default="nearest", metavar="nearest | attitude | attitude:T",
                         help="env goal_choice (beyond the paper): the goal configuration (the prior's goal, the --goal-joints "
                              "offset) is the target's nearest collision-free IK solution, or the one whose straight joint path "
@@ -408,6 +444,12 @@ def main(argv=None, results_dir: Path = None) -> int:
     parser.add_argument("--reward", default=None, nargs="+", metavar="KEY=VALUE",
                         help="more of the env's reward_config (RewardConfig fields other than the success thresholds, e.g. "
                              "k_ori=0.25 k_aln=0.3); default: the paper's values")
+    parser.add_argument("--randomize", default=None, nargs="+", metavar="paper | KEY=LOW,HIGH",
+                        help="domain randomisation of the training env: per episode, nominal with probability nominal=P, else one "
+                             "of the named scenario keywords drawn uniformly in its range ('paper': the robustness suite's ranges, "
+                             "a third nominal); the periodic and final evaluations stay nominal")
+    parser.add_argument("--eval-seed", type=int, default=0,
+                        help="evaluation seed of the final PyBullet evaluation (default 0; report on a seed no choice was made on)")
     parser.add_argument("--bc-coef", default=None, metavar="X | AGENT=X,...",
                         help="DualPPO bc_coef (beyond the paper; TESG only): weight of the squared distance of the actor's "
                              "mean to the expert's action on the steps the expert executed, for every guided agent or those named")
@@ -433,6 +475,8 @@ def main(argv=None, results_dir: Path = None) -> int:
     args = parser.parse_args(argv)
     if args.from_model is not None:  # these build a new model; a fine-tuning run keeps the loaded model's
         for dest in FROM_SCRATCH_ONLY:
+            if dest == "train_precision":  # the machine's numerics, not the model's: the fine-tuning run's own
+                continue
             if getattr(args, dest) != parser.get_default(dest):
                 parser.error(f"--{dest.replace('_', '-')} applies to a run from scratch; a fine-tuning run (--from-model) "
                              "keeps its model's setting")
@@ -546,6 +590,10 @@ def main(argv=None, results_dir: Path = None) -> int:
             rows = list(csv.DictReader(curve_path.open()))
     elif args.from_model is not None:
         model = DualPPO.load(args.from_model, env=venv, device="cpu")
+        # this run's --train-precision (default auto), not the loaded model's: a model trained in bf16
+        # on a CPU with native bf16 would otherwise be fine-tuned in emulated bf16 (about 10x slower)
+        model.train_precision = args.train_precision
+        model._set_precision()
         if args.reset_sigma is not None:
             reset_sigma(model, args.reset_sigma)
         if args.shield:  # fine-tune (and evaluate) with the shield from here on; without the flag the model keeps its own
@@ -590,7 +638,8 @@ def main(argv=None, results_dir: Path = None) -> int:
         model.learn(remaining, callback=cb, reset_num_timesteps=not args.resume, tb_log_name="dualppo")
     if args.eval_episodes:
         t_eval = time.time()
-        res = evaluate_model(model, args.eval_episodes, seed=0, n_envs=2, env_kwargs={"backend": "pybullet", "goal_choice": args.goal_choice})
+        res = evaluate_model(model, args.eval_episodes, seed=args.eval_seed, n_envs=2,
+                             env_kwargs={"backend": "pybullet", "goal_choice": args.goal_choice})
         fine_tuned = args.from_model is not None  # then the settings are the loaded model's, not this command's defaults
         expert = model.expert_config.get("class") if fine_tuned and isinstance(model.expert_config, dict) else args.expert
         res["config"].update(eval_wall_s=round(time.time() - t_eval, 1), name=args.name, guidance=model.guidance_mode,
@@ -611,6 +660,7 @@ def main(argv=None, results_dir: Path = None) -> int:
                              trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs, forecast_obs=args.forecast_obs,
                              base_forecast_obs=args.base_forecast_obs, forecast_grad_obs=args.forecast_grad_obs, goal_choice=args.goal_choice,
                              target_pool=args.target_pool, target_pool_episodes=pool_episodes,
+                             randomize=None if args.randomize is None else parse_randomize(args.randomize),
                              from_model=None if args.from_model is None else str(args.from_model), reset_sigma=args.reset_sigma)
         (results / f"{args.name}_eval.json").write_text(json.dumps(res, indent=2))
         print(json.dumps({k: res[k] for k in ("ASR", "APE", "AOE", "ABAE", "collision_rate")}))

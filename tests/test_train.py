@@ -251,3 +251,38 @@ def test_demo_expert_collects_with_another_expert_than_tesgs_prior(tmp_path, mon
     assert saved["expert"] == "rrt" and saved["demo_expert"] == "gjm"
     model = DualPPO.load(tmp_path / "runs" / "e" / "model.zip", device="cpu")
     assert model.expert_config["class"] == "sb3_dacmp.experts.paper_prior"  # TESG's prior stays RRT*+PID
+
+
+def test_randomize_option_builds_a_randomised_env_and_a_resumed_run_keeps_it(tmp_path, monkeypatch, capsys):
+    assert train.parse_randomize(["paper"])["target_spin"] == [0.0, 0.2]
+    assert train.parse_randomize(["nominal=0.5", "obs_delay=0,0.3"]) == {"nominal": 0.5, "obs_delay": [0.0, 0.3]}
+    for bad, match in ((["obs_delay"], "KEY=LOW,HIGH"), (["obs_delay=0.3"], "two numbers"), (["nominal=0.1,0.2"], "one probability"),
+                       (["obs_delay=a,b"], "numbers")):
+        with pytest.raises(ValueError, match=match):
+            train.parse_randomize(bad)
+    monkeypatch.chdir(tmp_path)
+    common = ["--name", "dr", "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--guidance", "none",
+              "--her-updates", "0", "--eval-episodes", "0", "--eval-every", "0"]
+    seen = spy_env_kwargs(monkeypatch)
+    train.main(common + ["--iterations", "1", "--randomize", "nominal=0.5", "target_spin=0,0.2"])
+    assert seen["randomize"] == {"nominal": 0.5, "target_spin": [0.0, 0.2]}
+    assert json.loads((tmp_path / "runs" / "dr" / train.RUN_CONFIG).read_text())["randomize"] == ["nominal=0.5", "target_spin=0,0.2"]
+    seen.clear()
+    train.main(["--name", "dr", "--n-envs", "2", "--resume", "--iterations", "2", "--eval-episodes", "0", "--eval-every", "0"])
+    assert seen["randomize"] == {"nominal": 0.5, "target_spin": [0.0, 0.2]}
+    with pytest.raises(SystemExit):  # a bad range is the env's error, named, through the parser
+        train.main(common + ["--name", "dr2", "--iterations", "1", "--randomize", "wheel_capacity=1,3"])
+    assert "wheel_capacity" in capsys.readouterr().err
+
+
+def test_fine_tuning_runs_at_the_commands_train_precision_not_the_loaded_models(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    venv = SpaceManipulatorVecEnv(2)
+    model = DualPPO("DualAgentPolicy", venv, n_steps=8, batch_size=8, n_epochs=1, guidance="none", her_updates=0, seed=0,
+                    train_precision="bf16")
+    model.save(tmp_path / "m.zip")
+    common = ["--n-envs", "2", "--eval-episodes", "0", "--eval-every", "0", "--from-model", str(tmp_path / "m.zip")]
+    train.main(["--name", "ft", "--iterations", "1"] + common)
+    assert "train_precision='auto'" in capsys.readouterr().out
+    train.main(["--name", "ft32", "--iterations", "1", "--train-precision", "fp32"] + common)
+    assert "gradient steps in fp32 (train_precision='fp32')" in capsys.readouterr().out

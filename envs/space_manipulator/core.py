@@ -29,7 +29,7 @@ from .infos import InfoBatch
 from .layout import GOAL_JOINTS, layouts
 from .momentum import check_goal_choice, pick_goal
 from .relabel import HindsightRelabeller
-from .scenario import Scenario, ScenarioState
+from .scenario import MOVING_TARGET, Scenario, ScenarioState
 
 AGENTS = ("manipulator", "base")
 ACTION_DIMS = {"manipulator": 6, "base": 3}
@@ -44,11 +44,12 @@ MEASURED_KEYS = ("joint_angles", "joint_velocities", "base_pos", "base_quat", "b
                  "ee_quat") + MEASURED_TARGET_KEYS
 
 
-def _side_stream(rng: np.random.Generator) -> np.random.Generator:
+def _side_stream(rng: np.random.Generator, salt: str = "") -> np.random.Generator:
     """A generator determined by ``rng``'s current state that leaves ``rng`` where it is (its
     state is read, not drawn from): the same episode gives the same side stream, and the main
-    stream goes on as if the side stream did not exist."""
-    digest = hashlib.sha256(repr(rng.bit_generator.state).encode()).digest()
+    stream goes on as if the side stream did not exist. Streams of different ``salt`` are
+    independent of each other (the delays' has none, domain randomisation's ``"randomize"``)."""
+    digest = hashlib.sha256((repr(rng.bit_generator.state) + salt).encode()).digest()
     return np.random.default_rng(np.frombuffer(digest, dtype=np.uint32))
 
 
@@ -166,8 +167,7 @@ class SpaceManipulatorCore:
         # Under a spinning target or target observation errors the target the arm perceives moves,
         # so its goal configuration is tracked step by step (see _track_goal); otherwise it is the
         # one solved at reset.
-        self.goal_moves = (goal_joint_obs or forecast_obs or base_forecast_obs) and any(
-            getattr(self.scenario, k) for k in ("target_spin", "target_pos_obs_error", "target_ori_obs_error"))
+        self.goal_moves = (goal_joint_obs or forecast_obs or base_forecast_obs) and self.scenario.may_use(*MOVING_TARGET)
         self.goal_choice = check_goal_choice(goal_choice)
         self.obs_dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs, forecast_grad_obs)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
@@ -193,7 +193,7 @@ class SpaceManipulatorCore:
         # Under an observation delay the measurements that info publishes (what the priors and any
         # controller read: joint angles and rates, bus and end-effector pose, the observed target)
         # are delayed with the observation: on a delayed step, the preceding step's own values.
-        self.delay_measurements = bool(self.scenario.obs_delay)
+        self.delay_measurements = self.scenario.may_use("obs_delay")
         self.fresh_meas: Dict[str, np.ndarray] = {}  # this step's undelayed measurements
         self.seen_meas: Dict[str, np.ndarray] = {}  # what info publishes
         self.bus_torque = np.zeros((n, 3))
@@ -302,10 +302,10 @@ class SpaceManipulatorCore:
                 fixed[i] = self._check_target(options["target_pos"], options["target_quat"], "options['target_pos']",
                                               "options['target_quat']")
             self.rngs[i] = rng
-            if self.scenario.obs_delay or self.scenario.action_delay:
+            if self.scenario.may_use("obs_delay", "action_delay"):
                 self.delay_rngs[i] = _side_stream(rng)
-            self.sc.draw(i, rng)
-            self.backend.set_bus_mass_scale(i, 1.0 + self.scenario.base_mass_variation)
+            self.sc.draw(i, rng, _side_stream(rng, "randomize") if self.scenario.randomize is not None else None)
+            self.backend.set_bus_mass_scale(i, 1.0 + self.sc.values["base_mass_variation"][i])
             self.backend.reset(i, q0)
             q0s[i] = q0
         hit = self.backend.in_collision(np.array(idx), np.stack([q0s[i] for i in idx]))
@@ -356,13 +356,14 @@ class SpaceManipulatorCore:
                 h[i] = 0.0
             self.started[i] = True
             self.episodes[i] += 1
-        if self.goal_moves:  # the goal configuration of the target as perceived at step 0
+        moving = self.sc.moving() if self.goal_moves else np.zeros(self.num_envs, bool)
+        still = [i for i in idx if not moving[i]]
+        self.obs_goal[still] = self.goal[still]
+        if moving[idx].any():  # the goal configuration of the target as perceived at step 0
             tpos, trot = self.sc.perceived_target(self.t, self.target_pos0, self.sc.target_rotation(self.t, self.target_rot0))
-            seen = self._reachable({i: (tpos[i], trot[i]) for i in idx}, q0s)
-            for i in idx:
+            seen = self._reachable({i: (tpos[i], trot[i]) for i in idx if moving[i]}, q0s)
+            for i in seen:
                 self.obs_goal[i] = np.nan if seen[i] is None else seen[i]
-        else:
-            self.obs_goal[idx] = self.goal[idx]
 
     def _reachable(self, draws: Dict[int, tuple], q0s: Dict[int, np.ndarray]) -> Dict[int, Optional[np.ndarray]]:
         """Per env: the goal configuration of its drawn target, or None — of its collision-free
@@ -405,11 +406,15 @@ class SpaceManipulatorCore:
         solution is checked for collisions; a pose out of reach gives no goal (0 in the
         observation), as at reset.
         """
+        rows = np.flatnonzero(self.sc.moving())  # the others' perceived target stands still (randomised episodes)
+        if not len(rows):
+            return
         tpos, trot = self.sc.perceived_target(self.t, s["target_pos"], s["target_rot"])
-        q, ok = analytic_ik(tpos - self.origin, trot)
-        prev = self.obs_goal
-        cands = ik_candidates_batch(q, ok, np.where(np.isnan(prev).any(1)[:, None], s["q"], prev))
-        for i, c in enumerate(cands):
+        pick = slice(None) if len(rows) == self.num_envs else rows
+        q, ok = analytic_ik(tpos[pick] - self.origin, trot[pick])
+        prev = self.obs_goal[pick]
+        cands = ik_candidates_batch(q, ok, np.where(np.isnan(prev).any(1)[:, None], s["q"][pick], prev))
+        for i, c in zip(rows, cands):
             self.obs_goal[i] = c[0] if len(c) else np.nan
 
     def refresh(self, idx: np.ndarray) -> None:

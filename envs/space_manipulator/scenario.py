@@ -48,17 +48,67 @@ Timing and modelling choices (the paper leaves them open):
 * ``target_pos_obs_error`` (m) / ``target_ori_obs_error`` (rad): the target the agents observe is
   offset by this much (random direction / random axis) at reset; the offset decays linearly to
   zero at step ``obs_error_steps`` (default 30). Rewards and metrics use the true target.
+* ``randomize`` (domain randomisation, for training under the perturbations): a mapping of
+  scenario keywords of :data:`RANDOMIZABLE` to ``[low, high]`` ranges, and optionally
+  ``"nominal"``, the probability that an episode is nominal. At each reset an env's episode is
+  nominal with that probability; otherwise *one* of the named keywords, chosen uniformly, gets a
+  value drawn uniformly from its range (the paper evaluates its perturbations one at a time) and
+  the others stay 0. The draws come from a side stream of the episode's generator (seeded, never
+  touching the main stream), so the episode's target and the scenario's random directions are
+  those of the nominal env of the same seed, and an episode that drew value v of keyword k is
+  the episode the env with ``k=v`` fixed runs on that seed. A keyword cannot be both set and
+  randomised.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Optional, Tuple
+from typing import Any, Dict, Mapping, Optional, Tuple
 
 import numpy as np
 
 from .kinematics import axis_angle_to_matrix, random_unit_vector
+
+#: the scenario keywords domain randomisation may draw (the paper's perturbations of one episode;
+#: the wheels' capacity, saturation and model and the timing keywords stay fixed)
+RANDOMIZABLE = ("target_spin", "disturbance_torque", "obs_delay", "action_delay", "arm_efficiency_loss",
+                "base_efficiency_loss", "base_mass_variation", "target_pos_obs_error", "target_ori_obs_error")
+#: keywords that make the perceived target move (its goal configuration is tracked step by step)
+MOVING_TARGET = ("target_spin", "target_pos_obs_error", "target_ori_obs_error")
+
+
+def check_randomize(spec: Any, base: Optional[Mapping[str, Any]] = None) -> Optional[Dict[str, Any]]:
+    """``randomize`` checked and normalised: ``{"nominal": p, keyword: (low, high), ...}`` (see the
+    module docstring), or None. ``base``: the fixed scenario's keywords, none of which may be both
+    set (non-zero) and randomised."""
+    if spec is None:
+        return None
+    if not isinstance(spec, Mapping):
+        raise ValueError(f"randomize must be a mapping of scenario keywords to [low, high] ranges (and 'nominal'), got {spec!r}")
+    out: Dict[str, Any] = {"nominal": 0.0}
+    for key, value in spec.items():
+        if key == "nominal":
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not 0 <= value < 1:
+                raise ValueError(f"randomize['nominal'] must be a probability in [0, 1), got {value!r}")
+            out["nominal"] = float(value)
+            continue
+        if key not in RANDOMIZABLE:
+            raise ValueError(f"randomize names {key!r}; the keywords it may draw are {list(RANDOMIZABLE)} (and 'nominal')")
+        try:
+            lo, hi = (float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ValueError(f"randomize[{key!r}] must be a [low, high] pair of numbers, got {value!r}") from None
+        if not lo <= hi:
+            raise ValueError(f"randomize[{key!r}] needs low <= high, got {value!r}")
+        for v in (lo, hi):
+            Scenario(**{key: v})  # each end a valid value of the keyword (its own error otherwise)
+        if base is not None and base.get(key):
+            raise ValueError(f"{key} is both set ({base[key]!r}) and randomised ({value!r}); give one")
+        out[key] = (lo, hi)
+    if len(out) == 1:
+        raise ValueError(f"randomize names no keyword to draw; the keywords are {list(RANDOMIZABLE)}")
+    return out
 
 
 @dataclass(frozen=True)
@@ -78,6 +128,7 @@ class Scenario:
     target_pos_obs_error: float = 0.0
     target_ori_obs_error: float = 0.0
     obs_error_steps: int = 30
+    randomize: Optional[Mapping[str, Any]] = None
 
     def __post_init__(self):
         def number(name, lo, hi, lo_open=False, hi_open=False, integer=False):
@@ -105,6 +156,16 @@ class Scenario:
         number("target_pos_obs_error", 0.0, math.inf, hi_open=True)
         number("target_ori_obs_error", 0.0, math.pi)
         number("obs_error_steps", 1, math.inf, integer=True, hi_open=True)
+        if self.randomize is not None:
+            object.__setattr__(self, "randomize", check_randomize(self.randomize, {k: getattr(self, k) for k in RANDOMIZABLE}))
+
+    def randomizes(self, *keywords: str) -> bool:
+        """Whether domain randomisation draws any of ``keywords``."""
+        return self.randomize is not None and any(k in self.randomize for k in keywords)
+
+    def may_use(self, *keywords: str) -> bool:
+        """Whether any of ``keywords`` is set or randomised (can be non-zero in some episode)."""
+        return any(getattr(self, k) for k in keywords) or self.randomizes(*keywords)
 
     @classmethod
     def keywords(cls) -> Tuple[str, ...]:
@@ -119,7 +180,9 @@ class ScenarioState:
     """Per-episode state of a :class:`Scenario` for a batch of ``num_envs`` environments.
 
     Random parts are drawn per env at its reset (``draw``), in a fixed order from that env's
-    generator, so an episode depends only on its env's seed, never on the batch size.
+    generator, so an episode depends only on its env's seed, never on the batch size. The
+    randomisable keywords' values are per env (``values``: keyword -> (num_envs,)): the fixed
+    scenario's, or this episode's draw under ``randomize``.
     """
 
     def __init__(self, scenario: Scenario, num_envs: int, control_dt: float, n_substeps: int):
@@ -131,49 +194,74 @@ class ScenarioState:
         self.spin_axis, self.disturbance_dir = zeros(), zeros()
         self.pos_error, self.ori_error, self.wheel_momentum = zeros(), zeros(), zeros()
         self.wheel_exchanged = zeros()  # "budget" wheels: momentum given to the bus so far
+        self.values = {k: np.full(num_envs, float(getattr(scenario, k))) for k in RANDOMIZABLE}
 
-    def draw(self, i: int, rng: np.random.Generator) -> None:
+    def draw(self, i: int, rng: np.random.Generator, side: Optional[np.random.Generator] = None) -> None:
+        """Env ``i``'s random parts for a new episode from its generator ``rng``; under
+        ``randomize`` the episode's perturbation first, from ``side`` (a side stream of ``rng``)."""
         s = self.cfg
+        if s.randomize is not None:
+            if side is None:
+                raise ValueError("a randomised scenario draws its perturbation from a side stream: pass side")
+            names = [k for k in s.randomize if k != "nominal"]
+            for k in names:
+                self.values[k][i] = 0.0
+            if side.uniform() >= s.randomize["nominal"]:
+                k = names[int(side.integers(len(names)))]
+                lo, hi = s.randomize[k]
+                self.values[k][i] = side.uniform(lo, hi)
         self.spin_axis[i] = random_unit_vector(rng)
         self.disturbance_dir[i] = random_unit_vector(rng)
         signs = rng.choice([-1.0, 1.0], size=3)
-        self.pos_error[i] = random_unit_vector(rng) * s.target_pos_obs_error
-        self.ori_error[i] = random_unit_vector(rng) * s.target_ori_obs_error
+        self.pos_error[i] = random_unit_vector(rng) * self.values["target_pos_obs_error"][i]
+        self.ori_error[i] = random_unit_vector(rng) * self.values["target_ori_obs_error"][i]
         self.wheel_momentum[i] = signs * s.wheel_saturation * (s.wheel_capacity or 0.0)
         self.wheel_exchanged[i] = 0.0
 
     # --- target --------------------------------------------------------------------------
+    def episode_scenario(self, i: int) -> Dict[str, float]:
+        """The randomisable keywords' values of env ``i``'s episode (what a fixed scenario would set)."""
+        return {k: float(v[i]) for k, v in self.values.items()}
+
+    def moving(self) -> np.ndarray:
+        """(B,) whether each env's perceived target moves (spin or a fading observation error)."""
+        return np.any([self.values[k] != 0 for k in MOVING_TARGET], axis=0)
+
     def target_rotation(self, step: np.ndarray, rot0: np.ndarray) -> np.ndarray:
         """True target rotations (B, 3, 3) at env steps ``step`` (B,)."""
-        if not self.cfg.target_spin:
+        spin = self.values["target_spin"]
+        if not spin.any():
             return rot0
-        angle = self.cfg.target_spin * np.asarray(step, float) * self.control_dt
+        angle = spin * np.asarray(step, float) * self.control_dt
         return axis_angle_to_matrix(self.spin_axis * angle[:, None]) @ rot0
 
     def perceived_target(self, step: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """The target the agents observe: offset by the decaying observation error."""
-        if not (self.cfg.target_pos_obs_error or self.cfg.target_ori_obs_error):
+        if not (self.values["target_pos_obs_error"].any() or self.values["target_ori_obs_error"].any()):
             return pos, rot
         fade = np.maximum(0.0, 1.0 - np.asarray(step, float) / self.cfg.obs_error_steps)[:, None]
         return pos + fade * self.pos_error, axis_angle_to_matrix(fade * self.ori_error) @ rot
 
     # --- delays ----------------------------------------------------------------------------
     @staticmethod
-    def _repeat(prob: float, step: np.ndarray, rngs) -> np.ndarray:
-        if prob <= 0:
+    def _repeat(prob: np.ndarray, step: np.ndarray, rngs) -> np.ndarray:
+        """Per env, with probability ``prob`` (B,) from step 1 on: a draw of the env's own stream,
+        made only where its probability is > 0 (an env's stream does not depend on the others')."""
+        if not (prob > 0).any():
             return np.zeros(len(step), bool)
-        draws = np.array([rng.uniform() for rng in rngs])
+        draws = np.array([rng.uniform() if p > 0 else 1.0 for p, rng in zip(prob, rngs)])
         return (np.asarray(step) >= 1) & (draws < prob)
 
     def repeat_action(self, step: np.ndarray, rngs) -> np.ndarray:
-        return self._repeat(self.cfg.action_delay, step, rngs)
+        return self._repeat(self.values["action_delay"], step, rngs)
 
     def repeat_observation(self, step: np.ndarray, rngs) -> np.ndarray:
-        return self._repeat(self.cfg.obs_delay, step, rngs)
+        return self._repeat(self.values["obs_delay"], step, rngs)
 
     # --- actuation -------------------------------------------------------------------------
     def joint_velocities(self, commanded: np.ndarray) -> np.ndarray:
-        return (1.0 - self.cfg.arm_efficiency_loss) * commanded
+        loss = self.values["arm_efficiency_loss"]
+        return (1.0 - loss[0]) * commanded if (loss == loss[0]).all() else (1.0 - loss)[:, None] * commanded
 
     def bus_torques(self, step: np.ndarray, commanded: np.ndarray, bus_ang_vel_body: np.ndarray):
         """Bus-frame torques for control steps ``step`` (B,) (0-based).
@@ -182,7 +270,9 @@ class ScenarioState:
             while a disturbance impulse is active, and the control torque actually delivered by
             the actuators (B, 3) (after efficiency loss and wheel saturation)
         """
-        tau = (1.0 - self.cfg.base_efficiency_loss) * np.asarray(commanded, dtype=float)
+        loss = self.values["base_efficiency_loss"]
+        commanded = np.asarray(commanded, dtype=float)
+        tau = (1.0 - loss[0]) * commanded if (loss == loss[0]).all() else (1.0 - loss)[:, None] * commanded
         total = tau
         if self.cfg.wheel_capacity is not None and self.cfg.wheel_model == "physical":
             cap = self.cfg.wheel_capacity
@@ -199,12 +289,13 @@ class ScenarioState:
             total = tau
             self.wheel_exchanged = new
             self.wheel_momentum = self.wheel_momentum - tau * self.control_dt
-        if self.cfg.disturbance_torque:
+        magnitude = self.values["disturbance_torque"]
+        if magnitude.any():
             dt = self.control_dt / self.n_substeps
             t0 = np.asarray(step, float)[:, None] * self.control_dt + dt * np.arange(self.n_substeps)
             start = self.cfg.disturbance_step * self.control_dt
             overlap = np.clip(np.minimum(t0 + dt, start + self.cfg.disturbance_duration) - np.maximum(t0, start), 0.0, dt)
             if overlap.any():
-                impulse = (overlap / dt)[:, :, None] * (self.cfg.disturbance_torque * self.disturbance_dir)[:, None, :]
+                impulse = (overlap / dt)[:, :, None] * (magnitude[:, None] * self.disturbance_dir)[:, None, :]
                 return total[:, None, :] + impulse, tau
         return total, tau

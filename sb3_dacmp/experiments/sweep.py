@@ -31,7 +31,7 @@ EXPERTS = tuple(EXPERT_KINDS)
 def scenario_names() -> List[str]:
     from envs.space_manipulator import Scenario
 
-    return [f.name for f in fields(Scenario)]
+    return [f.name for f in fields(Scenario) if f.name != "randomize"]  # a sweep varies one fixed scenario's value
 
 
 def _point(model_path: Optional[str], expert: Optional[str], env_kwargs: Dict[str, Any], episodes: int, seed: int,
