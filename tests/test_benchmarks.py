@@ -126,3 +126,24 @@ def test_forecast_descent_bends_a_path_the_bus_is_left_less_turned_by():
     bent, bent_len = descend(q0, goal, 20, 1.6)
     assert np.all(gentle < 0.9 * straight) and np.all(bent < 0.4 * straight), (gentle, bent, straight)
     assert np.all(flat_len * 1.2 < gentle_len) and np.all(gentle_len < bent_len)
+
+
+def test_robust_points_evaluates_each_scenario_on_the_nominal_episodes_and_continues_a_table(tmp_path, capsys):
+    from benchmarks import robust_points
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.evaluation import evaluate_model
+
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, n_epochs=1, guidance="none",
+                    her_updates=0, seed=0)
+    model.save(tmp_path / "m.zip")
+    out = tmp_path / "points.json"
+    argv = ["--model", str(tmp_path / "m.zip"), "--episodes", "2", "--n-envs", "1", "--seed", "5", "--json", str(out)]
+    assert robust_points.main(argv + ["--only", "nominal"]) == 0
+    assert [p["label"] for p in json.loads(out.read_text())["points"]] == ["nominal"]
+    assert robust_points.main(argv + ["--only", "nominal", "arm"]) == 0  # nominal kept from the file, arm added
+    points = {p["label"]: p for p in json.loads(out.read_text())["points"]}
+    assert list(points) == ["nominal", "arm efficiency loss 50 %"] and points["arm efficiency loss 50 %"]["paper"] == 0.55
+    direct = evaluate_model(DualPPO.load(tmp_path / "m.zip"), 2, seed=5, n_envs=1, env_kwargs={"backend": "pybullet", "arm_efficiency_loss": 0.5})
+    assert points["arm efficiency loss 50 %"]["APE"] == direct["APE"] and points["arm efficiency loss 50 %"]["ASR"] == direct["ASR"]
+    assert "| arm efficiency loss 50 % | 0.55 |" in capsys.readouterr().out

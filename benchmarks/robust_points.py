@@ -1,0 +1,79 @@
+"""The paper's robustness points for one model, on one evaluation seed:
+``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] --json OUT.json``.
+
+The nominal world and one point of each of the paper's perturbations (section 4.4, Figs. 9-13),
+each on the same PyBullet episodes of evaluation seed ``--seed`` (the scenarios keep the nominal
+targets), beside the value the paper states or shows at that point (read off its text and
+figures, as ``experiments/robustness.yml`` holds them). Writes every point's metrics to ``--json``
+and prints a markdown table. The whole sweeps are ``python -m sb3_dacmp.experiments sweeps``;
+this is the issue-sized table of the points the paper names.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+#: (label, scenario keywords, the paper's ASR at that point: a number, or its words)
+POINTS = (
+    ("nominal", {}, 0.908),
+    ("arm efficiency loss 50 %", {"arm_efficiency_loss": 0.5}, 0.55),
+    ("base mass -50 %", {"base_mass_variation": -0.5}, 0.79),
+    ("target spin 0.2 rad/s", {"target_spin": 0.2}, 0.70),
+    ("base efficiency loss 50 %", {"base_efficiency_loss": 0.5}, 0.85),
+    ("wheels 3 N m s fully saturated (physical)", {"wheel_capacity": 3.0, "wheel_saturation": 1.0, "wheel_model": "physical"}, 0.75),
+    ("target position observation error 0.21 m", {"target_pos_obs_error": 0.21}, "below 0.70"),
+    ("observation delay p = 0.5", {"obs_delay": 0.5}, "about nominal"),
+    ("disturbance 10 N m, one 0.1 s pulse", {"disturbance_torque": 10.0}, 0.66),
+)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", required=True, help="a saved model (.zip), or 'reference'")
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed (report on one no choice was made on)")
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--n-envs", type=int, default=2)
+    parser.add_argument("--only", nargs="+", default=None, help="only these points (labels' first words, e.g. nominal arm)")
+    parser.add_argument("--json", type=Path, required=True)
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    from sb3_dacmp.evaluation import evaluate_model, load_model
+
+    try:
+        model = load_model(Path(args.model))  # "reference": the shipped one
+    except ValueError as e:
+        parser.error(str(e))
+    points = [p for p in POINTS if args.only is None or p[0].split()[0] in args.only]
+    if not points:
+        parser.error(f"--only matches no point; the points are {[p[0].split()[0] for p in POINTS]}")
+    out = {"model": args.model, "seed": args.seed, "episodes": args.episodes, "points": []}
+    if args.json.exists():  # an interrupted table continues: points already on file with the same settings are kept
+        old = json.loads(args.json.read_text())
+        if (old.get("model"), old.get("seed"), old.get("episodes")) == (args.model, args.seed, args.episodes):
+            out["points"] = old["points"]
+    done = {p["label"] for p in out["points"]}
+    for label, scenario, paper in points:
+        if label in done:
+            continue
+        t0 = time.time()
+        res = evaluate_model(model, args.episodes, seed=args.seed, n_envs=args.n_envs, env_kwargs={"backend": "pybullet", **scenario})
+        row = {"label": label, "scenario": scenario, "paper": paper, "wall_s": round(time.time() - t0, 1),
+               **{k: res[k] for k in ("ASR", "SSR", "collision_rate", "APE", "AOE", "ABAE")}}
+        out["points"].append(row)
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=2))
+        print(f"{label}: ASR {row['ASR']:.3f} SSR {row['SSR']:.3f} contacts {row['collision_rate']:.3f} ({row['wall_s']} s)", flush=True)
+    print(f"\n| scenario ({args.episodes} PyBullet episodes of seed {args.seed}) | paper | ASR | SSR | collision rate | AOE [rad] |")
+    print("|---|---|---|---|---|---|")
+    for r in out["points"]:
+        paper = f"{r['paper']:.2f}" if isinstance(r["paper"], float) else r["paper"]
+        print(f"| {r['label']} | {paper} | {r['ASR']:.3f} | {r['SSR']:.3f} | {r['collision_rate']:.3f} | {r['AOE']:.3f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
