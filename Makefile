@@ -18,10 +18,12 @@ $(STAMP): setup.cfg pyproject.toml
 	$(PY) -m pip install --quiet -e ".[test,docs,experiments,zoo,plots,trajopt]"
 	touch $(STAMP)
 
-# The main job: train DACMP with the paper's configuration through rl-zoo3 (TensorBoard logs in
-# logs/tensorboard, the model in logs/dualppo/SpaceManipulator-v0_<n>/), then evaluate it over
-# DACMP_EVAL_EPISODES PyBullet episodes and render one episode to dacmp.gif.
-# Shorter budget: `DACMP_TIMESTEPS=160000 make run` (the paper's 1.2e7 steps take ~1.5 h on 2 cores).
+# The main job: train the package's default config through rl-zoo3 (zoo_configs/dualppo.yml: residual
+# DACMP, 50 updates of C = 80 000 transitions = 4e6 steps; TensorBoard logs in logs/tensorboard, the
+# model in logs/dualppo/SpaceManipulator-v0_<n>/), then evaluate it over DACMP_EVAL_EPISODES PyBullet
+# episodes and render one episode to dacmp.gif. About 45 min of training on 2 CPU cores (fp32 without
+# native bf16; docs/speed.md). Shorter: `DACMP_TIMESTEPS=800000 make run` (10 updates). The paper's own
+# configuration is zoo_configs/dualppo_paper.yml (150 updates, TESG).
 DACMP_TIMESTEPS ?=
 DACMP_EVAL_EPISODES ?= 1000
 run: $(STAMP)

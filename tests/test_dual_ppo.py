@@ -855,3 +855,24 @@ def test_a_model_saved_before_an_option_goes_on_as_it_was_trained(tmp_path):
     with w.catch_warnings():
         w.simplefilter("error")  # today's checkpoint: nothing to say
         assert DualPPO.load(tmp_path / "m.zip").her_minibatches == "fixed"
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"gamma": 2.0}, "gamma"), ({"gamma": -0.1}, "gamma"), ({"gamma": float("nan")}, "gamma"),
+    ({"gae_lambda": 1.5}, "gae_lambda"), ({"clip_range": 0.0}, "clip_range"), ({"clip_range": -0.2}, "clip_range"),
+    ({"clip_range": True}, "clip_range"),
+])
+def test_discount_lambda_and_clip_range_out_of_range_are_refused(kwargs, match):
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    with pytest.raises(ValueError, match=match):
+        DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, **kwargs)
+
+
+def test_a_clip_range_schedule_that_reaches_zero_is_refused_when_it_does():
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, n_epochs=1, guidance="none",
+                    her_updates=0, clip_range=lambda progress: 0.0)
+    with pytest.raises(ValueError, match="clip_range schedule gave 0.0"):
+        model.learn(16)

@@ -92,6 +92,22 @@ def bf16_is_fast(device: Union[th.device, str]) -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
+def _check_ppo_numbers(gamma: Any, gae_lambda: Any, clip_range: Any) -> None:
+    """PPO's discount, GAE lambda and clip epsilon: each a number in its range (a schedule for
+    ``clip_range`` is checked where it is called); refused with the argument named."""
+    def number(name, v):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+            raise ValueError(f"{name} must be a finite number, got {v!r}")
+        return float(v)
+
+    if not 0 <= number("gamma", gamma) <= 1:
+        raise ValueError(f"gamma must lie in [0, 1] (the discount factor; paper 0.96), got {gamma!r}")
+    if not 0 <= number("gae_lambda", gae_lambda) <= 1:
+        raise ValueError(f"gae_lambda must lie in [0, 1] (paper 0.95), got {gae_lambda!r}")
+    if not callable(clip_range) and not number("clip_range", clip_range) > 0:
+        raise ValueError(f"clip_range must be > 0 (PPO's clip epsilon; paper 0.1) or a schedule, got {clip_range!r}")
+
+
 def resolve_train_precision(train_precision: str, device: Union[th.device, str]) -> str:
     """``"fp32"`` or ``"bf16"`` for ``train_precision`` on ``device`` (``"auto"``: bf16 where
     :func:`bf16_is_fast`, else fp32).
@@ -543,6 +559,7 @@ class DualPPO(OnPolicyAlgorithm):
             _init_setup_model=False,
             supported_action_spaces=(spaces.Dict,),
         )
+        _check_ppo_numbers(gamma, gae_lambda, clip_range)
         self.critic_learning_rate = critic_learning_rate
         self.buffer_size = int(buffer_size)
         if n_steps is None and self.env is not None:
@@ -1293,6 +1310,9 @@ class DualPPO(OnPolicyAlgorithm):
         self.policy.set_training_mode(True)
         self._update_learning_rate(list(self.policy.optimizers().values()))
         clip_range = self.clip_range_schedule(self._current_progress_remaining)
+        if not clip_range > 0:
+            raise ValueError(f"the clip_range schedule gave {clip_range!r} at progress {self._current_progress_remaining:.3f}; "
+                             "PPO's clip epsilon must be > 0")
         for agent in self.agents:
             self._train_agent(agent, clip_range)
         self.n_updates_done += 1

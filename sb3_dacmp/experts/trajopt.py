@@ -561,7 +561,7 @@ class TrajOptExpert(ExpertPolicy):
         self.q_refs: List[Optional[np.ndarray]] = [None] * self.n_envs  # planned joint path (n + 1, 6), track_joints
         self.pool = None
         if plan_pool is not None:
-            from .plan_pool import PlanPool
+            from .plan_store import PlanPool
 
             self.pool = PlanPool.load(plan_pool)
             mine = {"goals": goals, "margin": margin, "clearance": clearance, "max_iter": max_iter, "episode_steps": episode_steps}
