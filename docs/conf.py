@@ -24,7 +24,8 @@ myst_enable_extensions = ["dollarmath", "colon_fence"]
 myst_heading_anchors = 3
 exclude_patterns = ["_build", "_generated"]  # _generated: included into pages, not pages
 html_theme = "sphinx_rtd_theme"
-html_static_path = []
+html_static_path = ["_static"]
+html_css_files = ["tables.css"]  # results tables wrap their cells (the theme keeps them on one line)
 html_title = f"sb3_dacmp {release}"
 
 # autodoc: the parameters are documented in the docstrings (``:param name:``); type hints stay out
