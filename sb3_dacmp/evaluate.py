@@ -43,6 +43,39 @@ from .evaluation import (  # noqa: F401
 )
 
 
+def parse_settings(items, flag: str) -> Dict[str, Any]:
+    """``KEY=VALUE`` items: VALUE ``true`` / ``false``, a number, or else a string."""
+    out: Dict[str, Any] = {}
+    for item in items:
+        key, sep, val = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{flag} takes KEY=VALUE items, got {item!r}")
+        if val.lower() in ("true", "false"):
+            out[key] = val.lower() == "true"
+        else:
+            try:
+                out[key] = int(val) if val.lstrip("-").isdigit() else float(val)
+            except ValueError:
+                out[key] = val
+    return out
+
+
+def set_prior_kwargs(model, settings: Dict[str, Any]) -> None:
+    """Change a residual model's prior keywords (``model.residual_config["kwargs"]``), checked by
+    building the prior once; refused for a model without a prior."""
+    from .experts.base import make_expert
+
+    config = getattr(model, "residual_config", None)
+    if config is None:
+        raise ValueError("--prior-setting changes a residual model's prior; this model has none (it was not trained with --residual)")
+    new = {**config, "kwargs": {**config.get("kwargs", {}), **settings}}
+    try:
+        make_expert(new, 1).close()
+    except TypeError as e:
+        raise ValueError(f"--prior-setting {sorted(settings)}: the prior {config['class']} does not take them ({e})") from None
+    model.residual_config = new
+
+
 def _scenario_flags(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("robustness scenarios (see envs/space_manipulator/scenario.py)")
     for f in fields(Scenario):
@@ -83,6 +116,9 @@ def main(argv=None) -> int:
     on_off.add_argument("--no-shield", action="store_true", help="evaluate a model trained with the shield without it")
     parser.add_argument("--shield-stop-distance", type=float, default=0.01, help="the shield's stop distance (m)")
     parser.add_argument("--shield-watch-distance", type=float, default=0.3, help="the shield's watch distance (m)")
+    parser.add_argument("--prior-setting", nargs="+", default=None, metavar="KEY=VALUE",
+                        help="a residual model's prior evaluated with these keywords changed (e.g. predict_stale=true): an "
+                             "ablation of the prior under the learned corrections; refused for other models")
     parser.add_argument("--json", type=Path, default=None, help="also write the results (with per-episode rows) as JSON")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _scenario_flags(parser)
@@ -100,6 +136,8 @@ def main(argv=None) -> int:
             shield = ClearanceShield(args.shield_stop_distance, args.shield_watch_distance)
         elif (args.shield_stop_distance, args.shield_watch_distance) != (0.01, 0.3):
             raise ValueError("--shield-stop-distance / --shield-watch-distance need --shield")
+        if args.expert and args.prior_setting is not None:
+            raise ValueError("--prior-setting changes a residual model's prior; --expert evaluates an expert alone")
         if args.expert and (args.shield or args.no_shield):
             raise ValueError("--shield filters a model's commands; the experts avoid collisions themselves (--expert refuses it)")
         if args.expert:
@@ -119,12 +157,17 @@ def main(argv=None) -> int:
             if args.folder is not None:
                 args.model = find_zoo_model(args.folder, args.algo, args.env, args.exp_id)
             model = load_model(args.model)
+            if args.prior_setting is not None:
+                set_prior_kwargs(model, parse_settings(args.prior_setting, "--prior-setting"))
             if args.goal_choice not in (None, "nearest") and not model_env_kwargs(model).get("goal_joint_obs"):
                 raise ValueError(f"--goal-choice {args.goal_choice} changes the goal configuration a model observes with "
                                  f"goal_joint_obs; {args.model} does not observe one")
             result = evaluate_model(model, args.episodes, args.seed, args.n_envs, env_kwargs,
                                     deterministic=not args.stochastic, progress=not args.no_progress, shield=shield)
             title = f"{args.model}" + (" + clearance shield" if result["config"]["shield"] else "")
+            if args.prior_setting is not None:
+                result["config"]["prior_setting"] = parse_settings(args.prior_setting, "--prior-setting")
+                title += f" (prior: {result['config']['prior_setting']})"
     except ValueError as e:
         parser.error(str(e))
     print(format_table(result, f"{title} over {args.episodes} episodes (seed {args.seed}, {args.backend} physics)"))

@@ -90,3 +90,41 @@ def test_a_sideways_step_kept_clear_brings_no_pair_nearer_than_the_clearance():
     assert bent.sum() > 50  # most rows still bend
     assert (clear(kept[bent]) >= floor[bent]).all()
     assert (clear(free) < floor).any(1).sum() > 5  # without the check some bends do close a pair
+
+
+def test_predict_stale_acts_on_where_the_arm_is_when_the_measurement_is_a_step_old():
+    """Under an observation delay every step's joint angles as the rule sees them are the true
+    ones (the momentum backend's joints follow their command exactly), stale steps included, also
+    through runs of delayed steps; fresh steps pass unchanged; the belief resumes (an old
+    checkpoint without it loads)."""
+    env = SpaceManipulatorEnv(backend="momentum", obs_delay=0.5, goal_choice="attitude:0.06")
+    expert = ForecastDescentArmExpert(1, bend=1.0, clearance=0.015, predict_stale=True)
+    _, info = env.reset(seed=2)
+    expert.reset(0, info)
+    stale_steps = runs = 0
+    behind_before = False
+    for t in range(40):
+        true_q = env.core.state["q"][0].copy()
+        saved = expert.last_q.copy()
+        seen = expert._predicted([info])[0]  # what the rule will act on at this step
+        expert.last_q = saved  # (act() below makes the same prediction)
+        behind = not np.allclose(info["joint_angles"], true_q, atol=1e-9)
+        if behind:
+            stale_steps += 1
+            runs += behind_before  # a delayed step after a delayed step
+        else:
+            assert seen is info
+        behind_before = behind
+        np.testing.assert_allclose(seen["joint_angles"], true_q, atol=1e-9)
+        act = expert.act([info])["manipulator"][0]
+        _, _, _, _, info = env.step({"manipulator": act, "base": np.zeros(3)})
+    assert stale_steps >= 10 and runs >= 3, (stale_steps, runs)
+    state = expert.get_state()
+    other = ForecastDescentArmExpert(1, bend=1.0, clearance=0.015, predict_stale=True)
+    other.set_state(state)
+    np.testing.assert_array_equal(other.last_q, expert.last_q)
+    other.set_state({"status": state["status"]})  # a checkpoint from before predict_stale
+    assert np.isnan(other.last_q).all()
+    with pytest.raises(ValueError, match="predict_stale"):
+        ForecastDescentArmExpert(1, predict_stale=1)
+    env.close()

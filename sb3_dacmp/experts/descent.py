@@ -102,15 +102,26 @@ class ForecastDescentArmExpert(ExpertPolicy):
         filter still acts on every rate)
     :param finish: after ``arrive_steps``: ``"servo"`` (the pose servo of the generalized-Jacobian
         expert, default) or ``"goal"`` (hold the goal configuration)
+    :param predict_stale: when the measured joint angles are a step old (an observation delay),
+        act on the angles predicted from the preceding step's belief and the command executed
+        since (``info["joint_velocity_command"]``, which the delay does not delay: the controller
+        knows what it sent) instead of the stale ones, so that the rule, the clearance filter and
+        the servo see where the arm is (``_predicted`` says how a stale step is told from a fresh
+        one). Off by default (the shipped reference's prior).
     """
 
     agents = ("manipulator",)
-    state_attrs = ()  # the rule reads only the step's info (the servo keeps no state it reads)
+    state_attrs = ("last_q",)  # where the arm was believed to be at the preceding step (predict_stale)
 
     def __init__(self, n_envs: int = 1, arrive_steps: int = 30, bend: float = 0.4, stop_distance: float = 0.01,
-                 watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0):
-        super().__init__(n_envs, arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
-                         finish=finish, clearance=clearance)
+                 watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0, predict_stale: bool = False):
+        kwargs = dict(arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
+                      finish=finish, clearance=clearance)
+        super().__init__(n_envs, **kwargs, **({"predict_stale": True} if predict_stale else {}))
+        if not isinstance(predict_stale, bool):
+            raise ValueError(f"predict_stale must be True or False, got {predict_stale!r}")
+        self.predict_stale = predict_stale
+        self.last_q = np.full((self.n_envs, 6), np.nan)
         if not (np.isfinite(clearance) and clearance >= 0):
             raise ValueError(f"clearance must be a finite number >= 0 (m), got {clearance!r}")
         if finish not in ("servo", "goal"):
@@ -131,10 +142,40 @@ class ForecastDescentArmExpert(ExpertPolicy):
     def _reset(self, env_index: int, info: Mapping[str, Any]) -> None:
         self.status[env_index] = {"status": "descent" if info.get("goal_joint_angles") is not None else "no_goal",
                                   "planning_time": 0.0}
+        self.last_q[env_index] = np.nan
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        if "last_q" not in state:  # a checkpoint from before predict_stale: nothing measured yet
+            state = {**state, "last_q": np.full((self.n_envs, 6), np.nan)}
+        super().set_state(state)
+
+    def _predicted(self, infos: Sequence[Mapping[str, Any]]) -> Sequence[Mapping[str, Any]]:
+        """``infos`` with stale joint angles replaced by their prediction (``predict_stale``).
+
+        ``last_q`` holds where the arm was believed to be at the preceding step; the command it
+        executed since (``joint_velocity_command``) predicts where it is now. A measurement nearer
+        to the preceding belief than to that prediction is the preceding step's (stale; under the
+        env's delay model it is then exactly the preceding step's angles), and the prediction is
+        used; else the measurement (fresh) is. This holds through runs of delayed steps, where a
+        stale measurement is one step behind at each step."""
+        q = np.array([np.asarray(i["joint_angles"], float) for i in infos])
+        cmd = np.array([np.asarray(i["joint_velocity_command"], float) for i in infos])
+        pred = self.last_q + cmd * CONTROL_DT
+        known = ~np.isnan(self.last_q).any(1)
+        stale = known & (np.linalg.norm(q - self.last_q, axis=1) < np.linalg.norm(q - pred, axis=1))
+        self.last_q = np.where(stale[:, None], pred, q)
+        if not stale.any():
+            return infos
+        out = list(infos)
+        for k in np.flatnonzero(stale):
+            out[k] = {**infos[k], "joint_angles": pred[k]}
+        return out
 
     def joint_rates_batch(self, infos: Sequence[Mapping[str, Any]]) -> np.ndarray:
         """Joint velocities (n, 6), rad/s, for a batch of envs (0 where the target has no goal
         configuration)."""
+        if self.predict_stale:
+            infos = self._predicted(infos)
         q = np.array([np.asarray(i["joint_angles"], float) for i in infos])
         known = np.array([i.get("goal_joint_angles") is not None for i in infos])
         qdot = np.zeros_like(q)
