@@ -199,3 +199,28 @@ def test_one_env_vec_env_steps_as_dummy_vec_env_and_its_kept_infos_stay_as_retur
         np.testing.assert_array_equal(info["joint_angles"], snap["joint_angles"])
         assert info["step"] == snap["step"] and info["collision_pairs"] == snap["collision_pairs"]
     ours.close(), sb3.close()
+
+
+def test_prior_setting_changes_a_residual_models_prior_and_is_refused_elsewhere(tmp_path, capsys):
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+
+    prior = {"class": "sb3_dacmp.experts.descent_prior", "kwargs": {"bend": 1.0, "clearance": 0.015}}
+    venv = SpaceManipulatorVecEnv(2, goal_joint_obs=True)
+    residual = DualPPO("DualAgentPolicy", venv, n_steps=8, batch_size=8, n_epochs=1, guidance="none", her_updates=0, residual=prior)
+    residual.save(tmp_path / "r.zip")
+    plain = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, n_epochs=1, guidance="none", her_updates=0)
+    plain.save(tmp_path / "p.zip")
+    out = tmp_path / "r.json"
+    evaluate.main(["--model", str(tmp_path / "r.zip"), "--episodes", "1", "--backend", "momentum", "--no-progress",
+                   "--prior-setting", "predict_stale=true", "--json", str(out)])
+    assert json.loads(out.read_text())["config"]["prior_setting"] == {"predict_stale": True}
+    model = DualPPO.load(tmp_path / "r.zip")
+    evaluate.set_prior_kwargs(model, {"predict_stale": True})
+    assert model.residual_config["kwargs"] == {"bend": 1.0, "clearance": 0.015, "predict_stale": True}
+    for argv, match in ((["--model", str(tmp_path / "p.zip")], "has none"), (["--model", str(tmp_path / "r.zip")], "does not take"),
+                        (["--expert", "gjm"], "expert alone")):
+        setting = ["--prior-setting", "nope=1"] if "does not take" in match else ["--prior-setting", "predict_stale=true"]
+        with pytest.raises(SystemExit):
+            evaluate.main(argv + ["--episodes", "1", "--backend", "momentum"] + setting)
+        assert match in capsys.readouterr().err
