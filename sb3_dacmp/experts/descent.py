@@ -107,17 +107,20 @@ class ForecastDescentArmExpert(ExpertPolicy):
         since (``info["joint_velocity_command"]``, which the delay does not delay: the controller
         knows what it sent) instead of the stale ones, so that the rule, the clearance filter and
         the servo see where the arm is (``_predicted`` says how a stale step is told from a fresh
-        one). Off by default (the shipped reference's prior).
+        one). On by default: on 200 PyBullet episodes of development evaluation seed 1 with every
+        other observation stale (``obs_delay=0.5``) it took the shipped reference's contacts from
+        0.475 to 0.005 of the episodes (SSR 0.515 -> 0.945), and its nominal episodes are the same
+        to the bit (no fresh step is taken for a stale one); ``benchmarks/results/predict_stale/``.
     """
 
     agents = ("manipulator",)
     state_attrs = ("last_q",)  # where the arm was believed to be at the preceding step (predict_stale)
 
     def __init__(self, n_envs: int = 1, arrive_steps: int = 30, bend: float = 0.4, stop_distance: float = 0.01,
-                 watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0, predict_stale: bool = False):
+                 watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0, predict_stale: bool = True):
         kwargs = dict(arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
                       finish=finish, clearance=clearance)
-        super().__init__(n_envs, **kwargs, **({"predict_stale": True} if predict_stale else {}))
+        super().__init__(n_envs, **kwargs, **({} if predict_stale is True else {"predict_stale": predict_stale}))
         if not isinstance(predict_stale, bool):
             raise ValueError(f"predict_stale must be True or False, got {predict_stale!r}")
         self.predict_stale = predict_stale
