@@ -655,6 +655,7 @@ class SpaceManipulatorCore:
             "target_pos_base": t["target_pos_base"],
             "target_quat_base": t["target_quat_base"],
             "goal_joint_angles": self.goal,
+            "observed_goal_joint_angles": self.obs_goal,
             "wheel_momentum": self.sc.wheel_momentum,
         }
         arrays = {k: np.array(v, copy=True) for k, v in arrays.items()}  # one copy, rows are views
@@ -665,6 +666,8 @@ class SpaceManipulatorCore:
         makers = {k: v.__getitem__ for k, v in arrays.items()}
         goal = arrays["goal_joint_angles"]
         makers["goal_joint_angles"] = lambda i: None if no_goal[i] else goal[i]
+        seen_goal, no_seen_goal = arrays["observed_goal_joint_angles"], np.isnan(self.obs_goal).any(1).tolist()
+        makers["observed_goal_joint_angles"] = lambda i: None if no_seen_goal[i] else seen_goal[i]
         makers.update(
             step=lambda i: int(step[i]), e_pos=e_pos.__getitem__, e_ori=e_ori.__getitem__, e_att=e_att.__getitem__,
             is_success=success.__getitem__, collision=lambda i: bool(pairs[i]), collision_pairs=lambda i: list(pairs[i]),

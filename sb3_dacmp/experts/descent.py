@@ -102,6 +102,10 @@ class ForecastDescentArmExpert(ExpertPolicy):
         filter still acts on every rate)
     :param finish: after ``arrive_steps``: ``"servo"`` (the pose servo of the generalized-Jacobian
         expert, default) or ``"goal"`` (hold the goal configuration)
+    :param track_goal: walk to the goal configuration of the target as the agents perceive it
+        now (``info["observed_goal_joint_angles"]``: under a spinning target or a fading target
+        observation error re-solved each step, where the env's observation carries the goal
+        configuration) instead of the true target's reset solution (``info["goal_joint_angles"]``)
     :param predict_stale: when the measured joint angles are a step old (an observation delay),
         act on the angles predicted from the preceding step's belief and the command executed
         since (``info["joint_velocity_command"]``, which the delay does not delay: the controller
@@ -117,12 +121,16 @@ class ForecastDescentArmExpert(ExpertPolicy):
     state_attrs = ("last_q",)  # where the arm was believed to be at the preceding step (predict_stale)
 
     def __init__(self, n_envs: int = 1, arrive_steps: int = 30, bend: float = 0.4, stop_distance: float = 0.01,
-                 watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0, predict_stale: bool = True):
+                 watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0, predict_stale: bool = True,
+                 track_goal: bool = False):
         kwargs = dict(arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
                       finish=finish, clearance=clearance)
-        super().__init__(n_envs, **kwargs, **({} if predict_stale is True else {"predict_stale": predict_stale}))
-        if not isinstance(predict_stale, bool):
-            raise ValueError(f"predict_stale must be True or False, got {predict_stale!r}")
+        super().__init__(n_envs, **kwargs, **({} if predict_stale is True else {"predict_stale": predict_stale}),
+                         **({"track_goal": track_goal} if track_goal is not False else {}))
+        for name, v in (("predict_stale", predict_stale), ("track_goal", track_goal)):
+            if not isinstance(v, bool):
+                raise ValueError(f"{name} must be True or False, got {v!r}")
+        self.track_goal = track_goal
         self.predict_stale = predict_stale
         self.last_q = np.full((self.n_envs, 6), np.nan)
         if not (np.isfinite(clearance) and clearance >= 0):
@@ -180,13 +188,14 @@ class ForecastDescentArmExpert(ExpertPolicy):
         if self.predict_stale:
             infos = self._predicted(infos)
         q = np.array([np.asarray(i["joint_angles"], float) for i in infos])
-        known = np.array([i.get("goal_joint_angles") is not None for i in infos])
+        key = "observed_goal_joint_angles" if self.track_goal else "goal_joint_angles"
+        known = np.array([i.get(key, i.get("goal_joint_angles")) is not None for i in infos])
         qdot = np.zeros_like(q)
         late = np.array([int(i["step"]) >= self.arrive_steps for i in infos])
         servo = late if self.finish == "servo" else np.zeros_like(late)
         known &= ~servo
         if known.any():
-            goal = np.array([np.asarray(i["goal_joint_angles"], float) for i, k in zip(infos, known) if k])
+            goal = np.array([np.asarray(i.get(key, i.get("goal_joint_angles")), float) for i, k in zip(infos, known) if k])
             bus_rot = quat_to_matrix(np.array([np.asarray(i["base_quat"], float) for i, k in zip(infos, known) if k]))
             left = np.array([self.arrive_steps - int(i["step"]) for i, k in zip(infos, known) if k])
             nxt = descent_step(q[known], goal, bus_rot, left, self.bend, self.clearance)
