@@ -207,3 +207,20 @@ def test_target_observation_error_decays_to_zero_at_step_30(kind, backend):
         assert errs[14] == pytest.approx(0.2 * (1 - 15 / 30), abs=1e-6)
     assert errs[-1] == pytest.approx(0.0, abs=1e-6)
     np.testing.assert_allclose(info["target_pos"] - env.origin, true_target)  # truth untouched
+
+
+def test_the_observed_goal_configuration_follows_a_spinning_target_and_is_the_goal_otherwise():
+    still = SpaceManipulatorEnv(backend="momentum", goal_joint_obs=True)
+    _, info = still.reset(seed=4)
+    np.testing.assert_array_equal(info["observed_goal_joint_angles"], info["goal_joint_angles"])
+    spin = SpaceManipulatorEnv(backend="momentum", goal_joint_obs=True, target_spin=0.2)
+    _, info0 = spin.reset(seed=4)
+    np.testing.assert_allclose(info0["observed_goal_joint_angles"], info0["goal_joint_angles"], atol=1e-9)
+    for _ in range(20):
+        _, _, _, _, info = spin.step(HOLD)
+    np.testing.assert_array_equal(info["goal_joint_angles"], info0["goal_joint_angles"])  # the reset solution stays
+    moved = np.abs(info["observed_goal_joint_angles"] - info0["goal_joint_angles"]).max()
+    assert moved > 0.05, moved  # 0.4 rad of target rotation moves the observed goal
+    # and it is the goal configuration the arm observes (q_goal - q, the first 6 entries after the 41)
+    obs = spin.core.obs["manipulator"][0]
+    np.testing.assert_allclose(obs[41:47], info["observed_goal_joint_angles"] - info["joint_angles"], atol=1e-5)
