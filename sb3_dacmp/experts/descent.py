@@ -105,7 +105,12 @@ class ForecastDescentArmExpert(ExpertPolicy):
     :param track_goal: walk to the goal configuration of the target as the agents perceive it
         now (``info["observed_goal_joint_angles"]``: under a spinning target or a fading target
         observation error re-solved each step, where the env's observation carries the goal
-        configuration) instead of the true target's reset solution (``info["goal_joint_angles"]``)
+        configuration) instead of the true target's reset solution (``info["goal_joint_angles"]``).
+        On by default: the true target is what the agents cannot see under an observation error,
+        and reading it was a leak. On 200 PyBullet episodes of development seed 1 (the shipped
+        reference): spin 0.2 rad/s ASR 0.710 -> 0.740 (6 won, 0 lost, p = 0.03); position
+        observation error 0.21 m 0.935 -> 0.825 (4 won, 26 lost): the prior no longer walks to a
+        goal it could not know; nominal episodes unchanged (the observed goal is the goal there)
     :param predict_stale: when the measured joint angles are a step old (an observation delay),
         act on the angles predicted from the preceding step's belief and the command executed
         since (``info["joint_velocity_command"]``, which the delay does not delay: the controller
@@ -122,11 +127,11 @@ class ForecastDescentArmExpert(ExpertPolicy):
 
     def __init__(self, n_envs: int = 1, arrive_steps: int = 30, bend: float = 0.4, stop_distance: float = 0.01,
                  watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0, predict_stale: bool = True,
-                 track_goal: bool = False):
+                 track_goal: bool = True):
         kwargs = dict(arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
                       finish=finish, clearance=clearance)
         super().__init__(n_envs, **kwargs, **({} if predict_stale is True else {"predict_stale": predict_stale}),
-                         **({"track_goal": track_goal} if track_goal is not False else {}))
+                         **({} if track_goal is True else {"track_goal": track_goal}))
         for name, v in (("predict_stale", predict_stale), ("track_goal", track_goal)):
             if not isinstance(v, bool):
                 raise ValueError(f"{name} must be True or False, got {v!r}")
