@@ -132,6 +132,18 @@ def _run(spec: Dict[str, Any]) -> Dict[str, Any]:
     return {"name": spec["name"], "seed": spec["seed"], "ASR": res.get("ASR")}
 
 
+def _grid_specs(grid_path, results: Optional[str], only: Optional[List[str]]):
+    """A grid file and its trials (those of the methods in ``only``, where given)."""
+    grid = load_grid(grid_path)
+    specs = trials(grid, results)
+    if only:
+        unknown = sorted(set(only) - set(grid["methods"]))
+        if unknown:
+            raise ValueError(f"--only names unknown methods {unknown}; the grid has {sorted(grid['methods'])}")
+        specs = [s for s in specs if s["name"] in only]
+    return grid, specs
+
+
 def run_grid(grid_path, results: Optional[str] = None, address: Optional[str] = None, num_cpus: Optional[int] = None,
              only: Optional[List[str]] = None, local: bool = False) -> List[Dict[str, Any]]:
     """Run (or continue) every trial of a grid on Ray; return one summary per trial.
@@ -141,13 +153,7 @@ def run_grid(grid_path, results: Optional[str] = None, address: Optional[str] = 
     with SIGCONT, which a Ray worker does not survive: its raylet declares it dead)."""
     if local and (address or num_cpus):
         raise ValueError("local runs the trials in this process: it takes neither --address nor --num-cpus")
-    grid = load_grid(grid_path)
-    specs = trials(grid, results)
-    if only:
-        unknown = sorted(set(only) - set(grid["methods"]))
-        if unknown:
-            raise ValueError(f"--only names unknown methods {unknown}; the grid has {sorted(grid['methods'])}")
-        specs = [s for s in specs if s["name"] in only]
+    grid, specs = _grid_specs(grid_path, results, only)
     root = Path.cwd()
     res_root = Path(results or grid["results"])
     res_root.mkdir(parents=True, exist_ok=True)
@@ -176,13 +182,7 @@ def grid_status(grid_path, results: Optional[str] = None, only: Optional[List[st
     baselines have no budget: ``done`` or ``not started``."""
     import csv
 
-    grid = load_grid(grid_path)
-    specs = trials(grid, results)
-    if only:
-        unknown = sorted(set(only) - set(grid["methods"]))
-        if unknown:
-            raise ValueError(f"--only names unknown methods {unknown}; the grid has {sorted(grid['methods'])}")
-        specs = [s for s in specs if s["name"] in only]
+    grid, specs = _grid_specs(grid_path, results, only)
     rows = []
     for s in specs:
         out = Path(s["out_dir"])
