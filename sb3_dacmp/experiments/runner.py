@@ -33,6 +33,7 @@ import os
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional
 
+import numpy as np
 import yaml
 
 from ..optional import require
@@ -176,8 +177,8 @@ def run_grid(grid_path, results: Optional[str] = None, address: Optional[str] = 
 def grid_status(grid_path, results: Optional[str] = None, only: Optional[List[str]] = None) -> List[Dict[str, Any]]:
     """Where each trial of a grid stands, read from its folder: ``state`` is ``done``,
     ``part-way`` (``updates`` of ``budget`` checkpointed) or ``not started``; ``s_per_update`` is
-    the trial's own mean wall clock per update (``curve.csv``), or, for a trial not yet timed, the
-    mean of the grid's timed trials of the same algorithm and budget; ``hours_left`` what the rest
+    the trial's own median wall clock per update (``curve.csv``), or, for a trial not yet timed,
+    the mean of that over the grid's timed trials of the same algorithm and config; ``hours_left`` what the rest
     of its budget costs at that rate (None where nothing of its kind has been timed). Model-based
     baselines have no budget: ``done`` or ``not started``."""
     import csv
@@ -202,7 +203,8 @@ def grid_status(grid_path, results: Optional[str] = None, only: Optional[List[st
             walls = [float(r["wall_s"]) for r in csv.DictReader(curve.open()) if r.get("wall_s")]
             # wall_s restarts at 0 when a trial resumes: the per-update times are the positive steps
             steps = [b - a for a, b in zip([0.0] + walls, walls) if b - a > 0]
-            row["s_per_update"] = sum(steps) / len(steps) if steps else None
+            # the median: a paused or shared stretch (kill -STOP, another job) inflates a few steps only
+            row["s_per_update"] = float(np.median(steps)) if steps else None
         rows.append(row)
     for row, s in zip(rows, specs):
         if row["s_per_update"] is None and row["budget"]:
