@@ -131,19 +131,20 @@ def _axis_angle(v0, v1, v2, r):
 
 
 @njit(**_JIT)
-def _path_matrix(q0, q1, n, r, i_sys, h, com, ee_pos, ee_rot, qs, dq, b, w):
+def _path_matrix(q0, q1, n, r, i_sys, h, com, ee_pos, ee_rot, qs, dq, b, w, scale=1.0):
     """The bus rotation matrix ``r`` of the straight path q0 -> q1 in ``n`` segments
     (``quat_to_matrix(momentum.straight_path_rotation(q0, q1, n))``); the arrays after ``r`` are
     scratch space (``kernels._straight_path_quat``'s)."""
-    x, y, z, qw = K._straight_path_quat(q0, q1, n, i_sys, h, com, ee_pos, ee_rot, qs, dq, b, w)
+    x, y, z, qw = K._straight_path_quat(q0, q1, n, i_sys, h, com, ee_pos, ee_rot, qs, dq, b, w, scale)
     _quat_matrix(x, y, z, qw, r)
 
 
 # ----------------------------------------------------------------------------- the descent rule
 @njit(parallel=True, **_JIT)
-def descent_step_batch(q, goal, bus_rot, steps_left, bend, clearance, out):
+def descent_step_batch(q, goal, bus_rot, steps_left, bend, clearance, out, mass_scale=1.0):
     """``descent.descent_step`` for the rows of ``q``, ``goal`` (n, 6; finite goals), ``bus_rot``
-    (n, 3, 3), ``steps_left`` (n,): the next configurations into ``out`` (n, 6)."""
+    (n, 3, 3), ``steps_left`` (n,): the next configurations into ``out`` (n, 6). ``mass_scale``:
+    the bus mass the forecast assumes, a multiple of nominal (the NumPy rule knows only 1)."""
     for row in prange(q.shape[0]):
         i_sys, h = np.empty((3, 3)), np.empty((3, 6))
         com, ee_pos, ee_rot = np.empty(3), np.empty(3), np.empty((3, 3))
@@ -160,12 +161,12 @@ def descent_step_batch(q, goal, bus_rot, steps_left, bend, clearance, out):
         seg, r0, rest = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
         tmp, tmp2, turn = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
         # r0: the bus after the straight step (task.attitude_forecast_gradient's bus_rot)
-        _path_matrix(q0, base, SEGMENT_SEGMENTS, seg, i_sys, h, com, ee_pos, ee_rot, qs, dq, bb, w)
+        _path_matrix(q0, base, SEGMENT_SEGMENTS, seg, i_sys, h, com, ee_pos, ee_rot, qs, dq, bb, w, mass_scale)
         _matmul(bus_rot[row], seg, r0)
         # the forecast's slope at the straight step's end (task.attitude_forecast_gradient)
         coupling = np.empty((1, 3, 6))
-        K.bus_coupling(base.reshape(1, 6), coupling)
-        _path_matrix(base, g, FORECAST_SEGMENTS, rest, i_sys, h, com, ee_pos, ee_rot, qs, dq, bb, w)
+        K.bus_coupling(base.reshape(1, 6), coupling, mass_scale)
+        _path_matrix(base, g, FORECAST_SEGMENTS, rest, i_sys, h, com, ee_pos, ee_rot, qs, dq, bb, w, mass_scale)
         _matmul(r0, rest, tmp)
         now = _angle(tmp)
         slope = np.empty(6)
@@ -173,7 +174,7 @@ def descent_step_batch(q, goal, bus_rot, steps_left, bend, clearance, out):
         for jj in range(6):
             for j in range(6):
                 moved[j] = base[j] + (GRADIENT_STEP if j == jj else 0.0)
-            _path_matrix(moved, g, FORECAST_SEGMENTS, rest, i_sys, h, com, ee_pos, ee_rot, qs, dq, bb, w)
+            _path_matrix(moved, g, FORECAST_SEGMENTS, rest, i_sys, h, com, ee_pos, ee_rot, qs, dq, bb, w, mass_scale)
             _axis_angle(GRADIENT_STEP * coupling[0, 0, jj], GRADIENT_STEP * coupling[0, 1, jj], GRADIENT_STEP * coupling[0, 2, jj], turn)
             _matmul(r0, turn, tmp)
             _matmul(tmp, rest, tmp2)
@@ -196,9 +197,9 @@ def descent_step_batch(q, goal, bus_rot, steps_left, bend, clearance, out):
         for s in SIZES:
             for j in range(6):
                 cand[j] = base[j] - (s * bend * 3.0) * size * (slope[j] / norm)
-            _path_matrix(q0, cand, SEGMENT_SEGMENTS, seg, i_sys, h, com, ee_pos, ee_rot, qs, dq, bb, w)
+            _path_matrix(q0, cand, SEGMENT_SEGMENTS, seg, i_sys, h, com, ee_pos, ee_rot, qs, dq, bb, w, mass_scale)
             _matmul(bus_rot[row], seg, tmp)
-            _path_matrix(cand, g, FORECAST_SEGMENTS, rest, i_sys, h, com, ee_pos, ee_rot, qs, dq, bb, w)
+            _path_matrix(cand, g, FORECAST_SEGMENTS, rest, i_sys, h, com, ee_pos, ee_rot, qs, dq, bb, w, mass_scale)
             _matmul(tmp, rest, tmp2)
             fc = _angle(tmp2)
             better = fc < best - 1e-9

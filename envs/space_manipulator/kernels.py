@@ -170,10 +170,10 @@ def momentum_matrices(q, scale, i_sys, h, com, ee_pos, ee_rot):
 
 
 @njit(**_JIT)
-def _straight_path_quat(q0, q1, n, i_sys, h, com, ee_pos, ee_rot, q, dq, b, w):
+def _straight_path_quat(q0, q1, n, i_sys, h, com, ee_pos, ee_rot, q, dq, b, w, scale=1.0):
     """The bus rotation (quaternion x, y, z, w; bus frame) of the straight joint path q0 -> q1 cut
-    into ``n`` segments, zero momentum, nominal mass (``momentum.path_rotation``); the arrays
-    after ``n`` are scratch space."""
+    into ``n`` segments, zero momentum, nominal mass (``momentum.path_rotation``; ``scale``: the
+    bus mass and inertia as a multiple of nominal); the arrays after ``n`` are scratch space."""
     for j in range(6):
         dq[j] = q1[j] - q0[j]
     x, y, z, qw = 0.0, 0.0, 0.0, 1.0
@@ -181,7 +181,7 @@ def _straight_path_quat(q0, q1, n, i_sys, h, com, ee_pos, ee_rot, q, dq, b, w):
         s = (k + 0.5) / n
         for j in range(6):
             q[j] = q0[j] + s * dq[j]
-        momentum_matrices(q, 1.0, i_sys, h, com, ee_pos, ee_rot)
+        momentum_matrices(q, scale, i_sys, h, com, ee_pos, ee_rot)
         for a in range(3):
             acc = 0.0
             for j in range(6):
@@ -226,15 +226,15 @@ def straight_path_rotations(q0, q1, n, out):
 
 # ----------------------------------------------------------------------------- geometry
 @njit(**_JIT)
-def bus_coupling(q, out):
-    """``momentum.bus_coupling`` for the rows of ``q`` (B, 6), nominal bus mass, written into
-    ``out`` (B, 3, 6)."""
+def bus_coupling(q, out, scale=1.0):
+    """``momentum.bus_coupling`` for the rows of ``q`` (B, 6), nominal bus mass (``scale``: a
+    multiple of it), written into ``out`` (B, 3, 6)."""
     i_sys = np.empty((3, 3))
     h = np.empty((3, 6))
     com, ee_pos, ee_rot = np.empty(3), np.empty(3), np.empty((3, 3))
     b, w = np.empty(3), np.empty(3)
     for k in range(q.shape[0]):
-        momentum_matrices(q[k], 1.0, i_sys, h, com, ee_pos, ee_rot)
+        momentum_matrices(q[k], scale, i_sys, h, com, ee_pos, ee_rot)
         for j in range(6):
             for a in range(3):
                 b[a] = -h[a, j]

@@ -43,7 +43,7 @@ def segment_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def descent_step(q: np.ndarray, goal: np.ndarray, bus_rot: np.ndarray, steps_left: np.ndarray, bend: float,
-                 clearance: float = 0.0, engine: str = "numba") -> np.ndarray:
+                 clearance: float = 0.0, engine: str = "numba", mass_scale: float = 1.0) -> np.ndarray:
     """The next joint configurations (n, 6) of the descent rule from ``q`` toward ``goal`` (both
     (n, 6)) with the bus at ``bus_rot`` (n, 3, 3) and ``steps_left`` (n,) >= 1 steps to arrive.
     ``clearance`` > 0 (m): a sideways candidate that brings a checked pair (link-link, link-bus)
@@ -51,16 +51,20 @@ def descent_step(q: np.ndarray, goal: np.ndarray, bus_rot: np.ndarray, steps_lef
     taken (the straight step always may be). ``engine``: ``"numba"`` (the whole rule one compiled
     loop over the rows, ``sb3_dacmp.kernels.descent_step_batch``; the expert's) or ``"numpy"``
     (this function's NumPy body, the reference; the two agree to ~1e-9 rad, round-off amplified
-    by the slope's finite difference)."""
+    by the slope's finite difference). ``mass_scale``: the bus mass and inertia the forecast
+    assumes, a multiple of nominal (compiled rule only)."""
     if engine not in ("numba", "numpy"):
         raise ValueError(f"engine must be 'numba' or 'numpy', got {engine!r}")
+    if engine == "numpy" and mass_scale != 1.0:
+        raise ValueError(f"the NumPy rule forecasts with the nominal bus; mass_scale={mass_scale!r} needs engine='numba'")
     if engine == "numba":
         from .. import kernels as compiled
 
         q = np.ascontiguousarray(q, dtype=np.float64)
         out = np.empty_like(q)
         compiled.descent_step_batch(q, np.ascontiguousarray(goal, dtype=np.float64), np.ascontiguousarray(bus_rot, dtype=np.float64),
-                                    np.ascontiguousarray(steps_left, dtype=np.float64), float(bend), float(clearance), out)
+                                    np.ascontiguousarray(steps_left, dtype=np.float64), float(bend), float(clearance), out,
+                                    float(mass_scale))
         return out
     k = np.maximum(np.asarray(steps_left, float), 1.0)[:, None]
     base = q + (goal - q) / k
@@ -111,6 +115,8 @@ class ForecastDescentArmExpert(ExpertPolicy):
         reference): spin 0.2 rad/s ASR 0.710 -> 0.740 (6 won, 0 lost, p = 0.03); position
         observation error 0.21 m 0.935 -> 0.825 (4 won, 26 lost): the prior no longer walks to a
         goal it could not know; nominal episodes unchanged (the observed goal is the goal there)
+    :param mass_scale: the bus mass (and inertia) the rule's forecast assumes, as a multiple of
+        the nominal 100 kg bus (default 1: the nominal bus)
     :param predict_stale: when the measured joint angles are a step old (an observation delay),
         act on the angles predicted from the preceding step's belief and the command executed
         since (``info["joint_velocity_command"]``, which the delay does not delay: the controller
@@ -127,11 +133,15 @@ class ForecastDescentArmExpert(ExpertPolicy):
 
     def __init__(self, n_envs: int = 1, arrive_steps: int = 30, bend: float = 0.4, stop_distance: float = 0.01,
                  watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0, predict_stale: bool = True,
-                 track_goal: bool = True):
+                 track_goal: bool = True, mass_scale: float = 1.0):
         kwargs = dict(arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
                       finish=finish, clearance=clearance)
         super().__init__(n_envs, **kwargs, **({} if predict_stale is True else {"predict_stale": predict_stale}),
-                         **({} if track_goal is True else {"track_goal": track_goal}))
+                         **({} if track_goal is True else {"track_goal": track_goal}),
+                         **({} if mass_scale == 1.0 else {"mass_scale": mass_scale}))
+        if isinstance(mass_scale, bool) or not isinstance(mass_scale, (int, float)) or not (np.isfinite(mass_scale) and mass_scale > 0):
+            raise ValueError(f"mass_scale must be a finite number > 0 (the bus mass as a multiple of nominal), got {mass_scale!r}")
+        self.mass_scale = float(mass_scale)
         for name, v in (("predict_stale", predict_stale), ("track_goal", track_goal)):
             if not isinstance(v, bool):
                 raise ValueError(f"{name} must be True or False, got {v!r}")
@@ -203,7 +213,7 @@ class ForecastDescentArmExpert(ExpertPolicy):
             goal = np.array([np.asarray(i.get(key, i.get("goal_joint_angles")), float) for i, k in zip(infos, known) if k])
             bus_rot = quat_to_matrix(np.array([np.asarray(i["base_quat"], float) for i, k in zip(infos, known) if k]))
             left = np.array([self.arrive_steps - int(i["step"]) for i, k in zip(infos, known) if k])
-            nxt = descent_step(q[known], goal, bus_rot, left, self.bend, self.clearance)
+            nxt = descent_step(q[known], goal, bus_rot, left, self.bend, self.clearance, mass_scale=self.mass_scale)
             qdot[known] = (nxt - q[known]) / CONTROL_DT
         peak = np.abs(qdot).max(1)
         fast = peak > VMAX
