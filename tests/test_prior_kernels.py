@@ -87,3 +87,18 @@ def test_the_descent_prior_on_both_engines_drives_the_same_episode():
     ref, fast = episode("numpy"), episode("numba")
     assert len(ref) == len(fast) >= 30
     np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-6)
+
+
+def test_a_lighter_bus_in_the_forecast_changes_the_bends_and_bad_masses_are_refused():
+    from sb3_dacmp.experts.descent import ForecastDescentArmExpert
+
+    q, goal, rot, left = _rows(200, seed=9)
+    nominal = descent_step(q, goal, rot, left, 1.0, 0.0)
+    light = descent_step(q, goal, rot, left, 1.0, 0.0, mass_scale=0.5)
+    assert (np.abs(light - nominal).max(1) > 1e-6).sum() > 20  # the forecast, hence the chosen bend, differs
+    with pytest.raises(ValueError, match="needs engine='numba'"):
+        descent_step(q, goal, rot, left, 1.0, engine="numpy", mass_scale=0.5)
+    for bad in (0.0, -1.0, float("inf"), True):
+        with pytest.raises(ValueError, match="mass_scale"):
+            ForecastDescentArmExpert(1, mass_scale=bad)
+    assert ForecastDescentArmExpert(1, mass_scale=0.5).to_config()["kwargs"]["mass_scale"] == 0.5
