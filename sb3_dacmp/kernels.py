@@ -91,16 +91,6 @@ def clearance_filter_batch(q, qdot, stop_distance, watch_distance, respect_limit
 
 # ----------------------------------------------------------------------------- rotations
 @njit(**_JIT)
-def _quat_matrix(x, y, z, w, r):
-    """``kinematics.quat_to_matrix`` of one quaternion (normalised first) into ``r`` (3, 3)."""
-    s = np.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / s, y / s, z / s, w / s
-    r[0, 0], r[0, 1], r[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
-    r[1, 0], r[1, 1], r[1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
-    r[2, 0], r[2, 1], r[2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
-
-
-@njit(**_JIT)
 def _matmul(a, b, out):
     for i in range(3):
         for j in range(3):
@@ -136,7 +126,7 @@ def _path_matrix(q0, q1, n, r, i_sys, h, com, ee_pos, ee_rot, qs, dq, b, w, scal
     (``quat_to_matrix(momentum.straight_path_rotation(q0, q1, n))``); the arrays after ``r`` are
     scratch space (``kernels._straight_path_quat``'s)."""
     x, y, z, qw = K._straight_path_quat(q0, q1, n, i_sys, h, com, ee_pos, ee_rot, qs, dq, b, w, scale)
-    _quat_matrix(x, y, z, qw, r)
+    K._rot(np.array([x, y, z, qw]), r)
 
 
 # ----------------------------------------------------------------------------- the descent rule

@@ -25,6 +25,13 @@ def spy_env_kwargs(monkeypatch) -> dict:
     return seen
 
 
+def _quick_run(name: str) -> list:
+    """The training command's options for a tiny run from scratch named ``name`` (no guidance,
+    relabelling or evaluation)."""
+    return ["--name", name, "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--guidance", "none",
+            "--her-updates", "0", "--eval-episodes", "0", "--eval-every", "0"]
+
+
 def _trained_once():
     venv = SpaceManipulatorVecEnv(2)
     model = DualPPO("DualAgentPolicy", venv, n_steps=8, batch_size=8, n_epochs=1, guidance="none", her_updates=0, seed=0)
@@ -194,8 +201,7 @@ def test_reward_option_sets_reward_config_keys_and_a_resumed_run_keeps_them(tmp_
         with pytest.raises(ValueError, match=match):
             train.parse_reward(bad)
     monkeypatch.chdir(tmp_path)
-    common = ["--name", "w", "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--guidance", "none",
-              "--her-updates", "0", "--eval-episodes", "0", "--eval-every", "0"]
+    common = _quick_run("w")
     seen = spy_env_kwargs(monkeypatch)
     train.main(common + ["--iterations", "1", "--reward", "k_ori=0.5", "--k-team", "0.2"])
     assert seen["reward_config"]["k_ori"] == 0.5 and seen["reward_config"]["k_team"] == 0.2
@@ -261,8 +267,7 @@ def test_randomize_option_builds_a_randomised_env_and_a_resumed_run_keeps_it(tmp
         with pytest.raises(ValueError, match=match):
             train.parse_randomize(bad)
     monkeypatch.chdir(tmp_path)
-    common = ["--name", "dr", "--n-envs", "2", "--n-steps", "50", "--batch-size", "50", "--guidance", "none",
-              "--her-updates", "0", "--eval-episodes", "0", "--eval-every", "0"]
+    common = _quick_run("dr")
     seen = spy_env_kwargs(monkeypatch)
     train.main(common + ["--iterations", "1", "--randomize", "nominal=0.5", "target_spin=0,0.2"])
     assert seen["randomize"] == {"nominal": 0.5, "target_spin": [0.0, 0.2]}

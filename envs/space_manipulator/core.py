@@ -410,10 +410,9 @@ class SpaceManipulatorCore:
         if not len(rows):
             return
         tpos, trot = self.sc.perceived_target(self.t, s["target_pos"], s["target_rot"])
-        pick = slice(None) if len(rows) == self.num_envs else rows
-        q, ok = analytic_ik(tpos[pick] - self.origin, trot[pick])
-        prev = self.obs_goal[pick]
-        cands = ik_candidates_batch(q, ok, np.where(np.isnan(prev).any(1)[:, None], s["q"][pick], prev))
+        q, ok = analytic_ik(tpos[rows] - self.origin, trot[rows])
+        prev = self.obs_goal[rows]
+        cands = ik_candidates_batch(q, ok, np.where(np.isnan(prev).any(1)[:, None], s["q"][rows], prev))
         for i, c in zip(rows, cands):
             self.obs_goal[i] = c[0] if len(c) else np.nan
 

@@ -260,8 +260,7 @@ class ScenarioState:
 
     # --- actuation -------------------------------------------------------------------------
     def joint_velocities(self, commanded: np.ndarray) -> np.ndarray:
-        loss = self.values["arm_efficiency_loss"]
-        return (1.0 - loss[0]) * commanded if (loss == loss[0]).all() else (1.0 - loss)[:, None] * commanded
+        return (1.0 - self.values["arm_efficiency_loss"])[:, None] * commanded
 
     def bus_torques(self, step: np.ndarray, commanded: np.ndarray, bus_ang_vel_body: np.ndarray):
         """Bus-frame torques for control steps ``step`` (B,) (0-based).
@@ -270,9 +269,7 @@ class ScenarioState:
             while a disturbance impulse is active, and the control torque actually delivered by
             the actuators (B, 3) (after efficiency loss and wheel saturation)
         """
-        loss = self.values["base_efficiency_loss"]
-        commanded = np.asarray(commanded, dtype=float)
-        tau = (1.0 - loss[0]) * commanded if (loss == loss[0]).all() else (1.0 - loss)[:, None] * commanded
+        tau = (1.0 - self.values["base_efficiency_loss"])[:, None] * np.asarray(commanded, dtype=float)
         total = tau
         if self.cfg.wheel_capacity is not None and self.cfg.wheel_model == "physical":
             cap = self.cfg.wheel_capacity
