@@ -120,3 +120,18 @@ def test_bad_randomisation_specs_are_refused_with_the_argument_named(spec, match
 def test_a_keyword_cannot_be_both_set_and_randomised():
     with pytest.raises(ValueError, match="both set"):
         SpaceManipulatorEnv(backend="momentum", target_spin=0.1, randomize={"target_spin": [0.0, 0.2]})
+
+
+def test_a_scenario_state_pickled_before_per_env_values_resumes_with_its_fixed_values():
+    # checkpoints saved before the per-env values (e.g. the Table 2 grid's) pickled no "values"
+    import pickle
+
+    from envs.space_manipulator.scenario import ScenarioState
+
+    st = ScenarioState(Scenario(obs_delay=0.5, target_spin=0.2), num_envs=3, control_dt=0.1, n_substeps=100)
+    old = pickle.loads(pickle.dumps(st))
+    del old.__dict__["values"]
+    back = pickle.loads(pickle.dumps(old))
+    assert back.values["obs_delay"].tolist() == [0.5] * 3
+    assert back.values["target_spin"].tolist() == [0.2] * 3
+    assert back.values["action_delay"].tolist() == [0.0] * 3

@@ -194,7 +194,17 @@ class ScenarioState:
         self.spin_axis, self.disturbance_dir = zeros(), zeros()
         self.pos_error, self.ori_error, self.wheel_momentum = zeros(), zeros(), zeros()
         self.wheel_exchanged = zeros()  # "budget" wheels: momentum given to the bus so far
-        self.values = {k: np.full(num_envs, float(getattr(scenario, k))) for k in RANDOMIZABLE}
+        self.values = self._fixed_values()
+
+    def _fixed_values(self) -> Dict[str, np.ndarray]:
+        return {k: np.full(self.num_envs, float(getattr(self.cfg, k))) for k in RANDOMIZABLE}
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        # A state pickled in a checkpoint before per-env values existed (2026-12-24) had only the
+        # fixed scenario: its values are the scenario's, as they were then.
+        self.__dict__.update(state)
+        if "values" not in state:
+            self.values = self._fixed_values()
 
     def draw(self, i: int, rng: np.random.Generator, side: Optional[np.random.Generator] = None) -> None:
         """Env ``i``'s random parts for a new episode from its generator ``rng``; under
