@@ -23,7 +23,7 @@ from typing import Optional, Tuple
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
-from envs.space_manipulator import collision, kernels, model
+from envs.space_manipulator import collision, model
 
 CONTROL_DT = 0.1
 VMAX = model.JOINT_VELOCITY_LIMIT

@@ -36,7 +36,9 @@ from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 from .checks import goal_choice_arg
 from .callbacks import CURVE_EPISODES, curve_evaluation
 from .dual_ppo import DualPPO
-from .dual_ppo.dual_ppo import _check_bc_coef, _check_cost_constraints, _make_shield
+from .dual_ppo.costs import check_cost_constraints
+from .dual_ppo.imitation import check_bc_coef
+from .dual_ppo.shielding import make_shield
 from .evaluation import GOAL_READING_KINDS, evaluate_model
 
 
@@ -502,7 +504,7 @@ def main(argv=None, results_dir: Path = None) -> int:
     if args.bc_coef is not None:
         try:
             bc_coef = parse_bc_coef(args.bc_coef)
-            _check_bc_coef(bc_coef)
+            check_bc_coef(bc_coef)
         except ValueError as e:
             parser.error(str(e))
         if args.guidance != "tesg" and bc_coef:
@@ -511,7 +513,7 @@ def main(argv=None, results_dir: Path = None) -> int:
     if args.demo_coef is not None:
         try:
             demo_coef = parse_bc_coef(args.demo_coef, "--demo-coef")
-            _check_bc_coef(demo_coef, "--demo-coef")
+            check_bc_coef(demo_coef, "--demo-coef")
         except ValueError as e:
             parser.error(str(e))
     if (args.demo_episodes is None) != (args.demo_coef is None):
@@ -567,7 +569,7 @@ def main(argv=None, results_dir: Path = None) -> int:
             parser.error(f"--central-critic takes 'all' or agents of this env {list(venv.action_space.spaces)}, got {args.central_critic!r}")
     if cost_constraints is not None:
         try:
-            _check_cost_constraints(cost_constraints, list(venv.action_space.spaces))
+            check_cost_constraints(cost_constraints, list(venv.action_space.spaces))
         except ValueError as e:
             parser.error(f"--cost-constraint: {e}")
     if isinstance(args.log_std_init, dict) and not set(args.log_std_init) <= set(venv.action_space.spaces):
@@ -597,7 +599,7 @@ def main(argv=None, results_dir: Path = None) -> int:
         if args.reset_sigma is not None:
             reset_sigma(model, args.reset_sigma)
         if args.shield:  # fine-tune (and evaluate) with the shield from here on; without the flag the model keeps its own
-            model.shield = _make_shield(True, venv)
+            model.shield = make_shield(True, venv)
         args.resume = True
         if curve_path.exists():
             rows = list(csv.DictReader(curve_path.open()))

@@ -27,7 +27,7 @@ the joint axis carried by the link for the three wrist links.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Sequence, Tuple
 

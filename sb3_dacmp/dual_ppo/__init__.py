@@ -1,6 +1,7 @@
 """DualPPO, the algorithm: PPO for the agents of a ``Dict`` action space, each with its own
-actor-critic (:mod:`.policies`), the hindsight recorder (:mod:`.buffers`) and the TESG guidance
-schedule (:mod:`.guidance`).
+actor-critic (:mod:`.policies`); its features beyond the PPO loop as plug-ins (:mod:`.plugins`:
+guidance, relabelling with the recorder of :mod:`.buffers`, residual, shield, σ schedules, costs,
+reward scaling, imitation), one module each.
 
 Nothing in this folder imports an environment: the agents come from the env's spaces, and what is
 particular to an env (its prior, its action filter, its networks' sizes, its relabeller) enters

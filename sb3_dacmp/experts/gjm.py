@@ -129,7 +129,6 @@ class GeneralizedJacobianArmExpert(ExpertPolicy):
         ``"numpy"`` (the reference geometry and momentum model, every pair exact)."""
         get = lambda key: np.array([np.asarray(i[key], float) for i in infos])  # noqa: E731
         q = get("joint_angles")
-        n = len(q)
         # the target as the agents observe it (the true one unless target observation errors offset it)
         bus_rot, ee_rot, target_rot = (quat_to_matrix(get(k)) for k in ("base_quat", "ee_quat", "observed_target_quat"))
         e_pos = get("observed_target_pos") - get("ee_pos")
