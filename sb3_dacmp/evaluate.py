@@ -104,6 +104,9 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=1000, help="evaluation episodes (default 1000, the paper's N_e)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--n-envs", type=int, default=1, help="parallel environments (subprocesses when > 1)")
+    parser.add_argument("--episode-scheme", choices=("env", "index"), default="env",
+                        help="'env' (default, every committed evaluation's): env i seeded with seed + i, so the episodes "
+                             "depend on --n-envs; 'index': episode k seeded by (seed, k), the same episodes for any --n-envs")
     parser.add_argument("--episode-steps", type=int, default=50)
     parser.add_argument("--planning-time", type=float, default=0.5, help="RRT* time budget per episode (s)")
     parser.add_argument("--backend", choices=("pybullet", "momentum"), default="pybullet", help="physics of the evaluation env")
@@ -151,7 +154,7 @@ def main(argv=None) -> int:
                     raise ValueError(f"--goal-choice {args.goal_choice} picks the goal an RRT* expert plans to or a descent "
                                      f"expert walks to; --expert {args.expert} does neither")
             result = evaluate_expert(args.episodes, args.seed, args.n_envs, env_kwargs, kwargs,
-                                     progress=not args.no_progress, kind=args.expert)
+                                     progress=not args.no_progress, kind=args.expert, episode_scheme=args.episode_scheme)
             title = EXPERT_KINDS[args.expert]
         else:
             if args.folder is not None:
@@ -163,7 +166,8 @@ def main(argv=None) -> int:
                 raise ValueError(f"--goal-choice {args.goal_choice} changes the goal configuration a model observes with "
                                  f"goal_joint_obs; {args.model} does not observe one")
             result = evaluate_model(model, args.episodes, args.seed, args.n_envs, env_kwargs,
-                                    deterministic=not args.stochastic, progress=not args.no_progress, shield=shield)
+                                    deterministic=not args.stochastic, progress=not args.no_progress, shield=shield,
+                                    episode_scheme=args.episode_scheme)
             title = f"{args.model}" + (" + clearance shield" if result["config"]["shield"] else "")
             if args.prior_setting is not None:
                 result["config"]["prior_setting"] = parse_settings(args.prior_setting, "--prior-setting")

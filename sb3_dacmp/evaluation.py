@@ -3,10 +3,13 @@
 ``evaluate`` command, the periodic-evaluation callback, the training command and the experiment
 runner share.
 
-``evaluate_model`` and ``evaluate_expert`` are deterministic for a given seed and number of envs
-(environment i is seeded with seed + i; each env runs a fixed share of the episodes; with more
-than one PyBullet env each runs in a forked worker with its own copy of the policy), up to RRT*
-paths planned under a time budget. ``load_model`` / ``find_zoo_model`` / ``model_env_kwargs`` find a
+``evaluate_model`` and ``evaluate_expert`` are deterministic for a given seed and, under the
+default episode scheme ``"env"``, number of envs (environment i is seeded with seed + i; each env
+runs a fixed share of the episodes; with more than one PyBullet env each runs in a forked worker
+with its own copy of the policy), up to RRT* paths planned under a time budget. Under the scheme
+``"index"`` episode k is seeded by (seed, k) alone (env i of n runs episodes i, i + n, ...; the
+records are in episode order), so any number of envs runs the same episodes. ``"env"`` stays the
+default because every evaluation the docs quote was made with it. ``load_model`` / ``find_zoo_model`` / ``model_env_kwargs`` find a
 saved model and the env options it was trained with; ``format_table`` prints a result.
 """
 
@@ -81,10 +84,44 @@ def _use_workers(workers: Optional[bool], n_envs: int, env_kwargs: Dict[str, Any
     return workers
 
 
+EPISODE_SCHEMES = ("env", "index")
+
+
+def check_episode_scheme(scheme) -> str:
+    if scheme not in EPISODE_SCHEMES:
+        raise ValueError(f"episode_scheme must be one of {EPISODE_SCHEMES} ('env': env i seeded with seed + i; 'index': "
+                         f"episode k seeded by (seed, k), the same episodes for any n_envs), got {scheme!r}")
+    return scheme
+
+
+def _seed_episodes(venv, seed: int, first: int, stride: int) -> None:
+    """Put every env below ``venv`` (its wrappers passed through) on the per-episode scheme: the
+    task's env j of them runs episodes ``first + j``, ``first + j + stride``, ... of ``seed``."""
+    base = venv
+    while not hasattr(base, "set_episode_seeds") and hasattr(base, "venv"):
+        base = base.venv
+    if hasattr(base, "set_episode_seeds"):  # the batched momentum env
+        if stride != base.num_envs:
+            raise ValueError(f"a batched env of {base.num_envs} envs strides its episodes by {base.num_envs}, not {stride}")
+        base.set_episode_seeds(seed, first)
+        return
+    for j in range(base.num_envs):  # DummyVecEnv / SubprocVecEnv of SpaceManipulatorEnv
+        base.env_method("set_episode_seeds", seed, first + j, stride, indices=[j])
+
+
+def _by_index(per_env: List[List[Dict[str, Any]]]) -> List[Dict[str, Any]]:
+    """Records of env i's j-th episode (episode i + j n under the "index" scheme) in episode order."""
+    n = len(per_env)
+    out = {i + j * n: r for i, rows in enumerate(per_env) for j, r in enumerate(rows)}
+    return [out[k] for k in sorted(out)]
+
+
 def _episodes(setup, episodes: int, seed: int, n_envs: int, env_kwargs: Dict[str, Any], progress: bool,
-              workers: Optional[bool]) -> List[Dict[str, Any]]:
+              workers: Optional[bool], scheme: str = "env") -> List[Dict[str, Any]]:
     """Per-episode records of ``episodes`` episodes over ``n_envs`` envs; env i is seeded with
-    ``seed + i`` and runs a fixed share of the episodes (records ordered by env, then episode).
+    ``seed + i`` and runs a fixed share of the episodes (records ordered by env, then episode);
+    under ``scheme="index"`` env i runs episodes i, i + n_envs, ... seeded by (seed, k) (records in
+    episode order).
 
     ``setup(venv, n)`` builds the policy for a vector env of ``n`` envs and returns
     ``(venv, act, on_reset, on_done, close)`` (``venv`` possibly wrapped). With ``workers``
@@ -94,12 +131,16 @@ def _episodes(setup, episodes: int, seed: int, n_envs: int, env_kwargs: Dict[str
     """
     if episodes < 1 or n_envs < 1:
         raise ValueError(f"episodes and n_envs must be >= 1, got {episodes}, {n_envs}")
+    check_episode_scheme(scheme)
     if _use_workers(workers, n_envs, env_kwargs):
-        return _episodes_in_workers(setup, episodes, seed, n_envs, env_kwargs, progress)
+        return _episodes_in_workers(setup, episodes, seed, n_envs, env_kwargs, progress, scheme)
     venv, act, on_reset, on_done, close = setup(make_vec_env(n_envs, env_kwargs), n_envs)
     try:
         venv.seed(seed)
-        return _run_episodes(venv, episodes, n_envs, act, on_reset, on_done, progress)
+        if scheme == "index":
+            _seed_episodes(venv, seed, 0, n_envs)
+        per_env = _run_episodes(venv, episodes, n_envs, act, on_reset, on_done, progress)
+        return _by_index(per_env) if scheme == "index" else [r for rows in per_env for r in rows]
     finally:
         venv.close()
         close()
@@ -109,7 +150,7 @@ def _quota(episodes: int, n_envs: int) -> List[int]:
     return [episodes // n_envs + (i < episodes % n_envs) for i in range(n_envs)]
 
 
-def _worker(setup, i: int, quota: int, seed: int, env_kwargs: Dict[str, Any], conn, done_counter) -> None:
+def _worker(setup, i: int, quota: int, seed: int, env_kwargs: Dict[str, Any], conn, done_counter, scheme: str, stride: int) -> None:
     import torch as th
 
     try:
@@ -124,7 +165,9 @@ def _worker(setup, i: int, quota: int, seed: int, env_kwargs: Dict[str, Any], co
 
         try:
             venv.seed(seed + i)
-            records = _run_episodes(venv, quota, 1, act, on_reset, counted, False)
+            if scheme == "index":
+                _seed_episodes(venv, seed, i, stride)
+            records = _run_episodes(venv, quota, 1, act, on_reset, counted, False)[0]
         finally:
             venv.close()
             close()
@@ -138,7 +181,7 @@ def _worker(setup, i: int, quota: int, seed: int, env_kwargs: Dict[str, Any], co
 
 
 def _episodes_in_workers(setup, episodes: int, seed: int, n_envs: int, env_kwargs: Dict[str, Any],
-                         progress: bool) -> List[Dict[str, Any]]:
+                         progress: bool, scheme: str = "env") -> List[Dict[str, Any]]:
     import multiprocessing as mp
 
     ctx = mp.get_context("fork")  # the children inherit the policy: nothing to pickle or reload
@@ -147,7 +190,7 @@ def _episodes_in_workers(setup, episodes: int, seed: int, n_envs: int, env_kwarg
     jobs = []
     for i in range(n_envs):
         recv, send = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_worker, args=(setup, i, quota[i], seed, env_kwargs, send, counter), daemon=True)
+        proc = ctx.Process(target=_worker, args=(setup, i, quota[i], seed, env_kwargs, send, counter, scheme, n_envs), daemon=True)
         proc.start()
         send.close()
         jobs.append((proc, recv))
@@ -181,11 +224,12 @@ def _episodes_in_workers(setup, episodes: int, seed: int, n_envs: int, env_kwarg
     errors = [msg for kind, msg in results.values() if kind == "error"]
     if errors:
         raise RuntimeError("evaluation worker failed:\n" + errors[0])
-    return [r for i in range(n_envs) for r in results[i][1]]
+    per_env = [results[i][1] for i in range(n_envs)]
+    return _by_index(per_env) if scheme == "index" else [r for rows in per_env for r in rows]
 
 
-def _run_episodes(venv, episodes: int, n_envs: int, act, on_reset, on_done, progress: bool) -> List[Dict[str, Any]]:
-    """Step ``venv`` until each env has finished its share of ``episodes``; per-episode metrics."""
+def _run_episodes(venv, episodes: int, n_envs: int, act, on_reset, on_done, progress: bool) -> List[List[Dict[str, Any]]]:
+    """Step ``venv`` until each env has finished its share of ``episodes``; each env's per-episode metrics."""
     quota = _quota(episodes, n_envs)
     per_env: List[List[Dict[str, Any]]] = [[] for _ in range(n_envs)]
     bar = None
@@ -211,7 +255,7 @@ def _run_episodes(venv, episodes: int, n_envs: int, act, on_reset, on_done, prog
     finally:
         if bar is not None:
             bar.close()
-    return [r for rows in per_env for r in rows]
+    return per_env
 
 
 def _metrics(i: int, info: Dict[str, Any]) -> Dict[str, Any]:
@@ -261,13 +305,15 @@ def evaluate_expert(
     progress: bool = False,
     kind: str = "rrt",
     workers: Optional[bool] = None,
+    episode_scheme: str = "env",
 ) -> Dict[str, Any]:
     """Run a model-based baseline for ``episodes`` episodes; return aggregate and per-episode
     metrics. ``kind``: ``"rrt"`` — the paper's RRT*+PID prior; ``"gjm"`` — the generalized-
     Jacobian servo with the PID (``sb3_dacmp/experts/gjm.py``), each episode with its failure
     cause (``failure_causes`` counts them); ``"rrt-closed"`` — RRT*+PID re-planning whenever the
     target has moved in the bus frame (``replan_frame="bus"``, beyond the paper). ``workers``: see :func:`_episodes` (default: one
-    process per env on PyBullet with several envs, each planning its own episodes)."""
+    process per env on PyBullet with several envs, each planning its own episodes); ``episode_scheme``:
+    ``"env"`` or ``"index"`` (see the module docstring)."""
     from sb3_dacmp.experts import paper_prior
     from sb3_dacmp.experts.gjm import gjm_prior
 
@@ -324,7 +370,7 @@ def evaluate_expert(
 
         return venv, act, on_reset, with_plan, expert.close
 
-    records = _episodes(setup, episodes, seed, n_envs, env_kwargs, progress, workers)
+    records = _episodes(setup, episodes, seed, n_envs, env_kwargs, progress, workers, check_episode_scheme(episode_scheme))
     result = aggregate_metrics(records)
     times = np.array([r["planning_time"] for r in records])
     statuses = [r["planning_status"] for r in records]
@@ -341,7 +387,8 @@ def evaluate_expert(
         causes = [r["failure_cause"] for r in records]
         result["failure_causes"] = {c: causes.count(c) for c in sorted(set(causes))}
     result["config"] = {"policy": EXPERT_KINDS[kind], "episodes": episodes, "seed": seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
-                        "expert_kwargs": dict(expert_kwargs or {}), "workers": _use_workers(workers, n_envs, env_kwargs)}
+                        "expert_kwargs": dict(expert_kwargs or {}), "workers": _use_workers(workers, n_envs, env_kwargs),
+                        "episode_scheme": episode_scheme}
     result["per_episode"] = records
     return result
 
@@ -472,7 +519,7 @@ def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict
 def evaluate_model(
     model, episodes: int = 1000, seed: int = 0, n_envs: int = 1, env_kwargs: Optional[Dict[str, Any]] = None,
     deterministic: bool = True, progress: bool = False, threads: Optional[int] = None,
-    workers: Optional[bool] = None, shield=None,
+    workers: Optional[bool] = None, shield=None, episode_scheme: str = "env",
 ) -> Dict[str, Any]:
     """Evaluate a trained dual-agent model (its ``predict``) with the paper's metrics.
 
@@ -496,6 +543,9 @@ def evaluate_model(
         worker with its own copy of the policy (one torch thread each), so the envs never wait
         for inference; False: one vector env in this process (subprocess envs, inference here);
         True is refused with the momentum backend, which batches its envs in one process
+    :param episode_scheme: ``"env"`` (default: env i seeded with seed + i, the scheme of every
+        committed evaluation) or ``"index"`` (episode k seeded by (seed, k): the same episodes for
+        any ``n_envs``, so evaluations with different env counts pair episode by episode)
     """
     import torch as th
 
@@ -535,13 +585,13 @@ def evaluate_model(
     try:
         if threads:
             th.set_num_threads(threads)
-        records = _episodes(setup, episodes, seed, n_envs, env_kwargs, progress, workers)
+        records = _episodes(setup, episodes, seed, n_envs, env_kwargs, progress, workers, check_episode_scheme(episode_scheme))
     finally:
         th.set_num_threads(before)
     result = aggregate_metrics(records)
     result["config"] = {"policy": type(model).__name__, "episodes": episodes, "seed": seed, "n_envs": n_envs,
                         "env_kwargs": env_kwargs, "deterministic": deterministic, "view": spec,
-                        "workers": _use_workers(workers, n_envs, env_kwargs),
+                        "workers": _use_workers(workers, n_envs, env_kwargs), "episode_scheme": episode_scheme,
                         "shield": shield.config() if shield is not None else None,
                         "residual": getattr(model, "residual_config", None)}
     if shield is not None:

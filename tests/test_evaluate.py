@@ -224,3 +224,54 @@ def test_prior_setting_changes_a_residual_models_prior_and_is_refused_elsewhere(
         with pytest.raises(SystemExit):
             evaluate.main(argv + ["--episodes", "1", "--backend", "momentum"] + setting)
         assert match in capsys.readouterr().err
+
+
+def test_the_index_scheme_runs_the_same_episodes_for_any_env_count():
+    # episode k seeded by (seed, k): 1 env, 2 workers, 3 in-process envs and the batched momentum
+    # env (its own physics) each run episodes 0..4 of seed 7, in episode order
+    kw = {"episode_steps": 15}
+    one = evaluate.evaluate_expert(5, seed=7, n_envs=1, env_kwargs=kw, kind="gjm", episode_scheme="index")
+    two = evaluate.evaluate_expert(5, seed=7, n_envs=2, env_kwargs=kw, kind="gjm", episode_scheme="index")
+    assert two["config"]["workers"] is True and two["config"]["episode_scheme"] == "index"
+    _same_records(one["per_episode"], two["per_episode"])
+    three = evaluate.evaluate_expert(5, seed=7, n_envs=3, env_kwargs=kw, kind="gjm", workers=False, episode_scheme="index")
+    _same_records(one["per_episode"], three["per_episode"])
+    # the scheme changes which episodes a seed gives: not the env scheme's
+    old = evaluate.evaluate_expert(5, seed=7, n_envs=1, env_kwargs=kw, kind="gjm")
+    assert [r["ape"] for r in old["per_episode"]] != [r["ape"] for r in one["per_episode"]]
+    mom = {"backend": "momentum", **kw}
+    m1, m4 = (evaluate.evaluate_expert(6, seed=7, n_envs=n, env_kwargs=mom, kind="gjm", episode_scheme="index")
+              for n in (1, 4))
+    _same_records(m1["per_episode"], m4["per_episode"])
+    with pytest.raises(ValueError, match="episode_scheme must be one of"):
+        evaluate.evaluate_expert(1, env_kwargs=kw, kind="gjm", episode_scheme="per-env")
+
+
+def test_paired_comparison_pairs_index_scheme_evaluations_across_env_counts():
+    from sb3_dacmp.analysis.paired import compare
+
+    kw = {"backend": "momentum", "episode_steps": 15}
+    one = evaluate.evaluate_expert(4, 2, 1, kw, {}, kind="gjm", episode_scheme="index")
+    three = evaluate.evaluate_expert(6, 2, 3, kw, {}, kind="gjm", episode_scheme="index")
+    res = compare(one, three)
+    assert res["episodes"] == 4 and res["won"] == res["lost"] == 0
+    with pytest.raises(ValueError, match="different episode schemes"):
+        compare(one, evaluate.evaluate_expert(4, 2, 1, kw, {}, kind="gjm"))
+    with pytest.raises(ValueError, match="n_envs"):  # the env scheme still needs the same env count
+        compare(evaluate.evaluate_expert(2, 2, 1, kw, {}, kind="gjm"), evaluate.evaluate_expert(2, 2, 2, kw, {}, kind="gjm"))
+
+
+def test_episode_seeds_refuse_bad_arguments_with_the_argument_named():
+    from envs.space_manipulator import SpaceManipulatorEnv
+
+    env = SpaceManipulatorEnv(episode_steps=5)
+    for args, name in (((-1,), "seed"), ((1, -2), "first"), ((1, 0, 0), "stride"), ((1.5,), "seed")):
+        with pytest.raises(ValueError, match=f"{name} must be an integer"):
+            env.set_episode_seeds(*args)
+    env.set_episode_seeds(3, 5)  # episode 5 of seed 3, then back to the env's own stream
+    first = env.reset()[1]["target_pos"]
+    env.set_episode_seeds(3, 5)
+    assert np.array_equal(env.reset()[1]["target_pos"], first)
+    env.set_episode_seeds(None)
+    assert not np.array_equal(env.reset(seed=0)[1]["target_pos"], first)
+    env.close()

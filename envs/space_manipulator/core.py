@@ -177,6 +177,8 @@ class SpaceManipulatorCore:
         # episode's own stream (targets, scenario draws) is the nominal one: a delay sweep's points
         # run the same targets as its nominal point (see _side_stream)
         self.delay_rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
+        # per env (seed, next episode index, stride) under the per-episode seeding scheme, else None
+        self.episode_seeds: List[Optional[Tuple[int, int, int]]] = [None] * n
 
         self.episodes = np.zeros(n, int)  # episodes started per env (the target pool counts them)
         self._load_target_pool(target_pool, target_pool_episodes)
@@ -275,6 +277,27 @@ class SpaceManipulatorCore:
         j = int(self.rngs[i].integers(len(self.target_pool[0])))
         return self.target_pool[0][j].copy(), self.target_pool[1][j].copy()
 
+    def set_episode_seeds(self, i: int, seed: Optional[int], first: int = 0, stride: int = 1) -> None:
+        """Seed env ``i``'s episodes one by one: its next episode is episode ``first`` of
+        ``seed``, then ``first + stride``, ... — episode k's generator is
+        ``default_rng(SeedSequence([seed, k]))``, whatever env or batch runs it; ``seed=None``
+        returns to the env's own stream (SB3's scheme: one generator per env)."""
+        if seed is None:
+            self.episode_seeds[i] = None
+            return
+        for name, v, low in (("seed", seed, 0), ("first", first, 0), ("stride", stride, 1)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+        self.episode_seeds[i] = (int(seed), int(first), int(stride))
+
+    def _episode_rng(self, i: int, rng: np.random.Generator) -> np.random.Generator:
+        spec = self.episode_seeds[i]
+        if spec is None:
+            return rng
+        seed, k, stride = spec
+        self.episode_seeds[i] = (seed, k + stride, stride)
+        return np.random.default_rng(np.random.SeedSequence([seed, k]))
+
     def reset_env(self, i: int, rng: np.random.Generator, options: Optional[Mapping[str, Any]] = None) -> None:
         """Start a new episode in env ``i`` with generator ``rng`` (kept for the episode)."""
         self.reset_envs([i], [rng], [options])
@@ -301,7 +324,7 @@ class SpaceManipulatorCore:
             if "target_pos" in options:
                 fixed[i] = self._check_target(options["target_pos"], options["target_quat"], "options['target_pos']",
                                               "options['target_quat']")
-            self.rngs[i] = rng
+            self.rngs[i] = rng = self._episode_rng(i, rng)
             if self.scenario.may_use("obs_delay", "action_delay"):
                 self.delay_rngs[i] = _side_stream(rng)
             self.sc.draw(i, rng, _side_stream(rng, "randomize") if self.scenario.randomize is not None else None)

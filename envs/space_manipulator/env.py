@@ -220,6 +220,14 @@ class SpaceManipulatorEnv(gym.Env):
         """Hindsight relabeller for this env's manipulator episodes (``relabel.HindsightRelabeller``)."""
         return self.core.make_relabeller()
 
+    def set_episode_seeds(self, seed: Optional[int], first: int = 0, stride: int = 1) -> None:
+        """Seed the episodes one by one from now on: the next reset starts episode ``first`` of
+        ``seed``, the one after episode ``first + stride``, ...; episode k's target and draws depend
+        only on ``(seed, k)``, so any split of episodes over envs runs the same episodes
+        (``sb3_dacmp.evaluate --episode-scheme index``). ``seed=None``: back to Gymnasium's scheme
+        (one generator for all the env's episodes, set by ``reset(seed=...)``)."""
+        self.core.set_episode_seeds(0, seed, first, stride)
+
     def reset(self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None):
         super().reset(seed=seed)
         self.core.reset_env(0, self.np_random, options)

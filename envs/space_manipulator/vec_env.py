@@ -143,6 +143,12 @@ class SpaceManipulatorVecEnv(VecEnv):
         rng, _ = seeding.np_random(seed)
         return rng
 
+    def set_episode_seeds(self, seed: Optional[int], first: int = 0) -> None:
+        """Seed the episodes one by one (see ``SpaceManipulatorEnv.set_episode_seeds``): env i runs
+        episodes ``first + i``, ``first + i + num_envs``, ... of ``seed``; None: SB3's scheme."""
+        for i in range(self.num_envs):
+            self.core.set_episode_seeds(i, seed, first + i, self.num_envs)
+
     def reset(self):
         idx = np.arange(self.num_envs)
         self.core.reset_envs(idx, [self._rng(i) for i in idx], [self._options[i] or None for i in idx])

@@ -1,9 +1,10 @@
 """Two evaluations compared on the episodes they share: ``python -m sb3_dacmp.analysis.paired BASE.json VARIANT.json``.
 
-Evaluation JSONs (``python -m sb3_dacmp.evaluate ... --json``) hold per-episode records ordered by
-env, then episode; env i is seeded with ``seed + i``, so episode j of env i is the same task in
-any evaluation with the same seed, env count and scenario, whatever the number of episodes. This
-matches them by (env, episode) and prints each metric on the shared episodes, the successes won
+Evaluation JSONs (``python -m sb3_dacmp.evaluate ... --json``) hold per-episode records. Under the
+default episode scheme (``"env"``) they are ordered by env, then episode; env i is seeded with
+``seed + i``, so episode j of env i is the same task in any evaluation with the same seed, env
+count and scenario, whatever the number of episodes: they are matched by (env, episode). Under
+``--episode-scheme index`` episode k is the same task for any env count: matched by k. This prints each metric on the shared episodes, the successes won
 and lost, and the exact two-sided sign-test p-value of that split (McNemar's test without the
 normal approximation): a paired comparison is far more sensitive than two independent rates.
 """
@@ -17,9 +18,17 @@ from pathlib import Path
 from typing import Dict, List, Tuple
 
 
+def _scheme(result: dict) -> str:
+    return result["config"].get("episode_scheme", "env")  # evaluations made before the option: "env"
+
+
 def _indexed(result: dict) -> Dict[Tuple[int, int], dict]:
     cfg = result["config"]
     n, episodes = int(cfg["n_envs"]), int(cfg["episodes"])
+    if _scheme(result) == "index":  # episode k, whatever the env count
+        if len(result["per_episode"]) != episodes:
+            raise ValueError(f"{len(result['per_episode'])} per-episode records for {episodes} episodes")
+        return {(0, k): r for k, r in enumerate(result["per_episode"])}
     quota = [episodes // n + (i < episodes % n) for i in range(n)]
     records, out, k = result["per_episode"], {}, 0
     if len(records) != episodes:
@@ -54,7 +63,9 @@ def _env(result: dict) -> dict:
 
 
 def compare(base: dict, variant: dict) -> dict:
-    for key in ("seed", "n_envs"):
+    if _scheme(base) != _scheme(variant):
+        raise ValueError(f"the evaluations ran different episode schemes ({_scheme(base)} vs {_scheme(variant)}): no shared episodes")
+    for key in ("seed",) + (("n_envs",) if _scheme(base) == "env" else ()):
         if base["config"][key] != variant["config"][key]:
             raise ValueError(f"the evaluations differ in {key} ({base['config'][key]} vs {variant['config'][key]}): no shared episodes")
     if _env(base) != _env(variant):
