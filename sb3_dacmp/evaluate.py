@@ -162,7 +162,7 @@ def main(argv=None) -> int:
             model = load_model(args.model)
             if args.prior_setting is not None:
                 set_prior_kwargs(model, parse_settings(args.prior_setting, "--prior-setting"))
-            if args.goal_choice not in (None, "nearest") and not model_env_kwargs(model).get("goal_joint_obs"):
+            if args.goal_choice not in (None, "nearest") and "goal_joints" not in (model_env_kwargs(model).get("observation") or ()):
                 raise ValueError(f"--goal-choice {args.goal_choice} changes the goal configuration a model observes with "
                                  f"goal_joint_obs; {args.model} does not observe one")
             result = evaluate_model(model, args.episodes, args.seed, args.n_envs, env_kwargs,

@@ -477,42 +477,31 @@ class ModelActor:
 
 
 def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
-    """``env_kwargs`` completed with what the model's observation layout implies: a model whose
-    manipulator observation is 47-D was trained with ``goal_joint_obs=True`` and is evaluated with
-    it (likewise ``bus_obs``, ``envs.space_manipulator.layout.observation_options``, and
-    ``base_forecast_obs`` from the base observation's length); a
-    contradicting option is refused (its observation would not fit the model). The options a
-    DualPPO model recorded from its training env (``env_options``: ``goal_choice``) fill in what
-    ``env_kwargs`` leaves out; one given is kept (evaluating with another goal choice is an
-    experiment, not a misfit)."""
+    """``env_kwargs`` completed with what the model depends on: the options a DualPPO model
+    recorded from its training env (``env_options``: ``goal_choice``, ``observation``) fill in what
+    ``env_kwargs`` leaves out (a goal choice given is kept: evaluating with another one is an
+    experiment, not a misfit); and the observation config is the one the model's spaces were built
+    with (``envs.space_manipulator.layout.observation_of``; how a model saved before it was recorded
+    is read), as ``observation`` — an observation given otherwise, by ``observation`` or the legacy
+    boolean keywords, is refused (it would not fit the model)."""
+    from envs.space_manipulator.layout import LEGACY_OBSERVATION_KEYWORDS, ObservationConfig, observation_of
+
     env_kwargs = dict(env_kwargs or {})
     for key, value in (getattr(model, "env_options", None) or {}).items():
         env_kwargs.setdefault(key, value)
     space = getattr(model, "observation_space", None)
     if getattr(model, "view_spec", None) is not None or not hasattr(space, "spaces") or "manipulator" not in space.spaces:
         return env_kwargs
-    from envs.space_manipulator.layout import observation_options
-
-    dim = space["manipulator"].shape[0]
-    for key, wanted in observation_options(dim).items():
-        if env_kwargs.get(key, wanted) != wanted:
-            raise ValueError(f"env_kwargs[{key!r}]={env_kwargs[key]!r} does not fit the model, whose "
-                             f"manipulator observation is {dim}-D ({key}={wanted})")
-        if wanted:
-            env_kwargs[key] = True
-    if "base" in space.spaces:  # the base's observation: the paper's 15, or 18 with the forecast
-        from envs.space_manipulator.layout import base_layout
-
-        base_dim = space["base"].shape[0]
-        found = {base_layout(flag).dim: flag for flag in (False, True)}
-        if base_dim not in found:
-            raise ValueError(f"no observation layout has a {base_dim}-D base state; lengths are {sorted(found)}")
-        wanted = found[base_dim]
-        if env_kwargs.get("base_forecast_obs", wanted) != wanted:
-            raise ValueError(f"env_kwargs['base_forecast_obs']={env_kwargs['base_forecast_obs']!r} does not fit the model, "
-                             f"whose base observation is {base_dim}-D (base_forecast_obs={wanted})")
-        if wanted:
-            env_kwargs["base_forecast_obs"] = True
+    dims = (space["manipulator"].shape[0], space["base"].shape[0] if "base" in space.spaces else 15)
+    fits = observation_of(*dims)
+    for key in [k for k in LEGACY_OBSERVATION_KEYWORDS if k in env_kwargs]:
+        if bool(env_kwargs.pop(key)) != fits.flags()[key]:
+            raise ValueError(f"env_kwargs[{key!r}] does not fit the model, whose observation ({dims[0]}-D manipulator, "
+                             f"{dims[1]}-D base state) is {fits} ({key}={fits.flags()[key]})")
+    if "observation" in env_kwargs and ObservationConfig.parse(env_kwargs["observation"]) != fits:
+        raise ValueError(f"env_kwargs['observation']={env_kwargs['observation']!r} does not fit the model, whose observation "
+                         f"({dims[0]}-D manipulator, {dims[1]}-D base state) is {fits}")
+    env_kwargs["observation"] = fits.to_list()
     return env_kwargs
 
 

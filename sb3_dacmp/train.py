@@ -271,12 +271,20 @@ def _sigma_policy_kwargs(log_std_init) -> dict:
     return {"log_std_init": log_std_init or 0.0}
 
 
+def _observation(args):
+    """The env's one observation config from the command's observation flags."""
+    from envs.space_manipulator.layout import ObservationConfig
+
+    return ObservationConfig.from_flags(goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs,
+                                        forecast_obs=args.forecast_obs, base_forecast_obs=args.base_forecast_obs,
+                                        forecast_grad_obs=args.forecast_grad_obs)
+
+
 def _env_kwargs(args, reward_extra, pool_episodes):
     """The training env's keywords (its reward and observation options, the target pool)."""
     return dict(reward_config={"k_collision": args.k_collision, "k_joint_stop": args.k_joint_stop,
                                "k_arm_attitude": args.k_arm_attitude, "k_team": args.k_team, **reward_extra},
-                goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs, forecast_obs=args.forecast_obs,
-                base_forecast_obs=args.base_forecast_obs, forecast_grad_obs=args.forecast_grad_obs, goal_choice=args.goal_choice,
+                observation=_observation(args).to_list(), goal_choice=args.goal_choice,
                 target_pool=args.target_pool, target_pool_episodes=pool_episodes,
                 **({} if args.randomize is None else {"randomize": parse_randomize(args.randomize)}))
 
@@ -659,7 +667,8 @@ def main(argv=None, results_dir: Path = None) -> int:
                              demo_decay=getattr(model, "demo_decay", 1.0), demo_episodes=args.demo_episodes,
                              demo_expert=args.demo_expert, demo_pool=args.demo_pool,
                              k_collision=args.k_collision, k_joint_stop=args.k_joint_stop, k_arm_attitude=args.k_arm_attitude, k_team=args.k_team, reward=reward_extra, k_g=model.k_g,
-                             trained_with_shield=model.shield is not None, goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs, forecast_obs=args.forecast_obs,
+                             trained_with_shield=model.shield is not None, observation=_observation(args).to_list(),
+                             goal_joint_obs=args.goal_joints, bus_obs=args.bus_obs, coupling_obs=args.coupling_obs, forecast_obs=args.forecast_obs,
                              base_forecast_obs=args.base_forecast_obs, forecast_grad_obs=args.forecast_grad_obs, goal_choice=args.goal_choice,
                              target_pool=args.target_pool, target_pool_episodes=pool_episodes,
                              randomize=None if args.randomize is None else parse_randomize(args.randomize),

@@ -372,7 +372,7 @@ def test_bus_obs_appends_the_bus_state_and_evaluation_infers_the_options():
 
         class Model:
             observation_space = venv.observation_space
-        assert model_env_kwargs(Model()) == ({"goal_joint_obs": True, "bus_obs": True} if goal else {"bus_obs": True})
+        assert model_env_kwargs(Model()) == {"observation": ["goal_joints", "bus"] if goal else ["bus"]}
         with pytest.raises(ValueError, match="bus_obs"):
             model_env_kwargs(Model(), {"bus_obs": False})
     assert observation_options(41) == {"goal_joint_obs": False, "bus_obs": False, "coupling_obs": False, "forecast_obs": False,
@@ -447,7 +447,7 @@ def test_coupling_obs_is_the_momentum_models_coupling_and_evaluation_infers_it()
 
     class Model:
         observation_space = venv.observation_space
-    assert model_env_kwargs(Model()) == {"coupling_obs": True}
+    assert model_env_kwargs(Model()) == {"observation": ["coupling"]}
     with pytest.raises(ValueError, match="coupling_obs"):
         model_env_kwargs(Model(), {"coupling_obs": False})
     assert observation_options(41 + 6 + 7 + 18) == {"goal_joint_obs": True, "bus_obs": True, "coupling_obs": True,
@@ -477,3 +477,34 @@ def test_bus_obs_changes_what_the_arm_observes_not_the_episode():
         assert r == r_ref and info["rewards"] == ref_info["rewards"]
     env.close()
     plain.close()
+
+
+def test_one_observation_config_builds_the_same_env_as_its_legacy_keywords():
+    from envs.space_manipulator.layout import OBSERVATION_GROUPS, ObservationConfig, observation_of
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    cfg = ObservationConfig.parse("forecast, goal_joints,bus")  # any order: kept in the groups' order
+    assert cfg.groups == ("goal_joints", "bus", "forecast") and str(cfg) == "goal_joints,bus,forecast"
+    assert ObservationConfig.from_flags(**cfg.flags()) == cfg and str(ObservationConfig.parse(None)) == "paper"
+    new, old = SpaceManipulatorVecEnv(2, observation=["goal_joints", "bus", "forecast"]), \
+        SpaceManipulatorVecEnv(2, goal_joint_obs=True, bus_obs=True, forecast_obs=True)
+    for env in (new, old):
+        env.seed(5)
+    a, b = new.reset(), old.reset()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert new.model_options["observation"] == old.model_options["observation"] == ["goal_joints", "bus", "forecast"]
+    assert observation_of(a["manipulator"].shape[1], a["base"].shape[1]) == cfg  # how an older model is read
+    # every group has its own length, so every config is read back from its spaces
+    for name in OBSERVATION_GROUPS:
+        groups = {"forecast_gradient": ["goal_joints", "forecast", "forecast_gradient"]}.get(name, [name])
+        one = ObservationConfig.parse(groups)
+        dims = {a: lay.dim for a, lay in one.layouts().items()}
+        assert observation_of(dims["manipulator"], dims["base"]) == one
+    with pytest.raises(ValueError, match=r"groups \['bus_state'\] are unknown"):
+        SpaceManipulatorVecEnv(1, observation=["bus_state"])
+    with pytest.raises(ValueError, match="describe different observations"):
+        SpaceManipulatorVecEnv(1, observation=["bus"], goal_joint_obs=True)
+    with pytest.raises(ValueError, match="observation must be None, 'paper'"):
+        SpaceManipulatorVecEnv(1, observation=3)
+    assert SpaceManipulatorVecEnv(1, observation=["bus"], bus_obs=True).model_options["observation"] == ["bus"]  # agreeing: fine

@@ -84,17 +84,19 @@ def test_a_model_trained_with_goal_joints_is_evaluated_with_them():
                        guidance="none", policy_kwargs=dict(net_arch=[8]), seed=0)
 
     model = tiny(goal_joint_obs=True)
-    assert evaluate.model_env_kwargs(model, {"backend": "pybullet"}) == {"backend": "pybullet", "goal_joint_obs": True,
+    assert evaluate.model_env_kwargs(model, {"backend": "pybullet"}) == {"backend": "pybullet", "observation": ["goal_joints"],
                                                                        "goal_choice": "nearest"}  # recorded from its env
     res = evaluate.evaluate_model(model, 2, n_envs=1, env_kwargs={"episode_steps": 4})
-    assert res["config"]["env_kwargs"]["goal_joint_obs"] is True and len(res["per_episode"]) == 2
-    with pytest.raises(ValueError, match=r"goal_joint_obs'\]=False does not fit the model, whose manipulator observation is 47-D"):
+    assert res["config"]["env_kwargs"]["observation"] == ["goal_joints"] and len(res["per_episode"]) == 2
+    with pytest.raises(ValueError, match=r"goal_joint_obs'\] does not fit the model, whose observation \(47-D manipulator"):
         evaluate.evaluate_model(model, 1, env_kwargs={"goal_joint_obs": False})
     # ... also under the scenarios that move the perceived target (its goal is re-solved each step)
     for scenario in ({"target_spin": 0.2}, {"target_pos_obs_error": 0.1, "target_ori_obs_error": 0.2}):
         res = evaluate.evaluate_model(model, 1, n_envs=1, env_kwargs={"episode_steps": 4, **scenario})
-        assert res["config"]["env_kwargs"] == {"episode_steps": 4, **scenario, "goal_joint_obs": True, "goal_choice": "nearest"}
-    assert evaluate.model_env_kwargs(tiny(), {"backend": "momentum"}) == {"backend": "momentum", "goal_choice": "nearest"}
+        assert res["config"]["env_kwargs"] == {"episode_steps": 4, **scenario, "observation": ["goal_joints"], "goal_choice": "nearest"}
+    assert evaluate.model_env_kwargs(tiny(), {"backend": "momentum"}) == {"backend": "momentum", "goal_choice": "nearest", "observation": []}
+    with pytest.raises(ValueError, match=r"'observation'\]=\['bus'\] does not fit the model"):
+        evaluate.model_env_kwargs(model, {"observation": ["bus"]})
     with pytest.raises(ValueError, match="41-D"):
         evaluate.model_env_kwargs(tiny(), {"goal_joint_obs": True})
 

@@ -131,7 +131,7 @@ def test_forecast_obs_is_the_rotation_the_straight_path_leaves_and_evaluation_in
 
     class Model:
         observation_space = env.observation_space
-    assert model_env_kwargs(Model()) == {"goal_joint_obs": True, "bus_obs": True, "forecast_obs": True}
+    assert model_env_kwargs(Model()) == {"observation": ["goal_joints", "bus", "forecast"]}
     assert observation_options(41 + 3) == {"goal_joint_obs": False, "bus_obs": False, "coupling_obs": False, "forecast_obs": True,
                                            "forecast_grad_obs": False}
     env.close()
@@ -167,7 +167,7 @@ def test_base_forecast_obs_shows_the_base_the_arms_forecast_and_evaluation_infer
 
     class Model:
         observation_space = venv.observation_space
-    assert model_env_kwargs(Model())["base_forecast_obs"] is True
+    assert "base_forecast" in model_env_kwargs(Model())["observation"]
     with pytest.raises(ValueError, match="base_forecast_obs"):
         model_env_kwargs(Model(), {"base_forecast_obs": False})
     only_base = SpaceManipulatorVecEnv(1, base_forecast_obs=True)
@@ -267,10 +267,10 @@ def test_forecast_grad_obs_points_where_the_forecast_falls_and_relabelling_rebui
 
     class Model:
         observation_space = env.observation_space
-    assert model_env_kwargs(Model()) == {"goal_joint_obs": True, "bus_obs": True, "forecast_obs": True, "forecast_grad_obs": True}
+    assert model_env_kwargs(Model()) == {"observation": ["goal_joints", "bus", "forecast", "forecast_gradient"]}
     assert observation_options(41 + 6 + 3 + 6)["forecast_grad_obs"] is True
     env.close()
-    with pytest.raises(ValueError, match="forecast_grad_obs=True needs goal_joint_obs=True and forecast_obs=True"):
+    with pytest.raises(ValueError, match="'forecast_gradient' needs 'goal_joints' and 'forecast'"):
         SpaceManipulatorEnv(backend="momentum", bus_obs=True, forecast_obs=True, forecast_grad_obs=True)
     with pytest.raises(ValueError, match="forecast_grad_obs must be True or False"):
         SpaceManipulatorEnv(backend="momentum", goal_joint_obs=True, forecast_obs=True, forecast_grad_obs=1)

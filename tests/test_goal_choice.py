@@ -247,11 +247,11 @@ def test_a_model_records_its_goal_choice_and_evaluation_takes_it_unless_told_oth
 
     model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2, goal_joint_obs=True, goal_choice="attitude:0.06"), n_steps=8,
                     batch_size=8, guidance="none", seed=0)
-    assert model.env_options == {"goal_choice": "attitude:0.06"}
+    assert model.env_options == {"goal_choice": "attitude:0.06", "observation": ["goal_joints"]}
     model.save(tmp_path / "m")
     loaded = DualPPO.load(tmp_path / "m", device="cpu")
-    assert loaded.env_options == {"goal_choice": "attitude:0.06"}
-    assert model_env_kwargs(loaded, {"backend": "momentum"}) == {"backend": "momentum", "goal_joint_obs": True,
+    assert loaded.env_options == {"goal_choice": "attitude:0.06", "observation": ["goal_joints"]}
+    assert model_env_kwargs(loaded, {"backend": "momentum"}) == {"backend": "momentum", "observation": ["goal_joints"],
                                                                   "goal_choice": "attitude:0.06"}
     assert model_env_kwargs(loaded, {"goal_choice": "nearest"})["goal_choice"] == "nearest"  # given: kept
     # a model saved before DualPPO recorded them says nothing, whatever env it is loaded with

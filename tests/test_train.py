@@ -151,8 +151,7 @@ def test_resume_takes_the_runs_own_env_options_and_refuses_contradicting_ones(tm
     # space check refuses the checkpoint) and the reward term
     seen = spy_env_kwargs(monkeypatch)
     train.main(["--name", "r", "--n-envs", "2", "--resume", "--iterations", "2", "--eval-episodes", "0", "--eval-every", "0"])
-    assert seen["goal_joint_obs"] is True and seen["coupling_obs"] is True and seen["forecast_obs"] is True
-    assert seen["forecast_grad_obs"] is True
+    assert seen["observation"] == ["goal_joints", "bus", "coupling", "forecast", "forecast_gradient"]
     assert seen["reward_config"]["k_arm_attitude"] == 0.5
     resumed = DualPPO.load(tmp_path / "runs" / "r" / "model.zip", device="cpu")
     assert resumed.n_updates_done == 2 and resumed.observation_space["manipulator"].shape == (47 + 7 + 18 + 3 + 6,)

@@ -31,7 +31,7 @@ def test_the_paper_config_has_the_papers_budget_guidance_and_relabelling():
 def test_default_zoo_config_departs_from_the_paper_in_the_residual_prior_and_the_coordination_options():
     default, paper = (yaml.safe_load((ROOT / "zoo_configs" / n).read_text())["SpaceManipulator-v0"]
                       for n in ("dualppo.yml", "dualppo_paper.yml"))
-    assert default.pop("env_kwargs") == {**paper.pop("env_kwargs"), "goal_joint_obs": True, "bus_obs": True, "forecast_obs": True,
+    assert default.pop("env_kwargs") == {**paper.pop("env_kwargs"), "observation": ["goal_joints", "bus", "forecast"],
                                          "goal_choice": "attitude:0.06",
                                          "reward_config": {"k_arm_attitude": 0.5, "k_collision": 0.5, "k_team": 0.2, "k_forecast": 20.0}}
     assert default.pop("residual") == {"class": "sb3_dacmp.experts.descent_prior", "kwargs": {"bend": 1.0, "clearance": 0.015}}
@@ -61,7 +61,8 @@ def test_zoo_train_entry_point_trains_and_saves(tmp_path):
     assert model.observation_space["manipulator"].shape == (57,)  # the config's goal, bus and forecast observations reached the env
     assert model.policy.central_agents == ("base", "manipulator")
     assert model.residual_config["class"] == "sb3_dacmp.experts.descent_prior"  # the prior, saved with the model
-    assert model.env_options == {"goal_choice": "attitude:0.06"}  # so evaluate --folder walks to the same goals
+    # so evaluate --folder walks to the same goals with the same observation
+    assert model.env_options == {"goal_choice": "attitude:0.06", "observation": ["goal_joints", "bus", "forecast"]}
     assert list((tmp_path / "tb").rglob("events.out.tfevents*"))
 
     gif = tmp_path / "replay.gif"

@@ -41,9 +41,7 @@ SpaceManipulator-v0:
   policy_kwargs: "dict(central_critic=True)"
   env_kwargs:
     backend: momentum       # the batched, validated momentum model
-    goal_joint_obs: true
-    bus_obs: true
-    forecast_obs: true
+    observation: [goal_joints, bus, forecast]   # q_goal - q, the bus state, the attitude forecast (layout.OBSERVATION_GROUPS)
     goal_choice: "attitude:0.06"
     reward_config:
       k_arm_attitude: 0.5

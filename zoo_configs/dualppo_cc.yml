@@ -2,10 +2,10 @@
 # default config until 2026-12-22; zoo_configs/dualppo.yml now adds the residual prior): the
 # paper's hyperparameters (Appendix A, Table A.1) and the departures the experiments support
 # (docs/results/learning.md): the arm also observes q_goal - q, the offset to the target's IK
-# configuration (goal_joint_obs), and the bus state (bus_obs); it pays for the bus attitude error
+# configuration (observation group goal_joints), and the bus state (bus); it pays for the bus attitude error
 # (k_arm_attitude) and for contacts (k_collision); both agents' critics read both agents'
 # observations (central_critic, MAPPO's centralised value function). ASR 0.720 +- 0.012 over seeds
-# 0-2 (1000 PyBullet episodes each) against 0.663 +- 0.006 over 3 seeds for goal_joint_obs alone.
+# 0-2 (1000 PyBullet episodes each) against 0.663 +- 0.006 over 3 seeds for goal_joints alone.
 # The paper's literal setting: zoo_configs/dualppo_paper.yml.
 # Train: python -m sb3_dacmp.zoo --algo dualppo --env SpaceManipulator-v0 -conf zoo_configs/dualppo_cc.yml
 SpaceManipulator-v0:
@@ -35,8 +35,7 @@ SpaceManipulator-v0:
   policy_kwargs: "dict(central_critic=True)"   # not in the paper (see the header)
   env_kwargs:
     backend: momentum       # the batched, validated momentum model (see README, Speed)
-    goal_joint_obs: true    # not in the paper (see the header), nor are the three below
-    bus_obs: true
+    observation: [goal_joints, bus]   # not in the paper (see the header), nor is the reward below
     reward_config:
       k_arm_attitude: 0.5
       k_collision: 0.5

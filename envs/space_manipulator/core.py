@@ -26,7 +26,7 @@ import numpy as np
 from . import model, task
 from .kinematics import analytic_ik, ik_candidates_batch, matrix_to_quat, quat_to_matrix, rot6, rotation_log
 from .infos import InfoBatch
-from .layout import GOAL_JOINTS, layouts
+from .layout import GOAL_JOINTS, ObservationConfig, layouts
 from .momentum import check_goal_choice, pick_goal
 from .relabel import HindsightRelabeller
 from .scenario import MOVING_TARGET, Scenario, ScenarioState
@@ -170,6 +170,7 @@ class SpaceManipulatorCore:
         self.goal_moves = (goal_joint_obs or forecast_obs or base_forecast_obs) and self.scenario.may_use(*MOVING_TARGET)
         self.goal_choice = check_goal_choice(goal_choice)
         self.obs_dims = obs_dims(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs, forecast_grad_obs)
+        self.observation_config = ObservationConfig.from_flags(**options)
         self.sc = ScenarioState(self.scenario, n, self.control_dt, backend.n_substeps)
         self.origin = np.array(model.MOUNT_POS)  # arm mount at reset, in the inertial frame
         self.rngs: List[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
@@ -218,9 +219,10 @@ class SpaceManipulatorCore:
     def model_options(self) -> dict:
         """The options a model trained on this env depends on that its observation and action
         spaces do not show: ``{"goal_choice": ...}`` (which goal configuration the arm observes
-        and a prior walks to). ``DualPPO`` saves them with the model and evaluation takes them
-        as its defaults (``sb3_dacmp.evaluation.model_env_kwargs``)."""
-        return {"goal_choice": self.goal_choice}
+        and a prior walks to), and the observation config the spaces were built from
+        (``"observation"``: its groups, ``layout.ObservationConfig``). ``DualPPO`` saves them with
+        the model and evaluation takes them as its defaults (``sb3_dacmp.evaluation.model_env_kwargs``)."""
+        return {"goal_choice": self.goal_choice, "observation": self.observation_config.to_list()}
     def _check_target(self, pos, quat, pos_name: str, quat_name: str) -> Tuple[np.ndarray, np.ndarray]:
         """A given target (position, unit quaternion x, y, z, w) checked against the workspace, as
         (position, rotation matrix)."""

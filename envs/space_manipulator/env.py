@@ -41,6 +41,7 @@ from gymnasium import spaces
 
 from . import task
 from .core import ACTION_DIMS, AGENTS, OBS_DIMS, RESET_OPTIONS, SpaceManipulatorCore, check_action, obs_dims
+from .layout import resolve_observation
 from .robot import DEFAULT_PHYSICS_DT
 from .scenario import Scenario
 
@@ -100,6 +101,13 @@ class SpaceManipulatorEnv(gym.Env):
     :param reward_config: reward coefficients (default: the paper's Appendix C)
     :param max_target_tries: targets drawn per reset before giving up on a reachable one
     :param render_size: (width, height) of rendered frames
+    :param observation: what the agents observe beyond the paper's states: None (the paper's 41-D
+        and 15-D states), or the names of ``layout.OBSERVATION_GROUPS`` to append, a list or a
+        comma-separated string — ``goal_joints``, ``bus``, ``coupling``, ``forecast``,
+        ``forecast_gradient`` (the manipulator's) and ``base_forecast`` (the base's); the one
+        observation option (``layout.ObservationConfig``), recorded in ``model_options``. The six
+        boolean keywords below are its legacy form (each the group named there), still accepted;
+        given with ``observation`` they must describe the same observation
     :param goal_joint_obs: beyond the paper, off by default: append q_goal − q (6) to the
         manipulator observation (47 entries), q_goal the target's nearest collision-free
         fixed-base IK solution solved at reset (``info["goal_joint_angles"]``, the prior's goal);
@@ -167,6 +175,7 @@ class SpaceManipulatorEnv(gym.Env):
         forecast_obs: bool = False,
         base_forecast_obs: bool = False,
         forecast_grad_obs: bool = False,
+        observation=None,
         **scenario_kwargs: Any,
     ):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorEnv")
@@ -176,6 +185,11 @@ class SpaceManipulatorEnv(gym.Env):
         self.render_size = tuple(render_size)
         self.backend_name = backend
         self._backend = make_backend(backend, 1, physics_dt, actuation)
+        obs = resolve_observation(observation, goal_joint_obs=goal_joint_obs, bus_obs=bus_obs, coupling_obs=coupling_obs,
+                                  forecast_obs=forecast_obs, base_forecast_obs=base_forecast_obs,
+                                  forecast_grad_obs=forecast_grad_obs).flags()
+        goal_joint_obs, bus_obs, coupling_obs = obs["goal_joint_obs"], obs["bus_obs"], obs["coupling_obs"]
+        forecast_obs, base_forecast_obs, forecast_grad_obs = obs["forecast_obs"], obs["base_forecast_obs"], obs["forecast_grad_obs"]
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
             goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes, coupling_obs, forecast_obs,

@@ -15,6 +15,8 @@ import itertools
 from dataclasses import dataclass
 from typing import Dict, Iterator, Sequence, Tuple
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class Field:
@@ -177,3 +179,103 @@ def observation_options(manipulator_dim: int) -> Dict[str, bool]:
     if manipulator_dim not in found:
         raise ValueError(f"no observation layout has a {manipulator_dim}-D manipulator state; lengths are {sorted(found)}")
     return found[manipulator_dim]
+
+
+#: The observation's parts beyond the paper by name, in the order they are appended; for each the
+#: agent whose state it extends, its layout, and the boolean keyword that turned it on before the
+#: one ``observation`` config existed (still accepted by the envs, translated).
+OBSERVATION_GROUPS: Dict[str, Tuple[str, ObservationLayout, str]] = {
+    "goal_joints": ("manipulator", GOAL_JOINTS, "goal_joint_obs"),
+    "bus": ("manipulator", BUS_STATE, "bus_obs"),
+    "coupling": ("manipulator", COUPLING, "coupling_obs"),
+    "forecast": ("manipulator", FORECAST, "forecast_obs"),
+    "forecast_gradient": ("manipulator", FORECAST_GRADIENT, "forecast_grad_obs"),
+    "base_forecast": ("base", FORECAST, "base_forecast_obs"),
+}
+LEGACY_OBSERVATION_KEYWORDS = tuple(flag for _, _, flag in OBSERVATION_GROUPS.values())
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    """What the agents observe: the paper's states plus the named groups of
+    ``OBSERVATION_GROUPS`` (``()``: the paper's 41-D and 15-D states). The one observation option
+    of the envs (``observation=["goal_joints", "bus", "forecast"]``, or ``"goal_joints,bus,forecast"``),
+    recorded with a model (``model_options["observation"]``).
+
+    :param groups: the groups' names (any order; kept in ``OBSERVATION_GROUPS``' order)
+    """
+
+    groups: Tuple[str, ...] = ()
+
+    def __post_init__(self):
+        unknown = [g for g in self.groups if g not in OBSERVATION_GROUPS]
+        if unknown:
+            raise ValueError(f"observation groups {unknown} are unknown; the groups are {list(OBSERVATION_GROUPS)} "
+                             "(none: the paper's states)")
+        object.__setattr__(self, "groups", tuple(g for g in OBSERVATION_GROUPS if g in self.groups))
+        if "forecast_gradient" in self.groups and not {"goal_joints", "forecast"} <= set(self.groups):
+            raise ValueError("the observation group 'forecast_gradient' needs 'goal_joints' and 'forecast' (the slope is read "
+                             f"beside the goal offset and the forecast), got {list(self.groups)}")
+
+    @classmethod
+    def parse(cls, value, name: str = "observation") -> "ObservationConfig":
+        """An ObservationConfig from one (returned as is), None or ``"paper"`` (the paper's states),
+        a comma-separated string or a list of group names."""
+        if isinstance(value, ObservationConfig):
+            return value
+        if value is None or value == "paper":
+            return cls(())
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            raise ValueError(f"{name} must be None, 'paper', a comma-separated string or a list of the groups "
+                             f"{list(OBSERVATION_GROUPS)}, got {value!r}")
+        return cls(tuple(value))
+
+    @classmethod
+    def from_flags(cls, **flags: bool) -> "ObservationConfig":
+        """The config the legacy boolean keywords (``goal_joint_obs=True``, ...) describe."""
+        unknown = sorted(set(flags) - set(LEGACY_OBSERVATION_KEYWORDS))
+        if unknown:
+            raise ValueError(f"unknown observation keyword(s) {unknown}; they are {list(LEGACY_OBSERVATION_KEYWORDS)}")
+        for k, v in flags.items():
+            if not isinstance(v, (bool, np.bool_)):
+                raise ValueError(f"{k} must be True or False, got {v!r}")
+        return cls(tuple(g for g, (_, _, flag) in OBSERVATION_GROUPS.items() if flags.get(flag)))
+
+    def flags(self) -> Dict[str, bool]:
+        """The legacy boolean keywords this config stands for."""
+        return {flag: g in self.groups for g, (_, _, flag) in OBSERVATION_GROUPS.items()}
+
+    def layouts(self) -> Dict[str, ObservationLayout]:
+        """Every agent's layout, by agent name."""
+        return layouts(**self.flags())
+
+    def to_list(self) -> list:
+        return list(self.groups)
+
+    def __str__(self) -> str:
+        return ",".join(self.groups) or "paper"
+
+
+def resolve_observation(observation=None, **flags: bool) -> ObservationConfig:
+    """The one config from the ``observation`` option and the legacy boolean keywords (only those
+    set True count): either alone, or both where they describe the same observation."""
+    given = {k: v for k, v in flags.items() if v is not False}
+    legacy = ObservationConfig.from_flags(**given)
+    if observation is None:
+        return legacy
+    config = ObservationConfig.parse(observation)
+    if given and legacy != config:
+        raise ValueError(f"observation={observation!r} and the legacy keyword(s) {sorted(given)} describe different "
+                         "observations: give observation= alone")
+    return config
+
+
+def observation_of(manipulator_dim: int, base_dim: int) -> ObservationConfig:
+    """The config whose layouts have these lengths (each allowed config has its own)."""
+    flags = observation_options(manipulator_dim)
+    found = {base_layout(f).dim: f for f in (False, True)}
+    if base_dim not in found:
+        raise ValueError(f"no observation layout has a {base_dim}-D base state; lengths are {sorted(found)}")
+    return ObservationConfig.from_flags(**flags, base_forecast_obs=found[base_dim])

@@ -26,6 +26,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from . import task
 from .core import ACTION_DIMS, AGENTS, SpaceManipulatorCore
 from .env import check_scenario_kwargs, make_backend, make_spaces
+from .layout import resolve_observation
 from .robot import DEFAULT_PHYSICS_DT
 
 
@@ -44,6 +45,8 @@ class SpaceManipulatorVecEnv(VecEnv):
     :param reward_config: a :class:`~envs.space_manipulator.task.RewardConfig`, its keywords, or
         ``"rtpc"`` (the predecessor's reward)
     :param max_target_tries: draws per reset to find a target with a collision-free IK solution
+    :param observation: the groups appended to the paper's states (``layout.ObservationConfig``;
+        see ``SpaceManipulatorEnv``); the six boolean keywords below are its legacy form
     :param goal_joint_obs: append q_goal − q to the manipulator's observation (beyond the paper)
     :param bus_obs: append the bus state to the manipulator's observation (beyond the paper)
     :param goal_choice: ``"nearest"``, ``"attitude"`` or ``"attitude:T"``: how the goal configuration is picked (beyond
@@ -86,6 +89,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         forecast_obs: bool = False,
         base_forecast_obs: bool = False,
         forecast_grad_obs: bool = False,
+        observation=None,
         **scenario_kwargs: Any,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -93,6 +97,11 @@ class SpaceManipulatorVecEnv(VecEnv):
         scenario = check_scenario_kwargs(scenario_kwargs, "SpaceManipulatorVecEnv")
         self.backend_name = backend
         self._backend = make_backend(backend, int(num_envs), physics_dt, actuation)
+        obs = resolve_observation(observation, goal_joint_obs=goal_joint_obs, bus_obs=bus_obs, coupling_obs=coupling_obs,
+                                  forecast_obs=forecast_obs, base_forecast_obs=base_forecast_obs,
+                                  forecast_grad_obs=forecast_grad_obs).flags()
+        goal_joint_obs, bus_obs, coupling_obs = obs["goal_joint_obs"], obs["bus_obs"], obs["coupling_obs"]
+        forecast_obs, base_forecast_obs, forecast_grad_obs = obs["forecast_obs"], obs["base_forecast_obs"], obs["forecast_grad_obs"]
         self.core = SpaceManipulatorCore(
             self._backend, episode_steps, workspace, initial_joint_angles, reward_config, max_target_tries, scenario,
             goal_joint_obs, bus_obs, goal_choice, target_pool, target_pool_episodes, coupling_obs, forecast_obs,

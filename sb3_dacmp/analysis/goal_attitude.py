@@ -35,7 +35,7 @@ from ..evaluation import _quota  # the evaluation's own split of episodes over e
 from .failures import THRESHOLDS, read_evaluation
 
 BINS = (0.0, 0.03, 0.05, 0.08, np.inf)  # rad: below the torque's reach, the threshold, and beyond
-NOMINAL_KEYS = {"backend", "episode_steps", "goal_choice", "goal_joint_obs", "bus_obs", "coupling_obs", "forecast_obs", "base_forecast_obs", "forecast_grad_obs"}  # options that do not change the draws
+NOMINAL_KEYS = {"backend", "episode_steps", "goal_choice", "observation", "goal_joint_obs", "bus_obs", "coupling_obs", "forecast_obs", "base_forecast_obs", "forecast_grad_obs"}  # options that do not change the draws
 
 
 def episode_goals(episodes: int, seed: int, n_envs: int, goal_choice: str = "nearest", backend: str = "pybullet") -> Dict[str, np.ndarray]:

@@ -52,7 +52,8 @@ def sign_test(won: int, lost: int) -> float:
 # keywords that change what an agent observes (and goal_choice, which goal configuration it and the
 # prior are shown), not the episodes' targets or physics (the env tests hold such an env's
 # episodes, its first 41 entries included, to the plain env's)
-OBSERVATION_ONLY = ("goal_joint_obs", "bus_obs", "coupling_obs", "forecast_obs", "base_forecast_obs", "forecast_grad_obs", "goal_choice")
+OBSERVATION_ONLY = ("observation", "goal_joint_obs", "bus_obs", "coupling_obs", "forecast_obs", "base_forecast_obs", "forecast_grad_obs",
+                    "goal_choice")
 
 
 def _env(result: dict) -> dict:
