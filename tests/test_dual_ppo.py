@@ -146,10 +146,11 @@ def test_guidance_none_needs_no_expert_and_guidance_needs_one():
     model = make_model(guidance="none", expert=None)
     model.learn(80)
     assert model.expert is None
-    # expert=None on the project's env means the registered paper prior ...
+    # expert=None on the project's env means the paper prior it declares ...
     assert make_model(expert=None).expert_config["class"] == "sb3_dacmp.experts.paper_prior"
-    # ... and explicit guidance on an env without a registered expert needs one.
+    # ... and explicit guidance on an env that declares no expert (nor is registered) needs one.
     venv = SpaceManipulatorVecEnv(2, episode_steps=10)
+    venv.metadata = {"render_modes": []}  # as if it were another env: nothing declared
     venv.env_id = "SomebodyElses-v3"
     with pytest.raises(ValueError, match="needs an expert"):
         DualPPO("DualAgentPolicy", venv, guidance="tesg", n_steps=20, policy_kwargs=TINY)
@@ -393,7 +394,8 @@ def test_batched_env_gets_the_paper_buffer_and_prior():
 
 def test_unknown_env_runs_unguided_with_one_warning_and_bad_guidance_is_named_first():
     venv = SpaceManipulatorVecEnv(2)
-    venv.env_id = "SomebodyElses-v3"  # as if it were another env with the same spaces
+    venv.metadata = {"render_modes": []}  # as if it were another env with the same spaces: it declares nothing ...
+    venv.env_id = "SomebodyElses-v3"  # ... and nothing is registered for its id
     with pytest.warns(UserWarning, match="without guidance"):
         model = DualPPO("DualAgentPolicy", venv, n_steps=10)
     assert model.guidance_mode == "none" and model.expert is None
@@ -876,3 +878,27 @@ def test_a_clip_range_schedule_that_reaches_zero_is_refused_when_it_does():
                     her_updates=0, clip_range=lambda progress: 0.0)
     with pytest.raises(ValueError, match="clip_range schedule gave 0.0"):
         model.learn(16)
+
+
+def test_the_env_declares_the_defaults_and_the_registry_serves_envs_that_do_not():
+    from sb3_dacmp.dual_ppo.env_interface import env_defaults
+    from sb3_dacmp.experts import registry
+
+    venv = SpaceManipulatorVecEnv(2, episode_steps=10)
+    assert env_defaults(venv, "expert") == {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {}}
+    assert env_defaults(venv, "net_arch") == {"manipulator": [256, 256, 128], "base": [32, 128, 32]}
+    assert env_defaults(venv, "action_filter")["class"] == "sb3_dacmp.shield.ClearanceShield"
+    model = DualPPO("DualAgentPolicy", venv, guidance="none", n_steps=10, batch_size=20)
+    sizes = [m.out_features for m in model.policy.policies["base"].mlp_extractor.policy_net if isinstance(m, th.nn.Linear)]
+    assert sizes == [32, 128, 32]  # the env's declared networks
+    # an env that declares nothing falls back to what is registered for its id
+    venv.metadata = {"render_modes": []}
+    venv.env_id = "Declared-Nowhere-v0"
+    assert env_defaults(venv, "expert") is None
+    registry.register_default_expert("Declared-Nowhere-v0", FAST_EXPERT)
+    try:
+        assert env_defaults(venv, "expert") == {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {"checker": "geometry"}}
+    finally:
+        registry._DEFAULTS.pop("Declared-Nowhere-v0")
+    with pytest.raises(ValueError, match="kind must be one of"):
+        env_defaults(venv, "critic")

@@ -69,6 +69,19 @@ def make_backend(backend: str, num_envs: int, physics_dt: float, actuation: str)
     raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
 
 
+#: What DualPPO uses for this env where its caller gives nothing (read through the envs'
+#: ``metadata["sb3_dacmp"]``, ``sb3_dacmp.dual_ppo.env_interface.env_defaults``): the paper's prior
+#: (section 3.3: RRT* in joint space for the arm, the attitude PID for the bus) for TESG, the
+#: clearance shield as the filter ``shield=True`` builds (beyond the paper), and the paper's networks
+#: (section 4.1: manipulator (256, 256, 128), base (32, 128, 32)). Data only — class paths as
+#: strings: nothing of ``sb3_dacmp`` is imported here.
+ALGORITHM_DEFAULTS = {
+    "expert": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {}},
+    "action_filter": {"class": "sb3_dacmp.shield.ClearanceShield", "kwargs": {}},
+    "net_arch": {"manipulator": [256, 256, 128], "base": [32, 128, 32]},
+}
+
+
 def make_spaces(goal_joint_obs: bool = False, bus_obs: bool = False, coupling_obs: bool = False,
                 forecast_obs: bool = False, base_forecast_obs: bool = False,
                 forecast_grad_obs: bool = False) -> Tuple[spaces.Dict, spaces.Dict]:
@@ -152,7 +165,7 @@ class SpaceManipulatorEnv(gym.Env):
     :param scenario_kwargs: robustness scenarios, see :class:`~envs.space_manipulator.scenario.Scenario`
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10, "sb3_dacmp": ALGORITHM_DEFAULTS}
 
     def __init__(
         self,

@@ -25,7 +25,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from . import task
 from .core import ACTION_DIMS, AGENTS, SpaceManipulatorCore
-from .env import check_scenario_kwargs, make_backend, make_spaces
+from .env import ALGORITHM_DEFAULTS, check_scenario_kwargs, make_backend, make_spaces
 from .layout import resolve_observation
 from .robot import DEFAULT_PHYSICS_DT
 
@@ -110,6 +110,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         obs_space, act_space = make_spaces(goal_joint_obs, bus_obs, coupling_obs, forecast_obs, base_forecast_obs, forecast_grad_obs)
         self.render_mode = None  # no renderer here: render with the PyBullet env
         super().__init__(int(num_envs), obs_space, act_space)
+        self.metadata = {**self.metadata, "sb3_dacmp": ALGORITHM_DEFAULTS}  # DualPPO's defaults for this env
         self._actions: Optional[Dict[str, np.ndarray]] = None
         self._started = False
 

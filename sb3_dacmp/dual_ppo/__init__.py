@@ -5,7 +5,8 @@ reward scaling, imitation), one module each.
 
 Nothing in this folder imports an environment: the agents come from the env's spaces, and what is
 particular to an env (its prior, its action filter, its networks' sizes, its relabeller) enters
-through an interface or the registry by env id (:mod:`sb3_dacmp.experts.registry`).
+through an interface: the env's ``metadata["sb3_dacmp"]`` defaults, or for an env that declares
+none the registry by env id (:mod:`sb3_dacmp.experts.registry`).
 """
 
 from .dual_ppo import DualPPO, bf16_is_fast, resolve_train_precision, view_spec_of

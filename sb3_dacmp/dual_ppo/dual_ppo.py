@@ -75,9 +75,9 @@ class DualPPO(OnPolicyAlgorithm):
     :param vf_coef: value-loss coefficient (SB3's 0.5)
     :param max_grad_norm: gradient-norm clip (SB3's 0.5; see ``grad_clip``)
     :param guidance: ``"tesg"``, ``"linear"`` or ``"none"`` (:mod:`sb3_dacmp.dual_ppo.guidance`); default
-        None: TESG when an expert is given or registered for the env's id, else none with a warning
+        None: TESG when an expert is given or the env declares one, else none with a warning
     :param expert: an ExpertPolicy, its config ``{"class": ..., "kwargs": ...}`` or class path, or
-        None: the expert registered for the env's id (the paper's RRT*+PID)
+        None: the expert the env declares (the paper's RRT*+PID)
     :param k_g: guidance updates (paper 15)
     :param guidance_p0: TESG's p(k) = p0 + span k / k_g at update 0 (paper 0.3)
     :param guidance_span: its rise over the ``k_g`` updates (paper 0.5)

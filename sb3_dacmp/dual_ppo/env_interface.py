@@ -1,6 +1,6 @@
 """What DualPPO reads from its env and refuses of it: the task's own vector env below generic
 wrappers, the options a model depends on beyond its spaces, the episode statistics, the network
-sizes registered for the env's id, and wrappers whose effect DualPPO would bypass."""
+sizes the env declares (``env_defaults``), and wrappers whose effect DualPPO would bypass."""
 
 from __future__ import annotations
 
@@ -25,6 +25,37 @@ def base_env(env) -> VecEnv:
     while isinstance(layer, VecEnvWrapper) and not (_defines(layer, "get_state") and _defines(layer, "set_state")):
         layer = layer.venv
     return layer
+
+
+DEFAULT_KINDS = ("expert", "action_filter", "net_arch")
+
+
+def env_defaults(env, kind: str) -> Optional[Dict[str, Any]]:
+    """What the env declares DualPPO should use where the caller gives nothing: its
+    ``metadata["sb3_dacmp"][kind]`` — ``"expert"`` (TESG's prior, a ``make_expert`` config),
+    ``"action_filter"`` (what ``shield=True`` builds, the same form) or ``"net_arch"`` (each
+    agent's hidden layers) — read from the task's env below generic wrappers, or else from a
+    vector env's first env; for an env that declares nothing (one a user cannot edit), what
+    :mod:`sb3_dacmp.experts.registry` holds for its id. A copy, or None."""
+    if kind not in DEFAULT_KINDS:
+        raise ValueError(f"kind must be one of {DEFAULT_KINDS}, got {kind!r}")
+    if env is None:
+        return None
+    declared = None
+    for source in (lambda: getattr(base_env(env), "metadata", None), lambda: env.get_attr("metadata", [0])[0]):
+        try:
+            meta = source()
+        except (AttributeError, IndexError, TypeError):
+            continue
+        if isinstance(meta, Mapping) and isinstance(meta.get("sb3_dacmp"), Mapping):
+            declared = meta["sb3_dacmp"]
+            break
+    if declared is not None:
+        value = declared.get(kind)
+        return None if value is None else copy.deepcopy(dict(value))
+    from ..experts import registry
+
+    return getattr(registry, f"default_{kind}")(registry.env_id_of(env))
 
 
 def read_env_options(env) -> Optional[Dict[str, Any]]:
@@ -77,9 +108,8 @@ def check_scalar_reward(env_rewards, infos) -> None:
 def fill_net_arch(model) -> None:
     """Each agent's hidden layers into ``policy_kwargs["agent_kwargs"]`` where ``policy_kwargs``
     gives none, so that a saved model holds its sizes: those of a model saved before this (read
-    from its parameters), else those registered for the env's id
-    (:func:`sb3_dacmp.experts.registry.default_net_arch`); an agent neither names keeps the
-    policy's default."""
+    from its parameters), else those the env declares
+    (:func:`env_defaults`); an agent neither names keeps the policy's default."""
     saved = model.__dict__.pop("_saved_net_arch", None)
     kw = dict(model.policy_kwargs or {})
     if kw.get("net_arch") is not None or "agent_kwargs" not in inspect.signature(model.policy_class.__init__).parameters:
@@ -90,9 +120,7 @@ def fill_net_arch(model) -> None:
         return
     source = saved
     if not source and model.env is not None:
-        from ..experts.registry import default_net_arch, env_id_of
-
-        source = default_net_arch(env_id_of(model.env))
+        source = env_defaults(model.env, "net_arch")
     found = [a for a in missing if a in (source or {})]
     if not found:
         return

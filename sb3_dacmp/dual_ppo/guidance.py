@@ -180,13 +180,13 @@ def store_guidance(model, guidance, expert, k_g, p0, span, agents) -> None:
     model.k_g, model.guidance_p0, model.guidance_span = k_g, p0, span
     model.guidance_agents = list(agents) if agents is not None else None
     if expert is None and guidance != "none" and model.env is not None:
-        from ..experts.registry import default_expert, env_id_of
+        from .env_interface import env_defaults
 
-        expert = default_expert(env_id_of(model.env))
+        expert = env_defaults(model.env, "expert")
     if guidance is None:
         if expert is None and model.env is not None:
-            warnings.warn("no expert given and none registered for this env's id "
-                          "(sb3_dacmp.experts.register_default_expert): DualPPO runs without guidance")
+            warnings.warn("no expert given and none declared by the env (metadata['sb3_dacmp']['expert']) or registered "
+                          "for its id (sb3_dacmp.experts.register_default_expert): DualPPO runs without guidance")
         guidance = "tesg" if expert is not None else "none"
     model.guidance_mode = guidance
     model._expert_instance = expert if isinstance(expert, ExpertPolicy) else None

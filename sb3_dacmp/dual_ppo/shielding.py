@@ -1,6 +1,6 @@
 """An action filter on the executed actions (``DualPPO(shield=...)``), beyond the paper.
 
-None (default, the paper); True (the filter registered for the env's id — for
+None (default, the paper); True (the filter the env declares or is registered for its id — for
 ``SpaceManipulator-v0`` the clearance shield, :class:`sb3_dacmp.shield.ClearanceShield`); a dict
 of that filter's keywords; a config ``{"class": "module.Class", "kwargs": {...}}``; or a filter
 object (``agent``, ``state_key``, ``__call__(state, actions) -> (safe, acted)``). Every executed
@@ -25,22 +25,26 @@ def is_action_filter(obj) -> bool:
 
 
 def make_shield(shield, env=None):
-    """None, or the action filter that ``shield`` names: True (the one registered for the env's id,
-    :func:`sb3_dacmp.experts.registry.default_action_filter`), a config ``{"class": path, "kwargs":
+    """None, or the action filter that ``shield`` names: True (the one the env declares or its id is registered with,
+    ``env_interface.env_defaults``), a config ``{"class": path, "kwargs":
     {...}}``, a dict of keywords for the registered one, or a filter object (:func:`is_action_filter`)."""
     if shield is None or shield is False:
         return None
     if is_action_filter(shield):
         return shield
     if shield is True or (isinstance(shield, dict) and "class" not in shield):
-        from ..experts.registry import default_action_filter, env_id_of
+        from .env_interface import env_defaults
 
-        env_id = None if env is None else env_id_of(env)
-        config = default_action_filter(env_id)
+        config = env_defaults(env, "action_filter")
         if config is None:
-            raise ValueError(f"shield={shield!r} builds the action filter registered for the env's id, and none is registered "
-                             f"for {env_id!r} (sb3_dacmp.experts.registry.register_default_action_filter): pass a filter "
-                             "object or {'class': 'module.Class', 'kwargs': {...}}")
+            from ..experts.registry import env_id_of
+
+            env_id = None if env is None else env_id_of(env)
+            raise ValueError(f"shield={shield!r} builds the action filter the env declares (metadata['sb3_dacmp']"
+                             f"['action_filter']); this env declares none and none is registered for {env_id!r} "
+                             "(sb3_dacmp.experts.registry.register_default_action_filter): pass a filter object or "
+                             "{'class': 'module.Class', 'kwargs': {...}}")
+        config.setdefault("kwargs", {})
         if isinstance(shield, dict):
             config["kwargs"].update(shield)
         shield = config

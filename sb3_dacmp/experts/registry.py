@@ -1,5 +1,10 @@
-"""Defaults by environment id, so that ``DualPPO("DualAgentPolicy", env)`` trains the project's env
-as the paper does without the algorithm importing any env or naming any agent:
+"""Defaults by environment id, for envs that do not declare their own.
+
+An env tells DualPPO what to use where the caller gives nothing through its
+``metadata["sb3_dacmp"]`` (``{"expert": ..., "action_filter": ..., "net_arch": ...}``; the
+spacecraft envs declare the paper's prior, the clearance shield and the paper's networks there,
+``envs.space_manipulator.env.ALGORITHM_DEFAULTS``). For an env one cannot edit, register them by
+its id here; an env's own declaration comes first:
 
 * the expert TESG executes (an expert config ``{"class": "module.attr", "kwargs": {...}}``, as
   ``make_expert`` takes; ``register_default_expert``),
@@ -16,20 +21,9 @@ from __future__ import annotations
 
 from typing import Any, Dict, List, Optional
 
-_DEFAULTS: Dict[str, Dict[str, Any]] = {
-    # The paper's prior (section 3.3): RRT* in joint space for the arm, the attitude PID for the bus.
-    "SpaceManipulator-v0": {"class": "sb3_dacmp.experts.paper_prior", "kwargs": {}},
-}
-
-
-# The paper's shield-free training has no filter; this one is the project's (beyond the paper).
-_ACTION_FILTERS: Dict[str, Dict[str, Any]] = {
-    "SpaceManipulator-v0": {"class": "sb3_dacmp.shield.ClearanceShield", "kwargs": {}},
-}
-# The paper's networks (section 4.1): manipulator (256, 256, 128), base (32, 128, 32), Tanh.
-_NET_ARCH: Dict[str, Dict[str, List[int]]] = {
-    "SpaceManipulator-v0": {"manipulator": [256, 256, 128], "base": [32, 128, 32]},
-}
+_DEFAULTS: Dict[str, Dict[str, Any]] = {}
+_ACTION_FILTERS: Dict[str, Dict[str, Any]] = {}
+_NET_ARCH: Dict[str, Dict[str, List[int]]] = {}
 
 
 def _key(env_id: Optional[str]) -> Optional[str]:
