@@ -102,6 +102,32 @@ def test_pid_sign_saturation_and_per_step_derivative():
         AttitudePID(kd=-1)
 
 
+
+def test_batched_pid_equals_one_controller_per_env_to_the_bit_and_reads_the_old_state():
+    rng = np.random.default_rng(3)
+    n = 5
+    batched, singles = PIDExpert(n, kp=12.0, ki=1.5, kd=600.0), [AttitudePID(12.0, 1.5, 600.0) for _ in range(n)]
+    seen = []
+    for t in range(40):
+        if t in (0, 17, 29):  # resets of some envs part-way, as episodes end at different steps
+            for i in ([*range(n)] if t == 0 else [1, 3] if t == 17 else [0]):
+                batched.reset(i, {})
+                singles[i].reset({})
+        infos = [{"base_euler": rng.normal(0, 1e-6 if t % 7 else 3e-2, 3)} for _ in range(n)]  # some steps saturate
+        got = batched.act(infos)["base"]
+        want = np.stack([c(i) for c, i in zip(singles, infos)])
+        assert np.array_equal(got, want), t
+        seen.append(np.abs(want))
+    assert np.max(seen) == 1.0 and np.min(seen) < 0.5  # both the clip and the linear range were exercised
+    # a state saved before the batched form (one AttitudePID per env) continues the same episodes
+    old = {"status": [{} for _ in range(n)], "controllers": singles}
+    resumed = PIDExpert(n, kp=12.0, ki=1.5, kd=600.0)
+    resumed.set_state(old)
+    singles[2].reset({})  # one env that has had no step yet: its first step has no derivative kick
+    resumed.reset(2, {})
+    infos = [{"base_euler": rng.normal(0, 1e-6, 3)} for _ in range(n)]
+    assert np.array_equal(resumed.act(infos)["base"], np.stack([c(i) for c, i in zip(singles, infos)]))
+
 def test_pid_holds_the_bus_better_than_no_torque():
     errs = {}
     for name, ctrl in (("pid", AttitudePID()), ("none", None)):

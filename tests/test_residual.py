@@ -108,7 +108,7 @@ def prior(n):
 
 def snapshot(expert):
     state = expert.get_state()["parts"]
-    pids = [{k: np.asarray(v).tolist() for k, v in vars(c).items()} for c in state["base"]["controllers"]]
+    pids = {k: np.nan_to_num(np.asarray(state["base"][k]), nan=-9.0).tolist() for k in ("sums", "prevs")}  # NaN: no step yet
     return state["manipulator"]["steps"], pids
 
 

@@ -24,7 +24,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 
 from . import model, task
-from .kinematics import analytic_ik, ik_candidates_batch, matrix_to_quat, quat_to_matrix, rot6, rotation_log
+from .kinematics import analytic_ik, ik_candidates_batch, matrix_to_quat, quat_to_matrix, rot6, rotation_angle, rotation_log
 from .infos import InfoBatch
 from .layout import GOAL_JOINTS, ObservationConfig, layouts
 from .momentum import check_goal_choice, pick_goal
@@ -571,7 +571,11 @@ class SpaceManipulatorCore:
         s["e_pos"], s["e_ori"] = task.pose_errors(s["ee_pos"], s["ee_rot"], s["target_pos"], s["target_rot"])
         s["e_att"], s["euler"] = task.attitude_error(s["bus_rot"])
         if self.reward_config.k_forecast:  # the arm's forecast shaping (RewardConfig.k_forecast)
-            s["e_fc"] = task.attitude_forecast(s["bus_rot"], s["q"], self.goal)
+            # the rotation is kept with the goal it was made for: the observation reuses it when it
+            # forecasts to the same goal (no perception error), rather than computing it twice
+            s["fc_goal"] = self.goal.copy()
+            s["fc_rot"] = task.attitude_forecast_rotation(s["bus_rot"], s["q"], s["fc_goal"])
+            s["e_fc"] = rotation_angle(s["fc_rot"])  # = task.attitude_forecast
         return s
 
     def _observe(self, s: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
@@ -580,8 +584,10 @@ class SpaceManipulatorCore:
         e_pos, e_ori = task.pose_errors(s["ee_pos"], s["ee_rot"], tpos, trot)
         ee_rot_t = np.swapaxes(s["ee_rot"], -1, -2)
         # the forecast to the goal configuration of the target as perceived (the present error where none)
-        forecast = (rotation_log(task.attitude_forecast_rotation(s["bus_rot"], s["q"], self.obs_goal))
-                    if self.forecast_obs or self.base_forecast_obs else None)
+        forecast = None
+        if self.forecast_obs or self.base_forecast_obs:
+            same = "fc_rot" in s and np.array_equal(s["fc_goal"], self.obs_goal, equal_nan=True)
+            forecast = rotation_log(s["fc_rot"] if same else task.attitude_forecast_rotation(s["bus_rot"], s["q"], self.obs_goal))
         manip = np.concatenate(  # in the order of layout.MANIPULATOR (+ GOAL_JOINTS)
             [
                 s["ee_pos"] - self.origin,

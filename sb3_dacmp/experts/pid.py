@@ -51,17 +51,37 @@ class AttitudePID:
 
 
 class PIDExpert(ExpertPolicy):
-    """The attitude PID as a batched expert for the ``base`` agent."""
+    """The attitude PID as a batched expert for the ``base`` agent: :class:`AttitudePID`'s
+    arithmetic on every env at once (its integrators ``sums`` and last errors ``prevs`` as
+    (n_envs, 3) arrays, NaN rows where an episode has had no step yet), element for element the
+    single-env controller's, so the torques are the same to the bit (``tests/test_experts.py``)."""
 
     agents = ("base",)
-    state_attrs = ("controllers",)
+    state_attrs = ("sums", "prevs")
 
     def __init__(self, n_envs: int = 1, kp: float = 15.0, ki: float = 2.5, kd: float = 800.0):
         super().__init__(n_envs, kp=kp, ki=ki, kd=kd)
-        self.controllers = [AttitudePID(kp, ki, kd) for _ in range(self.n_envs)]
+        AttitudePID(kp, ki, kd)  # checks the gains
+        self.kp, self.ki, self.kd, self.limit = float(kp), float(ki), float(kd), TORQUE_LIMIT
+        self.sums = np.zeros((self.n_envs, 3))
+        self.prevs = np.full((self.n_envs, 3), np.nan)
 
     def _reset(self, env_index: int, info: Mapping[str, Any]) -> None:
-        self.controllers[env_index].reset(info)
+        self.sums[env_index] = 0.0
+        self.prevs[env_index] = np.nan
 
     def _act(self, infos: Sequence[Mapping[str, Any]]):
-        return {"base": np.stack([c(i) for c, i in zip(self.controllers, infos)])}
+        e = -np.stack([np.asarray(i["base_euler"], dtype=float) for i in infos])
+        self.sums = self.sums + e
+        prev = np.where(np.isnan(self.prevs), e, self.prevs)
+        self.prevs = e
+        u = self.kp * e + self.ki * self.sums + self.kd * (e - prev)
+        return {"base": np.clip(u, -self.limit, self.limit) / TORQUE_LIMIT}
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        """Also the state of models saved before the batched form (a list of ``controllers``)."""
+        if "controllers" in state and "sums" not in state:
+            cs = state["controllers"]
+            state = {"status": state["status"], "sums": np.stack([c._sum for c in cs]),
+                     "prevs": np.stack([np.full(3, np.nan) if c._prev is None else c._prev for c in cs])}
+        super().set_state(state)
