@@ -1,5 +1,5 @@
 """The paper's robustness points for one model, on one evaluation seed:
-``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] --json OUT.json``.
+``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] [--prior-setting K=V ...] --json OUT.json``.
 
 The nominal world and one point of each of the paper's perturbations (section 4.4, Figs. 9-13),
 each on the same PyBullet episodes of evaluation seed ``--seed`` (the scenarios keep the nominal
@@ -37,23 +37,31 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--n-envs", type=int, default=2)
     parser.add_argument("--only", nargs="+", default=None, help="only these points (labels' first words, e.g. nominal arm)")
+    parser.add_argument("--prior-setting", nargs="+", default=None, metavar="KEY=VALUE",
+                        help="change a residual model's prior keywords, as for sb3_dacmp.evaluate (e.g. estimate_speed=true)")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    from sb3_dacmp.evaluate import parse_settings, set_prior_kwargs
     from sb3_dacmp.evaluation import evaluate_model, load_model
 
+    settings = None
     try:
         model = load_model(Path(args.model))  # "reference": the shipped one
+        if args.prior_setting is not None:
+            settings = parse_settings(args.prior_setting, "--prior-setting")
+            set_prior_kwargs(model, settings)
     except ValueError as e:
         parser.error(str(e))
     points = [p for p in POINTS if args.only is None or p[0].split()[0] in args.only]
     if not points:
         parser.error(f"--only matches no point; the points are {[p[0].split()[0] for p in POINTS]}")
-    out = {"model": args.model, "seed": args.seed, "episodes": args.episodes, "points": []}
+    out = {"model": args.model, "seed": args.seed, "episodes": args.episodes, "prior_settings": settings, "points": []}
     if args.json.exists():  # an interrupted table continues: points already on file with the same settings are kept
         old = json.loads(args.json.read_text())
-        if (old.get("model"), old.get("seed"), old.get("episodes")) == (args.model, args.seed, args.episodes):
+        same = (args.model, args.seed, args.episodes, settings)
+        if (old.get("model"), old.get("seed"), old.get("episodes"), old.get("prior_settings")) == same:
             out["points"] = old["points"]
     done = {p["label"] for p in out["points"]}
     for label, scenario, paper in points:

@@ -147,3 +147,16 @@ def test_robust_points_evaluates_each_scenario_on_the_nominal_episodes_and_conti
     direct = evaluate_model(DualPPO.load(tmp_path / "m.zip"), 2, seed=5, n_envs=1, env_kwargs={"backend": "pybullet", "arm_efficiency_loss": 0.5})
     assert points["arm efficiency loss 50 %"]["APE"] == direct["APE"] and points["arm efficiency loss 50 %"]["ASR"] == direct["ASR"]
     assert "| arm efficiency loss 50 % | 0.55 |" in capsys.readouterr().out
+
+
+def test_robust_points_refuses_a_prior_setting_for_a_model_without_a_prior(tmp_path, capsys):
+    from benchmarks import robust_points
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+
+    DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, n_epochs=1, guidance="none",
+            her_updates=0, seed=0).save(tmp_path / "m.zip")
+    argv = ["--model", str(tmp_path / "m.zip"), "--episodes", "2", "--json", str(tmp_path / "p.json"), "--prior-setting", "estimate_speed=true"]
+    with pytest.raises(SystemExit):
+        robust_points.main(argv)
+    assert "has none" in capsys.readouterr().err and not (tmp_path / "p.json").exists()

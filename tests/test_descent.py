@@ -128,3 +128,59 @@ def test_predict_stale_acts_on_where_the_arm_is_when_the_measurement_is_a_step_o
     with pytest.raises(ValueError, match="predict_stale"):
         ForecastDescentArmExpert(1, predict_stale=1)
     env.close()
+
+
+def _walk(loss, estimate, steps=30, seed=4, n=6):
+    """A batch of momentum envs under ``arm_efficiency_loss=loss`` walked by the descent prior
+    (no correction) for ``steps`` steps: the arm expert, its actions and the distances left to the
+    goal configurations at the end."""
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    env = SpaceManipulatorVecEnv(n, goal_choice="attitude:0.06", **({"arm_efficiency_loss": loss} if loss else {}))
+    env.seed(seed)
+    env.reset()
+    prior = descent_prior(n, bend=1.0, clearance=0.015, estimate_speed=estimate)
+    infos = [dict(i) for i in env.reset_infos]
+    for i in range(n):
+        prior.reset(i, infos[i])
+    actions = []
+    for _ in range(steps):
+        a = prior.act(infos)
+        actions.append(a["manipulator"].copy())
+        _, _, dones, infos = env.step({k: np.clip(v, -1, 1).astype(np.float32) for k, v in a.items()})
+        assert not dones.any()
+        infos = list(infos)
+    goal = np.array([i["goal_joint_angles"] for i in infos])
+    left = np.linalg.norm(np.array([i["joint_angles"] for i in infos]) - goal, axis=1)
+    env.close()
+    return prior.parts["manipulator"], np.array(actions), left
+
+
+def test_estimate_speed_finds_the_arms_efficiency_and_makes_the_slowed_arm_arrive():
+    """The estimate equals the true speed (the momentum backend's joints follow the delivered
+    rate exactly); under half speed the compensated rule ends the planned 30 steps nearer its goal
+    configurations than the rule that does not know (where the speed limit leaves room: the
+    half-speed arm cannot cover a long path in time either way); in the nominal world it acts to the bit as
+    without the estimate (the speed is 1, inside the dead band)."""
+    for loss in (0.3, 0.5):
+        arm, _, _ = _walk(loss, True, steps=12)
+        np.testing.assert_allclose(arm.speed, 1.0 - loss, atol=1e-9)
+    arm_off, acts_off, left_off = _walk(0.5, False)
+    assert np.all(arm_off.speed == 1.0)  # nothing fitted when off
+    arm_on, acts_on, left_on = _walk(0.5, True)
+    assert np.abs(acts_on).mean() > 1.1 * np.abs(acts_off).mean()  # the compensation commanded faster rates
+    # nearer in every env, except where the path is long enough that both ran at the speed limit
+    assert np.all(left_on <= left_off + 1e-3) and left_on.mean() < 0.9 * left_off.mean(), (left_on, left_off)
+    nominal_on, acts_nom_on, _ = _walk(0.0, True)
+    _, acts_nom_off, _ = _walk(0.0, False)
+    np.testing.assert_allclose(nominal_on.speed, 1.0, atol=1e-9)
+    assert np.array_equal(acts_nom_on, acts_nom_off)
+    # the estimate is resumed; a checkpoint from before it loads with nothing measured
+    other = ForecastDescentArmExpert(6, bend=1.0, clearance=0.015, estimate_speed=True)
+    other.set_state(arm_on.get_state())
+    np.testing.assert_array_equal(other.speed, arm_on.speed)
+    old = {k: v for k, v in arm_on.get_state().items() if k in ("status", "last_q")}
+    other.set_state(old)
+    assert np.all(other.speed == 1.0) and np.isnan(other.fresh_q).all()
+    with pytest.raises(ValueError, match="estimate_speed"):
+        ForecastDescentArmExpert(1, estimate_speed="yes")

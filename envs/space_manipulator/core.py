@@ -676,6 +676,9 @@ class SpaceManipulatorCore:
         arrays = {
             **(self.seen_meas if delayed else self._measured_views(s, t)),
             "joint_velocity_command": self.qdot_cmd,
+            # what the agents sent (rad/s), before an action delay, efficiency loss or the joint stops:
+            # what a controller knows it commanded, where joint_velocity_command is what the joints were driven at
+            "joint_velocity_sent": model.JOINT_VELOCITY_LIMIT * self.prev_sent_action[:, :6],
             "joint_limited": self.joint_limited,
             "joint_stop_cut": self.joint_stop_cut,
             "joint_torques": self.joint_torques,

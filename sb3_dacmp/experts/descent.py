@@ -35,6 +35,10 @@ from .base import ExpertPolicy
 CONTROL_DT = 0.1
 VMAX = model.JOINT_VELOCITY_LIMIT
 SIZES = (0.0, 0.125, 0.25, 0.5, 1.0)  # sideways steps tried, in units of ``bend`` x three straight steps
+# estimate_speed: sums of older steps fade by this factor per step (about the last three count);
+# below this speed the rule's rates are scaled up (above it, e.g. a joint briefly at its stop, not);
+# the largest scale-up 1 / SPEED_FLOOR; steps commanding less joint motion than this (rad) are not fitted
+SPEED_MEMORY, SPEED_DEADBAND, SPEED_FLOOR, SPEED_MIN_STEP = 0.7, 0.8, 0.25, 1e-3
 
 
 def segment_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -126,28 +130,40 @@ class ForecastDescentArmExpert(ExpertPolicy):
         other observation stale (``obs_delay=0.5``) it took the shipped reference's contacts from
         0.475 to 0.005 of the episodes (SSR 0.515 -> 0.945), and its nominal episodes are the same
         to the bit (no fresh step is taken for a stale one); ``benchmarks/results/predict_stale/``.
+    :param estimate_speed: estimate the arm's speed, the joint motion realised per commanded
+        (``speed``: a least-squares ratio of the measured steps to ``info["joint_velocity_command"]``
+        x dt, over consecutive fresh measurements, old steps fading by ``SPEED_MEMORY`` per step),
+        and where it is below ``SPEED_DEADBAND`` (an efficiency loss, not a joint at its stop) command
+        the rule's rates divided by it (at most ``1 / SPEED_FLOOR`` times, within the speed limit),
+        so that the arm arrives where and when the rule planned. Off by default (an experiment of the learning issue; the research log has its A/B).
     """
 
     agents = ("manipulator",)
-    state_attrs = ("last_q",)  # where the arm was believed to be at the preceding step (predict_stale)
+    # where the arm was believed to be at the preceding step (predict_stale); the speed estimate's
+    # sums (estimate_speed: realised . commanded, commanded . commanded) and its last fresh measurement
+    state_attrs = ("last_q", "speed_fit", "fresh_q")
 
     def __init__(self, n_envs: int = 1, arrive_steps: int = 30, bend: float = 0.4, stop_distance: float = 0.01,
                  watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0, predict_stale: bool = True,
-                 track_goal: bool = True, mass_scale: float = 1.0):
+                 track_goal: bool = True, mass_scale: float = 1.0, estimate_speed: bool = False):
         kwargs = dict(arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
                       finish=finish, clearance=clearance)
         super().__init__(n_envs, **kwargs, **({} if predict_stale is True else {"predict_stale": predict_stale}),
                          **({} if track_goal is True else {"track_goal": track_goal}),
-                         **({} if mass_scale == 1.0 else {"mass_scale": mass_scale}))
+                         **({} if mass_scale == 1.0 else {"mass_scale": mass_scale}),
+                         **({} if estimate_speed is False else {"estimate_speed": estimate_speed}))
         if isinstance(mass_scale, bool) or not isinstance(mass_scale, (int, float)) or not (np.isfinite(mass_scale) and mass_scale > 0):
             raise ValueError(f"mass_scale must be a finite number > 0 (the bus mass as a multiple of nominal), got {mass_scale!r}")
         self.mass_scale = float(mass_scale)
-        for name, v in (("predict_stale", predict_stale), ("track_goal", track_goal)):
+        for name, v in (("predict_stale", predict_stale), ("track_goal", track_goal), ("estimate_speed", estimate_speed)):
             if not isinstance(v, bool):
                 raise ValueError(f"{name} must be True or False, got {v!r}")
         self.track_goal = track_goal
         self.predict_stale = predict_stale
+        self.estimate_speed = estimate_speed
         self.last_q = np.full((self.n_envs, 6), np.nan)
+        self.speed_fit = np.zeros((self.n_envs, 2))
+        self.fresh_q = np.full((self.n_envs, 6), np.nan)
         if not (np.isfinite(clearance) and clearance >= 0):
             raise ValueError(f"clearance must be a finite number >= 0 (m), got {clearance!r}")
         if finish not in ("servo", "goal"):
@@ -169,11 +185,41 @@ class ForecastDescentArmExpert(ExpertPolicy):
         self.status[env_index] = {"status": "descent" if info.get("goal_joint_angles") is not None else "no_goal",
                                   "planning_time": 0.0}
         self.last_q[env_index] = np.nan
+        self.speed_fit[env_index] = 0.0
+        self.fresh_q[env_index] = np.nan
 
     def set_state(self, state: Mapping[str, Any]) -> None:
-        if "last_q" not in state:  # a checkpoint from before predict_stale: nothing measured yet
-            state = {**state, "last_q": np.full((self.n_envs, 6), np.nan)}
-        super().set_state(state)
+        nothing = {"last_q": np.full((self.n_envs, 6), np.nan), "speed_fit": np.zeros((self.n_envs, 2)),
+                   "fresh_q": np.full((self.n_envs, 6), np.nan)}
+        # a checkpoint from before predict_stale or estimate_speed: nothing measured yet
+        super().set_state({**{k: v for k, v in nothing.items() if k not in state}, **state})
+
+    @property
+    def speed(self) -> np.ndarray:
+        """The estimated arm speed (n,): joint motion realised per commanded, 1 where nothing has
+        been measured yet (``estimate_speed``)."""
+        num, den = self.speed_fit[:, 0], self.speed_fit[:, 1]
+        return np.where(den > 0, num / np.where(den > 0, den, 1.0), 1.0)
+
+    def _speed_gain(self) -> np.ndarray:
+        """What the rule's rates are multiplied by (n,): 1 / speed where it is below the dead band."""
+        if not self.estimate_speed:
+            return np.ones(self.n_envs)
+        v = self.speed
+        return np.where(v < SPEED_DEADBAND, 1.0 / np.maximum(v, SPEED_FLOOR), 1.0)
+
+    def _fit_speed(self, q: np.ndarray, infos: Sequence[Mapping[str, Any]], fresh: np.ndarray) -> None:
+        """Add this step to the speed estimate where it and the preceding one were measured fresh:
+        the joint motion measured against the one sent (``info["joint_velocity_sent"]`` x dt, what
+        the controller knows it commanded), joints stopped at their range left out."""
+        sent = np.array([np.asarray(i["joint_velocity_sent"], float) for i in infos])
+        free = ~np.array([np.asarray(i["joint_limited"], bool) for i in infos])
+        step = np.where(free, sent * CONTROL_DT, 0.0)
+        pair = fresh & ~np.isnan(self.fresh_q).any(1) & (np.linalg.norm(step, axis=1) > SPEED_MIN_STEP)
+        moved = np.where(pair[:, None] & free, q - self.fresh_q, 0.0)
+        new = np.stack([(moved * step).sum(1), np.where(pair, (step * step).sum(1), 0.0)], 1)
+        self.speed_fit = np.where(pair[:, None], SPEED_MEMORY * self.speed_fit + new, self.speed_fit)
+        self.fresh_q = np.where(fresh[:, None], q, np.nan)
 
     def _predicted(self, infos: Sequence[Mapping[str, Any]]) -> Sequence[Mapping[str, Any]]:
         """``infos`` with stale joint angles replaced by their prediction (``predict_stale``).
@@ -190,6 +236,8 @@ class ForecastDescentArmExpert(ExpertPolicy):
         known = ~np.isnan(self.last_q).any(1)
         stale = known & (np.linalg.norm(q - self.last_q, axis=1) < np.linalg.norm(q - pred, axis=1))
         self.last_q = np.where(stale[:, None], pred, q)
+        if self.estimate_speed:
+            self._fit_speed(q, infos, ~stale)
         if not stale.any():
             return infos
         out = list(infos)
@@ -202,6 +250,9 @@ class ForecastDescentArmExpert(ExpertPolicy):
         configuration)."""
         if self.predict_stale:
             infos = self._predicted(infos)
+        elif self.estimate_speed:  # every measurement taken as fresh
+            q = np.array([np.asarray(i["joint_angles"], float) for i in infos])
+            self._fit_speed(q, infos, np.ones(len(q), bool))
         q = np.array([np.asarray(i["joint_angles"], float) for i in infos])
         key = "observed_goal_joint_angles" if self.track_goal else "goal_joint_angles"
         known = np.array([i.get(key, i.get("goal_joint_angles")) is not None for i in infos])
@@ -224,6 +275,12 @@ class ForecastDescentArmExpert(ExpertPolicy):
         qdot, _ = clearance_filter(q, qdot, self.stop_distance, self.watch_distance, respect_limits=True)
         if servo.any():  # the pose servo, with its own limits and clearance filter
             qdot[servo] = self.servo.joint_rates_batch([i for i, s in zip(infos, servo) if s])[0]
+        gain = self._speed_gain()
+        slow = gain != 1.0
+        if slow.any():  # rates the slowed arm realises: the rule's divided by its speed, within the limit
+            qdot[slow] *= gain[slow, None]
+            peak = np.abs(qdot[slow]).max(1)
+            qdot[slow] *= np.minimum(1.0, VMAX / np.maximum(peak, 1e-12))[:, None]
         return qdot
 
     def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
