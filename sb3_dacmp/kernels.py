@@ -65,10 +65,11 @@ def project_clearance(clear, grad, n, qdot, stop_distance, watch_distance, dt, s
 
 
 @njit(parallel=True, **_JIT)
-def clearance_filter_batch(q, qdot, stop_distance, watch_distance, respect_limits, joint_limits, vmax, dt, out, acted):
+def clearance_filter_batch(q, qdot, stop_distance, watch_distance, respect_limits, joint_limits, vmax, dt, out, acted, steps=1.0):
     """``shield.clearance_filter`` (engine ``"numba"``) for the rows of ``q`` and ``qdot`` (n, 6):
     the projected rates, clipped to ``vmax``, into ``out`` (n, 6), and which envs the constraint
-    changed into ``acted`` (n,)."""
+    changed into ``acted`` (n,). ``steps``: the clearance must hold after that many steps of
+    ``dt`` at the rate (the joint box stays one step's)."""
     for b in prange(q.shape[0]):
         bound = np.empty(K.N_PAIRS)
         K.clearances(q[b], bound)
@@ -84,7 +85,7 @@ def clearance_filter_batch(q, qdot, stop_distance, watch_distance, respect_limit
                 a = min(max((-joint_limits[j] - q[b, j]) / dt, -vmax), vmax)
                 c = min(max((joint_limits[j] - q[b, j]) / dt, -vmax), vmax)
                 lo[j], hi[j] = min(a, c), max(a, c)
-            acted[b] = project_clearance(clear, grad, n, v, stop_distance, watch_distance, dt, 10, respect_limits, lo, hi)
+            acted[b] = project_clearance(clear, grad, n, v, stop_distance, watch_distance, dt * steps, 10, respect_limits, lo, hi)
         for j in range(6):
             out[b, j] = min(max(v[j], -vmax), vmax)
 

@@ -74,7 +74,7 @@ def rate_box(q: np.ndarray, dt: float = CONTROL_DT) -> Tuple[np.ndarray, np.ndar
 
 
 def clearance_filter(q: np.ndarray, qdot: np.ndarray, stop_distance: float = 0.01, watch_distance: float = 0.08,
-                     engine: str = "numba", respect_limits: bool = False) -> Tuple[np.ndarray, np.ndarray]:
+                     engine: str = "numba", respect_limits: bool = False, steps: int = 1) -> Tuple[np.ndarray, np.ndarray]:
     """Joint rates ``qdot`` (n, 6) at joint angles ``q`` (n, 6) projected by
     :func:`project_clearance` for every env with a pair closer than ``watch_distance``; returns
     the rates (clipped to the joint speed limit) and which envs the constraint changed (n,).
@@ -82,7 +82,12 @@ def clearance_filter(q: np.ndarray, qdot: np.ndarray, stop_distance: float = 0.0
     whole filter one compiled loop over the envs, ``sb3_dacmp.kernels.clearance_filter_batch``)
     or ``"numpy"`` (the reference geometry, every pair exact). ``respect_limits``: keep the rates
     within :func:`rate_box` during the projection (the shield; the GJM expert clamps its joints
-    before projecting and keeps its original behaviour with False)."""
+    before projecting and keeps its original behaviour with False). ``steps``: the clearance must
+    hold after that many control steps at the rate, not only after one (2: safe also if the same
+    rate is executed again at the next step, as under an action delay; the joint box stays one
+    step's)."""
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
     if not (np.isfinite(stop_distance) and np.isfinite(watch_distance) and 0 < stop_distance < watch_distance):
         raise ValueError(f"need 0 < stop_distance < watch_distance (m), got {stop_distance!r}, {watch_distance!r}")
     if engine not in ("numba", "numpy"):
@@ -96,13 +101,14 @@ def clearance_filter(q: np.ndarray, qdot: np.ndarray, stop_distance: float = 0.0
         clear_all, grad_all = collision.clearance_jacobians(q)
         for i in np.flatnonzero((clear_all < watch_distance).any(1)):
             box = rate_box(q[i]) if respect_limits else None
-            qdot[i], acted[i] = project_clearance(clear_all[i], grad_all[i], qdot[i], stop_distance, watch_distance, box=box)
+            qdot[i], acted[i] = project_clearance(clear_all[i], grad_all[i], qdot[i], stop_distance, watch_distance,
+                                                  dt=CONTROL_DT * steps, box=box)
     else:  # the compiled twin of the loop above (sb3_dacmp.kernels): the same projections, per env in parallel
         from . import kernels as compiled
 
         out = np.empty_like(qdot)
         compiled.clearance_filter_batch(q, np.ascontiguousarray(qdot), float(stop_distance), float(watch_distance), bool(respect_limits),
-                                        _JOINT_LIMITS, float(VMAX), CONTROL_DT, out, acted)
+                                        _JOINT_LIMITS, float(VMAX), CONTROL_DT, out, acted, float(steps))
         return out, acted
     return np.clip(qdot, -VMAX, VMAX), acted
 

@@ -184,3 +184,61 @@ def test_estimate_speed_finds_the_arms_efficiency_and_makes_the_slowed_arm_arriv
     assert np.all(other.speed == 1.0) and np.isnan(other.fresh_q).all()
     with pytest.raises(ValueError, match="estimate_speed"):
         ForecastDescentArmExpert(1, estimate_speed="yes")
+
+
+def _contact_episodes(guard_steps, n=32, seed=11):
+    """Envs (of ``n`` momentum envs under a 0.5 action delay, the prior alone) whose first episode touched the spacecraft."""
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    env = SpaceManipulatorVecEnv(n, goal_choice="attitude:0.06", action_delay=0.5)
+    env.seed(seed)
+    env.reset()
+    prior = descent_prior(n, bend=1.0, clearance=0.015, guard_steps=guard_steps)
+    infos = [dict(i) for i in env.reset_infos]
+    for i in range(n):
+        prior.reset(i, infos[i])
+    hit, ended = np.zeros(n, bool), np.zeros(n, bool)
+    while not ended.all():
+        a = prior.act(infos)
+        _, _, dones, infos = env.step({k: np.clip(v, -1, 1).astype(np.float32) for k, v in a.items()})
+        infos = list(infos)
+        hit |= np.array([bool(i["collision"]) for i in infos]) & ~ended
+        ended |= dones
+        for i in np.flatnonzero(dones):
+            infos[i] = env.reset_infos[i]
+            prior.reset(int(i), infos[i])
+    env.close()
+    return int(hit.sum())
+
+
+def test_the_delay_guard_keeps_more_episodes_off_the_spacecraft_under_an_action_delay():
+    """With every second action replaced by the preceding one, a command made safe for one step
+    is executed from a state it was not made safe for; guard_steps=2, once it has seen a repeated
+    command, also keeps it safe there. In the nominal world it sees none and acts to the bit as
+    without it."""
+    one, two = _contact_episodes(1), _contact_episodes(2)
+    assert one >= 8 and two <= 0.7 * one, (one, two)
+    from sb3_dacmp.experts.descent import descent_prior as prior_of
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+
+    acts = {}
+    for g in (1, 2):
+        env = SpaceManipulatorVecEnv(8, goal_choice="attitude:0.06")
+        env.seed(5)
+        env.reset()
+        prior = prior_of(8, bend=1.0, clearance=0.015, guard_steps=g)
+        infos = [dict(i) for i in env.reset_infos]
+        for i in range(8):
+            prior.reset(i, infos[i])
+        acts[g] = []
+        for _ in range(45):
+            a = prior.act(infos)
+            acts[g].append(a["manipulator"])
+            _, _, _, infos = env.step({k: np.clip(v, -1, 1).astype(np.float32) for k, v in a.items()})
+            infos = list(infos)
+        env.close()
+    assert np.all(prior.parts["manipulator"].repeats == 0)
+    assert np.array_equal(np.array(acts[1]), np.array(acts[2]))
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match="guard_steps"):
+            ForecastDescentArmExpert(1, guard_steps=bad)

@@ -59,6 +59,27 @@ def test_commands_that_keep_every_pair_clear_pass_unchanged_and_others_are_made_
     assert np.all(~watched | (after >= 0.01 - 1e-6))
 
 
+def test_a_two_step_guard_keeps_the_clearance_if_the_command_is_executed_twice():
+    """steps=2: every watched pair's linearised clearance holds after two steps at the filtered
+    rate (a command the env may execute again, as under an action delay), where the one-step
+    filter's does not always; the compiled filter equals the reference; bad steps are refused."""
+    q = _free_configs(60, seed=4)
+    qdot = _approach(q)
+    clear, grad = collision.clearance_jacobians(q)
+    watched = (clear < 0.3) & (np.einsum("npj,npj->np", grad, grad) >= 1e-12)
+    two = lambda out: clear + 0.2 * np.einsum("npj,nj->np", grad, out)  # noqa: E731
+    one_step, _ = clearance_filter(q, qdot, 0.01, 0.3, engine="numpy", respect_limits=True)
+    guarded, acted = clearance_filter(q, qdot, 0.01, 0.3, engine="numpy", respect_limits=True, steps=2)
+    assert np.all(~watched | (two(guarded) >= 0.01 - 1e-6))
+    assert np.any(watched & (two(one_step) < 0.01 - 1e-3))  # the guard is what made them safe
+    compiled, acted_c = clearance_filter(q, qdot, 0.01, 0.3, engine="numba", respect_limits=True, steps=2)
+    np.testing.assert_array_equal(acted_c, acted)
+    np.testing.assert_allclose(compiled, guarded, rtol=0, atol=1e-9)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="steps"):
+            clearance_filter(q, qdot, steps=bad)
+
+
 def test_the_shield_keeps_full_speed_commands_off_the_bus():
     """16 envs driven at constant random full-speed joint rates: without the shield every one
     touches the bus or itself within 50 steps; with it none does (momentum backend with contacts)."""

@@ -39,6 +39,9 @@ SIZES = (0.0, 0.125, 0.25, 0.5, 1.0)  # sideways steps tried, in units of ``bend
 # below this speed the rule's rates are scaled up (above it, e.g. a joint briefly at its stop, not);
 # the largest scale-up 1 / SPEED_FLOOR; steps commanding less joint motion than this (rad) are not fitted
 SPEED_MEMORY, SPEED_DEADBAND, SPEED_FLOOR, SPEED_MIN_STEP = 0.7, 0.8, 0.25, 1e-3
+# guard_steps: a repeated command is told from the last one where the two sent rates differ by more than
+# this (rad/s) and the measured rate is nearer the older one than this fraction of its distance to the last
+REPEAT_MIN_CHANGE, REPEAT_RATIO = 0.1, 0.25
 
 
 def segment_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -135,23 +138,42 @@ class ForecastDescentArmExpert(ExpertPolicy):
         x dt, over consecutive fresh measurements, old steps fading by ``SPEED_MEMORY`` per step),
         and where it is below ``SPEED_DEADBAND`` (an efficiency loss, not a joint at its stop) command
         the rule's rates divided by it (at most ``1 / SPEED_FLOOR`` times, within the speed limit),
-        so that the arm arrives where and when the rule planned. Off by default (an experiment of the learning issue; the research log has its A/B).
+        so that the arm arrives where and when the rule planned. On by default: on 200 PyBullet episodes
+        of development seed 1 (the shipped reference) it took arm efficiency loss 50 % from ASR 0.50
+        to 0.78 (56 won, 0 lost, no contact), left the nominal world the same to the episode and the
+        paper's other seven points with the same ASR, SSR and contacts (the estimate stays inside
+        the dead band there); held out (seed 2027) 0.47 -> 0.69;
+        ``benchmarks/results/estimate_speed/``.
+    :param guard_steps: once the episode has shown a command executed a step late (an action
+        delay: the measured joint velocity nearer in direction to the rate sent two steps ago than
+        to the last one; ``_repeats_seen``), the final rates keep the clearance for this many steps
+        (``shield.clearance_filter``'s ``steps``) and also from where the preceding command,
+        executed once more now, would leave the arm; 1: no guard. 2 by default: on 200 PyBullet
+        episodes of development seed 1 (the shipped reference) with every second action the
+        preceding one (``action_delay=0.5``) it took the episodes touching the spacecraft from 0.47
+        to 0.165 (ASR 0.945 -> 0.955), and left the nominal and observation-delay worlds the same to
+        the episode (it sees no repeat there); ``benchmarks/results/guard_steps/``.
     """
 
     agents = ("manipulator",)
     # where the arm was believed to be at the preceding step (predict_stale); the speed estimate's
     # sums (estimate_speed: realised . commanded, commanded . commanded) and its last fresh measurement
-    state_attrs = ("last_q", "speed_fit", "fresh_q")
+    # and the delay guard's count of repeated commands seen and the rate sent the step before
+    state_attrs = ("last_q", "speed_fit", "fresh_q", "repeats", "sent_before")
 
     def __init__(self, n_envs: int = 1, arrive_steps: int = 30, bend: float = 0.4, stop_distance: float = 0.01,
                  watch_distance: float = 0.08, finish: str = "servo", clearance: float = 0.0, predict_stale: bool = True,
-                 track_goal: bool = True, mass_scale: float = 1.0, estimate_speed: bool = False):
+                 track_goal: bool = True, mass_scale: float = 1.0, estimate_speed: bool = True, guard_steps: int = 2):
         kwargs = dict(arrive_steps=arrive_steps, bend=bend, stop_distance=stop_distance, watch_distance=watch_distance,
                       finish=finish, clearance=clearance)
         super().__init__(n_envs, **kwargs, **({} if predict_stale is True else {"predict_stale": predict_stale}),
                          **({} if track_goal is True else {"track_goal": track_goal}),
                          **({} if mass_scale == 1.0 else {"mass_scale": mass_scale}),
-                         **({} if estimate_speed is False else {"estimate_speed": estimate_speed}))
+                         **({} if estimate_speed is True else {"estimate_speed": estimate_speed}),
+                         **({} if guard_steps == 2 else {"guard_steps": guard_steps}))
+        if isinstance(guard_steps, bool) or not isinstance(guard_steps, (int, np.integer)) or guard_steps < 1:
+            raise ValueError(f"guard_steps must be an integer >= 1, got {guard_steps!r}")
+        self.guard_steps = int(guard_steps)
         if isinstance(mass_scale, bool) or not isinstance(mass_scale, (int, float)) or not (np.isfinite(mass_scale) and mass_scale > 0):
             raise ValueError(f"mass_scale must be a finite number > 0 (the bus mass as a multiple of nominal), got {mass_scale!r}")
         self.mass_scale = float(mass_scale)
@@ -164,6 +186,9 @@ class ForecastDescentArmExpert(ExpertPolicy):
         self.last_q = np.full((self.n_envs, 6), np.nan)
         self.speed_fit = np.zeros((self.n_envs, 2))
         self.fresh_q = np.full((self.n_envs, 6), np.nan)
+        self.repeats = np.zeros(self.n_envs, int)
+        self.sent_before = np.full((self.n_envs, 6), np.nan)
+        self._stale = None  # this step's stale measurements (predict_stale), for the delay guard
         if not (np.isfinite(clearance) and clearance >= 0):
             raise ValueError(f"clearance must be a finite number >= 0 (m), got {clearance!r}")
         if finish not in ("servo", "goal"):
@@ -187,10 +212,13 @@ class ForecastDescentArmExpert(ExpertPolicy):
         self.last_q[env_index] = np.nan
         self.speed_fit[env_index] = 0.0
         self.fresh_q[env_index] = np.nan
+        self.repeats[env_index] = 0
+        self.sent_before[env_index] = np.nan
 
     def set_state(self, state: Mapping[str, Any]) -> None:
         nothing = {"last_q": np.full((self.n_envs, 6), np.nan), "speed_fit": np.zeros((self.n_envs, 2)),
-                   "fresh_q": np.full((self.n_envs, 6), np.nan)}
+                   "fresh_q": np.full((self.n_envs, 6), np.nan), "repeats": np.zeros(self.n_envs, int),
+                   "sent_before": np.full((self.n_envs, 6), np.nan)}
         # a checkpoint from before predict_stale or estimate_speed: nothing measured yet
         super().set_state({**{k: v for k, v in nothing.items() if k not in state}, **state})
 
@@ -236,6 +264,7 @@ class ForecastDescentArmExpert(ExpertPolicy):
         known = ~np.isnan(self.last_q).any(1)
         stale = known & (np.linalg.norm(q - self.last_q, axis=1) < np.linalg.norm(q - pred, axis=1))
         self.last_q = np.where(stale[:, None], pred, q)
+        self._stale = stale
         if self.estimate_speed:
             self._fit_speed(q, infos, ~stale)
         if not stale.any():
@@ -281,7 +310,32 @@ class ForecastDescentArmExpert(ExpertPolicy):
             qdot[slow] *= gain[slow, None]
             peak = np.abs(qdot[slow]).max(1)
             qdot[slow] *= np.minimum(1.0, VMAX / np.maximum(peak, 1e-12))[:, None]
+        if self.guard_steps > 1:
+            guard = self._repeats_seen(infos)
+            if guard.any():  # safe for guard_steps steps, and from where the preceding command, executed once more now, leaves the arm
+                sent = np.array([np.asarray(infos[k]["joint_velocity_sent"], float) for k in np.flatnonzero(guard)])
+                here, rates = q[guard], qdot[guard]
+                for _ in range(2):
+                    rates, _ = clearance_filter(here + sent * CONTROL_DT, rates, self.stop_distance, self.watch_distance, respect_limits=True)
+                    rates, _ = clearance_filter(here, rates, self.stop_distance, self.watch_distance, respect_limits=True, steps=self.guard_steps)
+                qdot[guard] = rates
         return qdot
+
+    def _repeats_seen(self, infos: Sequence[Mapping[str, Any]]) -> np.ndarray:
+        """Envs (n,) whose episode has shown an executed command that was the preceding one (an
+        action delay): a fresh measured joint velocity much nearer the rate sent two steps ago than
+        the one sent last (both at the arm's estimated speed), where the two differ."""
+        sent = np.array([np.asarray(i["joint_velocity_sent"], float) for i in infos])
+        measured = np.array([np.asarray(i["joint_velocities"], float) for i in infos])
+        fresh = ~self._stale if self._stale is not None else np.ones(len(infos), bool)
+        before = self.sent_before
+        known = fresh & ~np.isnan(before).any(1) & (np.linalg.norm(sent - before, axis=1) > REPEAT_MIN_CHANGE)
+        speed = self.speed[:, None] if self.estimate_speed else 1.0
+        to_old = np.linalg.norm(measured - speed * np.nan_to_num(before), axis=1)
+        seen = known & (to_old < REPEAT_RATIO * np.linalg.norm(measured - speed * sent, axis=1))
+        self.repeats = self.repeats + seen
+        self.sent_before = sent
+        return self.repeats > 0
 
     def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
         return {"manipulator": self.joint_rates_batch(infos) / VMAX}
