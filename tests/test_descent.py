@@ -130,26 +130,38 @@ def test_predict_stale_acts_on_where_the_arm_is_when_the_measurement_is_a_step_o
     env.close()
 
 
-def _walk(loss, estimate, steps=30, seed=4, n=6):
-    """A batch of momentum envs under ``arm_efficiency_loss=loss`` walked by the descent prior
-    (no correction) for ``steps`` steps: the arm expert, its actions and the distances left to the
-    goal configurations at the end."""
+def _prior_in_envs(n, seed, prior_kwargs, **env_kwargs):
+    """``n`` momentum envs (``env_kwargs``) reset on ``seed`` and the descent prior (no
+    correction) reset on their episodes: (env, prior, infos)."""
     from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 
-    env = SpaceManipulatorVecEnv(n, goal_choice="attitude:0.06", **({"arm_efficiency_loss": loss} if loss else {}))
+    env = SpaceManipulatorVecEnv(n, goal_choice="attitude:0.06", **env_kwargs)
     env.seed(seed)
     env.reset()
-    prior = descent_prior(n, bend=1.0, clearance=0.015, estimate_speed=estimate)
+    prior = descent_prior(n, bend=1.0, clearance=0.015, **prior_kwargs)
     infos = [dict(i) for i in env.reset_infos]
     for i in range(n):
         prior.reset(i, infos[i])
+    return env, prior, infos
+
+
+def _step(env, prior, infos):
+    """One step driven by the prior: its arm actions, the dones and the next infos."""
+    a = prior.act(infos)
+    _, _, dones, infos = env.step({k: np.clip(v, -1, 1).astype(np.float32) for k, v in a.items()})
+    return a["manipulator"].copy(), dones, list(infos)
+
+
+def _walk(loss, estimate, steps=30, seed=4, n=6):
+    """A batch of momentum envs under ``arm_efficiency_loss=loss`` walked by the descent prior
+    for ``steps`` steps: the arm expert, its actions and the distances (rad) left to the goal
+    configurations at the end."""
+    env, prior, infos = _prior_in_envs(n, seed, {"estimate_speed": estimate}, **({"arm_efficiency_loss": loss} if loss else {}))
     actions = []
     for _ in range(steps):
-        a = prior.act(infos)
-        actions.append(a["manipulator"].copy())
-        _, _, dones, infos = env.step({k: np.clip(v, -1, 1).astype(np.float32) for k, v in a.items()})
+        act, dones, infos = _step(env, prior, infos)
+        actions.append(act)
         assert not dones.any()
-        infos = list(infos)
     goal = np.array([i["goal_joint_angles"] for i in infos])
     left = np.linalg.norm(np.array([i["joint_angles"] for i in infos]) - goal, axis=1)
     env.close()
@@ -188,20 +200,10 @@ def test_estimate_speed_finds_the_arms_efficiency_and_makes_the_slowed_arm_arriv
 
 def _contact_episodes(guard_steps, n=32, seed=11):
     """Envs (of ``n`` momentum envs under a 0.5 action delay, the prior alone) whose first episode touched the spacecraft."""
-    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
-
-    env = SpaceManipulatorVecEnv(n, goal_choice="attitude:0.06", action_delay=0.5)
-    env.seed(seed)
-    env.reset()
-    prior = descent_prior(n, bend=1.0, clearance=0.015, guard_steps=guard_steps)
-    infos = [dict(i) for i in env.reset_infos]
-    for i in range(n):
-        prior.reset(i, infos[i])
+    env, prior, infos = _prior_in_envs(n, seed, {"guard_steps": guard_steps}, action_delay=0.5)
     hit, ended = np.zeros(n, bool), np.zeros(n, bool)
     while not ended.all():
-        a = prior.act(infos)
-        _, _, dones, infos = env.step({k: np.clip(v, -1, 1).astype(np.float32) for k, v in a.items()})
-        infos = list(infos)
+        _, dones, infos = _step(env, prior, infos)
         hit |= np.array([bool(i["collision"]) for i in infos]) & ~ended
         ended |= dones
         for i in np.flatnonzero(dones):
@@ -218,24 +220,13 @@ def test_the_delay_guard_keeps_more_episodes_off_the_spacecraft_under_an_action_
     without it."""
     one, two = _contact_episodes(1), _contact_episodes(2)
     assert one >= 8 and two <= 0.7 * one, (one, two)
-    from sb3_dacmp.experts.descent import descent_prior as prior_of
-    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
-
     acts = {}
     for g in (1, 2):
-        env = SpaceManipulatorVecEnv(8, goal_choice="attitude:0.06")
-        env.seed(5)
-        env.reset()
-        prior = prior_of(8, bend=1.0, clearance=0.015, guard_steps=g)
-        infos = [dict(i) for i in env.reset_infos]
-        for i in range(8):
-            prior.reset(i, infos[i])
+        env, prior, infos = _prior_in_envs(8, 5, {"guard_steps": g})
         acts[g] = []
         for _ in range(45):
-            a = prior.act(infos)
-            acts[g].append(a["manipulator"])
-            _, _, _, infos = env.step({k: np.clip(v, -1, 1).astype(np.float32) for k, v in a.items()})
-            infos = list(infos)
+            act, _, infos = _step(env, prior, infos)
+            acts[g].append(act)
         env.close()
     assert np.all(prior.parts["manipulator"].repeats == 0)
     assert np.array_equal(np.array(acts[1]), np.array(acts[2]))
