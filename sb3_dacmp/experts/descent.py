@@ -44,6 +44,11 @@ SPEED_MEMORY, SPEED_DEADBAND, SPEED_FLOOR, SPEED_MIN_STEP = 0.7, 0.8, 0.25, 1e-3
 REPEAT_MIN_CHANGE, REPEAT_RATIO = 0.1, 0.25
 
 
+def _sent(infos: Sequence[Mapping[str, Any]]) -> np.ndarray:
+    """The rates the agents sent at the preceding step (n, 6), rad/s (``info["joint_velocity_sent"]``)."""
+    return np.array([np.asarray(i["joint_velocity_sent"], float) for i in infos])
+
+
 def segment_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The bus rotation (n, 3, 3) one straight joint segment a -> b leaves (zero momentum)."""
     return quat_to_matrix(momentum.straight_path_rotation(a, b, 2))
@@ -134,7 +139,7 @@ class ForecastDescentArmExpert(ExpertPolicy):
         0.475 to 0.005 of the episodes (SSR 0.515 -> 0.945), and its nominal episodes are the same
         to the bit (no fresh step is taken for a stale one); ``benchmarks/results/predict_stale/``.
     :param estimate_speed: estimate the arm's speed, the joint motion realised per commanded
-        (``speed``: a least-squares ratio of the measured steps to ``info["joint_velocity_command"]``
+        (``speed``: a least-squares ratio of the measured steps to ``info["joint_velocity_sent"]``
         x dt, over consecutive fresh measurements, old steps fading by ``SPEED_MEMORY`` per step),
         and where it is below ``SPEED_DEADBAND`` (an efficiency loss, not a joint at its stop) command
         the rule's rates divided by it (at most ``1 / SPEED_FLOOR`` times, within the speed limit),
@@ -145,8 +150,8 @@ class ForecastDescentArmExpert(ExpertPolicy):
         the dead band there); held out (seed 2027) 0.47 -> 0.69;
         ``benchmarks/results/estimate_speed/``.
     :param guard_steps: once the episode has shown a command executed a step late (an action
-        delay: the measured joint velocity nearer in direction to the rate sent two steps ago than
-        to the last one; ``_repeats_seen``), the final rates keep the clearance for this many steps
+        delay: the measured joint velocity much nearer the rate sent two steps ago than the last
+        one; ``_repeats_seen``), the final rates keep the clearance for this many steps
         (``shield.clearance_filter``'s ``steps``) and also from where the preceding command,
         executed once more now, would leave the arm; 1: no guard. 2 by default: on 200 PyBullet
         episodes of development seed 1 (the shipped reference) with every second action the
@@ -236,11 +241,10 @@ class ForecastDescentArmExpert(ExpertPolicy):
         v = self.speed
         return np.where(v < SPEED_DEADBAND, 1.0 / np.maximum(v, SPEED_FLOOR), 1.0)
 
-    def _fit_speed(self, q: np.ndarray, infos: Sequence[Mapping[str, Any]], fresh: np.ndarray) -> None:
+    def _fit_speed(self, q: np.ndarray, sent: np.ndarray, infos: Sequence[Mapping[str, Any]], fresh: np.ndarray) -> None:
         """Add this step to the speed estimate where it and the preceding one were measured fresh:
         the joint motion measured against the one sent (``info["joint_velocity_sent"]`` x dt, what
         the controller knows it commanded), joints stopped at their range left out."""
-        sent = np.array([np.asarray(i["joint_velocity_sent"], float) for i in infos])
         free = ~np.array([np.asarray(i["joint_limited"], bool) for i in infos])
         step = np.where(free, sent * CONTROL_DT, 0.0)
         pair = fresh & ~np.isnan(self.fresh_q).any(1) & (np.linalg.norm(step, axis=1) > SPEED_MIN_STEP)
@@ -265,8 +269,6 @@ class ForecastDescentArmExpert(ExpertPolicy):
         stale = known & (np.linalg.norm(q - self.last_q, axis=1) < np.linalg.norm(q - pred, axis=1))
         self.last_q = np.where(stale[:, None], pred, q)
         self._stale = stale
-        if self.estimate_speed:
-            self._fit_speed(q, infos, ~stale)
         if not stale.any():
             return infos
         out = list(infos)
@@ -279,10 +281,10 @@ class ForecastDescentArmExpert(ExpertPolicy):
         configuration)."""
         if self.predict_stale:
             infos = self._predicted(infos)
-        elif self.estimate_speed:  # every measurement taken as fresh
-            q = np.array([np.asarray(i["joint_angles"], float) for i in infos])
-            self._fit_speed(q, infos, np.ones(len(q), bool))
         q = np.array([np.asarray(i["joint_angles"], float) for i in infos])
+        sent = _sent(infos) if self.estimate_speed or self.guard_steps > 1 else None
+        if self.estimate_speed:  # on the fresh measurements (stale rows are left out, so their predictions do not count)
+            self._fit_speed(q, sent, infos, ~self._stale if self.predict_stale else np.ones(len(q), bool))
         key = "observed_goal_joint_angles" if self.track_goal else "goal_joint_angles"
         known = np.array([i.get(key, i.get("goal_joint_angles")) is not None for i in infos])
         qdot = np.zeros_like(q)
@@ -311,21 +313,19 @@ class ForecastDescentArmExpert(ExpertPolicy):
             peak = np.abs(qdot[slow]).max(1)
             qdot[slow] *= np.minimum(1.0, VMAX / np.maximum(peak, 1e-12))[:, None]
         if self.guard_steps > 1:
-            guard = self._repeats_seen(infos)
+            guard = self._repeats_seen(sent, infos)
             if guard.any():  # safe for guard_steps steps, and from where the preceding command, executed once more now, leaves the arm
-                sent = np.array([np.asarray(infos[k]["joint_velocity_sent"], float) for k in np.flatnonzero(guard)])
-                here, rates = q[guard], qdot[guard]
+                sent, here, rates = sent[guard], q[guard], qdot[guard]
                 for _ in range(2):
                     rates, _ = clearance_filter(here + sent * CONTROL_DT, rates, self.stop_distance, self.watch_distance, respect_limits=True)
                     rates, _ = clearance_filter(here, rates, self.stop_distance, self.watch_distance, respect_limits=True, steps=self.guard_steps)
                 qdot[guard] = rates
         return qdot
 
-    def _repeats_seen(self, infos: Sequence[Mapping[str, Any]]) -> np.ndarray:
+    def _repeats_seen(self, sent: np.ndarray, infos: Sequence[Mapping[str, Any]]) -> np.ndarray:
         """Envs (n,) whose episode has shown an executed command that was the preceding one (an
         action delay): a fresh measured joint velocity much nearer the rate sent two steps ago than
         the one sent last (both at the arm's estimated speed), where the two differ."""
-        sent = np.array([np.asarray(i["joint_velocity_sent"], float) for i in infos])
         measured = np.array([np.asarray(i["joint_velocities"], float) for i in infos])
         fresh = ~self._stale if self._stale is not None else np.ones(len(infos), bool)
         before = self.sent_before

@@ -89,23 +89,15 @@ class GeneralizedJacobianArmExpert(ExpertPolicy):
     :param damping: the largest damping factor lambda (reached at a singular J*)
     :param stop_distance: clearance (m) that no checked pair may close below within a step
     :param watch_distance: pairs closer than this (m) are checked each step
-    :param guard_steps: the clearance must hold after this many steps at the commanded rate
-        (``shield.clearance_filter``'s ``steps``; 2: also if the command is executed again at the
-        next step, as under an action delay)
     """
 
     agents = ("manipulator",)
     state_attrs = ("counts",)
 
     def __init__(self, n_envs: int = 1, gain: float = 4.0, max_linear: float = 0.5, max_angular: float = 2.0,
-                 sigma_min: float = 0.05, damping: float = 0.05, stop_distance: float = 0.01, watch_distance: float = 0.08,
-                 guard_steps: int = 1):
+                 sigma_min: float = 0.05, damping: float = 0.05, stop_distance: float = 0.01, watch_distance: float = 0.08):
         super().__init__(n_envs, gain=gain, max_linear=max_linear, max_angular=max_angular, sigma_min=sigma_min,
-                         damping=damping, stop_distance=stop_distance, watch_distance=watch_distance,
-                         **({} if guard_steps == 1 else {"guard_steps": guard_steps}))
-        if isinstance(guard_steps, bool) or not isinstance(guard_steps, (int, np.integer)) or guard_steps < 1:
-            raise ValueError(f"guard_steps must be an integer >= 1, got {guard_steps!r}")
-        self.guard_steps = int(guard_steps)
+                         damping=damping, stop_distance=stop_distance, watch_distance=watch_distance)
         for name, v in (("gain", gain), ("max_linear", max_linear), ("max_angular", max_angular), ("sigma_min", sigma_min),
                         ("damping", damping), ("stop_distance", stop_distance), ("watch_distance", watch_distance)):
             if not np.isfinite(v) or v <= 0:
@@ -159,7 +151,7 @@ class GeneralizedJacobianArmExpert(ExpertPolicy):
         q_next = q + qdot * CONTROL_DT
         over = (np.abs(q_next) > model.JOINT_LIMITS) & finite[:, None]
         qdot = np.where(over, (np.sign(q_next) * model.JOINT_LIMITS - q) / CONTROL_DT, qdot)
-        filtered, avoid = clearance_filter(q, qdot, self.stop_distance, self.watch_distance, engine=engine, steps=self.guard_steps)
+        filtered, avoid = clearance_filter(q, qdot, self.stop_distance, self.watch_distance, engine=engine)
         qdot = np.where(finite[:, None], filtered, qdot)
         avoid &= finite
         return qdot, {"singular": singular & finite, "joint_limit": over.any(1), "collision_avoid": avoid}
