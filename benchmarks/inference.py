@@ -3,8 +3,10 @@
 
 Times, per vector-env step, what DualPPO's rollout does before the env steps: the observation
 normalisers' update (``norm``), building the agents' network inputs (``obs``), the policies'
-forward pass (actions, values, log-probabilities of both agents: ``fwd``), and all three with the
-actions brought back to NumPy (``all``), on a fresh model of the default config (64 momentum envs,
+forward pass (actions, values, log-probabilities of both agents: ``fwd``, the rollout's path, under ``inference_mode``;
+``sb3``: SB3's ``ActorCriticPolicy.forward`` per agent under ``no_grad``, what ``fwd`` replaced,
+for the ratio; both include building the inputs), and all
+three with the actions brought back to NumPy (``all``), on a fresh model of the default config (64 momentum envs,
 the goal configuration observed, the paper's networks).
 """
 
@@ -31,16 +33,21 @@ def main(argv=None) -> int:
     try:
         for threads in args.threads:
             th.set_num_threads(threads)
-            for part in ("norm", "obs", "fwd", "all"):
+            for part in ("norm", "obs", "fwd", "sb3", "all"):
                 t0 = time.perf_counter()
                 for _ in range(args.calls):
                     if part in ("norm", "all"):
                         policy.update_normalizers(obs)
-                    with th.no_grad():
-                        if part in ("obs", "fwd", "all"):
+                    # the rollout's inference runs under inference_mode; SB3's forward is timed as
+                    # the rollout ran it before (under no_grad)
+                    with th.no_grad() if part == "sb3" else th.inference_mode():
+                        if part in ("obs", "fwd", "sb3", "all"):
                             inputs = policy.agent_obs(obs)
                         if part in ("fwd", "all"):
                             actions, _, _ = policy(inputs)
+                        if part == "sb3":
+                            for a in policy.agents:
+                                policy.policies[a](inputs[a])
                     if part == "all":
                         {a: x.cpu().numpy() for a, x in actions.items()}
                 print(f"threads {threads} {part:<5} {(time.perf_counter() - t0) / args.calls * 1e3:.3f} ms per step", flush=True)

@@ -681,6 +681,50 @@ def test_deterministic_fast_path_returns_exactly_sb3s_distribution_mode(squash, 
     assert not th.equal(sampled["manipulator"], fast["manipulator"])
 
 
+@pytest.mark.parametrize("squash,activation,extractor,central", [
+    (False, th.nn.Tanh, None, False), (True, th.nn.Tanh, None, False), (False, th.nn.ReLU, None, False),
+    (False, th.nn.ELU, None, False), (False, th.nn.Tanh, None, True), (False, th.nn.Tanh, _NotFlat, False)])
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_rollout_forward_is_sb3s_forward_to_the_bit_with_the_same_draws(squash, activation, extractor, central, deterministic):
+    """The rollout's forward writes SB3's ActorCriticPolicy.forward out without modules or Normal
+    objects; its actions, values and log-probabilities must be SB3's bit for bit, drawn from the
+    same random stream (the generator left where SB3 leaves it), for every activation, a squashed
+    mean and a central critic; a custom extractor takes SB3's own path."""
+    kw = dict(TINY, squash_mean=squash, activation_fn=activation, central_critic=central)
+    if extractor is not None:
+        kw.update(features_extractor_class=extractor)
+    policy = make_model(policy_kwargs=kw).policy
+    with th.no_grad():  # weights and sigma away from their initialisation, so every term counts
+        for p in policy.policies.values():
+            for prm in p.parameters():
+                prm.add_(0.3 * th.randn_like(prm))
+    obs = {a: th.as_tensor(np.random.default_rng(3).normal(size=(5,) + policy.observation_space[a].shape), dtype=th.float32)
+           for a in policy.agents}
+    inputs = policy.agent_obs(obs)
+    assert (policy._flat_forward("manipulator", inputs["manipulator"]) is None) == (extractor is not None)
+    with th.no_grad():
+        th.manual_seed(7)
+        ours = policy(inputs, deterministic)
+        after_ours = th.random.get_rng_state()
+        th.manual_seed(7)
+        sb3 = {a: policy.policies[a](inputs[a], deterministic) for a in policy.agents}
+        assert th.equal(th.random.get_rng_state(), after_ours)
+    for a in policy.agents:
+        for k in range(3):
+            assert ours[k][a].shape == sb3[a][k].shape and th.equal(ours[k][a], sb3[a][k]), (a, k)
+    if not deterministic:  # the draw is in the actions: they are not the mean
+        assert not th.equal(ours[0]["manipulator"], policy.policies["manipulator"](inputs["manipulator"], True)[0])
+
+
+def test_rollout_forward_refuses_a_nan_mean_as_sb3s_gaussian_does():
+    policy = make_model().policy
+    obs = policy.agent_obs({a: np.full((2,) + policy.observation_space[a].shape, np.nan, np.float32) for a in policy.agents})
+    with pytest.raises(ValueError, match="action mean is NaN"):
+        policy._flat_forward("manipulator", obs["manipulator"])
+    with pytest.raises(ValueError):  # SB3's own path refuses it too (Normal's argument check)
+        policy.policies["manipulator"](obs["manipulator"])
+
+
 def test_normalizer_statistics_cache_follows_every_change_of_the_buffers():
     """The normaliser caches mean and sqrt(var + eps) per dtype; after an update, a load, an in-place
     edit or a replaced buffer its output must still be the formula on the current statistics."""

@@ -328,7 +328,7 @@ class DualPPO(OnPolicyAlgorithm):
         t0 = time.perf_counter()
         ro.raw = raw = self._last_obs
         self.policy.update_normalizers(raw)
-        with th.no_grad():
+        with th.inference_mode():
             obs_t = self.policy.agent_obs(raw)
             actions_t, values, log_probs = self.policy(obs_t)
         actions = {a: v.cpu().numpy() for a, v in actions_t.items()}
@@ -336,7 +336,7 @@ class DualPPO(OnPolicyAlgorithm):
         ro.timer["inference"] += time.perf_counter() - t0
         self._hook("choose", ro)
         if not ro.store_own:  # the executed action is trained on: its log-probability under the current policy
-            with th.no_grad():
+            with th.inference_mode():
                 for a, act in ro.executed.items():
                     if act is not actions[a]:
                         _, log_probs[a], _ = self.policy.evaluate_actions(a, obs_t[a], th.as_tensor(act, device=self.device).float())
@@ -363,7 +363,7 @@ class DualPPO(OnPolicyAlgorithm):
                 episodes.append(info["episode_metrics"])
             if info.get("terminal_observation") is not None and info.get("TimeLimit.truncated", False):
                 term = self.policy.agent_obs({a: np.asarray(info["terminal_observation"][a])[None] for a in self.agents})
-                with th.no_grad():
+                with th.inference_mode():
                     for a in self.agents:
                         boot[a][t, i] += self.gamma * float(self.policy.predict_values(a, term[a])[0, 0])
 
@@ -373,7 +373,7 @@ class DualPPO(OnPolicyAlgorithm):
         for a in self.agents:  # in float32, as adding the bootstrap at each step was
             buf = rollout_buffer[a]
             buf.rewards[:] = (buf.rewards / np.float32(ro.scales[a]) + boot[a]).astype(np.float32)
-        with th.no_grad():
+        with th.inference_mode():
             last = self.policy.agent_obs(new_obs)
             for a in self.agents:
                 rollout_buffer[a].compute_returns_and_advantage(last_values=self.policy.predict_values(a, last[a]), dones=dones)

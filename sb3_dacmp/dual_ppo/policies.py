@@ -16,6 +16,7 @@ policy is not hard-wired to two agents). Each agent has
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Type, Union
 
 import numpy as np
@@ -29,6 +30,24 @@ from torch import nn
 from torch.nn import functional as F
 
 DEFAULT_NET_ARCH = [64, 64]  # SB3's ActorCriticPolicy default, for an agent given no sizes
+
+
+def _layers(modules, z: th.Tensor) -> th.Tensor:
+    """``z`` through ``modules`` in turn, bitwise their ``forward``: ``F.linear`` on each
+    ``nn.Linear``'s current weight and bias and ``th.tanh`` / ``th.relu`` for those activations
+    (exactly what each module's ``forward`` calls, without the module call); any other layer runs
+    as itself."""
+    for m in modules:
+        kind = type(m)
+        if kind is nn.Linear:
+            z = F.linear(z, m.weight, m.bias)
+        elif kind is nn.Tanh:
+            z = th.tanh(z)
+        elif kind is nn.ReLU and not m.inplace:
+            z = th.relu(z)
+        else:
+            z = m(z)
+    return z
 
 
 class RunningNormalizer(nn.Module):
@@ -315,11 +334,41 @@ class DualAgentPolicy(BasePolicy):
         return {a: joint if a in self.central_agents else x for a, x in own.items()}
 
     def forward(self, obs: Dict[str, th.Tensor], deterministic: bool = False):
-        """Per agent: actions, values (B, 1), log-probabilities, from *normalised* observations."""
+        """Per agent: actions, values (B, 1), log-probabilities, from *normalised* observations:
+        SB3's ``ActorCriticPolicy.forward``, through :meth:`_flat_forward` where the agent's policy
+        is a flat MLP with a diagonal Gaussian (the same numbers to the bit, and the same draws)."""
         actions, values, log_probs = {}, {}, {}
         for agent in self.agents:
-            actions[agent], values[agent], log_probs[agent] = self.policies[agent](obs[agent], deterministic)
+            out = self._flat_forward(agent, obs[agent], deterministic)
+            actions[agent], values[agent], log_probs[agent] = out if out is not None else self.policies[agent](obs[agent], deterministic)
         return actions, values, log_probs
+
+    def _flat_forward(self, agent: str, x: th.Tensor, deterministic: bool = False):
+        """SB3's ``ActorCriticPolicy.forward`` (actions, values, log-probabilities) for a flat MLP
+        policy with a diagonal Gaussian, written out without the module calls and the
+        ``torch.distributions.Normal`` objects (half of a rollout's inference at batch 64,
+        ``python -m benchmarks.inference``): the same operations in the same order on the same
+        tensors — ``F.linear`` per layer, ``mean + eps * std`` with ``eps`` from ``normal_()`` as
+        ``Normal.rsample`` draws it, ``Normal.log_prob``'s expression summed over the action —
+        so the results and the random stream are SB3's to the bit (``tests/test_dual_ppo.py``).
+        ``None`` where the policy is anything else (then SB3's own path runs)."""
+        p = self.policies[agent]
+        mlp = p.mlp_extractor
+        split = type(mlp) is _SplitMlpExtractor
+        if (type(p.action_dist) is not DiagGaussianDistribution or x.ndim != 2 or (type(mlp) is not MlpExtractor and not split)
+                or type(p.pi_features_extractor) is not FlattenExtractor or type(p.vf_features_extractor) is not FlattenExtractor):
+            return None
+        z = x.float()  # SB3's preprocessing of a Box observation; the flatten is the identity on (B, d)
+        latent_pi = _layers(mlp.policy_net, z[..., mlp.lo:mlp.hi] if split else z)
+        values = _layers((*mlp.value_net, p.value_net), z)
+        mean = _layers((p.action_net,), latent_pi)
+        if th.isnan(mean).any():  # what Normal's argument check would refuse
+            raise ValueError(f"agent {agent!r}: the policy's action mean is NaN (diverged weights or a NaN observation)")
+        std = th.ones_like(mean) * p.log_std.exp()
+        actions = mean if deterministic else mean + th.empty(mean.shape, dtype=mean.dtype, device=mean.device).normal_() * std
+        log_prob = -((actions - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
+        log_prob = log_prob.sum(dim=1) if log_prob.ndim > 1 else log_prob.sum()
+        return actions.reshape((-1, *p.action_space.shape)), values, log_prob
 
     def _predict(self, observation: Dict[str, th.Tensor], deterministic: bool = False) -> Dict[str, th.Tensor]:
         out = {}
@@ -348,18 +397,7 @@ class DualAgentPolicy(BasePolicy):
         mlp = p.mlp_extractor
         if type(mlp) is not MlpExtractor or type(p.pi_features_extractor) is not FlattenExtractor or x.ndim != 2:
             return None
-        z = x.float()  # SB3's preprocessing of a Box observation; the flatten is the identity on (B, d)
-        for m in (*mlp.policy_net, p.action_net):
-            kind = type(m)
-            if kind is nn.Linear:
-                z = F.linear(z, m.weight, m.bias)
-            elif kind is nn.Tanh:
-                z = th.tanh(z)
-            elif kind is nn.ReLU and not m.inplace:
-                z = th.relu(z)
-            else:
-                z = m(z)
-        return z
+        return _layers((*mlp.policy_net, p.action_net), x.float())  # SB3's preprocessing of a Box observation
 
     def predict(
         self,
