@@ -1,5 +1,6 @@
 """The paper's robustness points for one model, on one evaluation seed:
-``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] [--prior-setting K=V ...] --json OUT.json``.
+``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] [--prior-setting K=V ...]
+[--goal-choice G] --json OUT.json``.
 
 The nominal world and one point of each of the paper's perturbations (section 4.4, Figs. 9-13),
 each on the same PyBullet episodes of evaluation seed ``--seed`` (the scenarios keep the nominal
@@ -15,6 +16,8 @@ import argparse
 import json
 import time
 from pathlib import Path
+
+from sb3_dacmp.checks import goal_choice_arg
 
 #: (label, scenario keywords, the paper's ASR at that point: a number, or its words)
 POINTS = (
@@ -39,6 +42,8 @@ def main(argv=None) -> int:
     parser.add_argument("--only", nargs="+", default=None, help="only these points (labels' first words, e.g. nominal arm)")
     parser.add_argument("--prior-setting", nargs="+", default=None, metavar="KEY=VALUE",
                         help="change a residual model's prior keywords, as for sb3_dacmp.evaluate (e.g. estimate_speed=true)")
+    parser.add_argument("--goal-choice", type=goal_choice_arg, default=None, metavar="nearest | attitude | attitude:T[:R]",
+                        help="the env's goal_choice at every point (default: the one the model recorded from its training env)")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -58,17 +63,19 @@ def main(argv=None) -> int:
     if not points:
         parser.error(f"--only matches no point; the points are {[p[0].split()[0] for p in POINTS]}")
     out = {"model": args.model, "seed": args.seed, "episodes": args.episodes, "prior_settings": settings, "points": []}
+    goal = {} if args.goal_choice is None else {"goal_choice": args.goal_choice}
+    out.update(goal)
     if args.json.exists():  # an interrupted table continues: points already on file with the same settings are kept
         old = json.loads(args.json.read_text())
-        same = (args.model, args.seed, args.episodes, settings)
-        if (old.get("model"), old.get("seed"), old.get("episodes"), old.get("prior_settings")) == same:
+        same = (args.model, args.seed, args.episodes, settings, args.goal_choice)
+        if (old.get("model"), old.get("seed"), old.get("episodes"), old.get("prior_settings"), old.get("goal_choice")) == same:
             out["points"] = old["points"]
     done = {p["label"] for p in out["points"]}
     for label, scenario, paper in points:
         if label in done:
             continue
         t0 = time.time()
-        res = evaluate_model(model, args.episodes, seed=args.seed, n_envs=args.n_envs, env_kwargs={"backend": "pybullet", **scenario})
+        res = evaluate_model(model, args.episodes, seed=args.seed, n_envs=args.n_envs, env_kwargs={"backend": "pybullet", **goal, **scenario})
         row = {"label": label, "scenario": scenario, "paper": paper, "wall_s": round(time.time() - t0, 1),
                **{k: res[k] for k in ("ASR", "SSR", "collision_rate", "APE", "AOE", "ABAE")}}
         out["points"].append(row)

@@ -8,7 +8,7 @@ import pytest
 from envs.space_manipulator import kernels, model
 from envs.space_manipulator.env import SpaceManipulatorEnv
 from envs.space_manipulator.kinematics import analytic_ik, ik_candidates
-from envs.space_manipulator.momentum import MomentumBackend, attitude_costs, pick_goal, straight_path_attitude
+from envs.space_manipulator.momentum import MomentumBackend, attitude_costs, goal_order, pick_goal, straight_path_attitude
 from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
 from sb3_dacmp.experts.rrt import RRTStarArmExpert
 
@@ -100,6 +100,39 @@ def test_pick_goal_rules():
     assert pick_goal(HOME, cands, "nearest") is cands[0]
     cost = straight_path_attitude(HOME, np.stack(cands))
     assert pick_goal(HOME, cands, "attitude") is cands[int(np.argmin(cost))]
+
+
+def test_the_reach_rule_picks_among_the_goals_within_reach_and_falls_back_when_none_is():
+    """``attitude:T:R``: a least-turning goal farther than R on some joint is not picked where a
+    goal within reach exists; with none within reach the rule is ``attitude:T``'s; a planner tries
+    the goals within reach first (in the rule's order), then the others as given."""
+    far_turn = HOME + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.4])  # near, turns the bus (a wrist roll)
+    # two goals within 1.4 rad that turn the bus by ~0.13 rad, one 4.7 rad out that turns it by ~0.05
+    cands = [HOME + np.array([0.2, -1.4, -0.9, -0.2, 0.1, -1.1]), HOME + np.array([1.4, -1.4, -1.3, -1.4, 0.5, -0.8]),
+             HOME + np.array([-0.3, -4.7, 1.3, 1.1, 1.1, 0.5])]
+    cost = straight_path_attitude(HOME, np.stack(cands))
+    assert np.argmin(cost) == 2 and cost[2] < cost[:2].min() - 0.05, cost  # the premise: the rule without reach picks the far one
+    assert pick_goal(HOME, cands, "attitude") is cands[2]
+    within = int(np.argmin(cost[:2]))
+    assert pick_goal(HOME, cands, "attitude:0:4") is cands[within]
+    np.testing.assert_array_equal(goal_order(HOME, np.stack(cands), "attitude:0:4"), [within, 1 - within, 2])
+    assert pick_goal(HOME, cands, "attitude:0:5") is cands[2]  # 4.7 rad is within 5
+    # none within reach (both farther than 1 rad): the rule among all of them
+    np.testing.assert_array_equal(goal_order(HOME, np.stack(cands[1:]), "attitude:0:1"), goal_order(HOME, np.stack(cands[1:]), "attitude"))
+    assert pick_goal(HOME, cands[1:], "attitude:0:1") is cands[2]
+    assert pick_goal(HOME, cands, f"attitude:{cost[0] + 1}:4") is cands[0]  # the nearest turns less than T: kept
+    assert pick_goal(HOME, [far_turn], "attitude:0:5") is far_turn
+    for choice in ("attitude:0.06", "attitude"):  # without R: the order is the earlier rule's
+        order = goal_order(HOME, np.stack(cands), choice)
+        kind_t = 0.06 if choice != "attitude" else 0.0
+        expect = np.arange(3) if cost[0] < kind_t else np.argsort(cost, kind="stable")
+        np.testing.assert_array_equal(order, expect)
+
+
+@pytest.mark.parametrize("bad", ["attitude:0.06:0", "attitude:0.06:-1", "attitude:0.06:nan", "attitude:0.06:5:1", "attitude::5"])
+def test_a_bad_reach_is_refused_by_name(bad):
+    with pytest.raises(ValueError, match=r"'attitude:T:R' with R > 0"):
+        SpaceManipulatorVecEnv(1, goal_choice=bad)
 
 
 @pytest.mark.parametrize("make", [

@@ -136,7 +136,9 @@ class SpaceManipulatorEnv(gym.Env):
         ``"attitude"`` (the one whose straight joint-space path from the start turns the bus
         least with zero momentum and no torque, ``momentum.straight_path_attitude``, nominal mass)
         or ``"attitude:T"`` (the nearest unless its straight path turns the bus by T rad or more,
-        then the least-turning; ``momentum.goal_rule``)
+        then the least-turning; ``momentum.goal_rule``) or ``"attitude:T:R"`` (the same among the
+        solutions no joint of which is farther than R rad from the start, where any is: a far
+        least-turning solution is one the arm cannot walk to in time)
     :param target_pool: beyond the paper, off by default: draw each episode's target uniformly from
         a fixed set instead of the workspace — a path to an ``.npz`` file (a plan pool of
         :mod:`sb3_dacmp.experts.plan_pool`, or any file with arrays ``target_pos`` (P, 3) and

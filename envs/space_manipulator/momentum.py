@@ -184,26 +184,32 @@ def straight_path_attitude(q0: np.ndarray, q1: np.ndarray, n: int = 10) -> np.nd
     return path_attitude(q0[None, None] + s * (q1 - q0[None])[:, None])
 
 
-GOAL_CHOICES = ("nearest", "attitude", "attitude:T")
+GOAL_CHOICES = ("nearest", "attitude", "attitude:T", "attitude:T:R")
 
 
 def goal_rule(goal_choice) -> tuple:
-    """``goal_choice`` as (kind, threshold): ``"nearest"`` -> ("nearest", None), ``"attitude"`` ->
-    ("attitude", 0.0), ``"attitude:T"`` (T in rad, >= 0) -> ("attitude", T): the nearest solution
-    unless its straight path turns the bus by T or more, then the least-turning one."""
+    """``goal_choice`` as (kind, threshold, reach): ``"nearest"`` -> ("nearest", None, None),
+    ``"attitude"`` -> ("attitude", 0.0, None), ``"attitude:T"`` (T in rad, >= 0) -> ("attitude", T,
+    None): the nearest solution unless its straight path turns the bus by T or more, then the
+    least-turning one; ``"attitude:T:R"`` (R in rad, > 0) -> ("attitude", T, R): the same among
+    the solutions within reach — no joint farther than R from the start — where any is (the
+    nearest always is then; a joint-space path of 6 rad or more cannot be walked at the 2 rad/s
+    limit in 30 steps of 0.1 s, and a least-turning solution far out is one the arm never gets to)."""
     if goal_choice == "nearest":
-        return "nearest", None
+        return "nearest", None, None
     if goal_choice == "attitude":
-        return "attitude", 0.0
+        return "attitude", 0.0, None
     if isinstance(goal_choice, str) and goal_choice.startswith("attitude:"):
+        parts = goal_choice.split(":")[1:]
         try:
-            t = float(goal_choice.split(":", 1)[1])
+            values = [float(v) for v in parts]
         except ValueError:
-            t = float("nan")
-        if np.isfinite(t) and t >= 0:
-            return "attitude", t
+            values = [float("nan")]
+        if len(values) in (1, 2) and all(np.isfinite(values)) and values[0] >= 0 and (len(values) == 1 or values[1] > 0):
+            return "attitude", values[0], values[1] if len(values) == 2 else None
     raise ValueError(f"goal_choice must be 'nearest', 'attitude' or 'attitude:T' with T >= 0 in rad (the nearest goal "
-                     f"unless its straight path turns the bus by T or more), got {goal_choice!r}")
+                     f"unless its straight path turns the bus by T or more), or 'attitude:T:R' with R > 0 in rad (the same "
+                     f"among the goals no joint of which is farther than R from the start, where any is), got {goal_choice!r}")
 
 
 def check_goal_choice(goal_choice) -> str:
@@ -216,7 +222,9 @@ def pick_goal(q0: np.ndarray, candidates: Sequence[np.ndarray], goal_choice: str
     ``kinematics.ik_candidates`` orders them) of a start ``q0``, or None if there are none:
     ``"nearest"`` the first; ``"attitude"`` the one whose straight joint-space path from ``q0``
     turns the bus least (``straight_path_attitude``, compiled; ties to the nearer);
-    ``"attitude:T"`` the first unless its path turns the bus by T rad or more, then as ``"attitude"``."""
+    ``"attitude:T"`` the first unless its path turns the bus by T rad or more, then as ``"attitude"``;
+    ``"attitude:T:R"`` as ``"attitude:T"`` among the candidates within R rad of ``q0`` on every
+    joint, where any is."""
     if not len(candidates):
         return None
     return candidates[int(goal_order(q0, candidates, goal_choice)[0])]
@@ -225,15 +233,22 @@ def pick_goal(q0: np.ndarray, candidates: Sequence[np.ndarray], goal_choice: str
 def goal_order(q0: np.ndarray, candidates, goal_choice: str = "nearest") -> np.ndarray:
     """The order in which a planner tries the ``candidates`` (indices; nearest first as given):
     the given order under ``"nearest"`` and under ``"attitude:T"`` when the nearest turns the bus
-    by less than T, else by straight-path bus rotation (stable). Its first index is ``pick_goal``'s."""
-    kind, threshold = goal_rule(goal_choice)
+    by less than T, else by straight-path bus rotation (stable); under ``"attitude:T:R"`` the
+    candidates within reach first, in that order among themselves, then the others as given. Its
+    first index is ``pick_goal``'s."""
+    kind, threshold, reach = goal_rule(goal_choice)
     n = len(candidates)
     if kind == "nearest" or n < 2:
         return np.arange(n)
-    cost = attitude_costs(q0, candidates)
-    if cost[0] < threshold:
-        return np.arange(n)
-    return np.argsort(cost, kind="stable")
+    within = np.arange(n)
+    if reach is not None:
+        far = np.abs(np.atleast_2d(np.asarray(candidates, float)) - np.asarray(q0, float)).max(1) > reach
+        if far.all():  # none within reach: the rule among all of them
+            far[:] = False
+        within = np.flatnonzero(~far)
+    cost = attitude_costs(q0, np.atleast_2d(np.asarray(candidates, float))[within])
+    first = within if cost[0] < threshold else within[np.argsort(cost, kind="stable")]
+    return np.concatenate([first, np.setdiff1d(np.arange(n), within)]) if len(within) < n else first
 
 
 def attitude_costs(q0: np.ndarray, candidates) -> np.ndarray:

@@ -49,7 +49,7 @@ class SpaceManipulatorVecEnv(VecEnv):
         see ``SpaceManipulatorEnv``); the six boolean keywords below are its legacy form
     :param goal_joint_obs: append q_goal − q to the manipulator's observation (beyond the paper)
     :param bus_obs: append the bus state to the manipulator's observation (beyond the paper)
-    :param goal_choice: ``"nearest"``, ``"attitude"`` or ``"attitude:T"``: how the goal configuration is picked (beyond
+    :param goal_choice: ``"nearest"``, ``"attitude"``, ``"attitude:T"`` or ``"attitude:T:R"``: how the goal configuration is picked (beyond
         the paper), as for :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
     :param target_pool: beyond the paper, off by default: draw targets from this pool, as for
         :class:`~envs.space_manipulator.env.SpaceManipulatorEnv`
