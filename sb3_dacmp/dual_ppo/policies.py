@@ -335,8 +335,8 @@ class DualAgentPolicy(BasePolicy):
 
     def forward(self, obs: Dict[str, th.Tensor], deterministic: bool = False):
         """Per agent: actions, values (B, 1), log-probabilities, from *normalised* observations:
-        SB3's ``ActorCriticPolicy.forward``, through :meth:`_flat_forward` where the agent's policy
-        is a flat MLP with a diagonal Gaussian (the same numbers to the bit, and the same draws)."""
+        SB3's ``ActorCriticPolicy.forward``, written out where the agent's policy
+        is a flat MLP with a diagonal Gaussian (``_flat_forward``: the same numbers to the bit, and the same draws)."""
         actions, values, log_probs = {}, {}, {}
         for agent in self.agents:
             out = self._flat_forward(agent, obs[agent], deterministic)
