@@ -107,3 +107,46 @@ def test_state_round_trip_continues_exactly():
         b.set_state({"q": np.zeros((3, 6))})
     with pytest.raises(ValueError, match="shape"):
         b.set_state({**a.get_state(), "q": np.zeros((2, 6))})
+
+
+def _rotation_cases(seed):
+    """Random rotations, non-unit quaternions, and the cases Shepperd's method branches on:
+    the identity (pivot ties), half turns about each axis (trace -1) and near them."""
+    from envs.space_manipulator.kinematics import axis_angle_to_matrix
+
+    rng = np.random.default_rng(seed)
+    quats = rng.normal(size=(20000, 4)) * rng.uniform(0.01, 100.0, (20000, 1))
+    axes = np.concatenate([np.eye(3), rng.normal(size=(50, 3))])
+    angles = np.concatenate([np.zeros(1), np.full(1, np.pi), np.pi - 10.0 ** -rng.uniform(1, 12, 20), rng.uniform(0, np.pi, 20)])
+    turns = np.stack([axis_angle_to_matrix(a / np.linalg.norm(a) * t) for a in axes for t in angles])
+    return quats, turns
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compiled_quaternion_conversions_are_numpys_to_the_bit(seed):
+    """The env's quaternion <-> matrix conversions run compiled; they must be the NumPy reference
+    bit for bit (the same operations in the same order), for any batch shape, including the pivot
+    ties and half turns where the matrix-to-quaternion formula switches rows."""
+    from envs.space_manipulator.kinematics import matrix_to_quat, matrix_to_quat_numpy, quat_to_matrix, quat_to_matrix_numpy
+
+    quats, turns = _rotation_cases(seed)
+    mats = quat_to_matrix(quats)
+    assert np.array_equal(mats, quat_to_matrix_numpy(quats))
+    for m in (mats, turns):
+        assert np.array_equal(matrix_to_quat(m), matrix_to_quat_numpy(m))
+    q = matrix_to_quat(turns)
+    assert (q[:, 3] >= 0).all() and np.allclose(quat_to_matrix(q), turns, atol=1e-12)  # and it is a conversion
+    for shape in ((4,), (3, 5, 4), (0, 4)):
+        x = np.random.default_rng(seed).normal(size=shape)
+        assert quat_to_matrix(x).shape == shape[:-1] + (3, 3) and np.array_equal(quat_to_matrix(x), quat_to_matrix_numpy(x))
+        r = quat_to_matrix(x)
+        assert matrix_to_quat(r).shape == shape and np.array_equal(matrix_to_quat(r), matrix_to_quat_numpy(r))
+
+
+def test_quaternion_conversions_refuse_wrong_shapes():
+    from envs.space_manipulator.kinematics import matrix_to_quat, quat_to_matrix
+
+    with pytest.raises(ValueError, match="4 entries in their last axis"):
+        quat_to_matrix(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"must be \(\.\.\., 3, 3\)"):
+        matrix_to_quat(np.zeros((2, 4)))

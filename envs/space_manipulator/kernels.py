@@ -625,6 +625,51 @@ def _rot(quat, out):
 
 
 @njit(**_JIT)
+def quat_to_matrix_batch(q, out):
+    """``kinematics.quat_to_matrix`` of quaternions (n, 4) (x, y, z, w) into ``out`` (n, 3, 3),
+    bit for bit NumPy's: the same operations in the same order, the norm's sum of squares
+    accumulated left to right as NumPy's reduction of four elements does (``tests/test_kernels.py``)."""
+    for b in range(q.shape[0]):
+        x0, y0, z0, w0 = q[b, 0], q[b, 1], q[b, 2], q[b, 3]
+        n = np.sqrt(((x0 * x0 + y0 * y0) + z0 * z0) + w0 * w0)
+        x, y, z, w = x0 / n, y0 / n, z0 / n, w0 / n
+        out[b, 0, 0], out[b, 0, 1], out[b, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+        out[b, 1, 0], out[b, 1, 1], out[b, 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+        out[b, 2, 0], out[b, 2, 1], out[b, 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+
+
+@njit(**_JIT)
+def matrix_to_quat_batch(m, out):
+    """``kinematics.matrix_to_quat`` (Shepperd's method) of rotation matrices (n, 3, 3) into
+    ``out`` (n, 4), bit for bit NumPy's: the same candidate row (the first largest pivot, as
+    ``argmax``), normalised with the norm summed left to right, the sign made w >= 0."""
+    for b in range(m.shape[0]):
+        m00, m11, m22 = m[b, 0, 0], m[b, 1, 1], m[b, 2, 2]
+        tr = m00 + m11 + m22
+        s10, s20, s21 = m[b, 1, 0] + m[b, 0, 1], m[b, 2, 0] + m[b, 0, 2], m[b, 2, 1] + m[b, 1, 2]
+        d21, d02, d10 = m[b, 2, 1] - m[b, 1, 2], m[b, 0, 2] - m[b, 2, 0], m[b, 1, 0] - m[b, 0, 1]
+        k, best = 0, m00
+        if m11 > best:
+            k, best = 1, m11
+        if m22 > best:
+            k, best = 2, m22
+        if tr > best:
+            k, best = 3, tr
+        if k == 0:
+            a0, a1, a2, a3 = 1 + m00 - m11 - m22, s10, s20, d21
+        elif k == 1:
+            a0, a1, a2, a3 = s10, 1 - m00 + m11 - m22, s21, d02
+        elif k == 2:
+            a0, a1, a2, a3 = s20, s21, 1 - m00 - m11 + m22, d10
+        else:
+            a0, a1, a2, a3 = d21, d02, d10, 1 + tr
+        n = np.sqrt(((a0 * a0 + a1 * a1) + a2 * a2) + a3 * a3)
+        a0, a1, a2, a3 = a0 / n, a1 / n, a2 / n, a3 / n
+        sign = -1.0 if a3 < 0 else 1.0
+        out[b, 0], out[b, 1], out[b, 2], out[b, 3] = a0 * sign, a1 * sign, a2 * sign, a3 * sign
+
+
+@njit(**_JIT)
 def solve3(m, b, x):
     """x = m^-1 b for a 3x3 matrix (Cramer's rule; the system inertia is symmetric positive
     definite and well conditioned, so this agrees with LU to round-off)."""

@@ -18,12 +18,32 @@ from . import model
 # --------------------------------------------------------------------------------------------
 # Rotations
 # --------------------------------------------------------------------------------------------
+def _compiled():
+    """The env's compiled kernels (imported on first use: they import this module)."""
+    from . import kernels
+
+    return kernels
+
+
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4) (x, y, z, w), normalised first: one
+    compiled loop (``kernels.quat_to_matrix_batch``, bit for bit :func:`quat_to_matrix_numpy`,
+    the reference; this runs several times per env step)."""
+    q = np.asarray(q, dtype=float)
+    if q.ndim == 0 or q.shape[-1] != 4:
+        raise ValueError(f"quaternions must have 4 entries in their last axis (x, y, z, w), got shape {q.shape}")
+    flat = np.ascontiguousarray(q.reshape(-1, 4))
+    out = np.empty((len(flat), 3, 3))
+    _compiled().quat_to_matrix_batch(flat, out)
+    return out.reshape(q.shape[:-1] + (3, 3))
+
+
+def quat_to_matrix_numpy(q: np.ndarray) -> np.ndarray:
+    """:func:`quat_to_matrix` in NumPy (the reference the compiled loop is held to)."""
     q = np.asarray(q, dtype=float)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = np.moveaxis(q, -1, 0)
-    # filled in place rather than stacked: the same numbers, a third of the NumPy calls (this runs
-    # every env step)
+    # filled in place rather than stacked: the same numbers, a third of the NumPy calls
     r = np.empty(q.shape[:-1] + (3, 3))
     r[..., 0, 0], r[..., 0, 1], r[..., 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
     r[..., 1, 0], r[..., 1, 1], r[..., 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
@@ -32,7 +52,19 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """Quaternion (x, y, z, w) with w >= 0 of rotation matrices (Shepperd's method, vectorised)."""
+    """Quaternion (x, y, z, w) with w >= 0 of rotation matrices (..., 3, 3) (Shepperd's method):
+    one compiled loop (``kernels.matrix_to_quat_batch``, bit for bit :func:`matrix_to_quat_numpy`)."""
+    m = np.asarray(r, dtype=float)
+    if m.ndim < 2 or m.shape[-2:] != (3, 3):
+        raise ValueError(f"rotation matrices must be (..., 3, 3), got shape {m.shape}")
+    flat = np.ascontiguousarray(m.reshape(-1, 3, 3))
+    out = np.empty((len(flat), 4))
+    _compiled().matrix_to_quat_batch(flat, out)
+    return out.reshape(m.shape[:-2] + (4,))
+
+
+def matrix_to_quat_numpy(r: np.ndarray) -> np.ndarray:
+    """:func:`matrix_to_quat` in NumPy, vectorised (the reference the compiled loop is held to)."""
     m = np.asarray(r, dtype=float)
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     tr = m00 + m11 + m22

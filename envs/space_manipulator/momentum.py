@@ -582,7 +582,8 @@ class MomentumBackend:
         from .collision import contact_pairs, pair_names
 
         if self.contacts_enabled and self._touched is not None:
-            return [pair_names(t) if t.any() else [] for t in self._touched]
+            hit = self._touched.any(1).tolist()  # one call for the batch, not one per env
+            return [pair_names(t) if h else [] for t, h in zip(self._touched, hit)]
         if self.engine == "numba":  # the end-of-step pairs from the compiled clearances
             from . import kernels
             from .collision import N_PAIRS
