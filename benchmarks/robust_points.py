@@ -1,6 +1,6 @@
 """The paper's robustness points for one model, on one evaluation seed:
 ``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] [--prior-setting K=V ...]
-[--goal-choice G] --json OUT.json``.
+[--goal-choice G] [--shield [--shield-guard-steps N]] --json OUT.json``.
 
 The nominal world and one point of each of the paper's perturbations (section 4.4, Figs. 9-13),
 each on the same PyBullet episodes of evaluation seed ``--seed`` (the scenarios keep the nominal
@@ -44,6 +44,8 @@ def main(argv=None) -> int:
                         help="change a residual model's prior keywords, as for sb3_dacmp.evaluate (e.g. estimate_speed=true)")
     parser.add_argument("--goal-choice", type=goal_choice_arg, default=None, metavar="nearest | attitude | attitude:T[:R]",
                         help="the env's goal_choice at every point (default: the one the model recorded from its training env)")
+    parser.add_argument("--shield", action="store_true", help="the model's arm commands through the clearance shield")
+    parser.add_argument("--shield-guard-steps", type=int, default=1, help="the shield's delay guard (sb3_dacmp.shield.ClearanceShield)")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -51,8 +53,14 @@ def main(argv=None) -> int:
     from sb3_dacmp.evaluate import parse_settings, set_prior_kwargs
     from sb3_dacmp.evaluation import evaluate_model, load_model
 
-    settings = None
+    settings, shield = None, None
     try:
+        if args.shield:
+            from sb3_dacmp.shield import ClearanceShield
+
+            shield = ClearanceShield(guard_steps=args.shield_guard_steps)
+        elif args.shield_guard_steps != 1:
+            raise ValueError("--shield-guard-steps needs --shield")
         model = load_model(Path(args.model))  # "reference": the shipped one
         if args.prior_setting is not None:
             settings = parse_settings(args.prior_setting, "--prior-setting")
@@ -65,17 +73,21 @@ def main(argv=None) -> int:
     out = {"model": args.model, "seed": args.seed, "episodes": args.episodes, "prior_settings": settings, "points": []}
     goal = {} if args.goal_choice is None else {"goal_choice": args.goal_choice}
     out.update(goal)
+    if shield is not None:
+        out["shield"] = shield.config()
     if args.json.exists():  # an interrupted table continues: points already on file with the same settings are kept
         old = json.loads(args.json.read_text())
-        same = (args.model, args.seed, args.episodes, settings, args.goal_choice)
-        if (old.get("model"), old.get("seed"), old.get("episodes"), old.get("prior_settings"), old.get("goal_choice")) == same:
+        same = (args.model, args.seed, args.episodes, settings, args.goal_choice, out.get("shield"))
+        if (old.get("model"), old.get("seed"), old.get("episodes"), old.get("prior_settings"), old.get("goal_choice"),
+                old.get("shield")) == same:
             out["points"] = old["points"]
     done = {p["label"] for p in out["points"]}
     for label, scenario, paper in points:
         if label in done:
             continue
         t0 = time.time()
-        res = evaluate_model(model, args.episodes, seed=args.seed, n_envs=args.n_envs, env_kwargs={"backend": "pybullet", **goal, **scenario})
+        res = evaluate_model(model, args.episodes, seed=args.seed, n_envs=args.n_envs, env_kwargs={"backend": "pybullet", **goal, **scenario},
+                             shield=shield)
         row = {"label": label, "scenario": scenario, "paper": paper, "wall_s": round(time.time() - t0, 1),
                **{k: res[k] for k in ("ASR", "SSR", "collision_rate", "APE", "AOE", "ABAE")}}
         out["points"].append(row)

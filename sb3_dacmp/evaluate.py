@@ -119,6 +119,10 @@ def main(argv=None) -> int:
     on_off.add_argument("--no-shield", action="store_true", help="evaluate a model trained with the shield without it")
     parser.add_argument("--shield-stop-distance", type=float, default=0.01, help="the shield's stop distance (m)")
     parser.add_argument("--shield-watch-distance", type=float, default=0.3, help="the shield's watch distance (m)")
+    parser.add_argument("--shield-guard-steps", type=int, default=1,
+                        help="the shield's delay guard: keep each command clear for this many steps and from where the "
+                             "preceding one, executed again, leaves the arm (1: none; 2 for an actuator that may run a "
+                             "command a step late, e.g. --action-delay)")
     parser.add_argument("--prior-setting", nargs="+", default=None, metavar="KEY=VALUE",
                         help="a residual model's prior evaluated with these keywords changed (e.g. predict_stale=true): an "
                              "ablation of the prior under the learned corrections; refused for other models")
@@ -136,9 +140,9 @@ def main(argv=None) -> int:
         if args.shield:
             from sb3_dacmp.shield import ClearanceShield
 
-            shield = ClearanceShield(args.shield_stop_distance, args.shield_watch_distance)
-        elif (args.shield_stop_distance, args.shield_watch_distance) != (0.01, 0.3):
-            raise ValueError("--shield-stop-distance / --shield-watch-distance need --shield")
+            shield = ClearanceShield(args.shield_stop_distance, args.shield_watch_distance, guard_steps=args.shield_guard_steps)
+        elif (args.shield_stop_distance, args.shield_watch_distance, args.shield_guard_steps) != (0.01, 0.3, 1):
+            raise ValueError("--shield-stop-distance / --shield-watch-distance / --shield-guard-steps need --shield")
         if args.expert and args.prior_setting is not None:
             raise ValueError("--prior-setting changes a residual model's prior; --expert evaluates an expert alone")
         if args.expert and (args.shield or args.no_shield):

@@ -122,6 +122,16 @@ class ClearanceShield:
         covers what a point of the wrist can travel in one 0.1 s step at the joint speed limit
         (with 0.08 m, the GJM expert's, fast commands reached the bus between two checks: 3 of 16
         envs driven at constant random full-speed rates touched it, none with 0.3 m)
+    :param guard_steps: 1 (default): each command is made safe for the step it is sent for. 2 or
+        more (the *delay guard*, for an actuator that may execute a command one step late, as the
+        env's ``action_delay`` does): each command is kept clear for that many steps, and also from
+        where the command this shield passed at the preceding step leaves the arm were it executed
+        once more now (``clearance_filter(..., steps=)`` at both states, alternately, twice). It
+        then remembers what it passed per env: call :meth:`reset` for the envs whose episode starts
+        (``ShieldVecEnv`` and DualPPO's shield plug-in do). On 200 PyBullet episodes of development
+        seed 1 the shipped reference with ``action_delay=0.5`` touched the spacecraft in 16.5 % of
+        them with the plain shield and in 1 % with ``guard_steps=2``; nominal the same ASR, no
+        contact (``benchmarks/results/shield_guard/``)
     """
 
     #: the agent whose actions it filters, and the info entry holding the state it filters them at:
@@ -129,19 +139,43 @@ class ClearanceShield:
     agent = "manipulator"
     state_key = "joint_angles"
 
-    def __init__(self, stop_distance: float = 0.01, watch_distance: float = 0.3):
+    def __init__(self, stop_distance: float = 0.01, watch_distance: float = 0.3, guard_steps: int = 1):
         clearance_filter(np.zeros((0, 6)), np.zeros((0, 6)), stop_distance, watch_distance)  # validates
-        self.stop_distance, self.watch_distance = float(stop_distance), float(watch_distance)
+        if isinstance(guard_steps, bool) or not isinstance(guard_steps, (int, np.integer)) or guard_steps < 1:
+            raise ValueError(f"guard_steps must be an integer >= 1 (1: no delay guard), got {guard_steps!r}")
+        self.stop_distance, self.watch_distance, self.guard_steps = float(stop_distance), float(watch_distance), int(guard_steps)
+        self._passed: Optional[np.ndarray] = None  # (n, 6) rad/s: what it passed last, per env (the delay guard)
+
+    def reset(self, indices=None) -> None:
+        """Forget what was passed to the envs ``indices`` (all: None), whose episodes start."""
+        if self._passed is not None:
+            if indices is None:
+                self._passed = None
+            else:
+                self._passed[np.asarray(list(indices), int)] = 0.0
 
     def __call__(self, joint_angles: np.ndarray, arm_actions: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """Normalised arm actions (n, 6) at ``joint_angles`` (n, 6): the filtered actions and
         which envs it changed."""
-        qdot, acted = clearance_filter(joint_angles, np.clip(arm_actions, -1.0, 1.0) * VMAX, self.stop_distance, self.watch_distance,
-                                       respect_limits=True)
+        rates = np.clip(arm_actions, -1.0, 1.0) * VMAX
+        if self.guard_steps == 1:
+            qdot, acted = clearance_filter(joint_angles, rates, self.stop_distance, self.watch_distance, respect_limits=True)
+            return qdot / VMAX, acted
+        q = np.asarray(joint_angles, float)
+        if self._passed is None or self._passed.shape != q.shape:
+            self._passed = np.zeros_like(q)  # nothing passed yet: the first check is the plain one
+        acted = np.zeros(len(q), bool)
+        qdot = rates
+        for _ in range(2):
+            qdot, once = clearance_filter(q + self._passed * CONTROL_DT, qdot, self.stop_distance, self.watch_distance, respect_limits=True)
+            qdot, held = clearance_filter(q, qdot, self.stop_distance, self.watch_distance, respect_limits=True, steps=self.guard_steps)
+            acted |= once | held
+        self._passed = qdot.copy()
         return qdot / VMAX, acted
 
     def config(self) -> dict:
-        return {"stop_distance": self.stop_distance, "watch_distance": self.watch_distance}
+        return {"stop_distance": self.stop_distance, "watch_distance": self.watch_distance,
+                **({} if self.guard_steps == 1 else {"guard_steps": self.guard_steps})}
 
 
 class ShieldVecEnv(VecEnvWrapper):
@@ -171,6 +205,7 @@ class ShieldVecEnv(VecEnvWrapper):
         self.reset_infos = self.venv.reset_infos
         for i in indices:
             self._q[i] = self.reset_infos[i]["joint_angles"]
+        self.shield.reset(indices)  # the delay guard forgets what it passed in the finished episodes
 
     def reset(self):
         obs = self.venv.reset()

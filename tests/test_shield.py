@@ -100,6 +100,44 @@ def test_the_shield_keeps_full_speed_commands_off_the_bus():
     assert touched == {False: 16, True: 0}
 
 
+def test_the_delay_guard_cuts_the_contacts_of_commands_executed_a_step_late():
+    """guard_steps=2 under an action delay (every second step, on average, the env executes the
+    preceding command): 32 momentum envs driven by fresh random full-speed commands each step
+    touch the bus or the arm itself in 14 envs with the plain shield and in 3 with the guard."""
+    touched = {}
+    for guard in (1, 2):
+        venv = ShieldVecEnv(SpaceManipulatorVecEnv(32, action_delay=0.5), ClearanceShield(guard_steps=guard))
+        venv.seed(0)
+        venv.reset()
+        rng = np.random.default_rng(1)
+        hit = np.zeros(32, bool)
+        for _ in range(50):
+            infos = venv.step({"manipulator": rng.uniform(-1, 1, (32, 6)), "base": np.zeros((32, 3))})[3]
+            hit |= np.array([bool(i["collision"]) for i in infos])
+        touched[guard] = int(hit.sum())
+        venv.close()
+    assert touched[1] >= 8 and 3 * touched[2] <= touched[1], touched
+
+
+def test_the_delay_guard_remembers_what_it_passed_until_the_episode_restarts():
+    """The guard filters from where the preceding passed command would leave the arm: the same
+    command at the same state passes differently after a fast command than on a fresh shield, and
+    the same again once ``reset`` forgot the env; the plain shield keeps no state."""
+    q = _free_configs(8, seed=2)
+    toward = _approach(q) / VMAX
+    guard, fresh = ClearanceShield(guard_steps=2), ClearanceShield(guard_steps=2)
+    first, _ = fresh(q, toward)
+    guard(q, np.clip(3 * toward, -1, 1))  # a fast command first, toward the obstacles
+    after, _ = guard(q, toward)
+    assert not np.allclose(after, first)
+    guard.reset(range(4))
+    again, _ = guard(q, toward)
+    np.testing.assert_array_equal(again[:4], ClearanceShield(guard_steps=2)(q[:4], toward[:4])[0])
+    plain = ClearanceShield()
+    np.testing.assert_array_equal(plain(q, toward)[0], plain(q, toward)[0])
+    assert ClearanceShield(guard_steps=2).config()["guard_steps"] == 2 and "guard_steps" not in plain.config()
+
+
 def test_shield_steps_count_the_steps_it_changed_in_each_episode():
     venv = ShieldVecEnv(SpaceManipulatorVecEnv(4, episode_steps=20), ClearanceShield())
     venv.seed(0)
@@ -123,6 +161,9 @@ def test_bad_shield_arguments_are_refused():
         ShieldVecEnv(SpaceManipulatorVecEnv(1), shield=0.3)
     with pytest.raises(ValueError, match=r"\(n, 6\)"):
         clearance_filter(np.zeros(6), np.zeros(6))
+    for bad in (0, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="guard_steps must be an integer >= 1"):
+            ClearanceShield(guard_steps=bad)
 
 
 def test_evaluation_with_the_shield(capsys):
@@ -136,7 +177,8 @@ def test_evaluation_with_the_shield(capsys):
     assert res["shield"]["episodes_acted"] == pytest.approx(np.mean(np.array(steps) > 0))
     with pytest.raises(ValueError, match="shield must be"):
         evaluate_model(m, 1, 0, 1, {"backend": "momentum"}, shield="yes")
-    for argv in (["--expert", "gjm", "--shield"], ["--model", "reference", "--shield-stop-distance", "0.02"]):
+    for argv in (["--expert", "gjm", "--shield"], ["--model", "reference", "--shield-stop-distance", "0.02"],
+                 ["--model", "reference", "--shield-guard-steps", "2"]):
         with pytest.raises(SystemExit):
             main(argv + ["--episodes", "1", "--backend", "momentum", "--no-progress"])
         assert "shield" in capsys.readouterr().err

@@ -82,6 +82,11 @@ class Shield(Plugin):
         if acted.any():
             ro.executed = {**ro.executed, agent: np.where(acted[:, None], safe, ro.executed[agent]).astype(np.float32)}
 
+    def episodes_began(self, model, ro, done_idx, resets) -> None:
+        reset = getattr(self.filter, "reset", None)
+        if reset is not None:  # a stateful filter (the clearance shield's delay guard) forgets the finished episodes
+            reset(done_idx)
+
     def rollout_end(self, model, ro) -> None:
         if self.filter is not None:
             ro.stats["shield_fraction"] = self.acted / (ro.n_steps * ro.n_envs)
