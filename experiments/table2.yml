@@ -21,3 +21,4 @@ methods:
   RRT*+PID: {expert: rrt}
   GJM+PID: {expert: gjm}
   RRT*+PID, closed loop: {expert: rrt-closed}  # re-plans as the bus turns under the arm (not in the paper)
+  Residual DACMP (the shipped reference): {model: reference}  # the package's default config at 50 updates (not in the paper); its choices were made on this seed

@@ -156,6 +156,31 @@ def test_the_ablation_grid_s_dacmp_row_is_table2_reduced_s_trial_so_its_results_
     assert t3 == t2
 
 
+def test_a_given_model_is_a_row_evaluated_once_on_the_grid_s_episodes(tmp_path):
+    """``{model: PATH}``: a trained model (e.g. the shipped reference) evaluated as it is, one trial
+    (seed 0, whatever the grid's seeds), with the env options it recorded; its result is the
+    evaluation's own."""
+    from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.evaluation import evaluate_model, load_model
+    from sb3_dacmp.experiments import load_grid
+    from sb3_dacmp.experiments.runner import trials
+    from sb3_dacmp.experiments.trial import run_trial
+
+    path = tmp_path / "m.zip"
+    DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2, episode_steps=4, goal_joint_obs=True, goal_choice="attitude:0.06:5"),
+            n_steps=4, batch_size=8, guidance="none", policy_kwargs=dict(net_arch=[8]), seed=0).save(path)
+    grid = tmp_path / "g.yml"
+    grid.write_text(f"seeds: [0, 1, 2]\neval_episodes: 3\neval_env_kwargs: {{backend: momentum, episode_steps: 6}}\n"
+                    f"results: {tmp_path / 'out'}\nmethods:\n  M: {{model: {path}}}\n")
+    specs = trials(load_grid(grid))
+    assert [(t["name"], t["seed"]) for t in specs] == [("M", 0)]
+    res = run_trial(**{k: v for k, v in specs[0].items() if k != "name"})
+    direct = evaluate_model(load_model(path), 3, 0, 2, {"backend": "momentum", "episode_steps": 6})
+    assert res["ASR"] == direct["ASR"] and res["APE"] == direct["APE"] and res["config"]["env_kwargs"]["goal_choice"] == "attitude:0.06:5"
+    assert (Path(specs[0]["out_dir"]) / "done").exists()
+
+
 def test_a_one_seed_row_has_no_std_rather_than_a_zero_one(tmp_path):
     from sb3_dacmp.experiments.report import METRICS, write_report
 
@@ -180,6 +205,9 @@ def test_a_one_seed_row_has_no_std_rather_than_a_zero_one(tmp_path):
 @pytest.mark.parametrize("text, error", [
     ("methods: {A: {algo: dualppo, config: x.yml, updates: 1, sedes: [0]}}\n", "unknown key"),
     ("methods: {A: {algo: dualppo, expert: rrt}}\n", "exactly one"),
+    ("methods: {A: {model: reference, expert: rrt}}\n", "exactly one"),
+    ("methods: {A: {model: reference, updates: 3}}\n", "'model' takes a model path or 'reference' and no other key"),
+    ("methods: {A: {model: 3}}\n", "'model' takes a model path"),
     ("methods: {A: {expert: rrt}}\ntables: {T: [A, B]}\n", r"table 'T' names \['B'\]"),
     ("methods: {A: {expert: rrt}}\ntables: {Table: [A]}\n", "overwrite"),
     ("methods: {A: {expert: rrt}}\ntables: {T: A}\n", "non-empty list"),

@@ -13,6 +13,7 @@ A grid file (``experiments/*.yml``)::
       DACMP:    {algo: dualppo, config: zoo_configs/dualppo.yml, updates: 150}
       RTPC:     {algo: rtpc, config: zoo_configs/rtpc.yml, updates: 250, seeds: [0]}
       RRT*+PID: {expert: rrt}                 # evaluated once (seed 0)
+      Reference: {model: reference}           # a trained model (a .zip path, or the shipped one), evaluated once
     tables:                                  # optional: sub-tables the report writes apart, rows in this order
       Table 3: [DACMP, RTPC]
 
@@ -41,7 +42,8 @@ from .report import table_slug
 
 GRID_KEYS = {"name", "results", "seeds", "eval_episodes", "eval_env_kwargs", "curve_every", "curve_episodes",
              "cpus_per_trial", "methods", "eval_n_envs", "tables"}
-METHOD_KEYS = {"algo", "config", "updates", "hyperparams", "seeds", "chunk_timesteps", "expert"}
+METHOD_KEYS = {"algo", "config", "updates", "hyperparams", "seeds", "chunk_timesteps", "expert", "model"}
+EVALUATED_ONLY = ("expert", "model")  # kinds of method that are evaluated, not trained: one trial (seed 0)
 
 
 def load_grid(path) -> Dict[str, Any]:
@@ -63,8 +65,11 @@ def load_grid(path) -> Dict[str, Any]:
         bad = sorted(set(m) - METHOD_KEYS)
         if bad:
             raise ValueError(f"grid {path}: method {name!r} has unknown key(s) {bad}; accepted: {sorted(METHOD_KEYS)}")
-        if ("expert" in m) == ("algo" in m):
-            raise ValueError(f"grid {path}: method {name!r} needs exactly one of 'algo' (a learner) or 'expert' (rrt, gjm)")
+        if sum(k in m for k in ("algo", "expert", "model")) != 1:
+            raise ValueError(f"grid {path}: method {name!r} needs exactly one of 'algo' (a learner), 'expert' (rrt, gjm) "
+                             f"or 'model' (a trained model evaluated as it is: a .zip path or 'reference')")
+        if "model" in m and (not isinstance(m["model"], str) or set(m) - {"model"}):
+            raise ValueError(f"grid {path}: method {name!r}: 'model' takes a model path or 'reference' and no other key, got {m!r}")
     tables = grid.get("tables", {})
     if not isinstance(tables, dict) or not all(isinstance(v, list) and v for v in tables.values()):
         raise ValueError(f"grid {path}: 'tables' must map a table's title to a non-empty list of method names")
@@ -87,13 +92,13 @@ def trial_dir(results, method: str, seed: int) -> Path:
 
 
 def trials(grid: Mapping[str, Any], results: Optional[str] = None) -> List[Dict[str, Any]]:
-    """The grid's trials: one per method and seed (model-based baselines: seed 0 only), in the
+    """The grid's trials: one per method and seed (model-based baselines and given models: seed 0 only), in the
     order they are queued: every method's first seed in the grid's order, then every method's
     second, and so on, so that an interrupted grid has as many whole rows as it can."""
     per_method = []
     results = results or grid["results"]
     for name, m in grid["methods"].items():
-        seeds = [0] if "expert" in m else m.get("seeds", grid["seeds"])
+        seeds = [0] if any(k in m for k in EVALUATED_ONLY) else m.get("seeds", grid["seeds"])
         method = {k: copy.deepcopy(v) for k, v in m.items() if k != "seeds"}
         per_method.append([])
         for seed in seeds:
