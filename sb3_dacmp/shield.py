@@ -13,7 +13,9 @@ obstacle instead of stopping. Clearance depends on the joint angles alone (the b
 arm's base), so the filter needs only ``q``.
 
 Used at execution: ``python -m sb3_dacmp.evaluate --model M --shield`` (the records count the
-steps on which it acted), or :func:`shield_actions` around any policy's joint-velocity actions.
+steps on which it acted), or a :class:`ClearanceShield` called on any policy's normalised arm
+actions. ``guard_steps=2`` adds the delay guard for an actuator that may run a command a step late
+(``--shield-guard-steps 2``).
 """
 
 from __future__ import annotations

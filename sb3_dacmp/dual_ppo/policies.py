@@ -346,8 +346,8 @@ class DualAgentPolicy(BasePolicy):
     def _flat_forward(self, agent: str, x: th.Tensor, deterministic: bool = False):
         """SB3's ``ActorCriticPolicy.forward`` (actions, values, log-probabilities) for a flat MLP
         policy with a diagonal Gaussian, written out without the module calls and the
-        ``torch.distributions.Normal`` objects (half of a rollout's inference at batch 64,
-        ``python -m benchmarks.inference``): the same operations in the same order on the same
+        ``torch.distributions.Normal`` objects (1.1-1.4x on the forward at batch 64 here,
+        ``python -m benchmarks.inference``, docs/speed.md): the same operations in the same order on the same
         tensors — ``F.linear`` per layer, ``mean + eps * std`` with ``eps`` from ``normal_()`` as
         ``Normal.rsample`` draws it, ``Normal.log_prob``'s expression summed over the action —
         so the results and the random stream are SB3's to the bit (``tests/test_dual_ppo.py``).
