@@ -126,6 +126,12 @@ def main(argv=None) -> int:
     parser.add_argument("--prior-setting", nargs="+", default=None, metavar="KEY=VALUE",
                         help="a residual model's prior evaluated with these keywords changed (e.g. predict_stale=true): an "
                              "ablation of the prior under the learned corrections; refused for other models")
+    parser.add_argument("--fallback-gate", type=float, default=None, metavar="RAD",
+                        help="hand the episodes whose goal's straight joint path would turn the bus by RAD or more (the "
+                             "rule's own forecast at reset) to the trajectory optimiser (sb3_dacmp/experts/fallback.py; "
+                             "a deployment option of a model, needs the trajopt extra)")
+    parser.add_argument("--fallback-replan-every", type=int, default=0, metavar="K",
+                        help="with --fallback-gate: the optimiser re-solves from the measured state every K steps (0: open loop)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results (with per-episode rows) as JSON")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _scenario_flags(parser)
@@ -147,6 +153,13 @@ def main(argv=None) -> int:
             raise ValueError("--prior-setting changes a residual model's prior; --expert evaluates an expert alone")
         if args.expert and (args.shield or args.no_shield):
             raise ValueError("--shield filters a model's commands; the experts avoid collisions themselves (--expert refuses it)")
+        fallback = None
+        if args.fallback_gate is not None:
+            fallback = {"gate": args.fallback_gate, "replan_every": args.fallback_replan_every}
+        elif args.fallback_replan_every != 0:
+            raise ValueError("--fallback-replan-every needs --fallback-gate")
+        if args.expert and fallback is not None:
+            raise ValueError("--fallback-gate hands a model's hard episodes to the optimiser; --expert evaluates an expert alone")
         if args.expert:
             if args.expert not in PLANNING_KINDS and args.planning_time != 0.5:
                 raise ValueError(f"--planning-time is RRT*'s time budget; --expert {args.expert} does not plan")
@@ -171,8 +184,10 @@ def main(argv=None) -> int:
                                  f"goal_joint_obs; {args.model} does not observe one")
             result = evaluate_model(model, args.episodes, args.seed, args.n_envs, env_kwargs,
                                     deterministic=not args.stochastic, progress=not args.no_progress, shield=shield,
-                                    episode_scheme=args.episode_scheme)
+                                    episode_scheme=args.episode_scheme, fallback=fallback)
             title = f"{args.model}" + (" + clearance shield" if result["config"]["shield"] else "")
+            if fallback is not None:
+                title += f" + optimiser fallback (gate {args.fallback_gate} rad)"
             if args.prior_setting is not None:
                 result["config"]["prior_setting"] = parse_settings(args.prior_setting, "--prior-setting")
                 title += f" (prior: {result['config']['prior_setting']})"

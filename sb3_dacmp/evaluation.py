@@ -438,26 +438,43 @@ class ModelActor:
     (a list of per-env action dicts), with a residual model's prior (``DualPPO(residual=...)``)
     added as in training; ``actor.reset(i, info)`` at each episode start of env ``i`` (with its
     reset info) resets that prior. ``start(venv)`` after ``venv.reset()`` and ``observe(venv,
-    dones, infos)`` after each step keep the infos for a caller that steps the env itself."""
+    dones, infos)`` after each step keep the infos for a caller that steps the env itself.
 
-    def __init__(self, model, n_envs: int, deterministic: bool = True):
+    ``fallback``: an :class:`sb3_dacmp.experts.fallback.OptimiserFallback` (or its config) that
+    takes over, at reset, the episodes its gate flags: their actions are the trajectory
+    optimiser's (the model still runs on them, so its prior's state stays what it would be)."""
+
+    def __init__(self, model, n_envs: int, deterministic: bool = True, fallback=None):
         from sb3_dacmp.experts.base import make_expert
+        from sb3_dacmp.experts.fallback import OptimiserFallback, make_fallback
 
         config = getattr(model, "residual_config", None)
         self.model, self.n_envs, self.deterministic = model, n_envs, deterministic
         self.prior = None if config is None else make_expert(config, n_envs)
+        self.fallback = fallback if isinstance(fallback, OptimiserFallback) else make_fallback(fallback, n_envs)
+        if self.fallback is not None and self.fallback.n_envs != n_envs:
+            raise ValueError(f"fallback serves {self.fallback.n_envs} envs, the actor {n_envs}")
         self.infos: List[Dict[str, Any]] = []
 
     def reset(self, i: int, info: Dict[str, Any]) -> None:
         if self.prior is not None:
             self.prior.reset(i, info)
+        if self.fallback is not None:
+            self.fallback.reset(i, info)
 
     def __call__(self, obs, infos=None):
+        infos = self.infos if infos is None else infos
         if self.prior is None:
-            return self.model.predict(obs, deterministic=self.deterministic)[0]
-        acts = self.model.policy.predict(obs, deterministic=self.deterministic)[0]  # the corrections
-        batch = {a: np.stack([x[a] for x in acts]) for a in acts[0]}
-        sent = self.model.residual_actions(batch, self.infos if infos is None else infos, self.prior)
+            acts = self.model.predict(obs, deterministic=self.deterministic)[0]
+            if self.fallback is None or not self.fallback.active.any():
+                return acts
+            sent = {a: np.stack([x[a] for x in acts]) for a in acts[0]}
+        else:
+            acts = self.model.policy.predict(obs, deterministic=self.deterministic)[0]  # the corrections
+            batch = {a: np.stack([x[a] for x in acts]) for a in acts[0]}
+            sent = self.model.residual_actions(batch, infos, self.prior)
+        if self.fallback is not None:
+            sent = self.fallback.override(sent, infos)
         return [{a: sent[a][i] for a in sent} for i in range(self.n_envs)]
 
     def start(self, venv) -> None:
@@ -474,6 +491,8 @@ class ModelActor:
     def close(self) -> None:
         if self.prior is not None:
             self.prior.close()
+        if self.fallback is not None:
+            self.fallback.close()
 
 
 def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
@@ -508,7 +527,7 @@ def model_env_kwargs(model, env_kwargs: Optional[Dict[str, Any]] = None) -> Dict
 def evaluate_model(
     model, episodes: int = 1000, seed: int = 0, n_envs: int = 1, env_kwargs: Optional[Dict[str, Any]] = None,
     deterministic: bool = True, progress: bool = False, threads: Optional[int] = None,
-    workers: Optional[bool] = None, shield=None, episode_scheme: str = "env",
+    workers: Optional[bool] = None, shield=None, episode_scheme: str = "env", fallback: Optional[Dict[str, Any]] = None,
 ) -> Dict[str, Any]:
     """Evaluate a trained dual-agent model (its ``predict``) with the paper's metrics.
 
@@ -535,6 +554,12 @@ def evaluate_model(
     :param episode_scheme: ``"env"`` (default: env i seeded with seed + i, the scheme of every
         committed evaluation) or ``"index"`` (episode k seeded by (seed, k): the same episodes for
         any ``n_envs``, so evaluations with different env counts pair episode by episode)
+    :param fallback: keywords of an :class:`sb3_dacmp.experts.fallback.OptimiserFallback` (e.g.
+        ``{"gate": 0.07}``): the episodes its gate flags at reset are executed by the trajectory
+        optimiser instead of the model (a deployment option; needs the ``trajopt`` extra). Each
+        record then holds ``fallback`` (handed over or not), ``fallback_forecast`` and, where handed
+        over, ``fallback_planning_time``; the result ``fallback`` (its keywords, the share handed
+        over, their ASR and planning time)
     """
     import torch as th
 
@@ -555,10 +580,18 @@ def evaluate_model(
     else:
         shield = None
 
+    if fallback is not None:
+        from sb3_dacmp.experts.fallback import OptimiserFallback
+
+        fallback = OptimiserFallback(1, **dict(fallback)).config()  # checked before any worker starts
+    actors: List[ModelActor] = []
+
     def on_done(i, info):
         record = _metrics(i, info)
         if shield is not None:
             record["shield_steps"] = info["shield_steps"]
+        if fallback is not None:
+            record.update(actors[-1].fallback.status(i))
         return record
 
     def setup(venv, n):
@@ -568,7 +601,8 @@ def evaluate_model(
             from envs.wrappers import AgentView
 
             venv = AgentView(venv, **spec)
-        actor = ModelActor(model, n, deterministic)
+        actor = ModelActor(model, n, deterministic, fallback=fallback)
+        actors.append(actor)
         return venv, actor, actor.reset, on_done, actor.close
 
     try:
@@ -582,7 +616,15 @@ def evaluate_model(
                         "env_kwargs": env_kwargs, "deterministic": deterministic, "view": spec,
                         "workers": _use_workers(workers, n_envs, env_kwargs), "episode_scheme": episode_scheme,
                         "shield": shield.config() if shield is not None else None,
-                        "residual": getattr(model, "residual_config", None)}
+                        "residual": getattr(model, "residual_config", None), "fallback": fallback}
+    if fallback is not None:
+        handed = np.array([r["fallback"] for r in records], bool)
+        times = np.array([r.get("fallback_planning_time", 0.0) for r in records], float)
+        result["fallback"] = {**fallback, "episodes_handed": float(handed.mean()),
+                              "asr_handed": float(np.mean([r["success"] for r, h in zip(records, handed) if h])) if handed.any() else None,
+                              "asr_kept": float(np.mean([r["success"] for r, h in zip(records, handed) if not h])) if not handed.all() else None,
+                              "planning_s_per_handed": float(times[handed].mean()) if handed.any() else None,
+                              "planning_s_per_episode": float(times.mean())}
     if shield is not None:
         steps = np.array([r["shield_steps"] for r in records], float)
         result["shield"] = {**shield.config(), "episodes_acted": float(np.mean(steps > 0)),
@@ -606,4 +648,10 @@ def format_table(result: Dict[str, Any], title: str) -> str:
     if "shield" in result:
         sh = result["shield"]
         lines.append(f"{'shield acted':<26}{sh['episodes_acted']:>12.4f}  of episodes ({sh['steps_acted']:.4f} of steps)")
+    if "fallback" in result:
+        fb = result["fallback"]
+        lines.append(f"{'handed to the optimiser':<26}{fb['episodes_handed']:>12.4f}  of episodes (gate {fb['gate']} rad)")
+        if fb["asr_handed"] is not None:
+            lines.append(f"{'  ASR handed / kept':<26}{fb['asr_handed']:>7.3f} / {fb['asr_kept'] if fb['asr_kept'] is not None else float('nan'):.3f}")
+            lines.append(f"{'  planning per handed':<26}{fb['planning_s_per_handed']:>12.2f}  s ({fb['planning_s_per_episode']:.2f} s per episode)")
     return "\n".join(lines)

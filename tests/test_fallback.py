@@ -1,0 +1,118 @@
+"""The optimiser fallback (sb3_dacmp/experts/fallback.py): which episodes its gate hands over, that
+only their actions are replaced, and that a handed-over episode of a model's evaluation is the
+trajectory optimiser's own evaluation of that episode."""
+
+import numpy as np
+import pytest
+
+from envs.space_manipulator import momentum
+from envs.space_manipulator.env import SpaceManipulatorEnv
+from envs.space_manipulator.vec_env import SpaceManipulatorVecEnv
+from sb3_dacmp.experts.base import ExpertPolicy
+from sb3_dacmp.experts.fallback import OptimiserFallback
+
+SHORT = 15  # control steps of the end-to-end episodes (one solver build for them)
+
+
+class Scripted(ExpertPolicy):
+    """Stands in for the optimiser: a constant action per env, counting its resets."""
+
+    agents = ("manipulator", "base")
+
+    def __init__(self, n_envs):
+        super().__init__(n_envs)
+        self.plans = [None] * n_envs
+        self.resets = [0] * n_envs
+
+    def _reset(self, i, info):
+        self.plans[i] = np.full((3, 9), 0.5 + i)
+        self.resets[i] += 1
+
+    def _act(self, infos):
+        arm = np.array([np.full(6, 0.0 if p is None else p[0, 0]) for p in self.plans])
+        return {"manipulator": arm, "base": -arm[:, :3]}
+
+
+def _reset_infos(n, goal_choice="nearest"):
+    env = SpaceManipulatorEnv(backend="momentum", goal_choice=goal_choice)
+    infos = []
+    for k in range(n):
+        env.set_episode_seeds(5, k, 100000)
+        infos.append(env.reset()[1])
+    env.close()
+    return infos
+
+
+@pytest.mark.parametrize("bad", [-0.01, float("nan"), "0.07", True, None])
+def test_gate_must_be_a_rotation(bad):
+    with pytest.raises(ValueError, match="gate"):
+        OptimiserFallback(1, gate=bad)
+
+
+def test_replan_every_must_be_a_count():
+    with pytest.raises(ValueError, match="replan_every"):
+        OptimiserFallback(1, replan_every=-1)
+
+
+def test_gate_hands_over_exactly_the_episodes_whose_forecast_reaches_it():
+    infos = [i for i in _reset_infos(6) if i["goal_joint_angles"] is not None]
+    assert len(infos) >= 3
+    forecasts = [OptimiserFallback.forecast_of(i) for i in infos]
+    for info, f in zip(infos, forecasts):  # the compiled forecast is the NumPy straight-path rotation
+        ref = momentum.path_attitude(info["joint_angles"] + np.linspace(0, 1, 11)[None, :, None]
+                                     * (np.asarray(info["goal_joint_angles"]) - info["joint_angles"])[None, None])[0]
+        assert f == pytest.approx(ref, abs=1e-9)
+    assert np.ptp(forecasts) > 1e-3, "the episodes' forecasts must differ for the gate to tell them apart"
+    gate = float(np.median(forecasts))
+    fb = OptimiserFallback(len(infos), gate=gate)
+    fb._expert = Scripted(len(infos))
+    handed = [fb.reset(k, info) for k, info in enumerate(infos)]
+    assert handed == [f >= gate for f in forecasts]
+    assert fb._expert.resets == [int(h) for h in handed]
+    no_goal = dict(infos[0], goal_joint_angles=None, observed_goal_joint_angles=None)
+    assert OptimiserFallback.forecast_of(no_goal) == float("inf")  # nothing to walk to: the optimiser's
+
+
+def test_the_goal_the_agents_see_is_the_one_gated():
+    info = _reset_infos(1)[0]
+    seen = dict(info, observed_goal_joint_angles=np.asarray(info["joint_angles"]) + 0.01)
+    assert OptimiserFallback.forecast_of(seen) < 1e-3 < OptimiserFallback.forecast_of(info)
+
+
+def test_only_handed_over_rows_are_replaced_and_a_plan_does_not_outlive_its_episode():
+    fb = OptimiserFallback(3, gate=0.0)
+    fb._expert = Scripted(3)
+    fb.active[:] = [True, False, True]
+    fb._expert.plans = [np.full((3, 9), 0.5), None, np.full((3, 9), 2.5)]
+    model = {"manipulator": np.arange(18.0).reshape(3, 6), "base": np.arange(9.0).reshape(3, 3)}
+    out = fb.override(model, [{}] * 3)
+    np.testing.assert_array_equal(out["manipulator"][1], model["manipulator"][1])
+    np.testing.assert_array_equal(out["base"][1], model["base"][1])
+    np.testing.assert_array_equal(out["manipulator"][[0, 2]], [[0.5] * 6, [2.5] * 6])
+    np.testing.assert_array_equal(out["base"][[0, 2]], [[-0.5] * 3, [-2.5] * 3])
+    assert model["manipulator"][0, 0] == 0.0, "the model's own array must not be written"
+    fb.gate = 1e9  # the next episode of env 0 is not handed over: its old plan must go
+    fb.reset(0, _reset_infos(1)[0])
+    assert not fb.active[0] and fb._expert.plans[0] is None
+
+
+def test_a_handed_over_episode_is_the_optimisers_own_evaluation():
+    pytest.importorskip("casadi")
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.evaluation import evaluate_expert, evaluate_model
+
+    env_kwargs = {"backend": "momentum", "episode_steps": SHORT}
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(1, episode_steps=SHORT), n_steps=8, batch_size=8, seed=0)
+    plan = {"goals": 1, "episode_steps": SHORT}
+    ours = evaluate_model(model, 2, seed=3, n_envs=1, env_kwargs=env_kwargs, workers=False, fallback={"gate": 0.0, **plan})
+    alone = evaluate_expert(2, 3, 1, env_kwargs, plan, kind="trajopt", workers=False)
+    assert ours["fallback"]["episodes_handed"] == 1.0
+    for a, b in zip(ours["per_episode"], alone["per_episode"]):
+        assert a["fallback"] and a["fallback_plan"] == b["planning_status"]
+        for key in ("success", "collision", "ape", "aoe", "abae"):
+            assert a[key] == pytest.approx(b[key], abs=1e-12), key
+    never = evaluate_model(model, 2, seed=3, n_envs=1, env_kwargs=env_kwargs, workers=False, fallback={"gate": 1e9, **plan})
+    plain = evaluate_model(model, 2, seed=3, n_envs=1, env_kwargs=env_kwargs, workers=False)
+    assert never["fallback"]["episodes_handed"] == 0.0
+    assert [r["ape"] for r in never["per_episode"]] == [r["ape"] for r in plain["per_episode"]]
+    assert [r["ape"] for r in ours["per_episode"]] != [r["ape"] for r in plain["per_episode"]]
