@@ -1,6 +1,6 @@
 """The paper's robustness points for one model, on one evaluation seed:
 ``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] [--prior-setting K=V ...]
-[--goal-choice G] [--shield [--shield-guard-steps N]] --json OUT.json``.
+[--goal-choice G] [--shield [--shield-guard-steps N]] [--fallback-gate RAD [--fallback-replan-every K]] --json OUT.json``.
 
 The nominal world and one point of each of the paper's perturbations (section 4.4, Figs. 9-13),
 each on the same PyBullet episodes of evaluation seed ``--seed`` (the scenarios keep the nominal
@@ -46,6 +46,10 @@ def main(argv=None) -> int:
                         help="the env's goal_choice at every point (default: the one the model recorded from its training env)")
     parser.add_argument("--shield", action="store_true", help="the model's arm commands through the clearance shield")
     parser.add_argument("--shield-guard-steps", type=int, default=1, help="the shield's delay guard (sb3_dacmp.shield.ClearanceShield)")
+    parser.add_argument("--fallback-gate", type=float, default=None, metavar="RAD",
+                        help="the optimiser fallback's gate at every point, as for sb3_dacmp.evaluate (sb3_dacmp/experts/fallback.py)")
+    parser.add_argument("--fallback-replan-every", type=int, default=0, metavar="K",
+                        help="with --fallback-gate: the optimiser re-solves every K steps (0: open loop)")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -61,6 +65,13 @@ def main(argv=None) -> int:
             shield = ClearanceShield(guard_steps=args.shield_guard_steps)
         elif args.shield_guard_steps != 1:
             raise ValueError("--shield-guard-steps needs --shield")
+        fallback = None
+        if args.fallback_gate is not None:
+            from sb3_dacmp.experts.fallback import OptimiserFallback
+
+            fallback = OptimiserFallback(1, gate=args.fallback_gate, replan_every=args.fallback_replan_every).config()
+        elif args.fallback_replan_every != 0:
+            raise ValueError("--fallback-replan-every needs --fallback-gate")
         model = load_model(Path(args.model))  # "reference": the shipped one
         if args.prior_setting is not None:
             settings = parse_settings(args.prior_setting, "--prior-setting")
@@ -75,11 +86,13 @@ def main(argv=None) -> int:
     out.update(goal)
     if shield is not None:
         out["shield"] = shield.config()
+    if fallback is not None:
+        out["fallback"] = fallback
     if args.json.exists():  # an interrupted table continues: points already on file with the same settings are kept
         old = json.loads(args.json.read_text())
-        same = (args.model, args.seed, args.episodes, settings, args.goal_choice, out.get("shield"))
+        same = (args.model, args.seed, args.episodes, settings, args.goal_choice, out.get("shield"), out.get("fallback"))
         if (old.get("model"), old.get("seed"), old.get("episodes"), old.get("prior_settings"), old.get("goal_choice"),
-                old.get("shield")) == same:
+                old.get("shield"), old.get("fallback")) == same:
             out["points"] = old["points"]
     done = {p["label"] for p in out["points"]}
     for label, scenario, paper in points:
@@ -87,9 +100,11 @@ def main(argv=None) -> int:
             continue
         t0 = time.time()
         res = evaluate_model(model, args.episodes, seed=args.seed, n_envs=args.n_envs, env_kwargs={"backend": "pybullet", **goal, **scenario},
-                             shield=shield)
+                             shield=shield, fallback=fallback)
         row = {"label": label, "scenario": scenario, "paper": paper, "wall_s": round(time.time() - t0, 1),
                **{k: res[k] for k in ("ASR", "SSR", "collision_rate", "APE", "AOE", "ABAE")}}
+        if fallback is not None:
+            row["fallback"] = {k: res["fallback"][k] for k in ("episodes_handed", "asr_handed", "asr_kept", "planning_s_per_episode")}
         out["points"].append(row)
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2))

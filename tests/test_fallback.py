@@ -2,6 +2,8 @@
 only their actions are replaced, and that a handed-over episode of a model's evaluation is the
 trajectory optimiser's own evaluation of that episode."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -116,3 +118,36 @@ def test_a_handed_over_episode_is_the_optimisers_own_evaluation():
     assert never["fallback"]["episodes_handed"] == 0.0
     assert [r["ape"] for r in never["per_episode"]] == [r["ape"] for r in plain["per_episode"]]
     assert [r["ape"] for r in ours["per_episode"]] != [r["ape"] for r in plain["per_episode"]]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--expert", "rrt", "--fallback-gate", "0.07"], "--expert evaluates an expert alone"),
+    (["--model", "reference", "--fallback-replan-every", "10"], "needs --fallback-gate"),
+    (["--model", "reference", "--fallback-gate", "-1"], "gate must be"),
+])
+def test_the_evaluation_command_refuses_a_fallback_it_cannot_use(argv, words, capsys):
+    from sb3_dacmp.evaluate import main
+
+    with pytest.raises(SystemExit):
+        main(argv + ["--episodes", "1"])
+    assert words in capsys.readouterr().err
+
+
+def test_robust_points_records_the_fallback_and_keeps_tables_of_other_settings_apart(tmp_path):
+    from benchmarks import robust_points
+    from sb3_dacmp import DualPPO
+
+    DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, n_epochs=1, guidance="none",
+            her_updates=0, seed=0).save(tmp_path / "m.zip")
+    out = tmp_path / "points.json"
+    argv = ["--model", str(tmp_path / "m.zip"), "--episodes", "2", "--n-envs", "1", "--seed", "5", "--json", str(out), "--only", "nominal"]
+    assert robust_points.main(argv) == 0
+    plain = json.loads(out.read_text())["points"][0]
+    assert robust_points.main(argv + ["--fallback-gate", "1e9"]) == 0  # another setting: the table starts again
+    table = json.loads(out.read_text())
+    assert table["fallback"]["gate"] == 1e9 and len(table["points"]) == 1
+    row = table["points"][0]
+    assert row["fallback"]["episodes_handed"] == 0.0 and row["fallback"]["asr_handed"] is None
+    assert (row["ASR"], row["APE"]) == (plain["ASR"], plain["APE"])  # nothing handed over: the model's own episodes
+    with pytest.raises(SystemExit):
+        robust_points.main(argv + ["--fallback-replan-every", "5"])
