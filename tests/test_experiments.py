@@ -179,6 +179,12 @@ def test_a_given_model_is_a_row_evaluated_once_on_the_grid_s_episodes(tmp_path):
     direct = evaluate_model(load_model(path), 3, 0, 2, {"backend": "momentum", "episode_steps": 6})
     assert res["ASR"] == direct["ASR"] and res["APE"] == direct["APE"] and res["config"]["env_kwargs"]["goal_choice"] == "attitude:0.06:5"
     assert (Path(specs[0]["out_dir"]) / "done").exists()
+    grid.write_text(grid.read_text().replace(f"M: {{model: {path}}}", f"M: {{model: {path}, fallback: {{gate: 1.0e+9}}}}"))
+    (spec,) = trials(load_grid(grid))
+    spec["out_dir"] = str(tmp_path / "out_fb")
+    res = run_trial(**{k: v for k, v in spec.items() if k != "name"})
+    assert res["fallback"]["gate"] == 1e9 and res["fallback"]["episodes_handed"] == 0.0  # the grid's keywords reach it
+    assert res["APE"] == direct["APE"]  # nothing handed over: the model's own episodes
 
 
 def test_a_one_seed_row_has_no_std_rather_than_a_zero_one(tmp_path):
@@ -207,6 +213,10 @@ def test_a_one_seed_row_has_no_std_rather_than_a_zero_one(tmp_path):
     ("methods: {A: {algo: dualppo, expert: rrt}}\n", "exactly one"),
     ("methods: {A: {model: reference, expert: rrt}}\n", "exactly one"),
     ("methods: {A: {model: reference, updates: 3}}\n", "'model' takes a model path or 'reference' and no other key"),
+    ("methods: {A: {expert: rrt, fallback: {gate: 0.07}}}\n", "goes with 'model' only"),
+    ("methods: {A: {model: reference, fallback: 0.07}}\n", "'fallback' must map"),
+    ("methods: {A: {model: reference, fallback: {gate: -1}}}\n", "gate must be"),
+    ("methods: {A: {model: reference, fallback: {gait: 0.07}}}\n", "gait"),
     ("methods: {A: {model: 3}}\n", "'model' takes a model path"),
     ("methods: {A: {expert: rrt}}\ntables: {T: [A, B]}\n", r"table 'T' names \['B'\]"),
     ("methods: {A: {expert: rrt}}\ntables: {Table: [A]}\n", "overwrite"),

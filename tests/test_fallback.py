@@ -51,9 +51,12 @@ def test_gate_must_be_a_rotation(bad):
         OptimiserFallback(1, gate=bad)
 
 
-def test_replan_every_must_be_a_count():
+def test_replan_every_must_be_a_count_and_unknown_keywords_are_refused():
     with pytest.raises(ValueError, match="replan_every"):
         OptimiserFallback(1, replan_every=-1)
+    with pytest.raises(ValueError, match=r"unknown keyword\(s\) \['gait'\]"):
+        OptimiserFallback(1, gait=0.07)
+    assert OptimiserFallback(1, goals=1, margin=0.4).config() == {"gate": 0.07, "replan_every": 0, "goals": 1, "margin": 0.4}
 
 
 def test_gate_hands_over_exactly_the_episodes_whose_forecast_reaches_it():

@@ -14,6 +14,7 @@ A grid file (``experiments/*.yml``)::
       RTPC:     {algo: rtpc, config: zoo_configs/rtpc.yml, updates: 250, seeds: [0]}
       RRT*+PID: {expert: rrt}                 # evaluated once (seed 0)
       Reference: {model: reference}           # a trained model (a .zip path, or the shipped one), evaluated once
+      Hybrid:   {model: reference, fallback: {gate: 0.07}}   # ... with the optimiser for its hard episodes
     tables:                                  # optional: sub-tables the report writes apart, rows in this order
       Table 3: [DACMP, RTPC]
 
@@ -42,7 +43,7 @@ from .report import table_slug
 
 GRID_KEYS = {"name", "results", "seeds", "eval_episodes", "eval_env_kwargs", "curve_every", "curve_episodes",
              "cpus_per_trial", "methods", "eval_n_envs", "tables"}
-METHOD_KEYS = {"algo", "config", "updates", "hyperparams", "seeds", "chunk_timesteps", "expert", "model"}
+METHOD_KEYS = {"algo", "config", "updates", "hyperparams", "seeds", "chunk_timesteps", "expert", "model", "fallback"}
 EVALUATED_ONLY = ("expert", "model")  # kinds of method that are evaluated, not trained: one trial (seed 0)
 
 
@@ -68,8 +69,22 @@ def load_grid(path) -> Dict[str, Any]:
         if sum(k in m for k in ("algo", "expert", "model")) != 1:
             raise ValueError(f"grid {path}: method {name!r} needs exactly one of 'algo' (a learner), 'expert' (rrt, gjm) "
                              f"or 'model' (a trained model evaluated as it is: a .zip path or 'reference')")
-        if "model" in m and (not isinstance(m["model"], str) or set(m) - {"model"}):
-            raise ValueError(f"grid {path}: method {name!r}: 'model' takes a model path or 'reference' and no other key, got {m!r}")
+        if "model" in m and (not isinstance(m["model"], str) or set(m) - {"model", "fallback"}):
+            raise ValueError(f"grid {path}: method {name!r}: 'model' takes a model path or 'reference' and no other key "
+                             f"but 'fallback', got {m!r}")
+        if "fallback" in m:
+            if "model" not in m:
+                raise ValueError(f"grid {path}: method {name!r}: 'fallback' (the optimiser for the hard episodes) goes with "
+                                 f"'model' only, got {m!r}")
+            from sb3_dacmp.experts.fallback import OptimiserFallback
+
+            if not isinstance(m["fallback"], dict):
+                raise ValueError(f"grid {path}: method {name!r}: 'fallback' must map OptimiserFallback's keywords "
+                                 f"(e.g. {{gate: 0.07}}), got {m['fallback']!r}")
+            try:
+                OptimiserFallback(1, **m["fallback"])
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"grid {path}: method {name!r}: 'fallback': {e}") from None
     tables = grid.get("tables", {})
     if not isinstance(tables, dict) or not all(isinstance(v, list) and v for v in tables.values()):
         raise ValueError(f"grid {path}: 'tables' must map a table's title to a non-empty list of method names")

@@ -78,7 +78,9 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
     :param method: ``{"algo": name, "config": zoo YAML, "updates": budget, "hyperparams": {...}
         overrides, "chunk_timesteps": TD3's update size}``, ``{"expert": "rrt" | "gjm" | "rrt-closed"}`` (a
         model-based baseline: evaluated only) or ``{"model": path | "reference"}`` (a trained model,
-        e.g. the shipped reference, evaluated only, with the env options it recorded)
+        e.g. the shipped reference, evaluated only, with the env options it recorded; with
+        ``"fallback": {...}`` the hard episodes go to the trajectory optimiser,
+        :class:`sb3_dacmp.experts.fallback.OptimiserFallback`)
     :param eval_env_kwargs: the final evaluation's env (default ``{"backend": "pybullet"}``, the reference)
     :param stop_after: stop (without evaluating) once this many updates are done — for tests
         of interruption and resume
@@ -106,7 +108,8 @@ def run_trial(out_dir, method: Mapping[str, Any], seed: int, eval_episodes: int 
     if "model" in method:  # a trained model evaluated as it is (e.g. the shipped reference) on the grid's episodes
         from ..evaluation import load_model
 
-        res = evaluate_model(load_model(method["model"]), eval_episodes, 0, eval_n_envs, eval_env_kwargs)
+        res = evaluate_model(load_model(method["model"]), eval_episodes, 0, eval_n_envs, eval_env_kwargs,
+                             fallback=method.get("fallback"))
         res.pop("per_episode")
         _atomic_write(out / "config.json", json.dumps({"method": dict(method), "seed": seed}, indent=2))
         _atomic_write(out / "result.json", json.dumps(res, indent=2, default=float))

@@ -42,6 +42,15 @@ class OptimiserFallback:
             raise ValueError(f"gate must be a bus rotation in rad, >= 0 (0 hands every episode over), got {gate!r}")
         self.gate = float(gate)
         self.replan_every = check_int("replan_every", replan_every, minimum=0)
+        import inspect
+
+        from .trajopt import TrajOptExpert  # CasADi itself is imported only when the expert is built
+
+        accepted = set(inspect.signature(TrajOptExpert.__init__).parameters) - {"self", "n_envs", "replan_every"}
+        unknown = sorted(set(trajopt_kwargs) - accepted)
+        if unknown:
+            raise ValueError(f"OptimiserFallback got unknown keyword(s) {unknown}; it takes gate, replan_every and "
+                             f"TrajOptExpert's {sorted(accepted)}")
         self.trajopt_kwargs = dict(trajopt_kwargs)
         self.active = np.zeros(self.n_envs, bool)
         self.forecast = np.full(self.n_envs, np.nan)
