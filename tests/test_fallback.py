@@ -154,3 +154,18 @@ def test_robust_points_records_the_fallback_and_keeps_tables_of_other_settings_a
     assert (row["ASR"], row["APE"]) == (plain["ASR"], plain["APE"])  # nothing handed over: the model's own episodes
     with pytest.raises(SystemExit):
         robust_points.main(argv + ["--fallback-replan-every", "5"])
+
+
+def test_decision_cost_times_the_decision_apart_from_the_step_and_reads_the_optimisers_times(tmp_path, capsys):
+    from benchmarks import decision_cost
+    from sb3_dacmp import DualPPO
+
+    DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, n_epochs=1, guidance="none",
+            her_updates=0, seed=0).save(tmp_path / "m.zip")
+    records = {"per_episode": [{"fallback": True, "fallback_planning_time": t} for t in (2.0, 4.0, 9.0)]
+               + [{"fallback": False}]}
+    (tmp_path / "fb.json").write_text(json.dumps(records))
+    assert decision_cost.main(["--model", str(tmp_path / "m.zip"), "--episodes", "1", "--fallback-json", str(tmp_path / "fb.json")]) == 0
+    out = capsys.readouterr().out
+    assert "50 control steps of 1 PyBullet episodes" in out
+    assert "3 handed-over episodes, planning median 4.0 s" in out
