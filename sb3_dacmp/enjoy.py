@@ -19,20 +19,24 @@ from .demo import print_episode
 from .evaluation import find_zoo_model, load_model, model_env_kwargs
 
 
-def replay_policy(env, model, deterministic: bool = True):
+def replay_policy(env, model, deterministic: bool = True, fallback=None):
     """The env and a ``policy(obs, info)`` for the model; a baseline trained on a single-agent view
     (``model.view_spec``) is replayed through the per-env wrapper of the same view (the tests hold
-    the two equal step by step)."""
+    the two equal step by step). ``fallback``: an :class:`sb3_dacmp.experts.fallback.OptimiserFallback`
+    (or its keywords) that takes over the episodes its gate flags, as in evaluation."""
     from envs.wrappers import JointAgentWrapper, ManipulatorOnlyWrapper
 
     spec = getattr(model, "view_spec", None)
     residual = getattr(model, "residual_config", None)
-    if residual is not None and spec is None:  # a residual model: its prior's action added, as in evaluation
+    if fallback is not None and spec is not None:
+        raise ValueError("the optimiser fallback replaces both agents' actions of a dual-agent model; this model acts on a "
+                         f"single-agent view ({spec['layout']})")
+    if (residual is not None or fallback is not None) and spec is None:  # as in evaluation: its prior's action added
         import numpy as np
 
         from .evaluation import ModelActor
 
-        actor = ModelActor(model, 1, deterministic)
+        actor = ModelActor(model, 1, deterministic, fallback=fallback)
 
         def policy(obs, info):
             if int(info["step"]) == 0:  # the reset info: a new episode
@@ -76,6 +80,9 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=50, help="episode length (default 50; the paper's figure 6 uses 100)")
     parser.add_argument("--gif", type=Path, default=Path("replay.gif"))
     parser.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
+    parser.add_argument("--fallback-gate", type=float, default=None, metavar="RAD",
+                        help="the episodes whose goal's straight path would turn the bus by RAD or more are planned by the "
+                             "trajectory optimiser, as in evaluate --fallback-gate")
     args = parser.parse_args(argv)
     if (args.model is None) == (args.folder is None):
         parser.error("give exactly one of --model or --folder")
@@ -88,7 +95,8 @@ def main(argv=None) -> int:
     except ValueError as e:
         parser.error(str(e))
     try:
-        env, policy = replay_policy(env, model, deterministic=not args.stochastic)
+        env, policy = replay_policy(env, model, deterministic=not args.stochastic,
+                                    fallback=None if args.fallback_gate is None else {"gate": args.fallback_gate})
     except ValueError as e:
         parser.error(str(e))
     for n in range(args.episodes):

@@ -169,3 +169,26 @@ def test_decision_cost_times_the_decision_apart_from_the_step_and_reads_the_opti
     out = capsys.readouterr().out
     assert "50 control steps of 1 PyBullet episodes" in out
     assert "3 handed-over episodes, planning median 4.0 s" in out
+
+
+def test_the_replay_command_hands_the_flagged_episodes_over_too(capsys):
+    from sb3_dacmp import DualPPO
+    from sb3_dacmp.enjoy import main as enjoy_main
+    from sb3_dacmp.enjoy import replay_policy
+
+    model = DualPPO("DualAgentPolicy", SpaceManipulatorVecEnv(2), n_steps=8, batch_size=8, n_epochs=1, guidance="none",
+                    her_updates=0, seed=0)
+    env = SpaceManipulatorEnv(backend="momentum", episode_steps=6)
+    fb = OptimiserFallback(1, gate=0.0)
+    fb._expert = Scripted(1)
+    env, policy = replay_policy(env, model, deterministic=True, fallback=fb)
+    obs, info = env.reset(seed=3)
+    assert OptimiserFallback.forecast_of(info) >= 0.0
+    for _ in range(6):
+        action = policy(obs, info)
+        np.testing.assert_array_equal(action["manipulator"], np.full(6, 0.5))  # the scripted optimiser's, not the model's
+        obs, _, terminated, truncated, info = env.step(action)
+    assert fb._expert.resets == [1]
+    with pytest.raises(SystemExit):
+        enjoy_main(["--model", "reference", "--fallback-gate", "-1"])
+    assert "gate must be" in capsys.readouterr().err
