@@ -583,7 +583,14 @@ def evaluate_model(
     if fallback is not None:
         from sb3_dacmp.experts.fallback import OptimiserFallback
 
-        fallback = OptimiserFallback(1, **dict(fallback)).config()  # checked before any worker starts
+        probe = OptimiserFallback(1, **dict(fallback))  # checked before any worker starts
+        fallback = probe.config()
+        if _use_workers(workers, n_envs, env_kwargs):
+            # The optimiser's problem built here, once (~1 min), into the process's solver cache,
+            # which the forked workers and later evaluations of this process (robust_points' nine)
+            # share, instead of in every worker of every evaluation. In-process it is built on the
+            # first handed-over episode.
+            probe.expert.optimizer._build(probe.expert.episode_steps)
     actors: List[ModelActor] = []
 
     def on_done(i, info):
