@@ -65,13 +65,9 @@ def main(argv=None) -> int:
             shield = ClearanceShield(guard_steps=args.shield_guard_steps)
         elif args.shield_guard_steps != 1:
             raise ValueError("--shield-guard-steps needs --shield")
-        fallback = None
-        if args.fallback_gate is not None:
-            from sb3_dacmp.experts.fallback import OptimiserFallback
+        from sb3_dacmp.experts.fallback import fallback_from_flags
 
-            fallback = OptimiserFallback(1, gate=args.fallback_gate, replan_every=args.fallback_replan_every).config()
-        elif args.fallback_replan_every != 0:
-            raise ValueError("--fallback-replan-every needs --fallback-gate")
+        fallback = fallback_from_flags(args.fallback_gate, args.fallback_replan_every)
         model = load_model(Path(args.model))  # "reference": the shipped one
         if args.prior_setting is not None:
             settings = parse_settings(args.prior_setting, "--prior-setting")

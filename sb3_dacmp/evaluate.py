@@ -153,11 +153,9 @@ def main(argv=None) -> int:
             raise ValueError("--prior-setting changes a residual model's prior; --expert evaluates an expert alone")
         if args.expert and (args.shield or args.no_shield):
             raise ValueError("--shield filters a model's commands; the experts avoid collisions themselves (--expert refuses it)")
-        fallback = None
-        if args.fallback_gate is not None:
-            fallback = {"gate": args.fallback_gate, "replan_every": args.fallback_replan_every}
-        elif args.fallback_replan_every != 0:
-            raise ValueError("--fallback-replan-every needs --fallback-gate")
+        from sb3_dacmp.experts.fallback import fallback_from_flags
+
+        fallback = fallback_from_flags(args.fallback_gate, args.fallback_replan_every)
         if args.expert and fallback is not None:
             raise ValueError("--fallback-gate hands a model's hard episodes to the optimiser; --expert evaluates an expert alone")
         if args.expert:

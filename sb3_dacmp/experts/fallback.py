@@ -73,7 +73,7 @@ class OptimiserFallback:
         """The straight-path bus rotation (rad) of the episode's goal as the agents see it; inf without a goal."""
         from envs.space_manipulator import momentum
 
-        goal = info.get("observed_goal_joint_angles", info.get("goal_joint_angles"))
+        goal = info.get("observed_goal_joint_angles")
         if goal is None:
             goal = info.get("goal_joint_angles")
         if goal is None:
@@ -116,6 +116,15 @@ class OptimiserFallback:
     def close(self) -> None:
         if self._expert is not None:
             self._expert.close()
+
+
+def fallback_from_flags(gate: Optional[float], replan_every: int = 0) -> Optional[Dict[str, Any]]:
+    """The commands' ``--fallback-gate`` / ``--fallback-replan-every`` as checked keywords (None: no fallback)."""
+    if gate is None:
+        if replan_every != 0:
+            raise ValueError("--fallback-replan-every needs --fallback-gate")
+        return None
+    return OptimiserFallback(1, gate=gate, replan_every=replan_every).config()
 
 
 def make_fallback(spec: Optional[Mapping[str, Any]], n_envs: int) -> Optional[OptimiserFallback]:
