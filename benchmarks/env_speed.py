@@ -12,7 +12,6 @@ import argparse
 import resource
 import time
 
-import numpy as np
 
 from envs.space_manipulator import SpaceManipulatorEnv
 

@@ -195,7 +195,7 @@ def test_momentum_env_renders_its_state_like_the_pybullet_env():
             assert not info["collision"]  # the backends agree only without contact forces
         frames[backend] = (first, env.render())
         env.close()
-    (pb0, pb1), (mo0, mo1) = frames["pybullet"], frames["momentum"]
+    (_, pb1), (mo0, mo1) = frames["pybullet"], frames["momentum"]
     moved = np.abs(mo1.astype(int) - mo0.astype(int)).mean()
     assert moved > 1.0  # the picture follows the arm
     assert np.abs(mo1.astype(int) - pb1.astype(int)).mean() < 0.1 * moved  # and shows the same state

@@ -1,7 +1,6 @@
 """DualPPO in the sb3-contrib spirit: tiny networks, a few hundred steps, round trips."""
 
 import copy
-import os
 
 import numpy as np
 import pytest

@@ -63,7 +63,8 @@ def test_the_env_picks_the_least_turning_free_solution_and_the_relabeller_and_pr
     near = SpaceManipulatorVecEnv(n, goal_joint_obs=True)
     att = SpaceManipulatorVecEnv(n, goal_joint_obs=True, goal_choice="attitude")
     near.seed(5), att.seed(5)
-    obs_near, obs_att = near.reset(), att.reset()
+    near.reset()
+    obs_att = att.reset()
     np.testing.assert_array_equal(near.core.target_pos0, att.core.target_pos0)  # the same targets: only the choice differs
     relabeller = att.relabeller
     prior = RRTStarArmExpert(1, checker="geometry", goal_choice="attitude")

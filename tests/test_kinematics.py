@@ -1,7 +1,6 @@
 """Rotations and the closed-form UR5 inverse kinematics."""
 
 import numpy as np
-import pytest
 from scipy.spatial.transform import Rotation
 
 from envs.space_manipulator import kinematics as K
