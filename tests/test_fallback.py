@@ -192,3 +192,46 @@ def test_the_replay_command_hands_the_flagged_episodes_over_too(capsys):
     with pytest.raises(SystemExit):
         enjoy_main(["--model", "reference", "--fallback-gate", "-1"])
     assert "gate must be" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, float("inf"), "0.05", True])
+def test_hand_back_tolerance_must_be_positive_and_needs_a_gate(bad):
+    from sb3_dacmp.experts.fallback import fallback_from_flags
+
+    with pytest.raises(ValueError, match="hand_back_target"):
+        OptimiserFallback(1, hand_back_target=bad)
+    with pytest.raises(ValueError, match="--fallback-hand-back needs --fallback-gate"):
+        fallback_from_flags(None, 0, 0.05)
+    assert fallback_from_flags(0.07, 0, 0.05) == {"gate": 0.07, "replan_every": 0, "hand_back_target": 0.05}
+    assert "hand_back_target" not in fallback_from_flags(0.07)  # the open-loop fallback's config is unchanged
+
+
+@pytest.mark.parametrize("scenario, first_back", [
+    # spin: the observed target turns by 0.2 rad/s x 0.1 s = 0.02 rad a step, so by more than 0.05 rad at step 3
+    ({"target_spin": 0.2}, 3),
+    # a 0.21 m observation error fading linearly to zero at step 30: 0.007 m a step, more than 0.05 m at step 8
+    ({"target_pos_obs_error": 0.21}, 8),
+    ({}, None),  # a target that stays put: the optimiser keeps the episode to its end
+])
+def test_an_episode_goes_back_to_the_model_when_its_observed_target_moves(scenario, first_back):
+    env = SpaceManipulatorEnv(backend="momentum", **scenario)
+    fb = OptimiserFallback(1, gate=0.0, hand_back_target=0.05)
+    fb._expert = Scripted(1)
+    obs, info = env.reset(seed=4)
+    assert fb.reset(0, info)
+    model = {"manipulator": np.full((1, 6), -0.25), "base": np.full((1, 3), 0.125)}
+    sent = []
+    for _ in range(env.episode_steps):
+        act = fb.override(model, [info])
+        sent.append(act["manipulator"][0, 0])
+        obs, _, terminated, truncated, info = env.step({a: v[0] for a, v in act.items()})
+        if terminated or truncated:
+            break
+    status = fb.status(0)
+    assert status["fallback"], "handed over at reset, whatever came after"
+    assert status["fallback_handed_back"] == first_back
+    optimiser_steps = len(sent) if first_back is None else first_back
+    assert sent[:optimiser_steps] == [0.5] * optimiser_steps  # the (scripted) optimiser's until then
+    assert sent[optimiser_steps:] == [-0.25] * (len(sent) - optimiser_steps)  # the model's from then on
+    assert fb._expert.plans[0] is None or first_back is None
+    assert fb.reset(0, env.reset(seed=5)[1]) and fb.status(0)["fallback_handed_back"] is None  # a new episode starts over
