@@ -251,7 +251,8 @@ def _run_episodes(venv, episodes: int, n_envs: int, act, on_reset, on_done, prog
                     if bar is not None:
                         bar.update(1)
                 infos[i] = venv.reset_infos[i]
-                on_reset(i, infos[i])
+                if any(len(per_env[j]) < quota[j] for j in range(n_envs)):  # else no step follows: nothing to prepare
+                    on_reset(i, infos[i])  # (the optimiser fallback would plan an episode never run)
     finally:
         if bar is not None:
             bar.close()

@@ -235,3 +235,25 @@ def test_an_episode_goes_back_to_the_model_when_its_observed_target_moves(scenar
     assert sent[optimiser_steps:] == [-0.25] * (len(sent) - optimiser_steps)  # the model's from then on
     assert fb._expert.plans[0] is None or first_back is None
     assert fb.reset(0, env.reset(seed=5)[1]) and fb.status(0)["fallback_handed_back"] is None  # a new episode starts over
+
+
+@pytest.mark.parametrize("n_envs, episodes, quota, resets", [
+    (1, 3, [3], [0, 0, 0]),  # its first episode and one after each of the first two: none after the last
+    # quotas 2 and 1, episodes of equal length: env 1 is reset once more while env 0 still runs (its
+    # episode is stepped, not recorded); after env 0's last, nothing
+    (2, 3, [2, 1], [0, 1, 0, 1]),
+])
+def test_an_evaluation_prepares_no_episode_it_will_not_run(n_envs, episodes, quota, resets):
+    """The loop's resets are episodes that are stepped (the fallback plans at reset: a reset after
+    a worker's last episode cost it one unused plan)."""
+    from sb3_dacmp.evaluation import _run_episodes
+
+    venv = SpaceManipulatorVecEnv(n_envs, backend="momentum", episode_steps=4)
+    venv.seed(2)
+    seen = []
+    zero = [{"manipulator": np.zeros(6), "base": np.zeros(3)}] * n_envs
+    per_env = _run_episodes(venv, episodes, n_envs, lambda obs, infos: zero, lambda i, info: seen.append(i),
+                            lambda i, info: {"env": i}, False)
+    venv.close()
+    assert [len(rows) for rows in per_env] == quota
+    assert seen == resets
