@@ -1,6 +1,6 @@
 """The paper's robustness points for one model, on one evaluation seed:
 ``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] [--prior-setting K=V ...]
-[--goal-choice G] [--shield [--shield-guard-steps N]] [--fallback-gate RAD [--fallback-replan-every K] [--fallback-hand-back TOL]] --json OUT.json``.
+[--goal-choice G] [--shield [--shield-guard-steps N]] [--fallback-gate RAD [--fallback-replan-every K] [--fallback-target-tolerance TOL [--fallback-on-target-motion hand_back|replan]]] --json OUT.json``.
 
 The nominal world and one point of each of the paper's perturbations (section 4.4, Figs. 9-13),
 each on the same PyBullet episodes of evaluation seed ``--seed`` (the scenarios keep the nominal
@@ -50,9 +50,12 @@ def main(argv=None) -> int:
                         help="the optimiser fallback's gate at every point, as for sb3_dacmp.evaluate (sb3_dacmp/experts/fallback.py)")
     parser.add_argument("--fallback-replan-every", type=int, default=0, metavar="K",
                         help="with --fallback-gate: the optimiser re-solves every K steps (0: open loop)")
-    parser.add_argument("--fallback-hand-back", type=float, default=None, metavar="TOL",
-                        help="with --fallback-gate: a handed-over episode goes back to the model once the observed target "
-                             "moved by more than TOL (m / rad) from the one planned for (OptimiserFallback(hand_back_target=TOL))")
+    parser.add_argument("--fallback-target-tolerance", type=float, default=None, metavar="TOL",
+                        help="with --fallback-gate: once a handed-over episode's observed target leaves the one its plan "
+                             "aims at by more than TOL (m / rad), --fallback-on-target-motion follows")
+    parser.add_argument("--fallback-on-target-motion", choices=("hand_back", "replan"), default=None,
+                        help="with --fallback-target-tolerance: the episode goes back to the model (hand_back, default) or "
+                             "the optimiser re-solves to the target's observed course (replan)")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -70,7 +73,8 @@ def main(argv=None) -> int:
             raise ValueError("--shield-guard-steps needs --shield")
         from sb3_dacmp.experts.fallback import fallback_from_flags
 
-        fallback = fallback_from_flags(args.fallback_gate, args.fallback_replan_every, args.fallback_hand_back)
+        fallback = fallback_from_flags(args.fallback_gate, args.fallback_replan_every, args.fallback_target_tolerance,
+                                       args.fallback_on_target_motion)
         model = load_model(Path(args.model))  # "reference": the shipped one
         if args.prior_setting is not None:
             settings = parse_settings(args.prior_setting, "--prior-setting")
@@ -104,7 +108,7 @@ def main(argv=None) -> int:
                **{k: res[k] for k in ("ASR", "SSR", "collision_rate", "APE", "AOE", "ABAE")}}
         if fallback is not None:
             row["fallback"] = {k: res["fallback"][k] for k in ("episodes_handed", "asr_handed", "asr_kept", "planning_s_per_episode",
-                                                                "handed_back") if k in res["fallback"]}
+                                                                "handed_back", "motion_replans") if k in res["fallback"]}
         out["points"].append(row)
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2))

@@ -132,9 +132,12 @@ def main(argv=None) -> int:
                              "a deployment option of a model, needs the trajopt extra)")
     parser.add_argument("--fallback-replan-every", type=int, default=0, metavar="K",
                         help="with --fallback-gate: the optimiser re-solves from the measured state every K steps (0: open loop)")
-    parser.add_argument("--fallback-hand-back", type=float, default=None, metavar="TOL",
-                        help="with --fallback-gate: a handed-over episode goes back to the model once the observed target "
-                             "moved by more than TOL (m / rad) from the one planned for (OptimiserFallback(hand_back_target=TOL))")
+    parser.add_argument("--fallback-target-tolerance", type=float, default=None, metavar="TOL",
+                        help="with --fallback-gate: once a handed-over episode's observed target leaves the one its plan "
+                             "aims at by more than TOL (m / rad), --fallback-on-target-motion follows")
+    parser.add_argument("--fallback-on-target-motion", choices=("hand_back", "replan"), default=None,
+                        help="with --fallback-target-tolerance: the episode goes back to the model (hand_back, default) or "
+                             "the optimiser re-solves to the target's observed course (replan)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results (with per-episode rows) as JSON")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _scenario_flags(parser)
@@ -158,7 +161,8 @@ def main(argv=None) -> int:
             raise ValueError("--shield filters a model's commands; the experts avoid collisions themselves (--expert refuses it)")
         from sb3_dacmp.experts.fallback import fallback_from_flags
 
-        fallback = fallback_from_flags(args.fallback_gate, args.fallback_replan_every, args.fallback_hand_back)
+        fallback = fallback_from_flags(args.fallback_gate, args.fallback_replan_every, args.fallback_target_tolerance,
+                                       args.fallback_on_target_motion)
         if args.expert and fallback is not None:
             raise ValueError("--fallback-gate hands a model's hard episodes to the optimiser; --expert evaluates an expert alone")
         if args.expert:

@@ -559,9 +559,10 @@ def evaluate_model(
         ``{"gate": 0.07}``): the episodes its gate flags at reset are executed by the trajectory
         optimiser instead of the model (a deployment option; needs the ``trajopt`` extra). Each
         record then holds ``fallback`` (handed over or not), ``fallback_forecast`` and, where handed
-        over, ``fallback_planning_time`` (and with ``hand_back_target`` ``fallback_handed_back``: the
-        step the episode went back to the model, or None); the result ``fallback`` (its keywords, the
-        share handed over, their ASR and planning time, the share of those handed back)
+        over, ``fallback_planning_time`` (and with ``target_tolerance`` ``fallback_handed_back``: the
+        step the episode went back to the model, or None; or ``fallback_motion_replans``); the result
+        ``fallback`` (its keywords, the share handed over, their ASR and planning time, the share of
+        those handed back or the re-solves per handed episode)
     """
     import torch as th
 
@@ -634,9 +635,12 @@ def evaluate_model(
                               "asr_kept": float(np.mean([r["success"] for r, h in zip(records, handed) if not h])) if not handed.all() else None,
                               "planning_s_per_handed": float(times[handed].mean()) if handed.any() else None,
                               "planning_s_per_episode": float(times.mean())}
-        if "hand_back_target" in fallback:
-            back = [r.get("fallback_handed_back") is not None for r, h in zip(records, handed) if h]
-            result["fallback"]["handed_back"] = float(np.mean(back)) if back else None
+        if fallback.get("target_tolerance") is not None:
+            rows = [r for r, h in zip(records, handed) if h]
+            if fallback["on_target_motion"] == "hand_back":
+                result["fallback"]["handed_back"] = float(np.mean([r["fallback_handed_back"] is not None for r in rows])) if rows else None
+            else:
+                result["fallback"]["motion_replans"] = float(np.mean([r["fallback_motion_replans"] for r in rows])) if rows else None
     if shield is not None:
         steps = np.array([r["shield_steps"] for r in records], float)
         result["shield"] = {**shield.config(), "episodes_acted": float(np.mean(steps > 0)),
@@ -667,5 +671,7 @@ def format_table(result: Dict[str, Any], title: str) -> str:
             lines.append(f"{'  ASR handed / kept':<26}{fb['asr_handed']:>7.3f} / {fb['asr_kept'] if fb['asr_kept'] is not None else float('nan'):.3f}")
             lines.append(f"{'  planning per handed':<26}{fb['planning_s_per_handed']:>12.2f}  s ({fb['planning_s_per_episode']:.2f} s per episode)")
         if fb.get("handed_back") is not None:
-            lines.append(f"{'  handed back to model':<26}{fb['handed_back']:>12.4f}  of those (target moved > {fb['hand_back_target']})")
+            lines.append(f"{'  handed back to model':<26}{fb['handed_back']:>12.4f}  of those (target moved > {fb['target_tolerance']})")
+        if fb.get("motion_replans") is not None:
+            lines.append(f"{'  re-solves, target moved':<26}{fb['motion_replans']:>12.2f}  per handed episode (> {fb['target_tolerance']})")
     return "\n".join(lines)

@@ -195,15 +195,52 @@ def test_the_replay_command_hands_the_flagged_episodes_over_too(capsys):
 
 
 @pytest.mark.parametrize("bad", [0.0, -0.1, float("inf"), "0.05", True])
-def test_hand_back_tolerance_must_be_positive_and_needs_a_gate(bad):
+def test_target_tolerance_must_be_positive_and_needs_a_gate(bad):
     from sb3_dacmp.experts.fallback import fallback_from_flags
 
-    with pytest.raises(ValueError, match="hand_back_target"):
-        OptimiserFallback(1, hand_back_target=bad)
-    with pytest.raises(ValueError, match="--fallback-hand-back needs --fallback-gate"):
+    with pytest.raises(ValueError, match="target_tolerance"):
+        OptimiserFallback(1, target_tolerance=bad)
+    with pytest.raises(ValueError, match="--fallback-target-tolerance needs --fallback-gate"):
         fallback_from_flags(None, 0, 0.05)
-    assert fallback_from_flags(0.07, 0, 0.05) == {"gate": 0.07, "replan_every": 0, "hand_back_target": 0.05}
-    assert "hand_back_target" not in fallback_from_flags(0.07)  # the open-loop fallback's config is unchanged
+    with pytest.raises(ValueError, match="on_target_motion needs target_tolerance"):
+        OptimiserFallback(1, on_target_motion="replan")
+    with pytest.raises(ValueError, match="on_target_motion must be one of"):
+        OptimiserFallback(1, target_tolerance=0.05, on_target_motion="replant")
+    with pytest.raises(ValueError, match="use one or the other"):
+        OptimiserFallback(1, replan_every=10, target_tolerance=0.05, on_target_motion="replan")
+    assert fallback_from_flags(0.07, 0, 0.05) == {"gate": 0.07, "replan_every": 0, "target_tolerance": 0.05,
+                                                  "on_target_motion": "hand_back"}
+    assert "target_tolerance" not in fallback_from_flags(0.07)  # the open-loop fallback's config is unchanged
+
+
+class Replanning(Scripted):
+    """The scripted optimiser, recording the re-solves it is asked for."""
+
+    def __init__(self, n_envs):
+        super().__init__(n_envs)
+        self.steps = [0] * n_envs
+        self.replans = []
+
+    def _reset(self, i, info):
+        super()._reset(i, info)
+        self.plans[i] = np.full((50, 9), 0.5)
+
+    def _replan(self, i, info, k, spin=None):
+        self.replans.append((k, np.array(spin)))
+
+
+def _run_watched(fb, env, seed=4):
+    obs, info = env.reset(seed=seed)
+    assert fb.reset(0, info)
+    model = {"manipulator": np.full((1, 6), -0.25), "base": np.full((1, 3), 0.125)}
+    sent = []
+    for _ in range(env.episode_steps):
+        act = fb.override(model, [info])
+        sent.append(act["manipulator"][0, 0])
+        obs, _, terminated, truncated, info = env.step({a: v[0] for a, v in act.items()})
+        if terminated or truncated:
+            break
+    return sent
 
 
 @pytest.mark.parametrize("scenario, first_back", [
@@ -215,18 +252,9 @@ def test_hand_back_tolerance_must_be_positive_and_needs_a_gate(bad):
 ])
 def test_an_episode_goes_back_to_the_model_when_its_observed_target_moves(scenario, first_back):
     env = SpaceManipulatorEnv(backend="momentum", **scenario)
-    fb = OptimiserFallback(1, gate=0.0, hand_back_target=0.05)
+    fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05)
     fb._expert = Scripted(1)
-    obs, info = env.reset(seed=4)
-    assert fb.reset(0, info)
-    model = {"manipulator": np.full((1, 6), -0.25), "base": np.full((1, 3), 0.125)}
-    sent = []
-    for _ in range(env.episode_steps):
-        act = fb.override(model, [info])
-        sent.append(act["manipulator"][0, 0])
-        obs, _, terminated, truncated, info = env.step({a: v[0] for a, v in act.items()})
-        if terminated or truncated:
-            break
+    sent = _run_watched(fb, env)
     status = fb.status(0)
     assert status["fallback"], "handed over at reset, whatever came after"
     assert status["fallback_handed_back"] == first_back
@@ -235,6 +263,56 @@ def test_an_episode_goes_back_to_the_model_when_its_observed_target_moves(scenar
     assert sent[optimiser_steps:] == [-0.25] * (len(sent) - optimiser_steps)  # the model's from then on
     assert fb._expert.plans[0] is None or first_back is None
     assert fb.reset(0, env.reset(seed=5)[1]) and fb.status(0)["fallback_handed_back"] is None  # a new episode starts over
+
+
+def test_a_spinning_target_is_replanned_once_on_the_course_its_observations_show():
+    """The re-solve at the first step the target has turned too far is given the target's rate of
+    turn read off the observations (the scenario's own spin, to round-off); the course it then aims
+    at is where the target goes, so no further re-solve is asked for."""
+    env = SpaceManipulatorEnv(backend="momentum", target_spin=0.2)
+    fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05, on_target_motion="replan")
+    fb._expert = Replanning(1)
+    sent = _run_watched(fb, env)
+    true_spin = env.core.sc.spin_axis[0] * 0.2
+    assert [k for k, _ in fb._expert.replans] == [3]
+    np.testing.assert_allclose(fb._expert.replans[0][1], true_spin, atol=1e-9)
+    assert sent == [0.5] * len(sent)  # the optimiser's to the end
+    assert fb.status(0)["fallback_motion_replans"] == 1
+
+
+def test_a_turning_course_is_the_spinning_targets_own():
+    from envs.space_manipulator.kinematics import axis_angle_to_matrix
+    from sb3_dacmp.experts.trajopt import turned_course
+
+    rng = np.random.default_rng(0)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    rot0 = axis_angle_to_matrix(rng.normal(size=3))
+    env = SpaceManipulatorEnv(backend="momentum", target_spin=0.3)
+    env.reset(seed=1)
+    sc = env.core.sc
+    sc.spin_axis[0] = axis
+    course = turned_course(rot0, 0.3 * axis, 12, 4)  # nodes 9..12 steps from now
+    expected = sc.target_rotation(np.arange(9, 13), np.broadcast_to(rot0, (4, 3, 3)).copy())
+    np.testing.assert_allclose(course, expected, atol=1e-12)
+
+
+def test_the_optimiser_takes_one_target_rotation_or_one_per_window_node():
+    pytest.importorskip("casadi")
+    from envs.space_manipulator.kinematics import quat_to_matrix
+    from sb3_dacmp.experts.trajopt import TrajectoryOptimizer, state_from_info
+
+    info = _reset_infos(1)[0]
+    x0, com0 = state_from_info(info)
+    pos, rot = np.asarray(info["target_pos"]), quat_to_matrix(np.asarray(info["target_quat"]))
+    opt = TrajectoryOptimizer(max_iter=20, hold=4)
+    one = opt.solve(x0, com0, pos, rot, 8)
+    each = opt.solve(x0, com0, pos, np.stack([rot] * 4), 8)
+    np.testing.assert_array_equal(one.controls, each.controls)  # the same problem
+    turning = opt.solve(x0, com0, pos, np.stack([rot @ np.diag([1.0, -1.0, -1.0])] * 4), 8)
+    assert np.abs(turning.controls - one.controls).max() > 1e-3  # the window's rotations are used
+    with pytest.raises(ValueError, match=r"one rotation per final-window node \(4, 3, 3\)"):
+        opt.solve(x0, com0, pos, np.stack([rot] * 3), 8)
 
 
 @pytest.mark.parametrize("n_envs, episodes, quota, resets", [

@@ -23,6 +23,9 @@ import numpy as np
 from ..checks import check_int
 
 
+MOTION_ACTIONS = ("hand_back", "replan")  # what follows a handed-over episode's target moving (OptimiserFallback)
+
+
 class OptimiserFallback:
     """Per env: at each reset, whether the episode goes to the trajectory optimiser, and then its actions.
 
@@ -33,26 +36,38 @@ class OptimiserFallback:
         episode with no goal configuration (no collision-free IK solution) is handed over too
     :param replan_every: the optimiser's receding horizon (``TrajOptExpert(replan_every=...)``; 0:
         the reset's plan open loop)
-    :param hand_back_target: None (default): a handed-over episode stays the optimiser's to its end; a
-        tolerance (m for the position, rad for the orientation): once the target the agents observe
-        has moved from the one the plan was made for by more than that (a spinning target, a fading
-        observation error), the episode goes back to the model, closed loop, for its remaining
-        steps — the plan aims at a target that is no longer where it was. A target that stays put
-        never hands back, so the nominal world's episodes are those of ``hand_back_target=None``
+    :param target_tolerance: None (default): a handed-over episode's plan aims at the target as
+        observed at reset, to its end; a tolerance (m for the position, rad for the orientation): once
+        the target the agents observe has left the one the plan aims at by more than that (a spinning
+        target, a fading observation error), ``on_target_motion`` says what follows. A target that
+        stays put never triggers it, so the nominal world's episodes are those of ``None``
+    :param on_target_motion: ``"hand_back"`` (default): the episode goes back to the model, closed
+        loop, for its remaining steps; ``"replan"``: the optimiser re-solves from the measured state
+        to the target as observed now, taking it to keep turning at the rate the observations since
+        reset show (over up to the last 5 steps), and the plan then aims at that course (checked
+        against it from then on)
     :param trajopt_kwargs: the rest of :class:`sb3_dacmp.experts.trajopt.TrajOptExpert`'s keywords
     """
 
-    def __init__(self, n_envs: int = 1, gate: float = 0.07, replan_every: int = 0, hand_back_target: Optional[float] = None,
-                 **trajopt_kwargs: Any):
+    def __init__(self, n_envs: int = 1, gate: float = 0.07, replan_every: int = 0, target_tolerance: Optional[float] = None,
+                 on_target_motion: str = "hand_back", **trajopt_kwargs: Any):
         self.n_envs = check_int("n_envs", n_envs, minimum=1)
         if isinstance(gate, bool) or not isinstance(gate, (int, float)) or not np.isfinite(gate) or gate < 0:
             raise ValueError(f"gate must be a bus rotation in rad, >= 0 (0 hands every episode over), got {gate!r}")
         self.gate = float(gate)
         self.replan_every = check_int("replan_every", replan_every, minimum=0)
-        if hand_back_target is not None and (isinstance(hand_back_target, bool) or not isinstance(hand_back_target, (int, float))
-                                             or not np.isfinite(hand_back_target) or hand_back_target <= 0):
-            raise ValueError(f"hand_back_target must be None or a tolerance > 0 (m / rad), got {hand_back_target!r}")
-        self.hand_back_target = None if hand_back_target is None else float(hand_back_target)
+        if target_tolerance is not None and (isinstance(target_tolerance, bool) or not isinstance(target_tolerance, (int, float))
+                                             or not np.isfinite(target_tolerance) or target_tolerance <= 0):
+            raise ValueError(f"target_tolerance must be None or a tolerance > 0 (m / rad), got {target_tolerance!r}")
+        self.target_tolerance = None if target_tolerance is None else float(target_tolerance)
+        if on_target_motion not in MOTION_ACTIONS:
+            raise ValueError(f"on_target_motion must be one of {MOTION_ACTIONS}, got {on_target_motion!r}")
+        if on_target_motion != "hand_back" and target_tolerance is None:
+            raise ValueError("on_target_motion needs target_tolerance (the motion that triggers it)")
+        if on_target_motion == "replan" and self.replan_every:
+            raise ValueError("on_target_motion='replan' re-solves on the target's course; with replan_every the periodic "
+                             "re-solves would aim at a still target: use one or the other")
+        self.on_target_motion = on_target_motion
         import inspect
 
         from .trajopt import TrajOptExpert  # CasADi itself is imported only when the expert is built
@@ -61,14 +76,17 @@ class OptimiserFallback:
         unknown = sorted(set(trajopt_kwargs) - accepted)
         if unknown:
             raise ValueError(f"OptimiserFallback got unknown keyword(s) {unknown}; it takes gate, replan_every, "
-                             f"hand_back_target and TrajOptExpert's {sorted(accepted)}")
+                             f"target_tolerance, on_target_motion and TrajOptExpert's {sorted(accepted)}")
         self.trajopt_kwargs = dict(trajopt_kwargs)
         self.handed = np.zeros(self.n_envs, bool)  # handed over at reset
         self.active = np.zeros(self.n_envs, bool)  # the optimiser acts now (handed over, not handed back)
         self.forecast = np.full(self.n_envs, np.nan)
         self.back_step = np.full(self.n_envs, -1)  # the step at which the episode went back to the model
+        self.motion_replans = np.zeros(self.n_envs, int)
         self.steps = np.zeros(self.n_envs, int)
-        self._planned_for: list = [None] * self.n_envs  # (position, rotation) of the target the plan aims at
+        # the target the plan aims at: (position, rotation, the step it was seen, its rate of turn (3,) rad/s)
+        self._planned_for: list = [None] * self.n_envs
+        self._seen: list = [[] for _ in range(self.n_envs)]  # observed target rotations of the episode, per step
         self._expert = None
 
     @property
@@ -81,8 +99,9 @@ class OptimiserFallback:
         return self._expert
 
     def config(self) -> Dict[str, Any]:
-        back = {} if self.hand_back_target is None else {"hand_back_target": self.hand_back_target}
-        return {"gate": self.gate, "replan_every": self.replan_every, **back, **self.trajopt_kwargs}
+        motion = {} if self.target_tolerance is None else {"target_tolerance": self.target_tolerance,
+                                                            "on_target_motion": self.on_target_motion}
+        return {"gate": self.gate, "replan_every": self.replan_every, **motion, **self.trajopt_kwargs}
 
     @staticmethod
     def forecast_of(info: Mapping[str, Any]) -> float:
@@ -102,10 +121,11 @@ class OptimiserFallback:
             raise ValueError(f"env_index must be in [0, {self.n_envs}), got {env_index}")
         self.forecast[env_index] = self.forecast_of(info)
         self.active[env_index] = self.handed[env_index] = self.forecast[env_index] >= self.gate
-        self.back_step[env_index], self.steps[env_index] = -1, 0
+        self.back_step[env_index], self.steps[env_index], self.motion_replans[env_index] = -1, 0, 0
+        self._seen[env_index] = []
         if self.active[env_index]:
             self.expert.reset(env_index, info)
-            self._planned_for[env_index] = _observed_target(info)
+            self._planned_for[env_index] = (*_observed_target(info), 0, np.zeros(3))
         elif self._expert is not None:
             self._expert.plans[env_index] = None  # its previous episode's plan must not act again
         return bool(self.active[env_index])
@@ -116,25 +136,44 @@ class OptimiserFallback:
         if self.handed[env_index]:
             st = self.expert.status[env_index]
             out.update(fallback_planning_time=float(st.get("planning_time", 0.0)), fallback_plan=st.get("status"))
-            if self.hand_back_target is not None:
+            if self.target_tolerance is not None and self.on_target_motion == "hand_back":
                 out["fallback_handed_back"] = None if self.back_step[env_index] < 0 else int(self.back_step[env_index])
+            if self.on_target_motion == "replan":
+                out["fallback_motion_replans"] = int(self.motion_replans[env_index])
         return out
 
-    def _hand_back(self, infos: Sequence[Mapping[str, Any]]) -> None:
-        """Return to the model the active episodes whose observed target left the plan's."""
+    def _watch_target(self, infos: Sequence[Mapping[str, Any]]) -> None:
+        """The active episodes whose observed target left the course the plan aims at: handed back or re-planned."""
+        from envs.space_manipulator.kinematics import rotation_angle, rotation_log
+
+        from .trajopt import CONTROL_DT, turned_course
+
         for i in np.flatnonzero(self.active):
             pos, rot = _observed_target(infos[i])
-            pos0, rot0 = self._planned_for[i]
-            turned = np.arccos(np.clip((np.trace(rot0.T @ rot) - 1.0) / 2.0, -1.0, 1.0))
-            if np.linalg.norm(pos - pos0) > self.hand_back_target or turned > self.hand_back_target:
+            k = int(self.steps[i])
+            self._seen[i].append(rot)
+            pos0, rot0, k0, spin0 = self._planned_for[i]
+            expected = turned_course(rot0, spin0, k - k0, 1)[0]
+            if np.linalg.norm(pos - pos0) <= self.target_tolerance and rotation_angle(expected.T @ rot) <= self.target_tolerance:
+                continue
+            if self.on_target_motion == "hand_back":
                 self.active[i] = False
-                self.back_step[i] = self.steps[i]
+                self.back_step[i] = k
                 self.expert.plans[i] = None  # the optimiser no longer acts in this episode
+                continue
+            plan = self.expert.plans[i]
+            if plan is None or k >= len(plan):
+                continue  # the plan has run out: nothing left to re-solve
+            m = min(k, 5)
+            spin = rotation_log(rot @ self._seen[i][k - m].T) / (m * CONTROL_DT) if m else np.zeros(3)
+            self.expert._replan(i, infos[i], k, spin=spin)
+            self.motion_replans[i] += 1
+            self._planned_for[i] = (pos, rot, k, spin)
 
     def override(self, actions: Dict[str, np.ndarray], infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
         """``actions`` ({agent: (n_envs, dim)}) with the handed-over envs' rows the optimiser's."""
-        if self.hand_back_target is not None and self.active.any():
-            self._hand_back(infos)
+        if self.target_tolerance is not None and self.active.any():
+            self._watch_target(infos)
         self.steps += 1
         if not self.active.any():
             return actions
@@ -158,16 +197,18 @@ def _observed_target(info: Mapping[str, Any]):
     return np.asarray(info["observed_target_pos"], float), quat_to_matrix(np.asarray(info["observed_target_quat"], float))
 
 
-def fallback_from_flags(gate: Optional[float], replan_every: int = 0, hand_back_target: Optional[float] = None) -> Optional[Dict[str, Any]]:
-    """The commands' ``--fallback-gate`` / ``--fallback-replan-every`` / ``--fallback-hand-back`` as checked
-    keywords (None: no fallback)."""
+def fallback_from_flags(gate: Optional[float], replan_every: int = 0, target_tolerance: Optional[float] = None,
+                        on_target_motion: Optional[str] = None) -> Optional[Dict[str, Any]]:
+    """The commands' ``--fallback-gate`` / ``--fallback-replan-every`` / ``--fallback-target-tolerance`` /
+    ``--fallback-on-target-motion`` as checked keywords (None: no fallback)."""
     if gate is None:
-        if replan_every != 0:
-            raise ValueError("--fallback-replan-every needs --fallback-gate")
-        if hand_back_target is not None:
-            raise ValueError("--fallback-hand-back needs --fallback-gate")
+        for flag, value, unset in (("--fallback-replan-every", replan_every, 0), ("--fallback-target-tolerance", target_tolerance, None),
+                                   ("--fallback-on-target-motion", on_target_motion, None)):
+            if value != unset:
+                raise ValueError(f"{flag} needs --fallback-gate")
         return None
-    return OptimiserFallback(1, gate=gate, replan_every=replan_every, hand_back_target=hand_back_target).config()
+    motion = {} if on_target_motion is None else {"on_target_motion": on_target_motion}
+    return OptimiserFallback(1, gate=gate, replan_every=replan_every, target_tolerance=target_tolerance, **motion).config()
 
 
 def make_fallback(spec: Optional[Mapping[str, Any]], n_envs: int) -> Optional[OptimiserFallback]:

@@ -344,9 +344,10 @@ class TrajectoryOptimizer:
         U = ca.SX.sym("U", NU, n)
         nw = min(self.hold, n)
         S = ca.SX.sym("S", 3, nw)
-        P = ca.SX.sym("P", NX + 3 + 3 + 9)  # x0, com0, target position, target rotation (column-major)
+        # x0, com0, target position, the target rotation at each node of the final window (column-major)
+        P = ca.SX.sym("P", NX + 3 + 3 + 9 * nw)
         x0, com0, t_pos = P[:NX], P[NX:NX + 3], P[NX + 3:NX + 6]
-        t_rot = ca.reshape(P[NX + 6:], 3, 3)
+        t_rots = [ca.reshape(P[NX + 6 + 9 * w:NX + 15 + 9 * w], 3, 3) for w in range(nw)]
         g, lbg, ubg = [X[:, 0] - x0], [0.0] * NX, [0.0] * NX
         for k in range(n):
             g.append(X[:, k + 1] - m.step(X[:, k], U[:, k]))
@@ -359,7 +360,7 @@ class TrajectoryOptimizer:
         for w, k in enumerate(range(n + 1 - nw, n + 1)):
             p, r, _ = m.pose(X[:, k], com0)
             e_p = ca.sumsqr(p - t_pos) / pos_lim
-            e_o = (3 - ca.trace(ca.mtimes(r.T, t_rot))) / (3 - tr_lim)
+            e_o = (3 - ca.trace(ca.mtimes(r.T, t_rots[w]))) / (3 - tr_lim)
             e_a = ca.sumsqr(X[6:9, k]) / sin_att
             g += [e_p - S[0, w], e_o - S[1, w], e_a - S[2, w]]
             lbg += [-ca.inf] * 3
@@ -396,11 +397,19 @@ class TrajectoryOptimizer:
     def solve(self, x0: np.ndarray, com0: np.ndarray, target_pos: np.ndarray, target_rot: np.ndarray, n: int,
               warm_q: Optional[np.ndarray] = None, warm_u: Optional[np.ndarray] = None) -> Plan:
         """Plan the remaining ``n`` steps from state ``x0`` (13,) (inertial COM position ``com0``)
-        to the target (inertial frame). ``warm_q``: (n+1, 6) joint references to start from, or
-        ``warm_u``: (n, 9) controls (e.g. the previous plan's tail). Never raises on a failed
-        solve: the plan's ``solver_status`` says what IPOPT returned."""
+        to the target (inertial frame): ``target_rot`` one rotation (3, 3), or one per node of the
+        final window (``(min(hold, n), 3, 3)``, earliest first: a target that turns on a known
+        course). ``warm_q``: (n+1, 6) joint references to start from, or ``warm_u``: (n, 9)
+        controls (e.g. the previous plan's tail). Never raises on a failed solve: the plan's
+        ``solver_status`` says what IPOPT returned."""
         check_int("n", n, minimum=1, maximum=EPISODE_STEPS)
         built = self._build(int(n))
+        rots = np.asarray(target_rot, float)
+        if rots.shape == (3, 3):
+            rots = np.broadcast_to(rots, (built["nw"], 3, 3))
+        if rots.shape != (built["nw"], 3, 3):
+            raise ValueError(f"target_rot must be (3, 3) or one rotation per final-window node ({built['nw']}, 3, 3), "
+                             f"got shape {rots.shape}")
         t0 = time.perf_counter()
         x0 = np.asarray(x0, float)
         # Initial guess: controls from the joint references (or given), states by rolling out the model.
@@ -425,7 +434,7 @@ class TrajectoryOptimizer:
         lb = np.minimum(self.clearance, start_clear - 1e-4)
         lbg[-built["n_clear"]:] = np.tile(lb, built["n_clear"] // per_q)
         ubg[-built["n_clear"]:] = np.inf
-        p = np.concatenate([x0, com0, target_pos, np.asarray(target_rot, float).ravel(order="F")])
+        p = np.concatenate([x0, com0, target_pos, *[r.ravel(order="F") for r in rots]])
         try:
             sol = built["solver"](x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
             status = built["solver"].stats()["return_status"]
@@ -633,12 +642,17 @@ class TrajOptExpert(ExpertPolicy):
             self.steps[i] += 1
         return {"manipulator": arm, "base": bus}
 
-    def _replan(self, i: int, info: Mapping[str, Any], k: int) -> None:
+    def _replan(self, i: int, info: Mapping[str, Any], k: int, spin: Optional[np.ndarray] = None) -> None:
+        """Re-solve env ``i``'s remaining steps from step ``k``'s measured state to the target as observed
+        then; ``spin`` (3,) rad/s (inertial frame): the target is taken to keep turning at that rate, the
+        final window aiming at where it will be at each node."""
         x0, com0 = state_from_info(info)
         # the target as observed now (it may move: a spinning target, a fading observation error)
         t_pos = np.asarray(info["observed_target_pos"], float)
         t_rot = quat_to_matrix(np.asarray(info["observed_target_quat"], float))
         n = len(self.plans[i]) - k
+        if spin is not None:
+            t_rot = turned_course(t_rot, spin, n, min(self.optimizer.hold, n))
         plan = self.optimizer.solve(x0, com0, t_pos, t_rot, n, warm_u=self.plans[i][k:])
         st = self.status[i]
         st["planning_time"] += plan.seconds
@@ -648,6 +662,15 @@ class TrajOptExpert(ExpertPolicy):
             return  # keep the previous plan's tail
         self.plans[i] = np.concatenate([self.plans[i][:k], plan.controls])
         self.q_refs[i] = np.concatenate([self.q_refs[i][:k], _joint_path(x0[:6], plan.controls)])
+
+
+def turned_course(rot: np.ndarray, spin: np.ndarray, n: int, nw: int) -> np.ndarray:
+    """(nw, 3, 3): a rotation ``rot`` (inertial frame) turning at ``spin`` (3,) rad/s about a fixed inertial axis,
+    at the nodes ``n + 1 - nw .. n`` control steps from now (the final window of an n-step plan)."""
+    from envs.space_manipulator.kinematics import axis_angle_to_matrix
+
+    steps = np.arange(n + 1 - nw, n + 1, dtype=float)
+    return axis_angle_to_matrix(np.asarray(spin, float)[None] * (steps * CONTROL_DT)[:, None]) @ np.asarray(rot, float)
 
 
 def _joint_path(q0: np.ndarray, controls: np.ndarray) -> np.ndarray:
