@@ -1,6 +1,6 @@
 """The paper's robustness points for one model, on one evaluation seed:
 ``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] [--prior-setting K=V ...]
-[--goal-choice G] [--shield [--shield-guard-steps N]] [--fallback-gate RAD [--fallback-replan-every K] [--fallback-target-tolerance TOL [--fallback-on-target-motion hand_back|replan]]] --json OUT.json``.
+[--goal-choice G] [--shield [--shield-guard-steps N]] [--fallback-gate RAD [--fallback-replan-every K] [--fallback-target-tolerance TOL [--fallback-on-target-motion hand_back|replan|replan_turn]]] --json OUT.json``.
 
 The nominal world and one point of each of the paper's perturbations (section 4.4, Figs. 9-13),
 each on the same PyBullet episodes of evaluation seed ``--seed`` (the scenarios keep the nominal
@@ -53,9 +53,10 @@ def main(argv=None) -> int:
     parser.add_argument("--fallback-target-tolerance", type=float, default=None, metavar="TOL",
                         help="with --fallback-gate: once a handed-over episode's observed target leaves the one its plan "
                              "aims at by more than TOL (m / rad), --fallback-on-target-motion follows")
-    parser.add_argument("--fallback-on-target-motion", choices=("hand_back", "replan"), default=None,
+    parser.add_argument("--fallback-on-target-motion", choices=("hand_back", "replan", "replan_turn"), default=None,
                         help="with --fallback-target-tolerance: the episode goes back to the model (hand_back, default) or "
-                             "the optimiser re-solves to the target's observed course (replan)")
+                             "the optimiser re-solves to the target's observed course (replan; replan_turn: only where it turned, "
+                             "handed back where its position moved)")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args(argv)
     if args.episodes < 1:

@@ -135,9 +135,10 @@ def main(argv=None) -> int:
     parser.add_argument("--fallback-target-tolerance", type=float, default=None, metavar="TOL",
                         help="with --fallback-gate: once a handed-over episode's observed target leaves the one its plan "
                              "aims at by more than TOL (m / rad), --fallback-on-target-motion follows")
-    parser.add_argument("--fallback-on-target-motion", choices=("hand_back", "replan"), default=None,
+    parser.add_argument("--fallback-on-target-motion", choices=("hand_back", "replan", "replan_turn"), default=None,
                         help="with --fallback-target-tolerance: the episode goes back to the model (hand_back, default) or "
-                             "the optimiser re-solves to the target's observed course (replan)")
+                             "the optimiser re-solves to the target's observed course (replan; replan_turn: only where it turned, "
+                             "handed back where its position moved)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results (with per-episode rows) as JSON")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _scenario_flags(parser)

@@ -280,6 +280,17 @@ def test_a_spinning_target_is_replanned_once_on_the_course_its_observations_show
     assert fb.status(0)["fallback_motion_replans"] == 1
 
 
+@pytest.mark.parametrize("scenario, replans, back", [({"target_spin": 0.2}, [3], None), ({"target_pos_obs_error": 0.21}, [], 8)])
+def test_replan_turn_re_solves_a_turn_and_hands_a_shift_back(scenario, replans, back):
+    env = SpaceManipulatorEnv(backend="momentum", **scenario)
+    fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05, on_target_motion="replan_turn")
+    fb._expert = Replanning(1)
+    _run_watched(fb, env)
+    assert [k for k, _ in fb._expert.replans] == replans
+    status = fb.status(0)
+    assert (status["fallback_handed_back"], status["fallback_motion_replans"]) == (back, len(replans))
+
+
 def test_a_turning_course_is_the_spinning_targets_own():
     from envs.space_manipulator.kinematics import axis_angle_to_matrix
     from sb3_dacmp.experts.trajopt import turned_course

@@ -23,7 +23,7 @@ import numpy as np
 from ..checks import check_int
 
 
-MOTION_ACTIONS = ("hand_back", "replan")  # what follows a handed-over episode's target moving (OptimiserFallback)
+MOTION_ACTIONS = ("hand_back", "replan", "replan_turn")  # what follows a handed-over episode's target moving (OptimiserFallback)
 
 
 class OptimiserFallback:
@@ -45,7 +45,9 @@ class OptimiserFallback:
         loop, for its remaining steps; ``"replan"``: the optimiser re-solves from the measured state
         to the target as observed now, taking it to keep turning at the rate the observations since
         reset show (over up to the last 5 steps), and the plan then aims at that course (checked
-        against it from then on)
+        against it from then on); ``"replan_turn"``: a target that turned is re-solved so, one whose
+        position moved goes back to the model (the re-solve has a model of a target's turn, none of
+        a drift: a target seen off by an error that fades, one that translates)
     :param trajopt_kwargs: the rest of :class:`sb3_dacmp.experts.trajopt.TrajOptExpert`'s keywords
     """
 
@@ -64,8 +66,8 @@ class OptimiserFallback:
             raise ValueError(f"on_target_motion must be one of {MOTION_ACTIONS}, got {on_target_motion!r}")
         if on_target_motion != "hand_back" and target_tolerance is None:
             raise ValueError("on_target_motion needs target_tolerance (the motion that triggers it)")
-        if on_target_motion == "replan" and self.replan_every:
-            raise ValueError("on_target_motion='replan' re-solves on the target's course; with replan_every the periodic "
+        if on_target_motion != "hand_back" and self.replan_every:
+            raise ValueError(f"on_target_motion={on_target_motion!r} re-solves on the target's course; with replan_every the periodic "
                              "re-solves would aim at a still target: use one or the other")
         self.on_target_motion = on_target_motion
         import inspect
@@ -136,9 +138,9 @@ class OptimiserFallback:
         if self.handed[env_index]:
             st = self.expert.status[env_index]
             out.update(fallback_planning_time=float(st.get("planning_time", 0.0)), fallback_plan=st.get("status"))
-            if self.target_tolerance is not None and self.on_target_motion == "hand_back":
+            if self.target_tolerance is not None and self.on_target_motion != "replan":
                 out["fallback_handed_back"] = None if self.back_step[env_index] < 0 else int(self.back_step[env_index])
-            if self.on_target_motion == "replan":
+            if self.target_tolerance is not None and self.on_target_motion != "hand_back":
                 out["fallback_motion_replans"] = int(self.motion_replans[env_index])
         return out
 
@@ -154,9 +156,10 @@ class OptimiserFallback:
             self._seen[i].append(rot)
             pos0, rot0, k0, spin0 = self._planned_for[i]
             expected = turned_course(rot0, spin0, k - k0, 1)[0]
-            if np.linalg.norm(pos - pos0) <= self.target_tolerance and rotation_angle(expected.T @ rot) <= self.target_tolerance:
+            shifted = np.linalg.norm(pos - pos0) > self.target_tolerance
+            if not shifted and rotation_angle(expected.T @ rot) <= self.target_tolerance:
                 continue
-            if self.on_target_motion == "hand_back":
+            if self.on_target_motion == "hand_back" or (shifted and self.on_target_motion == "replan_turn"):
                 self.active[i] = False
                 self.back_step[i] = k
                 self.expert.plans[i] = None  # the optimiser no longer acts in this episode

@@ -47,7 +47,7 @@ for path in runs:
             handed = "none"
         back = ""
         if watch:
-            v = f.get("handed_back", f.get("motion_replans"))
-            back = " – |" if v is None else f" {v:.2f} |"
+            hb, rs = f.get("handed_back"), f.get("motion_replans")
+            back = f" {'–' if hb is None else f'{hb:.2f}'} / {'–' if rs is None else f'{rs:.2f}'} |"
         print(f"| {p['label']} | {paper} | {a['ASR']:.3f} ({a['collision_rate']:.3f}) | {p['ASR']:.3f} ({p['collision_rate']:.3f}) | "
               f"{h:.3f} | {handed} |{back}")
