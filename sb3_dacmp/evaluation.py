@@ -637,8 +637,8 @@ def evaluate_model(
                               "planning_s_per_episode": float(times.mean())}
         if fallback.get("target_tolerance") is not None:
             rows = [r for r, h in zip(records, handed) if h]
-            if fallback["on_target_motion"] != "replan":
-                result["fallback"]["handed_back"] = float(np.mean([r["fallback_handed_back"] is not None for r in rows])) if rows else None
+            # handed back: on a shift, or where a re-solve touched in the model check
+            result["fallback"]["handed_back"] = float(np.mean([r["fallback_handed_back"] is not None for r in rows])) if rows else None
             if fallback["on_target_motion"] != "hand_back":
                 result["fallback"]["motion_replans"] = float(np.mean([r["fallback_motion_replans"] for r in rows])) if rows else None
     if shield is not None:

@@ -270,7 +270,7 @@ def test_a_spinning_target_is_replanned_once_on_the_course_its_observations_show
     turn read off the observations (the scenario's own spin, to round-off); the course it then aims
     at is where the target goes, so no further re-solve is asked for."""
     env = SpaceManipulatorEnv(backend="momentum", target_spin=0.2)
-    fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05, on_target_motion="replan")
+    fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05, on_target_motion="replan", check_replans=False)
     fb._expert = Replanning(1)
     sent = _run_watched(fb, env)
     true_spin = env.core.sc.spin_axis[0] * 0.2
@@ -283,12 +283,35 @@ def test_a_spinning_target_is_replanned_once_on_the_course_its_observations_show
 @pytest.mark.parametrize("scenario, replans, back", [({"target_spin": 0.2}, [3], None), ({"target_pos_obs_error": 0.21}, [], 8)])
 def test_replan_turn_re_solves_a_turn_and_hands_a_shift_back(scenario, replans, back):
     env = SpaceManipulatorEnv(backend="momentum", **scenario)
-    fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05, on_target_motion="replan_turn")
+    fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05, on_target_motion="replan_turn", check_replans=False)
     fb._expert = Replanning(1)
     _run_watched(fb, env)
     assert [k for k, _ in fb._expert.replans] == replans
     status = fb.status(0)
     assert (status["fallback_handed_back"], status["fallback_motion_replans"]) == (back, len(replans))
+
+
+@pytest.mark.parametrize("touches", [True, False])
+def test_a_re_solved_plan_that_touches_in_the_model_check_is_not_executed(touches, monkeypatch):
+    from sb3_dacmp.experts import trajopt
+
+    checked = []
+
+    def check(x0, com0, controls, pos, rot, **kw):
+        checked.append(len(controls))
+        return {"collision": touches}
+
+    monkeypatch.setattr(trajopt, "check_plan", check)
+    env = SpaceManipulatorEnv(backend="momentum", target_spin=0.2)
+    fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05, on_target_motion="replan")
+    fb._expert = Replanning(1)
+    sent = _run_watched(fb, env)
+    assert checked == [50 - 3]  # the re-solve at step 3, over the steps left
+    status = fb.status(0)
+    assert status["fallback_handed_back"] == (3 if touches else None)
+    assert sent[3:] == [-0.25 if touches else 0.5] * (len(sent) - 3)
+    with pytest.raises(ValueError, match="check_replans=False has no effect"):
+        OptimiserFallback(1, target_tolerance=0.05, check_replans=False)
 
 
 def test_a_turning_course_is_the_spinning_targets_own():

@@ -48,11 +48,14 @@ class OptimiserFallback:
         against it from then on); ``"replan_turn"``: a target that turned is re-solved so, one whose
         position moved goes back to the model (the re-solve has a model of a target's turn, none of
         a drift: a target seen off by an error that fades, one that translates)
+    :param check_replans: with a re-solving ``on_target_motion``: each re-solved plan is first run on
+        the momentum model with contacts (``trajopt.check_plan``), and one that touches the bus, a
+        panel or the arm itself goes back to the model instead (default True)
     :param trajopt_kwargs: the rest of :class:`sb3_dacmp.experts.trajopt.TrajOptExpert`'s keywords
     """
 
     def __init__(self, n_envs: int = 1, gate: float = 0.07, replan_every: int = 0, target_tolerance: Optional[float] = None,
-                 on_target_motion: str = "hand_back", **trajopt_kwargs: Any):
+                 on_target_motion: str = "hand_back", check_replans: bool = True, **trajopt_kwargs: Any):
         self.n_envs = check_int("n_envs", n_envs, minimum=1)
         if isinstance(gate, bool) or not isinstance(gate, (int, float)) or not np.isfinite(gate) or gate < 0:
             raise ValueError(f"gate must be a bus rotation in rad, >= 0 (0 hands every episode over), got {gate!r}")
@@ -70,6 +73,11 @@ class OptimiserFallback:
             raise ValueError(f"on_target_motion={on_target_motion!r} re-solves on the target's course; with replan_every the periodic "
                              "re-solves would aim at a still target: use one or the other")
         self.on_target_motion = on_target_motion
+        if not isinstance(check_replans, (bool, np.bool_)):
+            raise ValueError(f"check_replans must be True or False, got {check_replans!r}")
+        if not check_replans and on_target_motion == "hand_back":
+            raise ValueError("check_replans=False has no effect without a re-solving on_target_motion")
+        self.check_replans = bool(check_replans)
         import inspect
 
         from .trajopt import TrajOptExpert  # CasADi itself is imported only when the expert is built
@@ -103,6 +111,8 @@ class OptimiserFallback:
     def config(self) -> Dict[str, Any]:
         motion = {} if self.target_tolerance is None else {"target_tolerance": self.target_tolerance,
                                                             "on_target_motion": self.on_target_motion}
+        if not self.check_replans:
+            motion["check_replans"] = False
         return {"gate": self.gate, "replan_every": self.replan_every, **motion, **self.trajopt_kwargs}
 
     @staticmethod
@@ -138,7 +148,7 @@ class OptimiserFallback:
         if self.handed[env_index]:
             st = self.expert.status[env_index]
             out.update(fallback_planning_time=float(st.get("planning_time", 0.0)), fallback_plan=st.get("status"))
-            if self.target_tolerance is not None and self.on_target_motion != "replan":
+            if self.target_tolerance is not None:
                 out["fallback_handed_back"] = None if self.back_step[env_index] < 0 else int(self.back_step[env_index])
             if self.target_tolerance is not None and self.on_target_motion != "hand_back":
                 out["fallback_motion_replans"] = int(self.motion_replans[env_index])
@@ -148,7 +158,7 @@ class OptimiserFallback:
         """The active episodes whose observed target left the course the plan aims at: handed back or re-planned."""
         from envs.space_manipulator.kinematics import rotation_angle, rotation_log
 
-        from .trajopt import CONTROL_DT, turned_course
+        from .trajopt import CONTROL_DT, check_plan, state_from_info, turned_course
 
         for i in np.flatnonzero(self.active):
             pos, rot = _observed_target(infos[i])
@@ -172,6 +182,13 @@ class OptimiserFallback:
             self.expert._replan(i, infos[i], k, spin=spin)
             self.motion_replans[i] += 1
             self._planned_for[i] = (pos, rot, k, spin)
+            if self.check_replans and self.expert.plans[i] is not None:
+                x0, com0 = state_from_info(infos[i])
+                if check_plan(x0, com0, self.expert.plans[i][k:], pos, rot)["collision"]:
+                    # the re-solve's plan touches on the momentum model (with contacts): not executed
+                    self.active[i] = False
+                    self.back_step[i] = k
+                    self.expert.plans[i] = None
 
     def override(self, actions: Dict[str, np.ndarray], infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
         """``actions`` ({agent: (n_envs, dim)}) with the handed-over envs' rows the optimiser's."""
