@@ -33,13 +33,19 @@ POINTS = (
 )
 
 
+def select_points(only=None):
+    """The points ``--only`` names: by a label's first word (``target``: both target points), a beginning
+    of whole words (``"target spin"``) or the whole label; None: all."""
+    return [p for p in POINTS if only is None or any(p[0] == o or p[0].split()[0] == o or p[0].startswith(o + " ") for o in only)]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", required=True, help="a saved model (.zip), or 'reference'")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (report on one no choice was made on)")
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--n-envs", type=int, default=2)
-    parser.add_argument("--only", nargs="+", default=None, help="only these points (labels' first words, e.g. nominal arm)")
+    parser.add_argument("--only", nargs="+", default=None, help="only these points: labels' first words (nominal arm) or beginnings ('target spin')")
     parser.add_argument("--prior-setting", nargs="+", default=None, metavar="KEY=VALUE",
                         help="change a residual model's prior keywords, as for sb3_dacmp.evaluate (e.g. estimate_speed=true)")
     parser.add_argument("--goal-choice", type=goal_choice_arg, default=None, metavar="nearest | attitude | attitude:T[:R]",
@@ -82,7 +88,7 @@ def main(argv=None) -> int:
             set_prior_kwargs(model, settings)
     except ValueError as e:
         parser.error(str(e))
-    points = [p for p in POINTS if args.only is None or p[0].split()[0] in args.only]
+    points = select_points(args.only)
     if not points:
         parser.error(f"--only matches no point; the points are {[p[0].split()[0] for p in POINTS]}")
     out = {"model": args.model, "seed": args.seed, "episodes": args.episodes, "prior_settings": settings, "points": []}

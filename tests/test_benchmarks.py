@@ -160,3 +160,16 @@ def test_robust_points_refuses_a_prior_setting_for_a_model_without_a_prior(tmp_p
     with pytest.raises(SystemExit):
         robust_points.main(argv)
     assert "has none" in capsys.readouterr().err and not (tmp_path / "p.json").exists()
+
+
+def test_robust_points_selects_points_by_first_word_or_beginning():
+    from benchmarks.robust_points import select_points
+
+    def labels(only):
+        return [" ".join(p[0].split()[:2]) for p in select_points(only)]
+
+    assert labels(["target"]) == ["target spin", "target position"]
+    assert labels(["target spin"]) == ["target spin"]
+    assert labels(["nominal", "base mass"]) == ["nominal", "base mass"]  # not base efficiency
+    assert select_points(["target sp"]) == []  # a beginning of whole words only
+    assert len(select_points(None)) == 9
