@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from sb3_dacmp.checks import goal_choice_arg
+from sb3_dacmp.experts.fallback import add_fallback_flags, fallback_from_flags
 
 #: (label, scenario keywords, the paper's ASR at that point: a number, or its words)
 POINTS = (
@@ -52,17 +53,7 @@ def main(argv=None) -> int:
                         help="the env's goal_choice at every point (default: the one the model recorded from its training env)")
     parser.add_argument("--shield", action="store_true", help="the model's arm commands through the clearance shield")
     parser.add_argument("--shield-guard-steps", type=int, default=1, help="the shield's delay guard (sb3_dacmp.shield.ClearanceShield)")
-    parser.add_argument("--fallback-gate", type=float, default=None, metavar="RAD",
-                        help="the optimiser fallback's gate at every point, as for sb3_dacmp.evaluate (sb3_dacmp/experts/fallback.py)")
-    parser.add_argument("--fallback-replan-every", type=int, default=0, metavar="K",
-                        help="with --fallback-gate: the optimiser re-solves every K steps (0: open loop)")
-    parser.add_argument("--fallback-target-tolerance", type=float, default=None, metavar="TOL",
-                        help="with --fallback-gate: once a handed-over episode's observed target leaves the one its plan "
-                             "aims at by more than TOL (m / rad), --fallback-on-target-motion follows")
-    parser.add_argument("--fallback-on-target-motion", choices=("hand_back", "replan", "replan_turn"), default=None,
-                        help="with --fallback-target-tolerance: the episode goes back to the model (hand_back, default) or "
-                             "the optimiser re-solves to the target's observed course (replan; replan_turn: only where it turned, "
-                             "handed back where its position moved)")
+    add_fallback_flags(parser, "the optimiser fallback's gate at every point, as for sb3_dacmp.evaluate (sb3_dacmp/experts/fallback.py)")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -78,7 +69,6 @@ def main(argv=None) -> int:
             shield = ClearanceShield(guard_steps=args.shield_guard_steps)
         elif args.shield_guard_steps != 1:
             raise ValueError("--shield-guard-steps needs --shield")
-        from sb3_dacmp.experts.fallback import fallback_from_flags
 
         fallback = fallback_from_flags(args.fallback_gate, args.fallback_replan_every, args.fallback_target_tolerance,
                                        args.fallback_on_target_motion)

@@ -21,6 +21,7 @@ from typing import Any, Dict
 from envs.space_manipulator import Scenario, SpaceManipulatorEnv
 
 from .checks import goal_choice_arg
+from .experts.fallback import add_fallback_flags, fallback_from_flags
 
 # the core's public names, so that ``from sb3_dacmp.evaluate import evaluate_model`` keeps working
 from .evaluation import (  # noqa: F401
@@ -126,19 +127,9 @@ def main(argv=None) -> int:
     parser.add_argument("--prior-setting", nargs="+", default=None, metavar="KEY=VALUE",
                         help="a residual model's prior evaluated with these keywords changed (e.g. predict_stale=true): an "
                              "ablation of the prior under the learned corrections; refused for other models")
-    parser.add_argument("--fallback-gate", type=float, default=None, metavar="RAD",
-                        help="hand the episodes whose goal's straight joint path would turn the bus by RAD or more (the "
-                             "rule's own forecast at reset) to the trajectory optimiser (sb3_dacmp/experts/fallback.py; "
-                             "a deployment option of a model, needs the trajopt extra)")
-    parser.add_argument("--fallback-replan-every", type=int, default=0, metavar="K",
-                        help="with --fallback-gate: the optimiser re-solves from the measured state every K steps (0: open loop)")
-    parser.add_argument("--fallback-target-tolerance", type=float, default=None, metavar="TOL",
-                        help="with --fallback-gate: once a handed-over episode's observed target leaves the one its plan "
-                             "aims at by more than TOL (m / rad), --fallback-on-target-motion follows")
-    parser.add_argument("--fallback-on-target-motion", choices=("hand_back", "replan", "replan_turn"), default=None,
-                        help="with --fallback-target-tolerance: the episode goes back to the model (hand_back, default) or "
-                             "the optimiser re-solves to the target's observed course (replan; replan_turn: only where it turned, "
-                             "handed back where its position moved)")
+    add_fallback_flags(parser, "hand the episodes whose goal's straight joint path would turn the bus by RAD or more (the "
+                           "rule's own forecast at reset) to the trajectory optimiser (sb3_dacmp/experts/fallback.py; "
+                           "a deployment option of a model, needs the trajopt extra)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results (with per-episode rows) as JSON")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _scenario_flags(parser)
@@ -160,7 +151,6 @@ def main(argv=None) -> int:
             raise ValueError("--prior-setting changes a residual model's prior; --expert evaluates an expert alone")
         if args.expert and (args.shield or args.no_shield):
             raise ValueError("--shield filters a model's commands; the experts avoid collisions themselves (--expert refuses it)")
-        from sb3_dacmp.experts.fallback import fallback_from_flags
 
         fallback = fallback_from_flags(args.fallback_gate, args.fallback_replan_every, args.fallback_target_tolerance,
                                        args.fallback_on_target_motion)

@@ -217,6 +217,21 @@ def _observed_target(info: Mapping[str, Any]):
     return np.asarray(info["observed_target_pos"], float), quat_to_matrix(np.asarray(info["observed_target_quat"], float))
 
 
+def add_fallback_flags(parser, gate_help: str) -> None:
+    """The commands' fallback flags (``--fallback-gate`` with ``gate_help``, the rest shared); read them back with
+    :func:`fallback_from_flags`."""
+    parser.add_argument("--fallback-gate", type=float, default=None, metavar="RAD", help=gate_help)
+    parser.add_argument("--fallback-replan-every", type=int, default=0, metavar="K",
+                        help="with --fallback-gate: the optimiser re-solves from the measured state every K steps (0: open loop)")
+    parser.add_argument("--fallback-target-tolerance", type=float, default=None, metavar="TOL",
+                        help="with --fallback-gate: once a handed-over episode's observed target leaves the one its plan "
+                             "aims at by more than TOL (m / rad), --fallback-on-target-motion follows")
+    parser.add_argument("--fallback-on-target-motion", choices=MOTION_ACTIONS, default=None,
+                        help="with --fallback-target-tolerance: the episode goes back to the model (hand_back, default) or "
+                             "the optimiser re-solves to the target's observed course (replan; replan_turn: only where it turned, "
+                             "handed back where its position moved)")
+
+
 def fallback_from_flags(gate: Optional[float], replan_every: int = 0, target_tolerance: Optional[float] = None,
                         on_target_motion: Optional[str] = None) -> Optional[Dict[str, Any]]:
     """The commands' ``--fallback-gate`` / ``--fallback-replan-every`` / ``--fallback-target-tolerance`` /
