@@ -93,10 +93,11 @@ class OptimiserFallback:
         self.forecast = np.full(self.n_envs, np.nan)
         self.back_step = np.full(self.n_envs, -1)  # the step at which the episode went back to the model
         self.motion_replans = np.zeros(self.n_envs, int)
-        self.steps = np.zeros(self.n_envs, int)
         # the target the plan aims at: (position, rotation, the step it was seen, its rate of turn (3,) rad/s)
         self._planned_for: list = [None] * self.n_envs
-        self._seen: list = [[] for _ in range(self.n_envs)]  # observed target rotations of the episode, per step
+        # observed target rotations of a watched episode, one per step while the optimiser acts (so its
+        # length is the step)
+        self._seen: list = [[] for _ in range(self.n_envs)]
         self._expert = None
 
     @property
@@ -133,7 +134,7 @@ class OptimiserFallback:
             raise ValueError(f"env_index must be in [0, {self.n_envs}), got {env_index}")
         self.forecast[env_index] = self.forecast_of(info)
         self.active[env_index] = self.handed[env_index] = self.forecast[env_index] >= self.gate
-        self.back_step[env_index], self.steps[env_index], self.motion_replans[env_index] = -1, 0, 0
+        self.back_step[env_index], self.motion_replans[env_index] = -1, 0
         self._seen[env_index] = []
         if self.active[env_index]:
             self.expert.reset(env_index, info)
@@ -154,6 +155,12 @@ class OptimiserFallback:
                 out["fallback_motion_replans"] = int(self.motion_replans[env_index])
         return out
 
+    def _give_back(self, i: int, k: int) -> None:
+        """Env ``i``'s episode goes back to the model at step ``k``; the optimiser no longer acts in it."""
+        self.active[i] = False
+        self.back_step[i] = k
+        self.expert.plans[i] = None
+
     def _watch_target(self, infos: Sequence[Mapping[str, Any]]) -> None:
         """The active episodes whose observed target left the course the plan aims at: handed back or re-planned."""
         from envs.space_manipulator.kinematics import rotation_angle, rotation_log
@@ -162,7 +169,7 @@ class OptimiserFallback:
 
         for i in np.flatnonzero(self.active):
             pos, rot = _observed_target(infos[i])
-            k = int(self.steps[i])
+            k = len(self._seen[i])
             self._seen[i].append(rot)
             pos0, rot0, k0, spin0 = self._planned_for[i]
             expected = turned_course(rot0, spin0, k - k0, 1)[0]
@@ -170,9 +177,7 @@ class OptimiserFallback:
             if not shifted and rotation_angle(expected.T @ rot) <= self.target_tolerance:
                 continue
             if self.on_target_motion == "hand_back" or (shifted and self.on_target_motion == "replan_turn"):
-                self.active[i] = False
-                self.back_step[i] = k
-                self.expert.plans[i] = None  # the optimiser no longer acts in this episode
+                self._give_back(i, k)
                 continue
             plan = self.expert.plans[i]
             if plan is None or k >= len(plan):
@@ -185,16 +190,12 @@ class OptimiserFallback:
             if self.check_replans and self.expert.plans[i] is not None:
                 x0, com0 = state_from_info(infos[i])
                 if check_plan(x0, com0, self.expert.plans[i][k:], pos, rot)["collision"]:
-                    # the re-solve's plan touches on the momentum model (with contacts): not executed
-                    self.active[i] = False
-                    self.back_step[i] = k
-                    self.expert.plans[i] = None
+                    self._give_back(i, k)  # the re-solve's plan touches on the momentum model: not executed
 
     def override(self, actions: Dict[str, np.ndarray], infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
         """``actions`` ({agent: (n_envs, dim)}) with the handed-over envs' rows the optimiser's."""
         if self.target_tolerance is not None and self.active.any():
             self._watch_target(infos)
-        self.steps += 1
         if not self.active.any():
             return actions
         planned = self.expert.act(infos)
