@@ -1,6 +1,6 @@
 """The paper's robustness points for one model, on one evaluation seed:
 ``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] [--prior-setting K=V ...]
-[--goal-choice G] [--shield [--shield-guard-steps N]] [--fallback-gate RAD [--fallback-replan-every K] [--fallback-target-tolerance TOL [--fallback-on-target-motion hand_back|replan|replan_turn]]] --json OUT.json``.
+[--goal-choice G] [--shield [--shield-guard-steps N]] [--fallback-gate RAD [--fallback-replan-every K] [--fallback-target-tolerance TOL [--fallback-on-target-motion hand_back|replan|replan_turn]] [--fallback-mass-watch K]] --json OUT.json``.
 
 The nominal world and one point of each of the paper's perturbations (section 4.4, Figs. 9-13),
 each on the same PyBullet episodes of evaluation seed ``--seed`` (the scenarios keep the nominal
@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from sb3_dacmp.checks import goal_choice_arg
-from sb3_dacmp.experts.fallback import add_fallback_flags, fallback_from_flags
+from sb3_dacmp.experts.fallback import add_fallback_flags, fallback_from_args
 
 #: (label, scenario keywords, the paper's ASR at that point: a number, or its words)
 POINTS = (
@@ -70,8 +70,7 @@ def main(argv=None) -> int:
         elif args.shield_guard_steps != 1:
             raise ValueError("--shield-guard-steps needs --shield")
 
-        fallback = fallback_from_flags(args.fallback_gate, args.fallback_replan_every, args.fallback_target_tolerance,
-                                       args.fallback_on_target_motion)
+        fallback = fallback_from_args(args)
         model = load_model(Path(args.model))  # "reference": the shipped one
         if args.prior_setting is not None:
             settings = parse_settings(args.prior_setting, "--prior-setting")
@@ -105,7 +104,8 @@ def main(argv=None) -> int:
                **{k: res[k] for k in ("ASR", "SSR", "collision_rate", "APE", "AOE", "ABAE")}}
         if fallback is not None:
             row["fallback"] = {k: res["fallback"][k] for k in ("episodes_handed", "asr_handed", "asr_kept", "planning_s_per_episode",
-                                                                "handed_back", "motion_replans") if k in res["fallback"]}
+                                                                "handed_back", "motion_replans", "handed_late", "asr_handed_late",
+                                                                "mass_replans", "mass_estimate_median") if k in res["fallback"]}
         out["points"].append(row)
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2))

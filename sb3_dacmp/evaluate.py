@@ -21,7 +21,7 @@ from typing import Any, Dict
 from envs.space_manipulator import Scenario, SpaceManipulatorEnv
 
 from .checks import goal_choice_arg
-from .experts.fallback import add_fallback_flags, fallback_from_flags
+from .experts.fallback import add_fallback_flags, fallback_from_args
 
 # the core's public names, so that ``from sb3_dacmp.evaluate import evaluate_model`` keeps working
 from .evaluation import (  # noqa: F401
@@ -152,8 +152,7 @@ def main(argv=None) -> int:
         if args.expert and (args.shield or args.no_shield):
             raise ValueError("--shield filters a model's commands; the experts avoid collisions themselves (--expert refuses it)")
 
-        fallback = fallback_from_flags(args.fallback_gate, args.fallback_replan_every, args.fallback_target_tolerance,
-                                       args.fallback_on_target_motion)
+        fallback = fallback_from_args(args)
         if args.expert and fallback is not None:
             raise ValueError("--fallback-gate hands a model's hard episodes to the optimiser; --expert evaluates an expert alone")
         if args.expert:

@@ -202,13 +202,14 @@ def _straight_path_quat(q0, q1, n, i_sys, h, com, ee_pos, ee_rot, q, dq, b, w, s
 
 
 @njit(**_JIT)
-def straight_path_attitude(q0, q1, n, out):
-    """``momentum.straight_path_attitude`` for the rows of ``q1`` (C, 6), written into ``out`` (C,)."""
+def straight_path_attitude(q0, q1, n, out, scale=1.0):
+    """``momentum.straight_path_attitude`` for the rows of ``q1`` (C, 6), written into ``out`` (C,)
+    (``scale``: the bus mass and inertia as a multiple of nominal)."""
     i_sys, h = np.empty((3, 3)), np.empty((3, 6))
     com, ee_pos, ee_rot = np.empty(3), np.empty(3), np.empty((3, 3))
     q, dq, b, w = np.empty(6), np.empty(6), np.empty(3), np.empty(3)
     for c in range(q1.shape[0]):
-        qw = _straight_path_quat(q0, q1[c], n, i_sys, h, com, ee_pos, ee_rot, q, dq, b, w)[3]
+        qw = _straight_path_quat(q0, q1[c], n, i_sys, h, com, ee_pos, ee_rot, q, dq, b, w, scale)[3]
         out[c] = 2.0 * np.arccos(min(1.0, abs(qw)))
 
 

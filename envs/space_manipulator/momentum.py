@@ -251,13 +251,14 @@ def goal_order(q0: np.ndarray, candidates, goal_choice: str = "nearest") -> np.n
     return np.concatenate([first, np.setdiff1d(np.arange(n), within)]) if len(within) < n else first
 
 
-def attitude_costs(q0: np.ndarray, candidates) -> np.ndarray:
-    """``straight_path_attitude(q0, candidates, n=10)``, compiled (``kernels.straight_path_attitude``)."""
+def attitude_costs(q0: np.ndarray, candidates, mass_scale: float = 1.0) -> np.ndarray:
+    """``straight_path_attitude(q0, candidates, n=10)``, compiled (``kernels.straight_path_attitude``);
+    ``mass_scale``: the bus mass and inertia as a multiple of nominal (the compiled path only)."""
     from . import kernels
 
     cands = np.ascontiguousarray(np.atleast_2d(np.asarray(candidates, dtype=np.float64)))
     cost = np.empty(len(cands))
-    kernels.straight_path_attitude(np.ascontiguousarray(q0, dtype=np.float64), cands, 10, cost)
+    kernels.straight_path_attitude(np.ascontiguousarray(q0, dtype=np.float64), cands, 10, cost, float(mass_scale))
     return cost
 
 

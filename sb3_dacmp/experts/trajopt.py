@@ -562,6 +562,7 @@ class TrajOptExpert(ExpertPolicy):
             raise ValueError(f"episode_steps must be <= {EPISODE_STEPS}, got {episode_steps!r}")
         self.replan_every, self.goals, self.episode_steps = int(replan_every), int(goals), int(episode_steps)
         self.optimizer = TrajectoryOptimizer(margin=margin, clearance=clearance, max_iter=max_iter)
+        self._optimizers: Dict[float, TrajectoryOptimizer] = {}  # other bus masses (optimizer_for)
         from .rrt import RRTStarArmExpert
 
         self._rrt = RRTStarArmExpert(1, checker="geometry")
@@ -582,10 +583,23 @@ class TrajOptExpert(ExpertPolicy):
                 raise ValueError(f"plan_pool {str(plan_pool)!r} was solved with other settings than this expert's "
                                  f"(pool, expert): {differ}")
 
-    def _warm_starts(self, info: Mapping[str, Any], q0: np.ndarray) -> List[np.ndarray]:
+    def optimizer_for(self, mass_scale: float = 1.0) -> TrajectoryOptimizer:
+        """The optimiser with this expert's settings for a bus of ``mass_scale`` times the nominal
+        mass and inertia (built once per scale; ``optimizer`` is the nominal one)."""
+        if not (isinstance(mass_scale, (int, float, np.floating)) and np.isfinite(mass_scale) and mass_scale > 0):
+            raise ValueError(f"mass_scale must be a finite number > 0 (the bus mass as a multiple of nominal), got {mass_scale!r}")
+        if float(mass_scale) == 1.0:
+            return self.optimizer
+        key = float(mass_scale)
+        if key not in self._optimizers:
+            o = self.optimizer
+            self._optimizers[key] = TrajectoryOptimizer(margin=o.margin, clearance=o.clearance, max_iter=o.max_iter, mass_scale=key)
+        return self._optimizers[key]
+
+    def _warm_starts(self, info: Mapping[str, Any], q0: np.ndarray, n: Optional[int] = None) -> List[np.ndarray]:
         from .rrt import time_parameterise
 
-        n = self.episode_steps
+        n = self.episode_steps if n is None else n
         out = []
         for goal in self._rrt.goal_candidates(info, q0)[: self.goals]:
             path, _, _ = self._rrt.plan(q0, goal)
@@ -606,16 +620,7 @@ class TrajOptExpert(ExpertPolicy):
                                       "pool_row": row, "solver": "pool", "planning_time": 0.0, "solves": 0, "replans": 0,
                                       "model_check": {"success": bool(self.pool.feasible[row])}}
             return
-        best, tried, seconds = None, 0, 0.0
-        for ref in self._warm_starts(info, x0[:6]):
-            plan = self.optimizer.solve(x0, com0, t_pos, t_rot, n, warm_q=ref)
-            plan.check = check_plan(x0, com0, plan.controls, t_pos, t_rot)
-            tried += 1
-            seconds += plan.seconds
-            if best is None or plan.model_success or plan.objective < best.objective:  # none succeeded before
-                best = plan
-            if plan.model_success:
-                break
+        best, tried, seconds = self._solve_best(info, x0, com0, t_pos, t_rot, n)
         self.plans[env_index] = best.controls
         self.steps[env_index] = 0
         self.q_refs[env_index] = _joint_path(x0[:6], best.controls)
@@ -623,6 +628,42 @@ class TrajOptExpert(ExpertPolicy):
                                   "solver": best.solver_status,
                                   "planning_time": seconds, "solves": tried, "replans": 0,
                                   "model_check": dict(best.check)}
+
+    def _solve_best(self, info: Mapping[str, Any], x0: np.ndarray, com0: np.ndarray, t_pos: np.ndarray, t_rot: np.ndarray,
+                    n: int, mass_scale: float = 1.0):
+        """Solve ``n`` steps from ``x0`` warm-started from each goal's RRT* path in turn; the first plan
+        that passes the model check (at ``mass_scale``), else the one with the lowest objective.
+        Returns (plan, solves tried, seconds)."""
+        optimizer = self.optimizer_for(mass_scale)
+        best, tried, seconds = None, 0, 0.0
+        for ref in self._warm_starts(info, x0[:6], n):
+            plan = optimizer.solve(x0, com0, t_pos, t_rot, n, warm_q=ref)
+            plan.check = check_plan(x0, com0, plan.controls, t_pos, t_rot, mass_scale=mass_scale)
+            tried += 1
+            seconds += plan.seconds
+            if best is None or plan.model_success or plan.objective < best.objective:  # none succeeded before
+                best = plan
+            if plan.model_success:
+                break
+        return best, tried, seconds
+
+    def plan_from(self, i: int, info: Mapping[str, Any], k: int, mass_scale: float = 1.0) -> None:
+        """A late hand-over: plan env ``i``'s remaining ``episode_steps - k`` steps from step ``k``'s
+        measured state (read with a bus of ``mass_scale`` times nominal, and planned for it) to the
+        target as observed then, as the reset's plan is made (each goal's RRT* path a warm start).
+        The plan's rows before ``k`` are zeros (never executed); the expert acts from step ``k``."""
+        check_int("k", k, minimum=0, maximum=self.episode_steps - 1)
+        n = self.episode_steps - int(k)
+        x0, com0 = state_from_info(info, mass_scale)
+        t_pos = np.asarray(info["observed_target_pos"], float)
+        t_rot = quat_to_matrix(np.asarray(info["observed_target_quat"], float))
+        best, tried, seconds = self._solve_best(info, x0, com0, t_pos, t_rot, n, mass_scale)
+        self.plans[i] = np.concatenate([np.zeros((k, NU)), best.controls])
+        self.steps[i] = int(k)
+        self.q_refs[i] = np.concatenate([np.tile(x0[:6], (k, 1)), _joint_path(x0[:6], best.controls)])
+        self.status[i] = {"status": "feasible" if best.model_success else "infeasible", "source": "solved", "from_step": int(k),
+                          "mass_scale": float(mass_scale), "solver": best.solver_status, "planning_time": seconds,
+                          "solves": tried, "replans": 0, "model_check": dict(best.check)}
 
     def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
         arm, bus = np.zeros((self.n_envs, 6)), np.zeros((self.n_envs, 3))
@@ -642,18 +683,19 @@ class TrajOptExpert(ExpertPolicy):
             self.steps[i] += 1
         return {"manipulator": arm, "base": bus}
 
-    def _replan(self, i: int, info: Mapping[str, Any], k: int, spin: Optional[np.ndarray] = None) -> None:
+    def _replan(self, i: int, info: Mapping[str, Any], k: int, spin: Optional[np.ndarray] = None, mass_scale: float = 1.0) -> None:
         """Re-solve env ``i``'s remaining steps from step ``k``'s measured state to the target as observed
         then; ``spin`` (3,) rad/s (inertial frame): the target is taken to keep turning at that rate, the
-        final window aiming at where it will be at each node."""
-        x0, com0 = state_from_info(info)
+        final window aiming at where it will be at each node; ``mass_scale``: the bus mass (a multiple of
+        nominal) the state is read with and the plan made for."""
+        x0, com0 = state_from_info(info, mass_scale)
         # the target as observed now (it may move: a spinning target, a fading observation error)
         t_pos = np.asarray(info["observed_target_pos"], float)
         t_rot = quat_to_matrix(np.asarray(info["observed_target_quat"], float))
         n = len(self.plans[i]) - k
         if spin is not None:
             t_rot = turned_course(t_rot, spin, n, min(self.optimizer.hold, n))
-        plan = self.optimizer.solve(x0, com0, t_pos, t_rot, n, warm_u=self.plans[i][k:])
+        plan = self.optimizer_for(mass_scale).solve(x0, com0, t_pos, t_rot, n, warm_u=self.plans[i][k:])
         st = self.status[i]
         st["planning_time"] += plan.seconds
         st["replans"] += 1
