@@ -1,6 +1,6 @@
 """The paper's robustness points for one model, on one evaluation seed:
 ``python -m benchmarks.robust_points --model M [--seed S] [--episodes 200] [--n-envs 2] [--prior-setting K=V ...]
-[--goal-choice G] [--shield [--shield-guard-steps N]] [--fallback-gate RAD [--fallback-replan-every K] [--fallback-target-tolerance TOL [--fallback-on-target-motion hand_back|replan|replan_turn]] [--fallback-mass-watch K]] --json OUT.json``.
+[--goal-choice G] [--shield [--shield-guard-steps N]] [--fallback-gate RAD [--fallback-replan-every K] [--fallback-target-tolerance TOL [--fallback-on-target-motion hand_back|replan|replan_turn]] [--fallback-watch-step K]] --json OUT.json``.
 
 The nominal world and one point of each of the paper's perturbations (section 4.4, Figs. 9-13),
 each on the same PyBullet episodes of evaluation seed ``--seed`` (the scenarios keep the nominal
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
         if fallback is not None:
             row["fallback"] = {k: res["fallback"][k] for k in ("episodes_handed", "asr_handed", "asr_kept", "planning_s_per_episode",
                                                                 "handed_back", "motion_replans", "handed_late", "asr_handed_late",
-                                                                "mass_replans", "mass_estimate_median") if k in res["fallback"]}
+                                                                "watch_replans", "mass_estimate_median", "speed_estimate_median") if k in res["fallback"]}
         out["points"].append(row)
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2))

@@ -467,8 +467,8 @@ class ModelActor:
         infos = self.infos if infos is None else infos
         if self.prior is None:
             acts = self.model.predict(obs, deterministic=self.deterministic)[0]
-            if self.fallback is None or not (self.fallback.active.any() or self.fallback.mass_watch):
-                return acts  # (a bus-mass watch reads every step's infos)
+            if self.fallback is None or not (self.fallback.active.any() or self.fallback.watch_step):
+                return acts  # (a world watch reads every step's infos)
             sent = {a: np.stack([x[a] for x in acts]) for a in acts[0]}
         else:
             acts = self.model.policy.predict(obs, deterministic=self.deterministic)[0]  # the corrections
@@ -641,13 +641,15 @@ def evaluate_model(
             result["fallback"]["handed_back"] = float(np.mean([r["fallback_handed_back"] is not None for r in rows])) if rows else None
             if fallback["on_target_motion"] != "hand_back":
                 result["fallback"]["motion_replans"] = float(np.mean([r["fallback_motion_replans"] for r in rows])) if rows else None
-        if fallback.get("mass_watch"):
+        if fallback.get("watch_step"):
             late = [r for r in records if r["fallback_late"] is not None]
-            estimates = [r["fallback_mass_estimate"] for r in records if r["fallback_mass_estimate"] is not None]
+            mass = [r["fallback_mass_estimate"] for r in records if r["fallback_mass_estimate"] is not None]
+            speed = [r["fallback_speed_estimate"] for r in records if r["fallback_speed_estimate"] is not None]
             result["fallback"].update(
                 handed_late=len(late) / len(records), asr_handed_late=float(np.mean([r["success"] for r in late])) if late else None,
-                mass_replans=float(np.mean([r["fallback_mass_replan"] for r in records])),
-                mass_estimate_median=float(np.median(estimates)) if estimates else None)
+                watch_replans=float(np.mean([r["fallback_watch_replan"] for r in records])),
+                mass_estimate_median=float(np.median(mass)) if mass else None,
+                speed_estimate_median=float(np.median(speed)) if speed else None)
     if shield is not None:
         steps = np.array([r["shield_steps"] for r in records], float)
         result["shield"] = {**shield.config(), "episodes_acted": float(np.mean(steps > 0)),
@@ -681,9 +683,11 @@ def format_table(result: Dict[str, Any], title: str) -> str:
             lines.append(f"{'  handed back to model':<26}{fb['handed_back']:>12.4f}  of those (target moved > {fb['target_tolerance']})")
         if fb.get("motion_replans") is not None:
             lines.append(f"{'  re-solves, target moved':<26}{fb['motion_replans']:>12.2f}  per handed episode (> {fb['target_tolerance']})")
-        if fb.get("mass_watch"):
+        if fb.get("watch_step"):
             late = f" (ASR {fb['asr_handed_late']:.3f})" if fb["asr_handed_late"] is not None else ""
-            lines.append(f"{'  handed late, bus mass':<26}{fb['handed_late']:>12.4f}  of episodes at step {fb['mass_watch']}{late}")
-            lines.append(f"{'  re-solved for the bus':<26}{fb['mass_replans']:>12.4f}  of episodes (median estimate "
-                         f"{fb['mass_estimate_median'] if fb['mass_estimate_median'] is not None else float('nan'):.3f} x nominal)")
+            nan = float("nan")
+            lines.append(f"{'  handed late (watch)':<26}{fb['handed_late']:>12.4f}  of episodes at step {fb['watch_step']}{late}")
+            lines.append(f"{'  re-solved (watch)':<26}{fb['watch_replans']:>12.4f}  of episodes (median estimates: bus mass "
+                         f"{fb['mass_estimate_median'] if fb['mass_estimate_median'] is not None else nan:.3f}, arm speed "
+                         f"{fb['speed_estimate_median'] if fb['speed_estimate_median'] is not None else nan:.3f} x nominal)")
     return "\n".join(lines)

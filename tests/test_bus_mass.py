@@ -98,12 +98,12 @@ class Planning(ExpertPolicy):
         arm = np.array([np.full(6, 0.0 if p is None else p[0, 0]) for p in self.plans])
         return {"manipulator": arm, "base": -arm[:, :3]}
 
-    def plan_from(self, i, info, k, mass_scale=1.0):
-        self.late.append((k, mass_scale))
+    def plan_from(self, i, info, k, mass_scale=1.0, arm_speed=1.0):
+        self.late.append((k, mass_scale, round(arm_speed, 2)))
         self.plans[i] = np.full((50, 9), 0.75)
 
-    def _replan(self, i, info, k, spin=None, mass_scale=1.0):
-        self.replans.append((k, mass_scale))
+    def _replan(self, i, info, k, spin=None, mass_scale=None, arm_speed=None):
+        self.replans.append((k, mass_scale, None if arm_speed is None else round(arm_speed, 2)))
 
 
 def _run(fb, env, seed=4):
@@ -120,17 +120,17 @@ def _run(fb, env, seed=4):
     return handed, sent
 
 
-@pytest.mark.parametrize("mass_gate, late", [(0.0, True), (1e9, False)])
-def test_a_kept_episode_of_a_light_bus_is_handed_over_at_the_watched_step(mass_gate, late):
+@pytest.mark.parametrize("late_gate, late", [(0.0, True), (1e9, False)])
+def test_a_kept_episode_of_a_light_bus_is_handed_over_at_the_watched_step(late_gate, late):
     env = SpaceManipulatorEnv(backend="momentum", base_mass_variation=-0.5)
-    fb = OptimiserFallback(1, gate=1e9, check_replans=False, mass_watch=3, mass_gate=mass_gate)
+    fb = OptimiserFallback(1, gate=1e9, check_replans=False, watch_step=3, late_gate=late_gate)
     fb._expert = Planning(1)
     handed, sent = _run(fb, env)
     assert not handed
     status = fb.status(0)
     assert status["fallback_mass_estimate"] == pytest.approx(0.5, rel=0.01)
     assert status["fallback_late"] == (3 if late else None)
-    assert fb._expert.late == ([(3, 0.5)] if late else [])  # planned for the estimate, rounded to MASS_STEP
+    assert fb._expert.late == ([(3, 0.5, 1.0)] if late else [])  # planned for the estimate, rounded to MASS_STEP
     assert sent == [-0.25] * 3 + [0.75 if late else -0.25] * (len(sent) - 3)
 
 
@@ -140,7 +140,7 @@ def test_the_late_gate_is_the_forecast_for_the_estimated_bus():
     light, nominal = OptimiserFallback.forecast_of(info, 0.5), OptimiserFallback.forecast_of(info)
     assert light > nominal
     for gate, late in ((0.5 * (light + nominal), True), (1.01 * light, False)):
-        fb = OptimiserFallback(1, gate=1e9, check_replans=False, mass_watch=3, mass_gate=gate)
+        fb = OptimiserFallback(1, gate=1e9, check_replans=False, watch_step=3, late_gate=gate)
         fb._expert = Planning(1)
         _run(fb, env)
         assert (fb.status(0)["fallback_late"] is not None) == late
@@ -148,21 +148,37 @@ def test_the_late_gate_is_the_forecast_for_the_estimated_bus():
 
 def test_an_episode_handed_over_at_reset_is_re_solved_for_the_estimated_bus():
     env = SpaceManipulatorEnv(backend="momentum", base_mass_variation=-0.5)
-    fb = OptimiserFallback(1, gate=0.0, check_replans=False, mass_watch=3)
+    fb = OptimiserFallback(1, gate=0.0, check_replans=False, watch_step=3)
     fb._expert = Planning(1)
     handed, sent = _run(fb, env)
-    assert handed and fb._expert.replans == [(3, 0.5)] and fb._expert.late == []
-    assert fb.status(0)["fallback_mass_replan"] and sent == [0.5] * len(sent)
+    assert handed and fb._expert.replans == [(3, 0.5, 1.0)] and fb._expert.late == []
+    assert fb.status(0)["fallback_watch_replan"] and sent == [0.5] * len(sent)
 
 
-@pytest.mark.parametrize("scenario", [{}, {"base_mass_variation": 0.2}, {"disturbance_torque": 10.0}, {"base_efficiency_loss": 0.5}])
+@pytest.mark.parametrize("gate, late_gate", [(0.0, None), (1e9, 0.0)])
+def test_a_slowed_arm_is_planned_for_at_the_speed_it_shows(gate, late_gate):
+    """Half the arm's speed (an efficiency loss): the measured rates are half the ones sent, so a
+    handed episode is re-solved, or a kept one planned late, for an arm at 0.5 (the nominal bus)."""
+    env = SpaceManipulatorEnv(backend="momentum", arm_efficiency_loss=0.5)
+    fb = OptimiserFallback(1, gate=gate, check_replans=False, watch_step=3, late_gate=late_gate)
+    fb._expert = Planning(1)
+    handed, _ = _run(fb, env)
+    assert fb.status(0)["fallback_speed_estimate"] == pytest.approx(0.5, abs=1e-9)
+    assert fb.status(0)["fallback_mass_estimate"] == pytest.approx(1.0, rel=0.01)
+    assert (fb._expert.replans, fb._expert.late) == (([(3, 1.0, 0.5)], []) if handed else ([], [(3, 1.0, 0.5)]))
+
+
+@pytest.mark.parametrize("scenario", [{}, {"base_mass_variation": 0.2}, {"disturbance_torque": 10.0}, {"base_efficiency_loss": 0.5},
+                                      {"arm_efficiency_loss": 0.15}, {"obs_delay": 0.5}, {"action_delay": 0.5}, {"target_spin": 0.2}])
 def test_a_bus_near_nominal_or_a_misfit_leaves_the_episode_as_it_was(scenario):
-    """Within the tolerance (+20 %), or where the fit does not hold (a pulse), nothing is re-planned
-    and the actions are those of the fallback without the watch, step for step."""
+    """Within the tolerance (a bus 20 % heavier, an arm 15 % slower, stale measurements or repeated
+    commands that put the speed estimate a few per cent off), or where the mass fit does not hold (a
+    pulse), nothing is re-planned and the actions are those of the fallback without the watch, step
+    for step."""
     runs = []
     for watch in (0, 3):
         env = SpaceManipulatorEnv(backend="momentum", **scenario)
-        fb = OptimiserFallback(1, gate=1e9, **({"mass_watch": watch, "mass_gate": 0.0} if watch else {}))
+        fb = OptimiserFallback(1, gate=1e9, **({"watch_step": watch, "late_gate": 0.0} if watch else {}))
         fb._expert = Planning(1)
         runs.append(_run(fb, env))
         if watch:
@@ -172,27 +188,27 @@ def test_a_bus_near_nominal_or_a_misfit_leaves_the_episode_as_it_was(scenario):
 
 
 def test_the_bus_mass_watch_refuses_what_it_cannot_do():
-    with pytest.raises(ValueError, match="mass_watch must be an integer"):
-        OptimiserFallback(1, mass_watch=-1)
-    with pytest.raises(ValueError, match="mass_watch must be an integer"):
-        OptimiserFallback(1, mass_watch=50)  # no step left to plan
-    with pytest.raises(ValueError, match="no effect without mass_watch"):
-        OptimiserFallback(1, mass_tolerance=0.2)
-    with pytest.raises(ValueError, match="no effect without mass_watch"):
-        OptimiserFallback(1, mass_gate=0.0)
+    with pytest.raises(ValueError, match="watch_step must be an integer"):
+        OptimiserFallback(1, watch_step=-1)
+    with pytest.raises(ValueError, match="watch_step must be an integer"):
+        OptimiserFallback(1, watch_step=50)  # no step left to plan
+    with pytest.raises(ValueError, match="no effect without watch_step"):
+        OptimiserFallback(1, watch_tolerance=0.2)
+    with pytest.raises(ValueError, match="no effect without watch_step"):
+        OptimiserFallback(1, late_gate=0.0)
     with pytest.raises(ValueError, match="use one or the other"):
-        OptimiserFallback(1, mass_watch=3, replan_every=10)
+        OptimiserFallback(1, watch_step=3, replan_every=10)
     for bad in (0.0, -0.1, float("nan"), True):
-        with pytest.raises(ValueError, match="mass_tolerance"):
-            OptimiserFallback(1, mass_watch=3, mass_tolerance=bad)
-    with pytest.raises(ValueError, match="mass_gate"):
-        OptimiserFallback(1, mass_watch=3, mass_gate=-1.0)
-    with pytest.raises(ValueError, match="--fallback-mass-watch needs --fallback-gate"):
-        fallback_from_flags(None, mass_watch=3)
-    with pytest.raises(ValueError, match="--fallback-mass-gate needs --fallback-mass-watch"):
-        fallback_from_flags(0.07, mass_gate=0.0)
-    assert fallback_from_flags(0.07, mass_watch=3) == {"gate": 0.07, "replan_every": 0, "mass_watch": 3,
-                                                       "mass_tolerance": 0.25, "mass_gate": None}
+        with pytest.raises(ValueError, match="watch_tolerance"):
+            OptimiserFallback(1, watch_step=3, watch_tolerance=bad)
+    with pytest.raises(ValueError, match="late_gate"):
+        OptimiserFallback(1, watch_step=3, late_gate=-1.0)
+    with pytest.raises(ValueError, match="--fallback-watch-step needs --fallback-gate"):
+        fallback_from_flags(None, watch_step=3)
+    with pytest.raises(ValueError, match="--fallback-late-gate needs --fallback-watch-step"):
+        fallback_from_flags(0.07, late_gate=0.0)
+    assert fallback_from_flags(0.07, watch_step=3) == {"gate": 0.07, "replan_every": 0, "watch_step": 3,
+                                                       "watch_tolerance": 0.25, "late_gate": None}
 
 
 def test_a_late_plan_starts_at_its_step_for_the_bus_it_is_given():
@@ -211,5 +227,12 @@ def test_a_late_plan_starts_at_its_step_for_the_bus_it_is_given():
     assert expert.optimizer_for(0.5).mass_scale == 0.5 and expert.optimizer_for(1.0) is expert.optimizer
     act = expert.act([info])
     np.testing.assert_allclose(act["manipulator"][0] * 2.0, plan[3, :6])  # the plan's step 3, in units of VMAX
+    # an arm at half speed: the plan's (realised) rates within half the limit, the commands sent twice them
+    expert.plan_from(0, info, 3, 0.5, arm_speed=0.5)
+    plan = expert.plans[0]
+    assert np.abs(plan[3:, :6]).max() <= 1.0 + 1e-9 and expert.status[0]["arm_speed"] == 0.5
+    np.testing.assert_allclose(expert.act([info])["manipulator"][0] * 2.0 * 0.5, plan[3, :6])
     with pytest.raises(ValueError, match="mass_scale"):
         expert.optimizer_for(0.0)
+    with pytest.raises(ValueError, match="arm_speed must be a number in"):
+        expert.optimizer.solve(np.zeros(13), np.zeros(3), np.zeros(3), np.eye(3), 9, arm_speed=0.0)

@@ -24,7 +24,7 @@ from ..checks import check_int
 
 
 MOTION_ACTIONS = ("hand_back", "replan", "replan_turn")  # what follows a handed-over episode's target moving (OptimiserFallback)
-# mass_watch: an estimate whose fit leaves more than this share of the arm's momentum unexplained (a torque that
+# watch_step: a bus-mass estimate whose fit leaves more than this share of the arm's momentum unexplained (a torque that
 # nothing measured acted, e.g. a disturbance impulse) is not acted on; measured misfits: < 0.01 where the bus mass
 # alone is off (PyBullet, -50 % to +30 %), 0.1-0.6 under the 10 N m pulse (tests/test_bus_mass.py)
 MASS_MISFIT_LIMIT = 0.05
@@ -53,28 +53,30 @@ class OptimiserFallback:
         against it from then on); ``"replan_turn"``: a target that turned is re-solved so, one whose
         position moved goes back to the model (the re-solve has a model of a target's turn, none of
         a drift: a target seen off by an error that fades, one that translates)
-    :param check_replans: with a re-solving ``on_target_motion`` or ``mass_watch``: each re-solved plan is first run on
+    :param check_replans: with a re-solving ``on_target_motion`` or ``watch_step``: each re-solved plan is first run on
         the momentum model with contacts (``trajopt.check_plan``), and one that touches the bus, a
         panel or the arm itself goes back to the model instead (default True)
-    :param mass_watch: 0 (default): off; K >= 1: at step K of every episode the bus mass is estimated
-        from the steps so far (:class:`sb3_dacmp.experts.bus_mass.BusMassEstimator`: the angular
-        momentum the measured rates imply against the one the delivered torques left). Where the
-        estimate is off nominal by more than ``mass_tolerance`` (and its fit holds, misfit <=
-        ``MASS_MISFIT_LIMIT``), the episode is re-judged for that bus (rounded to ``MASS_STEP``): one
-        handed over at reset is re-solved from the measured state for it (its reset plan was made for
-        the nominal bus); one kept is handed over late, planned from step K for it, where the gate's
-        forecast taken with that bus (the straight path from the reset configuration to the goal)
-        reaches ``mass_gate``. The nominal world (estimate within tolerance) is untouched
-    :param mass_tolerance: the factor by which the estimate must be off nominal, as a fraction
-        (0.25: below 1 / 1.25 or above 1.25); only with ``mass_watch``
-    :param mass_gate: the late hand-over's gate (rad; None: ``gate``; 0: every kept episode of an
-        off-nominal bus is handed over); only with ``mass_watch``
+    :param watch_step: 0 (default): off; K >= 1: at step K of every episode the world the optimiser
+        plans for is checked against what the steps so far show: the bus mass
+        (:class:`sb3_dacmp.experts.bus_mass.BusMassEstimator`: the angular momentum the measured
+        rates imply against the one the delivered torques left; used where its fit holds, misfit <=
+        ``MASS_MISFIT_LIMIT``) and the arm's speed (the measured joint rates against the ones sent, a
+        least-squares ratio, :func:`arm_speed_of`). Where either is off nominal by more than
+        ``watch_tolerance``, the episode is re-judged for that world (the mass rounded to
+        ``MASS_STEP``): one handed over at reset is re-solved from the measured state for it (its
+        reset plan was made for the nominal one); one kept is handed over late, planned from step K
+        for it, where the gate's forecast taken with that bus (the straight path from the reset
+        configuration to the goal) reaches ``late_gate``. A world within tolerance is untouched
+    :param watch_tolerance: the factor by which an estimate must be off nominal, as a fraction
+        (default 0.25: below 1 / 1.25 or above 1.25); only with ``watch_step``
+    :param late_gate: the late hand-over's gate (rad; None: ``gate``; 0: every kept episode of an
+        off-nominal world is handed over); only with ``watch_step``
     :param trajopt_kwargs: the rest of :class:`sb3_dacmp.experts.trajopt.TrajOptExpert`'s keywords
     """
 
     def __init__(self, n_envs: int = 1, gate: float = 0.07, replan_every: int = 0, target_tolerance: Optional[float] = None,
-                 on_target_motion: str = "hand_back", check_replans: bool = True, mass_watch: int = 0,
-                 mass_tolerance: Optional[float] = None, mass_gate: Optional[float] = None, **trajopt_kwargs: Any):
+                 on_target_motion: str = "hand_back", check_replans: bool = True, watch_step: int = 0,
+                 watch_tolerance: Optional[float] = None, late_gate: Optional[float] = None, **trajopt_kwargs: Any):
         self.n_envs = check_int("n_envs", n_envs, minimum=1)
         if isinstance(gate, bool) or not isinstance(gate, (int, float)) or not np.isfinite(gate) or gate < 0:
             raise ValueError(f"gate must be a bus rotation in rad, >= 0 (0 hands every episode over), got {gate!r}")
@@ -97,23 +99,23 @@ class OptimiserFallback:
         from .trajopt import EPISODE_STEPS
 
         steps = trajopt_kwargs.get("episode_steps", EPISODE_STEPS)
-        self.mass_watch = check_int("mass_watch", mass_watch, minimum=0, maximum=max(int(steps) - 1, 0),
-                                    note="the step at which the bus mass is estimated, 0: off")
-        if not self.mass_watch and (mass_tolerance is not None or mass_gate is not None):
-            raise ValueError("mass_tolerance and mass_gate have no effect without mass_watch")
-        if self.mass_watch and self.replan_every:
-            raise ValueError("mass_watch re-solves for the estimated bus; with replan_every the periodic re-solves would plan "
+        self.watch_step = check_int("watch_step", watch_step, minimum=0, maximum=max(int(steps) - 1, 0),
+                                    note="the step at which the bus mass and the arm's speed are estimated, 0: off")
+        if not self.watch_step and (watch_tolerance is not None or late_gate is not None):
+            raise ValueError("watch_tolerance and late_gate have no effect without watch_step")
+        if self.watch_step and self.replan_every:
+            raise ValueError("watch_step re-solves for the estimated world; with replan_every the periodic re-solves would plan "
                              "for the nominal one: use one or the other")
-        tol = 0.25 if mass_tolerance is None else mass_tolerance
+        tol = 0.25 if watch_tolerance is None else watch_tolerance
         if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not np.isfinite(tol) or tol <= 0:
-            raise ValueError(f"mass_tolerance must be a fraction > 0 (how far off nominal the estimate must be), got {mass_tolerance!r}")
-        self.mass_tolerance = float(tol)
-        if mass_gate is not None and (isinstance(mass_gate, bool) or not isinstance(mass_gate, (int, float))
-                                      or not np.isfinite(mass_gate) or mass_gate < 0):
-            raise ValueError(f"mass_gate must be None (the gate) or a bus rotation in rad, >= 0, got {mass_gate!r}")
-        self.mass_gate = None if mass_gate is None else float(mass_gate)
-        if not check_replans and on_target_motion == "hand_back" and not self.mass_watch:
-            raise ValueError("check_replans=False has no effect without a re-solving on_target_motion or mass_watch")
+            raise ValueError(f"watch_tolerance must be a fraction > 0 (how far off nominal an estimate must be), got {watch_tolerance!r}")
+        self.watch_tolerance = float(tol)
+        if late_gate is not None and (isinstance(late_gate, bool) or not isinstance(late_gate, (int, float))
+                                      or not np.isfinite(late_gate) or late_gate < 0):
+            raise ValueError(f"late_gate must be None (the gate) or a bus rotation in rad, >= 0, got {late_gate!r}")
+        self.late_gate = None if late_gate is None else float(late_gate)
+        if not check_replans and on_target_motion == "hand_back" and not self.watch_step:
+            raise ValueError("check_replans=False has no effect without a re-solving on_target_motion or watch_step")
         self.check_replans = bool(check_replans)
         import inspect
 
@@ -130,17 +132,18 @@ class OptimiserFallback:
         self.forecast = np.full(self.n_envs, np.nan)
         self.back_step = np.full(self.n_envs, -1)  # the step at which the episode went back to the model
         self.motion_replans = np.zeros(self.n_envs, int)
-        # mass_watch: the estimate (nan before step K), its misfit, the bus the plans are made for, the
-        # step of a late hand-over (-1: none), whether a reset plan was re-solved for the estimated bus,
-        # and the reset's (joint angles, goal) the late gate forecasts from
+        # watch_step: the estimates (nan before step K), the mass fit's misfit, the step of a late
+        # hand-over (-1: none), whether a reset plan was re-solved for the estimated world, the reset
+        # info the late gate forecasts from, and the speed fit's sums (measured . sent, sent . sent)
         self.mass_estimate = np.full(self.n_envs, np.nan)
         self.mass_misfit = np.full(self.n_envs, np.nan)
-        self.plan_mass = np.ones(self.n_envs)
+        self.speed_estimate = np.full(self.n_envs, np.nan)
         self.late_step = np.full(self.n_envs, -1)
-        self.mass_replanned = np.zeros(self.n_envs, bool)
+        self.watch_replanned = np.zeros(self.n_envs, bool)
         self._start: list = [None] * self.n_envs
+        self._speed_sums = np.zeros((self.n_envs, 2))
         self._estimator = None
-        if self.mass_watch:
+        if self.watch_step:
             from .bus_mass import BusMassEstimator
 
             self._estimator = BusMassEstimator(self.n_envs)
@@ -165,8 +168,8 @@ class OptimiserFallback:
                                                             "on_target_motion": self.on_target_motion}
         if not self.check_replans:
             motion["check_replans"] = False
-        if self.mass_watch:
-            motion.update(mass_watch=self.mass_watch, mass_tolerance=self.mass_tolerance, mass_gate=self.mass_gate)
+        if self.watch_step:
+            motion.update(watch_step=self.watch_step, watch_tolerance=self.watch_tolerance, late_gate=self.late_gate)
         return {"gate": self.gate, "replan_every": self.replan_every, **motion, **self.trajopt_kwargs}
 
     @staticmethod
@@ -190,11 +193,12 @@ class OptimiserFallback:
         self.active[env_index] = self.handed[env_index] = self.forecast[env_index] >= self.gate
         self.back_step[env_index], self.motion_replans[env_index] = -1, 0
         self._seen[env_index] = []
-        self.mass_estimate[env_index] = self.mass_misfit[env_index] = np.nan
-        self.plan_mass[env_index], self.late_step[env_index], self.mass_replanned[env_index] = 1.0, -1, False
+        self.mass_estimate[env_index] = self.mass_misfit[env_index] = self.speed_estimate[env_index] = np.nan
+        self.late_step[env_index], self.watch_replanned[env_index] = -1, False
         if self._estimator is not None:
             self._estimator.reset(env_index, info)
             self._start[env_index] = info
+            self._speed_sums[env_index] = 0.0
         if self.active[env_index]:
             self.expert.reset(env_index, info)
             self._planned_for[env_index] = (*_observed_target(info), 0, np.zeros(3))
@@ -205,12 +209,13 @@ class OptimiserFallback:
     def status(self, env_index: int) -> Dict[str, Any]:
         """What the episode's record keeps: handed over or not, the forecast, the optimiser's planning time."""
         out: Dict[str, Any] = {"fallback": bool(self.handed[env_index]), "fallback_forecast": float(self.forecast[env_index])}
-        if self.mass_watch:
-            est = self.mass_estimate[env_index]
+        if self.watch_step:
+            est, speed = self.mass_estimate[env_index], self.speed_estimate[env_index]
             out.update(fallback_mass_estimate=None if np.isnan(est) else float(est),
                        fallback_mass_misfit=None if np.isnan(est) else float(self.mass_misfit[env_index]),
+                       fallback_speed_estimate=None if np.isnan(speed) else float(speed),
                        fallback_late=None if self.late_step[env_index] < 0 else int(self.late_step[env_index]),
-                       fallback_mass_replan=bool(self.mass_replanned[env_index]))
+                       fallback_watch_replan=bool(self.watch_replanned[env_index]))
         if self.handed[env_index] or self.late_step[env_index] >= 0:
             st = self.expert.status[env_index]
             out.update(fallback_planning_time=float(st.get("planning_time", 0.0)), fallback_plan=st.get("status"))
@@ -249,36 +254,41 @@ class OptimiserFallback:
                 continue  # the plan has run out: nothing left to re-solve
             m = min(len(self._seen[i]) - 1, 5)  # the rotations seen while the optimiser acted, this step's last
             spin = rotation_log(rot @ self._seen[i][-1 - m].T) / (m * CONTROL_DT) if m else np.zeros(3)
-            mass = {} if self.plan_mass[i] == 1.0 else {"mass_scale": float(self.plan_mass[i])}
-            self.expert._replan(i, infos[i], k, spin=spin, **mass)
+            self.expert._replan(i, infos[i], k, spin=spin)  # for the bus and arm its plan was made for
             self.motion_replans[i] += 1
             self._planned_for[i] = (pos, rot, k, spin)
             if self.check_replans and self.expert.plans[i] is not None:
-                x0, com0 = state_from_info(infos[i], self.plan_mass[i])
-                if check_plan(x0, com0, self.expert.plans[i][k:], pos, rot, mass_scale=self.plan_mass[i])["collision"]:
+                mass = self.expert.status[i].get("mass_scale", 1.0)
+                x0, com0 = state_from_info(infos[i], mass)
+                if check_plan(x0, com0, self.expert.plans[i][k:], pos, rot, mass_scale=mass)["collision"]:
                     self._give_back(i, k)  # the re-solve's plan touches on the momentum model: not executed
 
-    def _watch_mass(self, infos: Sequence[Mapping[str, Any]]) -> None:
-        """Record each episode's steps up to ``mass_watch``; at that step, estimate its bus and act on it."""
+    def _watch_world(self, infos: Sequence[Mapping[str, Any]]) -> None:
+        """Record each episode's steps up to ``watch_step``; at that step, estimate its bus mass and arm
+        speed and act on them."""
         for i, info in enumerate(infos):
             k = int(info["step"])
-            if not 1 <= k <= self.mass_watch:
+            if not 1 <= k <= self.watch_step:
                 continue
             self._estimator.observe(i, info)
-            if k < self.mass_watch:
+            sent, measured = np.asarray(info["joint_velocity_sent"], float), np.asarray(info["joint_velocities"], float)
+            self._speed_sums[i] += (measured @ sent, sent @ sent)
+            if k < self.watch_step:
                 continue
             est, misfit = self._estimator.estimate(i)
             self.mass_estimate[i], self.mass_misfit[i] = est, misfit
-            if misfit > MASS_MISFIT_LIMIT or abs(np.log(est)) <= np.log1p(self.mass_tolerance):
-                continue  # the fit does not hold, or the bus is near enough nominal
-            mass = max(MASS_STEP, round(est / MASS_STEP) * MASS_STEP)
-            self.plan_mass[i] = mass
-            if self.active[i]:  # handed over at reset, planned for the nominal bus: re-solved for this one
+            self.speed_estimate[i] = speed = arm_speed_of(self._speed_sums[i])
+            band = np.log1p(self.watch_tolerance)
+            mass = max(MASS_STEP, round(est / MASS_STEP) * MASS_STEP) if misfit <= MASS_MISFIT_LIMIT and abs(np.log(est)) > band else 1.0
+            speed = speed if np.isfinite(speed) and speed > 0 and abs(np.log(speed)) > band else 1.0
+            if (mass, speed) == (1.0, 1.0):
+                continue  # near enough nominal (or a mass fit that does not hold)
+            if self.active[i]:  # handed over at reset, planned for the nominal world: re-solved for this one
                 from .trajopt import check_plan, state_from_info
 
                 spin = self._planned_for[i][3]
-                self.expert._replan(i, info, k, spin=spin if np.any(spin) else None, mass_scale=mass)
-                self.mass_replanned[i] = True
+                self.expert._replan(i, info, k, spin=spin if np.any(spin) else None, mass_scale=mass, arm_speed=speed)
+                self.watch_replanned[i] = True
                 pos, rot = _observed_target(info)
                 self._planned_for[i] = (pos, rot, k, spin)
                 if self.check_replans:
@@ -286,9 +296,9 @@ class OptimiserFallback:
                     if check_plan(x0, com0, self.expert.plans[i][k:], pos, rot, mass_scale=mass)["collision"]:
                         self._give_back(i, k)
             elif self.back_step[i] < 0:
-                gate = self.gate if self.mass_gate is None else self.mass_gate
+                gate = self.gate if self.late_gate is None else self.late_gate
                 if self.forecast_of(self._start[i], mass) >= gate:
-                    self.expert.plan_from(i, info, k, mass)
+                    self.expert.plan_from(i, info, k, mass, speed)
                     self.active[i] = True
                     self.late_step[i] = k
                     self._planned_for[i] = (*_observed_target(info), k, np.zeros(3))
@@ -296,8 +306,8 @@ class OptimiserFallback:
 
     def override(self, actions: Dict[str, np.ndarray], infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
         """``actions`` ({agent: (n_envs, dim)}) with the handed-over envs' rows the optimiser's."""
-        if self.mass_watch:
-            self._watch_mass(infos)
+        if self.watch_step:
+            self._watch_world(infos)
         if self.target_tolerance is not None and self.active.any():
             self._watch_target(infos)
         if not self.active.any():
@@ -314,6 +324,13 @@ class OptimiserFallback:
     def close(self) -> None:
         if self._expert is not None:
             self._expert.close()
+
+
+def arm_speed_of(sums: np.ndarray) -> float:
+    """The arm's speed, the share of the commanded joint rates it realises, from the sums
+    (measured . sent, sent . sent) over the steps watched (a least-squares ratio); nan where
+    nothing was sent."""
+    return float(sums[0] / sums[1]) if sums[1] > 0 else float("nan")
 
 
 def _observed_target(info: Mapping[str, Any]):
@@ -335,43 +352,43 @@ def add_fallback_flags(parser, gate_help: str) -> None:
                         help="with --fallback-target-tolerance: the episode goes back to the model (hand_back, default) or "
                              "the optimiser re-solves to the target's observed course (replan; replan_turn: only where it turned, "
                              "handed back where its position moved)")
-    parser.add_argument("--fallback-mass-watch", type=int, default=0, metavar="K",
-                        help="with --fallback-gate: estimate the bus mass at step K of every episode; where it is off nominal, "
-                             "re-solve a handed episode for it and hand a kept one over late where the gate's forecast for that "
-                             "bus reaches --fallback-mass-gate (0: off)")
-    parser.add_argument("--fallback-mass-tolerance", type=float, default=None, metavar="F",
-                        help="with --fallback-mass-watch: how far off nominal the estimate must be, a fraction (default 0.25)")
-    parser.add_argument("--fallback-mass-gate", type=float, default=None, metavar="RAD",
-                        help="with --fallback-mass-watch: the late hand-over's gate (default: --fallback-gate; 0: every kept episode)")
+    parser.add_argument("--fallback-watch-step", type=int, default=0, metavar="K",
+                        help="with --fallback-gate: at step K of every episode, estimate the bus mass and the arm's speed; where "
+                             "either is off nominal, re-solve a handed episode for that world and hand a kept one over late where "
+                             "the gate's forecast for that bus reaches --fallback-late-gate (0: off)")
+    parser.add_argument("--fallback-watch-tolerance", type=float, default=None, metavar="F",
+                        help="with --fallback-watch-step: how far off nominal an estimate must be, a fraction (default 0.25)")
+    parser.add_argument("--fallback-late-gate", type=float, default=None, metavar="RAD",
+                        help="with --fallback-watch-step: the late hand-over's gate (default: --fallback-gate; 0: every kept episode)")
 
 
 def fallback_from_args(args) -> Optional[Dict[str, Any]]:
     """:func:`fallback_from_flags` of a namespace parsed with :func:`add_fallback_flags`."""
     return fallback_from_flags(args.fallback_gate, args.fallback_replan_every, args.fallback_target_tolerance,
-                               args.fallback_on_target_motion, args.fallback_mass_watch, args.fallback_mass_tolerance,
-                               args.fallback_mass_gate)
+                               args.fallback_on_target_motion, args.fallback_watch_step, args.fallback_watch_tolerance,
+                               args.fallback_late_gate)
 
 
 def fallback_from_flags(gate: Optional[float], replan_every: int = 0, target_tolerance: Optional[float] = None,
-                        on_target_motion: Optional[str] = None, mass_watch: int = 0, mass_tolerance: Optional[float] = None,
-                        mass_gate: Optional[float] = None) -> Optional[Dict[str, Any]]:
+                        on_target_motion: Optional[str] = None, watch_step: int = 0, watch_tolerance: Optional[float] = None,
+                        late_gate: Optional[float] = None) -> Optional[Dict[str, Any]]:
     """The commands' ``--fallback-gate`` / ``--fallback-replan-every`` / ``--fallback-target-tolerance`` /
-    ``--fallback-on-target-motion`` / ``--fallback-mass-watch`` / ``--fallback-mass-tolerance`` /
-    ``--fallback-mass-gate`` as checked keywords (None: no fallback)."""
+    ``--fallback-on-target-motion`` / ``--fallback-watch-step`` / ``--fallback-watch-tolerance`` /
+    ``--fallback-late-gate`` as checked keywords (None: no fallback)."""
     if gate is None:
         for flag, value, unset in (("--fallback-replan-every", replan_every, 0), ("--fallback-target-tolerance", target_tolerance, None),
-                                   ("--fallback-on-target-motion", on_target_motion, None), ("--fallback-mass-watch", mass_watch, 0),
-                                   ("--fallback-mass-tolerance", mass_tolerance, None), ("--fallback-mass-gate", mass_gate, None)):
+                                   ("--fallback-on-target-motion", on_target_motion, None), ("--fallback-watch-step", watch_step, 0),
+                                   ("--fallback-watch-tolerance", watch_tolerance, None), ("--fallback-late-gate", late_gate, None)):
             if value != unset:
                 raise ValueError(f"{flag} needs --fallback-gate")
         return None
-    if not mass_watch:
-        for flag, value in (("--fallback-mass-tolerance", mass_tolerance), ("--fallback-mass-gate", mass_gate)):
+    if not watch_step:
+        for flag, value in (("--fallback-watch-tolerance", watch_tolerance), ("--fallback-late-gate", late_gate)):
             if value is not None:
-                raise ValueError(f"{flag} needs --fallback-mass-watch")
+                raise ValueError(f"{flag} needs --fallback-watch-step")
     motion = {} if on_target_motion is None else {"on_target_motion": on_target_motion}
-    mass = {} if not mass_watch else {"mass_watch": mass_watch, "mass_tolerance": mass_tolerance, "mass_gate": mass_gate}
-    return OptimiserFallback(1, gate=gate, replan_every=replan_every, target_tolerance=target_tolerance, **motion, **mass).config()
+    watch = {} if not watch_step else {"watch_step": watch_step, "watch_tolerance": watch_tolerance, "late_gate": late_gate}
+    return OptimiserFallback(1, gate=gate, replan_every=replan_every, target_tolerance=target_tolerance, **motion, **watch).config()
 
 
 def make_fallback(spec: Optional[Mapping[str, Any]], n_envs: int) -> Optional[OptimiserFallback]:

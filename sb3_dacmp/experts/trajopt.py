@@ -395,14 +395,19 @@ class TrajectoryOptimizer:
 
     # ---------------------------------------------------------------------------------------
     def solve(self, x0: np.ndarray, com0: np.ndarray, target_pos: np.ndarray, target_rot: np.ndarray, n: int,
-              warm_q: Optional[np.ndarray] = None, warm_u: Optional[np.ndarray] = None) -> Plan:
+              warm_q: Optional[np.ndarray] = None, warm_u: Optional[np.ndarray] = None, arm_speed: float = 1.0) -> Plan:
         """Plan the remaining ``n`` steps from state ``x0`` (13,) (inertial COM position ``com0``)
         to the target (inertial frame): ``target_rot`` one rotation (3, 3), or one per node of the
         final window (``(min(hold, n), 3, 3)``, earliest first: a target that turns on a known
         course). ``warm_q``: (n+1, 6) joint references to start from, or ``warm_u``: (n, 9)
-        controls (e.g. the previous plan's tail). Never raises on a failed solve: the plan's
-        ``solver_status`` says what IPOPT returned."""
+        controls (e.g. the previous plan's tail). ``arm_speed``: the share of a commanded joint rate
+        the arm realises (an efficiency loss): the plan's joint rates (the realised ones, which the
+        model integrates) are bounded by ``arm_speed`` x the limit. Never raises on a failed solve:
+        the plan's ``solver_status`` says what IPOPT returned."""
         check_int("n", n, minimum=1, maximum=EPISODE_STEPS)
+        if isinstance(arm_speed, bool) or not isinstance(arm_speed, (int, float, np.floating)) or not 0 < arm_speed <= 4:
+            raise ValueError(f"arm_speed must be a number in (0, 4] (realised per commanded joint rate), got {arm_speed!r}")
+        vmax = VMAX * float(arm_speed)
         built = self._build(int(n))
         rots = np.asarray(target_rot, float)
         if rots.shape == (3, 3):
@@ -418,14 +423,14 @@ class TrajectoryOptimizer:
         else:
             ref = np.tile(x0[:6], (n + 1, 1)) if warm_q is None else np.asarray(warm_q, float).reshape(n + 1, 6)
             u = np.zeros((n, NU))
-            u[:, :6] = np.clip(np.diff(ref, axis=0) / CONTROL_DT, -VMAX, VMAX)
+            u[:, :6] = np.clip(np.diff(ref, axis=0) / CONTROL_DT, -vmax, vmax)
         xs = [x0]
         for k in range(n):
             xs.append(np.asarray(self.model.step(xs[-1], u[k])).ravel())
         xs = np.array(xs)
         s0 = np.ones((3, built["nw"])) * 10.0
         w0 = np.concatenate([xs.T.ravel(order="F"), u.T.ravel(order="F"), s0.ravel(order="F")])
-        lbx, ubx = self._bounds(n, built["nw"])
+        lbx, ubx = self._bounds(n, built["nw"], vmax)
         lbg, ubg = built["lbg"].copy(), built["ubg"].copy()
         # Clearance bounds: the margin, or what the start allows (a start closer than the margin
         # must not make the problem infeasible at its first node).
@@ -447,15 +452,15 @@ class TrajectoryOptimizer:
         controls = w[nxs:nxs + NU * n].reshape(n, NU)
         if not np.all(np.isfinite(controls)):
             status, states, controls = status + " (non-finite: the guess is kept)", xs, u
-        controls[:, :6] = np.clip(controls[:, :6], -VMAX, VMAX)  # IPOPT may overshoot a bound by its tolerance
+        controls[:, :6] = np.clip(controls[:, :6], -vmax, vmax)  # IPOPT may overshoot a bound by its tolerance
         controls[:, 6:] = np.clip(controls[:, 6:], -TAU_MAX, TAU_MAX)
         return Plan(controls, states, status, time.perf_counter() - t0, objective)
 
-    def _bounds(self, n: int, nw: int):
+    def _bounds(self, n: int, nw: int, vmax: float = VMAX):
         lim = np.asarray(model.JOINT_LIMITS, float)
         lx = np.concatenate([-lim, -np.ones(4) * 1.5, -np.full(3, np.inf)])
         ux = np.concatenate([lim, np.ones(4) * 1.5, np.full(3, np.inf)])
-        lu = np.concatenate([-np.full(6, VMAX), -np.full(3, TAU_MAX)])
+        lu = np.concatenate([-np.full(6, vmax), -np.full(3, TAU_MAX)])
         return (np.concatenate([np.tile(lx, n + 1), np.tile(lu, n), np.zeros(3 * nw)]),
                 np.concatenate([np.tile(ux, n + 1), np.tile(-lu, n), np.full(3 * nw, np.inf)]))
 
@@ -630,14 +635,14 @@ class TrajOptExpert(ExpertPolicy):
                                   "model_check": dict(best.check)}
 
     def _solve_best(self, info: Mapping[str, Any], x0: np.ndarray, com0: np.ndarray, t_pos: np.ndarray, t_rot: np.ndarray,
-                    n: int, mass_scale: float = 1.0):
+                    n: int, mass_scale: float = 1.0, arm_speed: float = 1.0):
         """Solve ``n`` steps from ``x0`` warm-started from each goal's RRT* path in turn; the first plan
         that passes the model check (at ``mass_scale``), else the one with the lowest objective.
         Returns (plan, solves tried, seconds)."""
         optimizer = self.optimizer_for(mass_scale)
         best, tried, seconds = None, 0, 0.0
         for ref in self._warm_starts(info, x0[:6], n):
-            plan = optimizer.solve(x0, com0, t_pos, t_rot, n, warm_q=ref)
+            plan = optimizer.solve(x0, com0, t_pos, t_rot, n, warm_q=ref, arm_speed=arm_speed)
             plan.check = check_plan(x0, com0, plan.controls, t_pos, t_rot, mass_scale=mass_scale)
             tried += 1
             seconds += plan.seconds
@@ -647,22 +652,24 @@ class TrajOptExpert(ExpertPolicy):
                 break
         return best, tried, seconds
 
-    def plan_from(self, i: int, info: Mapping[str, Any], k: int, mass_scale: float = 1.0) -> None:
+    def plan_from(self, i: int, info: Mapping[str, Any], k: int, mass_scale: float = 1.0, arm_speed: float = 1.0) -> None:
         """A late hand-over: plan env ``i``'s remaining ``episode_steps - k`` steps from step ``k``'s
-        measured state (read with a bus of ``mass_scale`` times nominal, and planned for it) to the
-        target as observed then, as the reset's plan is made (each goal's RRT* path a warm start).
-        The plan's rows before ``k`` are zeros (never executed); the expert acts from step ``k``."""
+        measured state (read with a bus of ``mass_scale`` times nominal, and planned for it; an arm
+        that realises ``arm_speed`` of its commanded rates, which the expert's commands then divide by)
+        to the target as observed then, as the reset's plan is made (each goal's RRT* path a warm
+        start). The plan's rows before ``k`` are zeros (never executed); the expert acts from step ``k``."""
         check_int("k", k, minimum=0, maximum=self.episode_steps - 1)
         n = self.episode_steps - int(k)
         x0, com0 = state_from_info(info, mass_scale)
         t_pos = np.asarray(info["observed_target_pos"], float)
         t_rot = quat_to_matrix(np.asarray(info["observed_target_quat"], float))
-        best, tried, seconds = self._solve_best(info, x0, com0, t_pos, t_rot, n, mass_scale)
+        best, tried, seconds = self._solve_best(info, x0, com0, t_pos, t_rot, n, mass_scale, arm_speed)
         self.plans[i] = np.concatenate([np.zeros((k, NU)), best.controls])
         self.steps[i] = int(k)
         self.q_refs[i] = np.concatenate([np.tile(x0[:6], (k, 1)), _joint_path(x0[:6], best.controls)])
         self.status[i] = {"status": "feasible" if best.model_success else "infeasible", "source": "solved", "from_step": int(k),
-                          "mass_scale": float(mass_scale), "solver": best.solver_status, "planning_time": seconds,
+                          "mass_scale": float(mass_scale), "arm_speed": float(arm_speed), "solver": best.solver_status,
+                          "planning_time": seconds,
                           "solves": tried, "replans": 0, "model_check": dict(best.check)}
 
     def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
@@ -676,18 +683,26 @@ class TrajOptExpert(ExpertPolicy):
                 self._replan(i, info, k)
                 plan = self.plans[i]
             if k < len(plan):
-                arm[i], bus[i] = plan[k, :6] / VMAX, plan[k, 6:] / TAU_MAX
+                # the plan's rates are the realised ones: an arm that realises a share of its commands is sent them divided by it
+                speed = self.status[i].get("arm_speed", 1.0)
+                arm[i], bus[i] = plan[k, :6] / (VMAX * speed), plan[k, 6:] / TAU_MAX
                 if self.track_joints:
                     q = np.asarray(info["joint_angles"], float)
-                    arm[i] = np.clip((self.q_refs[i][k + 1] - q) / CONTROL_DT, -VMAX, VMAX) / VMAX
+                    arm[i] = np.clip((self.q_refs[i][k + 1] - q) / CONTROL_DT / speed, -VMAX, VMAX) / VMAX
             self.steps[i] += 1
         return {"manipulator": arm, "base": bus}
 
-    def _replan(self, i: int, info: Mapping[str, Any], k: int, spin: Optional[np.ndarray] = None, mass_scale: float = 1.0) -> None:
+    def _replan(self, i: int, info: Mapping[str, Any], k: int, spin: Optional[np.ndarray] = None,
+                mass_scale: Optional[float] = None, arm_speed: Optional[float] = None) -> None:
         """Re-solve env ``i``'s remaining steps from step ``k``'s measured state to the target as observed
         then; ``spin`` (3,) rad/s (inertial frame): the target is taken to keep turning at that rate, the
-        final window aiming at where it will be at each node; ``mass_scale``: the bus mass (a multiple of
-        nominal) the state is read with and the plan made for."""
+        final window aiming at where it will be at each node; ``mass_scale``, ``arm_speed``: the bus mass
+        (a multiple of nominal) the state is read with and the plan made for, and the share of its
+        commanded rates the arm realises (as for :meth:`plan_from`); None: the episode's, as its plan
+        was last made (``status``), nominal at first."""
+        st = self.status[i]
+        mass_scale = st.get("mass_scale", 1.0) if mass_scale is None else float(mass_scale)
+        arm_speed = st.get("arm_speed", 1.0) if arm_speed is None else float(arm_speed)
         x0, com0 = state_from_info(info, mass_scale)
         # the target as observed now (it may move: a spinning target, a fading observation error)
         t_pos = np.asarray(info["observed_target_pos"], float)
@@ -695,13 +710,14 @@ class TrajOptExpert(ExpertPolicy):
         n = len(self.plans[i]) - k
         if spin is not None:
             t_rot = turned_course(t_rot, spin, n, min(self.optimizer.hold, n))
-        plan = self.optimizer_for(mass_scale).solve(x0, com0, t_pos, t_rot, n, warm_u=self.plans[i][k:])
-        st = self.status[i]
+        plan = self.optimizer_for(mass_scale).solve(x0, com0, t_pos, t_rot, n, warm_u=self.plans[i][k:], arm_speed=arm_speed)
         st["planning_time"] += plan.seconds
         st["replans"] += 1
         if plan.solver_status.startswith("error") or not np.all(np.isfinite(plan.controls)):
             st["replan_failures"] = st.get("replan_failures", 0) + 1
-            return  # keep the previous plan's tail
+            return  # keep the previous plan's tail (made for the bus and arm it was made for)
+        if (mass_scale, arm_speed) != (st.get("mass_scale", 1.0), st.get("arm_speed", 1.0)):
+            st.update(mass_scale=mass_scale, arm_speed=arm_speed)
         self.plans[i] = np.concatenate([self.plans[i][:k], plan.controls])
         self.q_refs[i] = np.concatenate([self.q_refs[i][:k], _joint_path(x0[:6], plan.controls)])
 
