@@ -183,3 +183,16 @@ def test_dualppo_trains_with_the_trajectory_optimiser_as_its_prior():
 
 def model_limits():
     return model.JOINT_VELOCITY_LIMIT, model.BUS_TORQUE_LIMIT
+
+
+def test_the_solver_cache_drops_the_least_recently_used_past_its_limit():
+    from sb3_dacmp.experts.trajopt import SolverCache
+
+    cache = SolverCache(2)
+    cache.put((50,), "a")
+    cache.put((47,), "b")
+    assert cache.get((50,)) == "a"  # now the most recent
+    cache.put((30,), "c")
+    assert cache.keys() == [(50,), (30,)] and cache.get((47,)) is None and len(cache) == 2
+    with pytest.raises(ValueError, match="limit must be an integer >= 1"):
+        SolverCache(0)

@@ -38,6 +38,7 @@ from __future__ import annotations
 import inspect
 import math
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -301,7 +302,41 @@ class Plan:
         return bool(self.check.get("success", False))
 
 
-_SOLVERS: Dict[Tuple, Any] = {}
+class SolverCache:
+    """The problems built in this process, by key; past ``limit`` the least recently used is dropped.
+
+    An exact-Hessian problem holds ~0.5-1 GB and takes ~40 s to build: the reset's horizon and a few
+    re-solve horizons fit, but a re-solve at every step of a drifting target built one problem per
+    remaining horizon and took a worker to 13 GB (the research log, 2026-12-25). Bounded, a long
+    evaluation trades rebuilds for memory instead."""
+
+    def __init__(self, limit: int):
+        self.limit = check_int("limit", limit, minimum=1)
+        self._items: "OrderedDict[Tuple, Any]" = OrderedDict()
+
+    def get(self, key: Tuple) -> Optional[Any]:
+        if key not in self._items:
+            return None
+        self._items.move_to_end(key)
+        return self._items[key]
+
+    def put(self, key: Tuple, value: Any) -> None:
+        self._items[key] = value
+        self._items.move_to_end(key)
+        while len(self._items) > self.limit:
+            self._items.popitem(last=False)
+
+    def keys(self) -> List[Tuple]:
+        """Least recently used first."""
+        return list(self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+SOLVER_CACHE_LIMIT = 6  # problems kept per process (a worker's share of the 24 GB machine)
+_SOLVERS = SolverCache(SOLVER_CACHE_LIMIT)
+_MODELS: Dict[float, Any] = {}  # the symbolic models, one per bus mass scale (small)
 
 
 class TrajectoryOptimizer:
@@ -336,8 +371,9 @@ class TrajectoryOptimizer:
     # ---------------------------------------------------------------------------------------
     def _build(self, n: int):
         key = (n, self.margin, self.clearance, self.max_iter, self.hold, self.mass_scale, self.cfg, self.midpoints)
-        if key in _SOLVERS:
-            return _SOLVERS[key]
+        cached = _SOLVERS.get(key)
+        if cached is not None:
+            return cached
         ca = _casadi()
         m, cfg = self.model, self.cfg
         X = ca.SX.sym("X", NX, n + 1)
@@ -390,7 +426,7 @@ class TrajectoryOptimizer:
         solver = ca.nlpsol("trajopt", "ipopt", nlp, opts)
         built = {"solver": solver, "lbg": np.array(lbg), "ubg": np.array(ubg), "n_clear": n_clear, "nw": nw,
                  "clear_fn": clear_fn, "n_pairs_per_q": n_clear // len(qs)}
-        _SOLVERS[key] = built
+        _SOLVERS.put(key, built)
         return built
 
     # ---------------------------------------------------------------------------------------
@@ -466,10 +502,10 @@ class TrajectoryOptimizer:
 
 
 def _symbolic_model(mass_scale: float) -> SymbolicModel:
-    key = ("model", float(mass_scale))
-    if key not in _SOLVERS:
-        _SOLVERS[key] = SymbolicModel(float(mass_scale))
-    return _SOLVERS[key]
+    key = float(mass_scale)
+    if key not in _MODELS:
+        _MODELS[key] = SymbolicModel(key)
+    return _MODELS[key]
 
 
 # ============================================================================================
