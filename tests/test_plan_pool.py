@@ -153,7 +153,7 @@ def test_trajopt_expert_takes_the_pools_plan_for_the_envs_pool_targets_and_solve
     # a target the pool lacks, and a pool target from another start state, are solved
     solved = []
 
-    def fake_solve(x0, com0, t_pos, t_rot, n, warm_q=None, warm_u=None):
+    def fake_solve(x0, com0, t_pos, t_rot, n, warm_q=None, warm_u=None, arm_speed=1.0):
         solved.append(t_pos)
         return T.Plan(np.zeros((n, 9)), np.zeros((n + 1, 13)), "Solve_Succeeded", 0.1, 0.0)
 
