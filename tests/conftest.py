@@ -17,3 +17,25 @@ def env():
     e = SpaceManipulatorEnv()
     yield e
     e.close()
+
+
+@pytest.fixture
+def fallback_episode():
+    """Runs one episode of ``env`` through an ``OptimiserFallback`` over a constant model action
+    (arm -0.25, bus 0.125): ``run(fb, env, seed=4)`` -> (handed over at reset, the first arm
+    command sent at each step)."""
+
+    def run(fb, env, seed=4):
+        obs, info = env.reset(seed=seed)
+        handed = fb.reset(0, info)
+        model = {"manipulator": np.full((1, 6), -0.25), "base": np.full((1, 3), 0.125)}
+        sent = []
+        for _ in range(env.episode_steps):
+            act = fb.override(model, [info])
+            sent.append(act["manipulator"][0, 0])
+            obs, _, terminated, truncated, info = env.step({a: v[0] for a, v in act.items()})
+            if terminated or truncated:
+                break
+        return handed, sent
+
+    return run

@@ -106,26 +106,12 @@ class Planning(ExpertPolicy):
         self.replans.append((k, mass_scale, None if arm_speed is None else round(arm_speed, 2)))
 
 
-def _run(fb, env, seed=4):
-    obs, info = env.reset(seed=seed)
-    handed = fb.reset(0, info)
-    model = {"manipulator": np.full((1, 6), -0.25), "base": np.full((1, 3), 0.125)}
-    sent = []
-    for _ in range(env.episode_steps):
-        act = fb.override(model, [info])
-        sent.append(act["manipulator"][0, 0])
-        obs, _, terminated, truncated, info = env.step({a: v[0] for a, v in act.items()})
-        if terminated or truncated:
-            break
-    return handed, sent
-
-
 @pytest.mark.parametrize("late_gate, late", [(0.0, True), (1e9, False)])
-def test_a_kept_episode_of_a_light_bus_is_handed_over_at_the_watched_step(late_gate, late):
+def test_a_kept_episode_of_a_light_bus_is_handed_over_at_the_watched_step(late_gate, late, fallback_episode):
     env = SpaceManipulatorEnv(backend="momentum", base_mass_variation=-0.5)
     fb = OptimiserFallback(1, gate=1e9, check_replans=False, watch_step=3, late_gate=late_gate)
     fb._expert = Planning(1)
-    handed, sent = _run(fb, env)
+    handed, sent = fallback_episode(fb, env)
     assert not handed
     status = fb.status(0)
     assert status["fallback_mass_estimate"] == pytest.approx(0.5, rel=0.01)
@@ -134,7 +120,7 @@ def test_a_kept_episode_of_a_light_bus_is_handed_over_at_the_watched_step(late_g
     assert sent == [-0.25] * 3 + [0.75 if late else -0.25] * (len(sent) - 3)
 
 
-def test_the_late_gate_is_the_forecast_for_the_estimated_bus():
+def test_the_late_gate_is_the_forecast_for_the_estimated_bus(fallback_episode):
     env = SpaceManipulatorEnv(backend="momentum", base_mass_variation=-0.5)
     info = env.reset(seed=4)[1]
     light, nominal = OptimiserFallback.forecast_of(info, 0.5), OptimiserFallback.forecast_of(info)
@@ -142,27 +128,27 @@ def test_the_late_gate_is_the_forecast_for_the_estimated_bus():
     for gate, late in ((0.5 * (light + nominal), True), (1.01 * light, False)):
         fb = OptimiserFallback(1, gate=1e9, check_replans=False, watch_step=3, late_gate=gate)
         fb._expert = Planning(1)
-        _run(fb, env)
+        fallback_episode(fb, env)
         assert (fb.status(0)["fallback_late"] is not None) == late
 
 
-def test_an_episode_handed_over_at_reset_is_re_solved_for_the_estimated_bus():
+def test_an_episode_handed_over_at_reset_is_re_solved_for_the_estimated_bus(fallback_episode):
     env = SpaceManipulatorEnv(backend="momentum", base_mass_variation=-0.5)
     fb = OptimiserFallback(1, gate=0.0, check_replans=False, watch_step=3)
     fb._expert = Planning(1)
-    handed, sent = _run(fb, env)
+    handed, sent = fallback_episode(fb, env)
     assert handed and fb._expert.replans == [(3, 0.5, 1.0)] and fb._expert.late == []
     assert fb.status(0)["fallback_watch_replan"] and sent == [0.5] * len(sent)
 
 
 @pytest.mark.parametrize("gate, late_gate", [(0.0, None), (1e9, 0.0)])
-def test_a_slowed_arm_is_planned_for_at_the_speed_it_shows(gate, late_gate):
+def test_a_slowed_arm_is_planned_for_at_the_speed_it_shows(gate, late_gate, fallback_episode):
     """Half the arm's speed (an efficiency loss): the measured rates are half the ones sent, so a
     handed episode is re-solved, or a kept one planned late, for an arm at 0.5 (the nominal bus)."""
     env = SpaceManipulatorEnv(backend="momentum", arm_efficiency_loss=0.5)
     fb = OptimiserFallback(1, gate=gate, check_replans=False, watch_step=3, late_gate=late_gate)
     fb._expert = Planning(1)
-    handed, _ = _run(fb, env)
+    handed, _ = fallback_episode(fb, env)
     assert fb.status(0)["fallback_speed_estimate"] == pytest.approx(0.5, abs=1e-9)
     assert fb.status(0)["fallback_mass_estimate"] == pytest.approx(1.0, rel=0.01)
     assert (fb._expert.replans, fb._expert.late) == (([(3, 1.0, 0.5)], []) if handed else ([], [(3, 1.0, 0.5)]))
@@ -170,7 +156,7 @@ def test_a_slowed_arm_is_planned_for_at_the_speed_it_shows(gate, late_gate):
 
 @pytest.mark.parametrize("scenario", [{}, {"base_mass_variation": 0.2}, {"disturbance_torque": 10.0}, {"base_efficiency_loss": 0.5},
                                       {"arm_efficiency_loss": 0.15}, {"obs_delay": 0.5}, {"action_delay": 0.5}, {"target_spin": 0.2}])
-def test_a_bus_near_nominal_or_a_misfit_leaves_the_episode_as_it_was(scenario):
+def test_a_bus_near_nominal_or_a_misfit_leaves_the_episode_as_it_was(scenario, fallback_episode):
     """Within the tolerance (a bus 20 % heavier, an arm 15 % slower, stale measurements or repeated
     commands that put the speed estimate a few per cent off), or where the mass fit does not hold (a
     pulse), nothing is re-planned and the actions are those of the fallback without the watch, step
@@ -180,7 +166,7 @@ def test_a_bus_near_nominal_or_a_misfit_leaves_the_episode_as_it_was(scenario):
         env = SpaceManipulatorEnv(backend="momentum", **scenario)
         fb = OptimiserFallback(1, gate=1e9, **({"watch_step": watch, "late_gate": 0.0} if watch else {}))
         fb._expert = Planning(1)
-        runs.append(_run(fb, env))
+        runs.append(fallback_episode(fb, env))
         if watch:
             assert fb._expert.late == [] and fb._expert.replans == []
             assert fb.status(0)["fallback_mass_estimate"] is not None

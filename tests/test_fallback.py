@@ -229,17 +229,9 @@ class Replanning(Scripted):
         self.replans.append((k, np.array(spin)))
 
 
-def _run_watched(fb, env, seed=4):
-    obs, info = env.reset(seed=seed)
-    assert fb.reset(0, info)
-    model = {"manipulator": np.full((1, 6), -0.25), "base": np.full((1, 3), 0.125)}
-    sent = []
-    for _ in range(env.episode_steps):
-        act = fb.override(model, [info])
-        sent.append(act["manipulator"][0, 0])
-        obs, _, terminated, truncated, info = env.step({a: v[0] for a, v in act.items()})
-        if terminated or truncated:
-            break
+def _run_watched(run, fb, env):
+    handed, sent = run(fb, env)
+    assert handed
     return sent
 
 
@@ -250,11 +242,11 @@ def _run_watched(fb, env, seed=4):
     ({"target_pos_obs_error": 0.21}, 8),
     ({}, None),  # a target that stays put: the optimiser keeps the episode to its end
 ])
-def test_an_episode_goes_back_to_the_model_when_its_observed_target_moves(scenario, first_back):
+def test_an_episode_goes_back_to_the_model_when_its_observed_target_moves(scenario, first_back, fallback_episode):
     env = SpaceManipulatorEnv(backend="momentum", **scenario)
     fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05)
     fb._expert = Scripted(1)
-    sent = _run_watched(fb, env)
+    sent = _run_watched(fallback_episode, fb, env)
     status = fb.status(0)
     assert status["fallback"], "handed over at reset, whatever came after"
     assert status["fallback_handed_back"] == first_back
@@ -265,14 +257,14 @@ def test_an_episode_goes_back_to_the_model_when_its_observed_target_moves(scenar
     assert fb.reset(0, env.reset(seed=5)[1]) and fb.status(0)["fallback_handed_back"] is None  # a new episode starts over
 
 
-def test_a_spinning_target_is_replanned_once_on_the_course_its_observations_show():
+def test_a_spinning_target_is_replanned_once_on_the_course_its_observations_show(fallback_episode):
     """The re-solve at the first step the target has turned too far is given the target's rate of
     turn read off the observations (the scenario's own spin, to round-off); the course it then aims
     at is where the target goes, so no further re-solve is asked for."""
     env = SpaceManipulatorEnv(backend="momentum", target_spin=0.2)
     fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05, on_target_motion="replan", check_replans=False)
     fb._expert = Replanning(1)
-    sent = _run_watched(fb, env)
+    sent = _run_watched(fallback_episode, fb, env)
     true_spin = env.core.sc.spin_axis[0] * 0.2
     assert [k for k, _ in fb._expert.replans] == [3]
     np.testing.assert_allclose(fb._expert.replans[0][1], true_spin, atol=1e-9)
@@ -281,18 +273,18 @@ def test_a_spinning_target_is_replanned_once_on_the_course_its_observations_show
 
 
 @pytest.mark.parametrize("scenario, replans, back", [({"target_spin": 0.2}, [3], None), ({"target_pos_obs_error": 0.21}, [], 8)])
-def test_replan_turn_re_solves_a_turn_and_hands_a_shift_back(scenario, replans, back):
+def test_replan_turn_re_solves_a_turn_and_hands_a_shift_back(scenario, replans, back, fallback_episode):
     env = SpaceManipulatorEnv(backend="momentum", **scenario)
     fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05, on_target_motion="replan_turn", check_replans=False)
     fb._expert = Replanning(1)
-    _run_watched(fb, env)
+    _run_watched(fallback_episode, fb, env)
     assert [k for k, _ in fb._expert.replans] == replans
     status = fb.status(0)
     assert (status["fallback_handed_back"], status["fallback_motion_replans"]) == (back, len(replans))
 
 
 @pytest.mark.parametrize("touches", [True, False])
-def test_a_re_solved_plan_that_touches_in_the_model_check_is_not_executed(touches, monkeypatch):
+def test_a_re_solved_plan_that_touches_in_the_model_check_is_not_executed(touches, monkeypatch, fallback_episode):
     from sb3_dacmp.experts import trajopt
 
     checked = []
@@ -305,7 +297,7 @@ def test_a_re_solved_plan_that_touches_in_the_model_check_is_not_executed(touche
     env = SpaceManipulatorEnv(backend="momentum", target_spin=0.2)
     fb = OptimiserFallback(1, gate=0.0, target_tolerance=0.05, on_target_motion="replan")
     fb._expert = Replanning(1)
-    sent = _run_watched(fb, env)
+    sent = _run_watched(fallback_episode, fb, env)
     assert checked == [50 - 3]  # the re-solve at step 3, over the steps left
     status = fb.status(0)
     assert status["fallback_handed_back"] == (3 if touches else None)
