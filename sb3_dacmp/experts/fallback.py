@@ -235,7 +235,7 @@ class OptimiserFallback:
         """The active episodes whose observed target left the course the plan aims at: handed back or re-planned."""
         from envs.space_manipulator.kinematics import rotation_angle, rotation_log
 
-        from .trajopt import CONTROL_DT, check_plan, state_from_info, turned_course
+        from .trajopt import CONTROL_DT, turned_course
 
         for i in np.flatnonzero(self.active):
             pos, rot = _observed_target(infos[i])
@@ -257,11 +257,17 @@ class OptimiserFallback:
             self.expert._replan(i, infos[i], k, spin=spin)  # for the bus and arm its plan was made for
             self.motion_replans[i] += 1
             self._planned_for[i] = (pos, rot, k, spin)
-            if self.check_replans and self.expert.plans[i] is not None:
-                mass = self.expert.status[i].get("mass_scale", 1.0)
-                x0, com0 = state_from_info(infos[i], mass)
-                if check_plan(x0, com0, self.expert.plans[i][k:], pos, rot, mass_scale=mass)["collision"]:
-                    self._give_back(i, k)  # the re-solve's plan touches on the momentum model: not executed
+            self._check_replan(i, infos[i], k, pos, rot, self.expert.status[i].get("mass_scale", 1.0))
+
+    def _check_replan(self, i: int, info: Mapping[str, Any], k: int, pos: np.ndarray, rot: np.ndarray, mass: float) -> None:
+        """With ``check_replans``: env ``i``'s re-solved plan run from step ``k`` on the momentum model
+        with contacts (a bus of ``mass``); one that touches is not executed, the episode goes back to the model."""
+        from .trajopt import check_plan, state_from_info
+
+        if self.check_replans and self.expert.plans[i] is not None:
+            x0, com0 = state_from_info(info, mass)
+            if check_plan(x0, com0, self.expert.plans[i][k:], pos, rot, mass_scale=mass)["collision"]:
+                self._give_back(i, k)
 
     def _watch_world(self, infos: Sequence[Mapping[str, Any]]) -> None:
         """Record each episode's steps up to ``watch_step``; at that step, estimate its bus mass and arm
@@ -284,17 +290,12 @@ class OptimiserFallback:
             if (mass, speed) == (1.0, 1.0):
                 continue  # near enough nominal (or a mass fit that does not hold)
             if self.active[i]:  # handed over at reset, planned for the nominal world: re-solved for this one
-                from .trajopt import check_plan, state_from_info
-
                 spin = self._planned_for[i][3]
                 self.expert._replan(i, info, k, spin=spin if np.any(spin) else None, mass_scale=mass, arm_speed=speed)
                 self.watch_replanned[i] = True
                 pos, rot = _observed_target(info)
                 self._planned_for[i] = (pos, rot, k, spin)
-                if self.check_replans:
-                    x0, com0 = state_from_info(info, mass)
-                    if check_plan(x0, com0, self.expert.plans[i][k:], pos, rot, mass_scale=mass)["collision"]:
-                        self._give_back(i, k)
+                self._check_replan(i, info, k, pos, rot, mass)
             elif self.back_step[i] < 0:
                 gate = self.gate if self.late_gate is None else self.late_gate
                 if self.forecast_of(self._start[i], mass) >= gate:

@@ -651,7 +651,6 @@ class TrajOptExpert(ExpertPolicy):
         x0, com0 = state_from_info(info)
         t_pos = np.asarray(info["observed_target_pos"], float)
         t_rot = quat_to_matrix(np.asarray(info["observed_target_quat"], float))
-        n = self.episode_steps
         row = None if self.pool is None else self.pool.lookup(t_pos, t_rot, x0, com0)
         if row is not None:
             self.plans[env_index] = self.pool.controls[row].copy()
@@ -661,14 +660,7 @@ class TrajOptExpert(ExpertPolicy):
                                       "pool_row": row, "solver": "pool", "planning_time": 0.0, "solves": 0, "replans": 0,
                                       "model_check": {"success": bool(self.pool.feasible[row])}}
             return
-        best, tried, seconds = self._solve_best(info, x0, com0, t_pos, t_rot, n)
-        self.plans[env_index] = best.controls
-        self.steps[env_index] = 0
-        self.q_refs[env_index] = _joint_path(x0[:6], best.controls)
-        self.status[env_index] = {"status": "feasible" if best.model_success else "infeasible", "source": "solved",
-                                  "solver": best.solver_status,
-                                  "planning_time": seconds, "solves": tried, "replans": 0,
-                                  "model_check": dict(best.check)}
+        self.plan_from(env_index, info, 0)
 
     def _solve_best(self, info: Mapping[str, Any], x0: np.ndarray, com0: np.ndarray, t_pos: np.ndarray, t_rot: np.ndarray,
                     n: int, mass_scale: float = 1.0, arm_speed: float = 1.0):
@@ -689,11 +681,12 @@ class TrajOptExpert(ExpertPolicy):
         return best, tried, seconds
 
     def plan_from(self, i: int, info: Mapping[str, Any], k: int, mass_scale: float = 1.0, arm_speed: float = 1.0) -> None:
-        """A late hand-over: plan env ``i``'s remaining ``episode_steps - k`` steps from step ``k``'s
+        """Plan env ``i``'s remaining ``episode_steps - k`` steps from step ``k``'s
         measured state (read with a bus of ``mass_scale`` times nominal, and planned for it; an arm
         that realises ``arm_speed`` of its commanded rates, which the expert's commands then divide by)
         to the target as observed then, as the reset's plan is made (each goal's RRT* path a warm
-        start). The plan's rows before ``k`` are zeros (never executed); the expert acts from step ``k``."""
+        start); ``k = 0``: the reset's plan; ``k > 0``: a late hand-over. The plan's rows before ``k``
+        are zeros (never executed); the expert acts from step ``k``."""
         check_int("k", k, minimum=0, maximum=self.episode_steps - 1)
         n = self.episode_steps - int(k)
         x0, com0 = state_from_info(info, mass_scale)
@@ -703,10 +696,12 @@ class TrajOptExpert(ExpertPolicy):
         self.plans[i] = np.concatenate([np.zeros((k, NU)), best.controls])
         self.steps[i] = int(k)
         self.q_refs[i] = np.concatenate([np.tile(x0[:6], (k, 1)), _joint_path(x0[:6], best.controls)])
-        self.status[i] = {"status": "feasible" if best.model_success else "infeasible", "source": "solved", "from_step": int(k),
-                          "mass_scale": float(mass_scale), "arm_speed": float(arm_speed), "solver": best.solver_status,
-                          "planning_time": seconds,
-                          "solves": tried, "replans": 0, "model_check": dict(best.check)}
+        # the reset's plan (step 0, the nominal world) keeps its record as it always was
+        late = {} if (k, mass_scale, arm_speed) == (0, 1.0, 1.0) else {"from_step": int(k), "mass_scale": float(mass_scale),
+                                                                       "arm_speed": float(arm_speed)}
+        self.status[i] = {"status": "feasible" if best.model_success else "infeasible", "source": "solved", **late,
+                          "solver": best.solver_status, "planning_time": seconds, "solves": tried, "replans": 0,
+                          "model_check": dict(best.check)}
 
     def _act(self, infos: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndarray]:
         arm, bus = np.zeros((self.n_envs, 6)), np.zeros((self.n_envs, 3))
